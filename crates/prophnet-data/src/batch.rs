@@ -1,0 +1,170 @@
+//! Batching agent samples into candle tensors with named fields. Neighbours and
+//! polylines are padded to the largest count in the batch (at least 1); padding is
+//! masked, never read as data.
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::config::{FeatureConfig, AGENT_FEATURES};
+use crate::error::{DataError, Result};
+use crate::features::{AgentSample, SampleMeta};
+
+/// A batch of A target agents. Masks are f32 (1 valid, 0 padding); categorical
+/// attributes are u32 indices.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// (A, T, 6)
+    pub history: Tensor,
+    /// (A, T)
+    pub history_mask: Tensor,
+    /// (A, B, T, 6)
+    pub neighbors: Tensor,
+    /// (A, B, T)
+    pub neighbor_mask: Tensor,
+    /// (A, B): 1 for a real neighbour.
+    pub neighbor_valid: Tensor,
+    /// (A, B) object-type indices.
+    pub neighbor_types: Tensor,
+    /// (A, L, P, F)
+    pub polylines: Tensor,
+    /// (A, L): 1 for a real polyline.
+    pub polyline_valid: Tensor,
+    /// (A, L)
+    pub polyline_kinds: Tensor,
+    /// (A, L)
+    pub polyline_lane_types: Tensor,
+    /// (A, L)
+    pub polyline_marks: Tensor,
+    /// (A, L)
+    pub polyline_intersections: Tensor,
+    /// (A, H, 2)
+    pub future: Tensor,
+    /// (A, H)
+    pub future_mask: Tensor,
+    /// (A) object-type index of each target agent.
+    pub target_types: Tensor,
+    /// One entry per agent, in batch order.
+    pub meta: Vec<SampleMeta>,
+}
+
+impl Batch {
+    pub fn num_agents(&self) -> usize {
+        self.meta.len()
+    }
+
+    /// Collates samples (all featurized with `config`) on `device`.
+    pub fn collate(samples: &[AgentSample], config: &FeatureConfig, device: &Device) -> Result<Self> {
+        if samples.is_empty() {
+            return Err(DataError::Other("cannot batch zero samples".into()));
+        }
+        let a = samples.len();
+        let t = config.history_steps;
+        let h = config.future_steps;
+        let p = config.segments_per_polyline;
+        let f = config.segment_features();
+        let b = samples.iter().map(AgentSample::num_neighbors).max().unwrap_or(0).max(1);
+        let l = samples.iter().map(AgentSample::num_polylines).max().unwrap_or(0).max(1);
+        for s in samples {
+            let consistent = s.history.len() == t * AGENT_FEATURES
+                && s.history_mask.len() == t
+                && s.future.len() == h * 2
+                && s.polylines.len() == s.num_polylines() * p * f
+                && s.neighbors.len() == s.num_neighbors() * t * AGENT_FEATURES;
+            if !consistent {
+                return Err(DataError::Other(format!(
+                    "sample {}/{} does not match the feature config (T={t}, H={h}, P={p}, F={f})",
+                    s.meta.scenario_id, s.meta.track_id
+                )));
+            }
+        }
+        let mut history = Vec::with_capacity(a * t * AGENT_FEATURES);
+        let mut history_mask = Vec::with_capacity(a * t);
+        let mut neighbors = vec![0f32; a * b * t * AGENT_FEATURES];
+        let mut neighbor_mask = vec![0f32; a * b * t];
+        let mut neighbor_valid = vec![0f32; a * b];
+        let mut neighbor_types = vec![0u32; a * b];
+        let mut polylines = vec![0f32; a * l * p * f];
+        let mut polyline_valid = vec![0f32; a * l];
+        let mut kinds = vec![0u32; a * l];
+        let mut lanes = vec![0u32; a * l];
+        let mut marks = vec![0u32; a * l];
+        let mut inters = vec![0u32; a * l];
+        let mut future = Vec::with_capacity(a * h * 2);
+        let mut future_mask = Vec::with_capacity(a * h);
+        for (i, s) in samples.iter().enumerate() {
+            history.extend_from_slice(&s.history);
+            history_mask.extend(s.history_mask.iter().map(|m| f32::from(*m)));
+            let n = s.num_neighbors();
+            let base = i * b * t * AGENT_FEATURES;
+            neighbors[base..base + s.neighbors.len()].copy_from_slice(&s.neighbors);
+            let base = i * b * t;
+            for (j, m) in s.neighbor_mask.iter().enumerate() {
+                neighbor_mask[base + j] = f32::from(*m);
+            }
+            for j in 0..n {
+                neighbor_valid[i * b + j] = 1.0;
+                neighbor_types[i * b + j] = u32::from(s.neighbor_types[j]);
+            }
+            let base = i * l * p * f;
+            polylines[base..base + s.polylines.len()].copy_from_slice(&s.polylines);
+            for j in 0..s.num_polylines() {
+                polyline_valid[i * l + j] = 1.0;
+                kinds[i * l + j] = u32::from(s.polyline_kinds[j]);
+                lanes[i * l + j] = u32::from(s.polyline_lane_types[j]);
+                marks[i * l + j] = u32::from(s.polyline_marks[j]);
+                inters[i * l + j] = u32::from(s.polyline_intersections[j]);
+            }
+            future.extend_from_slice(&s.future);
+            future_mask.extend(s.future_mask.iter().map(|m| f32::from(*m)));
+        }
+        let tensor = |data: Vec<f32>, shape: &[usize]| Tensor::from_vec(data, shape, device);
+        let index = |data: Vec<u32>, shape: &[usize]| Tensor::from_vec(data, shape, device);
+        Ok(Self {
+            history: tensor(history, &[a, t, AGENT_FEATURES])?,
+            history_mask: tensor(history_mask, &[a, t])?,
+            neighbors: tensor(neighbors, &[a, b, t, AGENT_FEATURES])?,
+            neighbor_mask: tensor(neighbor_mask, &[a, b, t])?,
+            neighbor_valid: tensor(neighbor_valid, &[a, b])?,
+            neighbor_types: index(neighbor_types, &[a, b])?,
+            polylines: tensor(polylines, &[a, l, p, f])?,
+            polyline_valid: tensor(polyline_valid, &[a, l])?,
+            polyline_kinds: index(kinds, &[a, l])?,
+            polyline_lane_types: index(lanes, &[a, l])?,
+            polyline_marks: index(marks, &[a, l])?,
+            polyline_intersections: index(inters, &[a, l])?,
+            future: tensor(future, &[a, h, 2])?,
+            future_mask: tensor(future_mask, &[a, h])?,
+            target_types: index(
+                samples.iter().map(|s| s.meta.object_type.index() as u32).collect(),
+                &[a],
+            )?,
+            meta: samples.iter().map(|s| s.meta.clone()).collect(),
+        })
+    }
+
+    /// Moves every tensor to `device`.
+    pub fn to_device(&self, device: &Device) -> Result<Self> {
+        Ok(Self {
+            history: self.history.to_device(device)?,
+            history_mask: self.history_mask.to_device(device)?,
+            neighbors: self.neighbors.to_device(device)?,
+            neighbor_mask: self.neighbor_mask.to_device(device)?,
+            neighbor_valid: self.neighbor_valid.to_device(device)?,
+            neighbor_types: self.neighbor_types.to_device(device)?,
+            polylines: self.polylines.to_device(device)?,
+            polyline_valid: self.polyline_valid.to_device(device)?,
+            polyline_kinds: self.polyline_kinds.to_device(device)?,
+            polyline_lane_types: self.polyline_lane_types.to_device(device)?,
+            polyline_marks: self.polyline_marks.to_device(device)?,
+            polyline_intersections: self.polyline_intersections.to_device(device)?,
+            future: self.future.to_device(device)?,
+            future_mask: self.future_mask.to_device(device)?,
+            target_types: self.target_types.to_device(device)?,
+            meta: self.meta.clone(),
+        })
+    }
+
+    /// Dtype of the float fields.
+    pub fn dtype(&self) -> DType {
+        self.history.dtype()
+    }
+}

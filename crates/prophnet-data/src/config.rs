@@ -1,0 +1,86 @@
+//! Featurization settings: the one place where the sizes shared by the data crate and
+//! the model (T, H, B_max, L_max, P, feature widths) are defined.
+
+use serde::{Deserialize, Serialize};
+
+/// Per-step features of an agent state: x, y, vx, vy, sin θ, cos θ.
+pub const AGENT_FEATURES: usize = 6;
+/// Number of polyline kinds: centerline, left boundary, right boundary, crosswalk edge.
+pub const NUM_POLYLINE_KINDS: usize = 4;
+/// Lane types: VEHICLE, BIKE, BUS, none (crosswalks).
+pub const NUM_LANE_TYPES: usize = 4;
+/// Lane mark types of AV2 (see [`crate::map::mark_type_index`]).
+pub const NUM_MARK_TYPES: usize = 16;
+/// Object types of AV2 (see [`crate::scenario::ObjectType`]).
+pub const NUM_OBJECT_TYPES: usize = 10;
+
+/// Settings of agent-centric featurization (SPEC "Agent-centric samples").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FeatureConfig {
+    /// History length T (timesteps 0..T-1; t0 = T-1).
+    pub history_steps: usize,
+    /// Prediction horizon H (timesteps T..T+H-1).
+    pub future_steps: usize,
+    /// Maximum number of neighbours B_max.
+    pub max_neighbors: usize,
+    /// Neighbour radius R_agent in metres (distance at t0).
+    pub agent_radius: f64,
+    /// Maximum number of polylines L_max.
+    pub max_polylines: usize,
+    /// Map radius R_map in metres (closest polyline point to the target at t0).
+    pub map_radius: f64,
+    /// Segments per polyline P (each polyline is resampled to P + 1 points).
+    pub segments_per_polyline: usize,
+    /// Append sin α and cos α to the 7 segment features of the paper.
+    pub segment_sincos: bool,
+    /// Training: also make a sample for every scored track observed at t0.
+    pub include_scored_targets: bool,
+}
+
+impl Default for FeatureConfig {
+    fn default() -> Self {
+        Self {
+            history_steps: 50,
+            future_steps: 60,
+            max_neighbors: 32,
+            agent_radius: 50.0,
+            max_polylines: 128,
+            map_radius: 50.0,
+            segments_per_polyline: 10,
+            segment_sincos: true,
+            include_scored_targets: false,
+        }
+    }
+}
+
+impl FeatureConfig {
+    /// Index of the current step t0 in the scenario's timesteps.
+    pub fn t0(&self) -> usize {
+        self.history_steps - 1
+    }
+    /// Width of a segment feature vector (7, or 9 with sin/cos of α).
+    pub fn segment_features(&self) -> usize {
+        if self.segment_sincos {
+            9
+        } else {
+            7
+        }
+    }
+    /// A stable 64-bit fingerprint of the settings (FNV-1a over the JSON form), used
+    /// to key caches.
+    pub fn fingerprint(&self) -> u64 {
+        let json = serde_json::to_string(self).unwrap_or_default();
+        fnv1a(json.as_bytes())
+    }
+}
+
+/// FNV-1a 64-bit hash.
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+    for byte in bytes {
+        hash ^= u64::from(*byte);
+        hash = hash.wrapping_mul(0x0100_0000_01b3);
+    }
+    hash
+}

@@ -1,0 +1,390 @@
+//! Agent-centric featurization (SPEC "Agent-centric samples"): one sample per target
+//! agent, everything in the target's frame at t0.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{FeatureConfig, AGENT_FEATURES};
+use crate::error::{DataError, Result};
+use crate::geometry::{
+    polyline_distance_to_origin, resample_polyline, segment_features, AgentFrame,
+};
+use crate::map::{lane_type_index, mark_type_index, ArgoverseMap, MapPoint};
+use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track};
+
+/// Polyline kinds (embedding indices).
+pub const KIND_CENTERLINE: u8 = 0;
+pub const KIND_LEFT_BOUNDARY: u8 = 1;
+pub const KIND_RIGHT_BOUNDARY: u8 = 2;
+pub const KIND_CROSSWALK: u8 = 3;
+
+/// Which agents of a scenario become samples.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TargetSelection {
+    /// The focal track only (single-agent benchmark, predict).
+    Focal,
+    /// The focal track and every scored track observed at t0 (training, multi-agent).
+    FocalAndScored,
+    /// One given track.
+    Track(String),
+}
+
+impl TargetSelection {
+    /// Training selection from the config switch.
+    pub fn for_training(config: &FeatureConfig) -> Self {
+        if config.include_scored_targets {
+            TargetSelection::FocalAndScored
+        } else {
+            TargetSelection::Focal
+        }
+    }
+}
+
+/// Identity of a sample and the transform from its frame back to the map frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SampleMeta {
+    pub scenario_id: String,
+    pub track_id: String,
+    pub object_type: ObjectType,
+    pub category: ObjectCategory,
+    /// Target position at t0 (map frame): the frame's origin.
+    pub origin: [f64; 2],
+    /// Target heading at t0 (map frame): the frame's x+ axis.
+    pub heading: f64,
+}
+
+impl SampleMeta {
+    pub fn frame(&self) -> AgentFrame {
+        AgentFrame::new(self.origin, self.heading)
+    }
+}
+
+/// One featurized target. Only real neighbours and polylines are stored (nearest
+/// first); padding happens at batching time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentSample {
+    pub meta: SampleMeta,
+    /// T × 6 (x, y, vx, vy, sin θ, cos θ); zeros where the mask is 0.
+    pub history: Vec<f32>,
+    /// T, 1 where the step is observed.
+    pub history_mask: Vec<u8>,
+    /// n × T × 6, nearest neighbour first.
+    pub neighbors: Vec<f32>,
+    /// n × T.
+    pub neighbor_mask: Vec<u8>,
+    /// n object-type indices.
+    pub neighbor_types: Vec<u8>,
+    /// l × P × F segment features, nearest polyline first.
+    pub polylines: Vec<f32>,
+    /// l polyline kinds (centerline, left, right, crosswalk).
+    pub polyline_kinds: Vec<u8>,
+    /// l lane-type indices.
+    pub polyline_lane_types: Vec<u8>,
+    /// l mark-type indices.
+    pub polyline_marks: Vec<u8>,
+    /// l intersection flags.
+    pub polyline_intersections: Vec<u8>,
+    /// l × (P + 1) × 2 resampled points (agent frame), kept for plots and debugging.
+    pub polyline_points: Vec<f32>,
+    /// H × 2 future positions (zeros where the mask is 0).
+    pub future: Vec<f32>,
+    /// H, 1 where the future step is known.
+    pub future_mask: Vec<u8>,
+}
+
+impl AgentSample {
+    pub fn num_neighbors(&self) -> usize {
+        self.neighbor_types.len()
+    }
+    pub fn num_polylines(&self) -> usize {
+        self.polyline_kinds.len()
+    }
+    /// Whether the sample carries any ground-truth future.
+    pub fn has_future(&self) -> bool {
+        self.future_mask.iter().any(|m| *m != 0)
+    }
+    /// Keeps the neighbours and polylines whose index `keep_*` says true (training
+    /// augmentation drops elements at random).
+    pub fn retain_elements(&mut self, keep_neighbor: &[bool], keep_polyline: &[bool]) {
+        let t = self.history_mask.len();
+        let n = self.num_neighbors();
+        let mut neighbors = Vec::with_capacity(self.neighbors.len());
+        let mut neighbor_mask = Vec::with_capacity(self.neighbor_mask.len());
+        let mut neighbor_types = Vec::with_capacity(n);
+        for i in 0..n {
+            if keep_neighbor.get(i).copied().unwrap_or(true) {
+                neighbors.extend_from_slice(&self.neighbors[i * t * AGENT_FEATURES..(i + 1) * t * AGENT_FEATURES]);
+                neighbor_mask.extend_from_slice(&self.neighbor_mask[i * t..(i + 1) * t]);
+                neighbor_types.push(self.neighbor_types[i]);
+            }
+        }
+        self.neighbors = neighbors;
+        self.neighbor_mask = neighbor_mask;
+        self.neighbor_types = neighbor_types;
+        let l = self.num_polylines();
+        if l == 0 {
+            return;
+        }
+        let seg_width = self.polylines.len() / l;
+        let point_width = self.polyline_points.len() / l;
+        let mut polylines = Vec::with_capacity(self.polylines.len());
+        let mut points = Vec::with_capacity(self.polyline_points.len());
+        let (mut kinds, mut lanes, mut marks, mut inters) = (vec![], vec![], vec![], vec![]);
+        for i in 0..l {
+            if keep_polyline.get(i).copied().unwrap_or(true) {
+                polylines.extend_from_slice(&self.polylines[i * seg_width..(i + 1) * seg_width]);
+                points.extend_from_slice(&self.polyline_points[i * point_width..(i + 1) * point_width]);
+                kinds.push(self.polyline_kinds[i]);
+                lanes.push(self.polyline_lane_types[i]);
+                marks.push(self.polyline_marks[i]);
+                inters.push(self.polyline_intersections[i]);
+            }
+        }
+        self.polylines = polylines;
+        self.polyline_points = points;
+        self.polyline_kinds = kinds;
+        self.polyline_lane_types = lanes;
+        self.polyline_marks = marks;
+        self.polyline_intersections = inters;
+    }
+}
+
+/// A map polyline before selection: its points (map frame) and attributes.
+struct RawPolyline<'a> {
+    points: &'a [MapPoint],
+    kind: u8,
+    lane_type: u8,
+    mark: u8,
+    intersection: u8,
+}
+
+fn map_polylines(map: &ArgoverseMap) -> Vec<RawPolyline<'_>> {
+    let mut out = Vec::with_capacity(map.lane_segments.len() * 3 + map.pedestrian_crossings.len() * 2);
+    for lane in map.lane_segments.values() {
+        let lane_type = lane_type_index(&lane.lane_type) as u8;
+        let intersection = u8::from(lane.is_intersection);
+        out.push(RawPolyline {
+            points: &lane.centerline,
+            kind: KIND_CENTERLINE,
+            lane_type,
+            mark: mark_type_index("NONE") as u8,
+            intersection,
+        });
+        for (points, kind, mark) in [
+            (&lane.left_lane_boundary, KIND_LEFT_BOUNDARY, &lane.left_lane_mark_type),
+            (&lane.right_lane_boundary, KIND_RIGHT_BOUNDARY, &lane.right_lane_mark_type),
+        ] {
+            if !points.is_empty() {
+                out.push(RawPolyline {
+                    points,
+                    kind,
+                    lane_type,
+                    mark: mark_type_index(mark) as u8,
+                    intersection,
+                });
+            }
+        }
+    }
+    for crossing in map.pedestrian_crossings.values() {
+        for edge in [&crossing.edge1, &crossing.edge2] {
+            if !edge.is_empty() {
+                out.push(RawPolyline {
+                    points: edge,
+                    kind: KIND_CROSSWALK,
+                    lane_type: lane_type_index("NONE") as u8,
+                    mark: mark_type_index("NONE") as u8,
+                    intersection: 0,
+                });
+            }
+        }
+    }
+    out
+}
+
+/// Writes a track's states over `steps` into `values` (len × 6) and `mask` (len).
+fn agent_states(
+    track: &Track,
+    frame: &AgentFrame,
+    steps: std::ops::Range<usize>,
+    values: &mut Vec<f32>,
+    mask: &mut Vec<u8>,
+) {
+    for step in steps {
+        match track.state_at(step) {
+            Some(state) => {
+                let p = frame.to_local(state.position);
+                let v = frame.rotate_to_local(state.velocity);
+                let theta = state.heading - frame.heading;
+                values.extend_from_slice(&[
+                    p[0] as f32,
+                    p[1] as f32,
+                    v[0] as f32,
+                    v[1] as f32,
+                    theta.sin() as f32,
+                    theta.cos() as f32,
+                ]);
+                mask.push(1);
+            }
+            None => {
+                values.extend_from_slice(&[0.0; AGENT_FEATURES]);
+                mask.push(0);
+            }
+        }
+    }
+}
+
+/// Featurizes one target track of a scenario.
+pub fn featurize_target(
+    scenario: &Scenario,
+    map: &ArgoverseMap,
+    target: &Track,
+    config: &FeatureConfig,
+) -> Result<AgentSample> {
+    let t0 = config.t0();
+    let current = target.state_at(t0).ok_or_else(|| {
+        DataError::Other(format!(
+            "scenario {}: target track {} is not observed at t0 (timestep {t0})",
+            scenario.scenario_id, target.track_id
+        ))
+    })?;
+    let frame = AgentFrame::new(current.position, current.heading);
+    let steps = config.history_steps;
+
+    let mut history = Vec::with_capacity(steps * AGENT_FEATURES);
+    let mut history_mask = Vec::with_capacity(steps);
+    agent_states(target, &frame, 0..steps, &mut history, &mut history_mask);
+
+    // Neighbours: observed at t0, within R_agent, nearest first.
+    let mut candidates: Vec<(f64, &Track)> = scenario
+        .tracks
+        .iter()
+        .filter(|t| t.track_id != target.track_id)
+        .filter_map(|t| {
+            let state = t.state_at(t0)?;
+            let local = frame.to_local(state.position);
+            let distance = (local[0] * local[0] + local[1] * local[1]).sqrt();
+            (distance <= config.agent_radius).then_some((distance, t))
+        })
+        .collect();
+    candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.track_id.cmp(&b.1.track_id)));
+    candidates.truncate(config.max_neighbors);
+    let mut neighbors = Vec::with_capacity(candidates.len() * steps * AGENT_FEATURES);
+    let mut neighbor_mask = Vec::with_capacity(candidates.len() * steps);
+    let mut neighbor_types = Vec::with_capacity(candidates.len());
+    for (_, track) in &candidates {
+        agent_states(track, &frame, 0..steps, &mut neighbors, &mut neighbor_mask);
+        neighbor_types.push(track.object_type.index() as u8);
+    }
+
+    // Road graph: polylines within R_map, nearest first, resampled to P segments.
+    let mut selected: Vec<(f64, Vec<[f64; 2]>, &RawPolyline<'_>)> = Vec::new();
+    let raw = map_polylines(map);
+    for polyline in &raw {
+        let local: Vec<[f64; 2]> = polyline.points.iter().map(|p| frame.to_local(p.xy())).collect();
+        let distance = polyline_distance_to_origin(&local);
+        if distance <= config.map_radius {
+            selected.push((distance, local, polyline));
+        }
+    }
+    selected.sort_by(|a, b| a.0.total_cmp(&b.0));
+    selected.truncate(config.max_polylines);
+    let segments = config.segments_per_polyline;
+    let width = config.segment_features();
+    let mut polylines = Vec::with_capacity(selected.len() * segments * width);
+    let mut polyline_points = Vec::with_capacity(selected.len() * (segments + 1) * 2);
+    let (mut kinds, mut lanes, mut marks, mut inters) = (vec![], vec![], vec![], vec![]);
+    for (_, local, polyline) in &selected {
+        let resampled = resample_polyline(local, segments);
+        for pair in resampled.windows(2) {
+            segment_features(pair[0], pair[1], config.segment_sincos, &mut polylines);
+        }
+        for p in &resampled {
+            polyline_points.push(p[0] as f32);
+            polyline_points.push(p[1] as f32);
+        }
+        kinds.push(polyline.kind);
+        lanes.push(polyline.lane_type);
+        marks.push(polyline.mark);
+        inters.push(polyline.intersection);
+    }
+
+    // Future (absent on the test split: all masked).
+    let mut future_states = Vec::with_capacity(config.future_steps * AGENT_FEATURES);
+    let mut future_mask = Vec::with_capacity(config.future_steps);
+    agent_states(
+        target,
+        &frame,
+        steps..steps + config.future_steps,
+        &mut future_states,
+        &mut future_mask,
+    );
+    let future: Vec<f32> = future_states
+        .chunks(AGENT_FEATURES)
+        .flat_map(|s| [s[0], s[1]])
+        .collect();
+
+    Ok(AgentSample {
+        meta: SampleMeta {
+            scenario_id: scenario.scenario_id.clone(),
+            track_id: target.track_id.clone(),
+            object_type: target.object_type,
+            category: target.category,
+            origin: current.position,
+            heading: current.heading,
+        },
+        history,
+        history_mask,
+        neighbors,
+        neighbor_mask,
+        neighbor_types,
+        polylines,
+        polyline_kinds: kinds,
+        polyline_lane_types: lanes,
+        polyline_marks: marks,
+        polyline_intersections: inters,
+        polyline_points,
+        future,
+        future_mask,
+    })
+}
+
+/// Featurizes the selected targets of a scenario. The focal track must exist and be
+/// observed at t0; scored tracks not observed at t0 are skipped.
+pub fn featurize_scenario(
+    scenario: &Scenario,
+    map: &ArgoverseMap,
+    selection: &TargetSelection,
+    config: &FeatureConfig,
+) -> Result<Vec<AgentSample>> {
+    let t0 = config.t0();
+    let find = |id: &str| {
+        scenario.track(id).ok_or_else(|| {
+            DataError::Other(format!(
+                "scenario {}: track {id} is not in the scenario",
+                scenario.scenario_id
+            ))
+        })
+    };
+    match selection {
+        TargetSelection::Track(id) => Ok(vec![featurize_target(scenario, map, find(id)?, config)?]),
+        TargetSelection::Focal | TargetSelection::FocalAndScored => {
+            let focal = find(&scenario.focal_track_id).map_err(|_| {
+                DataError::Other(format!(
+                    "scenario {}: focal track {} is absent",
+                    scenario.scenario_id, scenario.focal_track_id
+                ))
+            })?;
+            let mut samples = vec![featurize_target(scenario, map, focal, config)?];
+            if *selection == TargetSelection::FocalAndScored {
+                for track in &scenario.tracks {
+                    if track.category == ObjectCategory::Scored
+                        && track.track_id != focal.track_id
+                        && track.state_at(t0).is_some()
+                    {
+                        samples.push(featurize_target(scenario, map, track, config)?);
+                    }
+                }
+            }
+            Ok(samples)
+        }
+    }
+}

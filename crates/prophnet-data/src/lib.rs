@@ -1,0 +1,33 @@
+//! Argoverse 2 motion-forecasting data for ProphNet: scenario parquet and map JSON
+//! loading, agent-centric featurization, batching into candle tensors, a cached
+//! dataset over a split folder, and a synthetic scenario generator that writes the
+//! exact AV2 on-disk format.
+//!
+//! Everything that touches parquet (polars) sits behind the default `parquet`
+//! feature; no polars type appears in this crate's public API.
+
+pub mod batch;
+pub mod cache;
+pub mod config;
+pub mod error;
+pub mod features;
+pub mod geometry;
+pub mod map;
+pub mod scenario;
+
+#[cfg(feature = "parquet")]
+pub mod dataset;
+#[cfg(feature = "parquet")]
+pub mod parquet_io;
+#[cfg(feature = "parquet")]
+pub mod synth;
+
+pub use batch::Batch;
+pub use config::FeatureConfig;
+pub use error::{DataError, Result};
+pub use features::{featurize_scenario, AgentSample, SampleMeta, TargetSelection};
+pub use map::ArgoverseMap;
+pub use scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
+
+#[cfg(feature = "parquet")]
+pub use parquet_io::{load_scene, load_scenario_parquet, scenario_files, SceneFiles};

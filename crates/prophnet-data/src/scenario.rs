@@ -1,0 +1,159 @@
+//! Typed AV2 scenarios: tracks with per-timestep states, object types and
+//! categories, independent of how they were read.
+
+use serde::{Deserialize, Serialize};
+
+/// AV2 object types, in the order of their embedding index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
+#[serde(rename_all = "snake_case")]
+pub enum ObjectType {
+    Vehicle,
+    Pedestrian,
+    Motorcyclist,
+    Cyclist,
+    Bus,
+    Static,
+    Background,
+    Construction,
+    RiderlessBicycle,
+    Unknown,
+}
+
+impl ObjectType {
+    pub const ALL: [ObjectType; 10] = [
+        ObjectType::Vehicle,
+        ObjectType::Pedestrian,
+        ObjectType::Motorcyclist,
+        ObjectType::Cyclist,
+        ObjectType::Bus,
+        ObjectType::Static,
+        ObjectType::Background,
+        ObjectType::Construction,
+        ObjectType::RiderlessBicycle,
+        ObjectType::Unknown,
+    ];
+    /// Parses the AV2 string form (`vehicle`, `riderless_bicycle`, ...).
+    pub fn parse(text: &str) -> Option<Self> {
+        Self::ALL.iter().copied().find(|t| t.as_str() == text)
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ObjectType::Vehicle => "vehicle",
+            ObjectType::Pedestrian => "pedestrian",
+            ObjectType::Motorcyclist => "motorcyclist",
+            ObjectType::Cyclist => "cyclist",
+            ObjectType::Bus => "bus",
+            ObjectType::Static => "static",
+            ObjectType::Background => "background",
+            ObjectType::Construction => "construction",
+            ObjectType::RiderlessBicycle => "riderless_bicycle",
+            ObjectType::Unknown => "unknown",
+        }
+    }
+    /// Embedding index (0..NUM_OBJECT_TYPES).
+    pub fn index(self) -> usize {
+        Self::ALL.iter().position(|t| *t == self).unwrap_or(9)
+    }
+    /// Whether the type moves on its own (not static/background/construction).
+    pub fn is_dynamic(self) -> bool {
+        !matches!(
+            self,
+            ObjectType::Static | ObjectType::Background | ObjectType::Construction
+        )
+    }
+}
+
+/// AV2 object category: 0 fragment, 1 unscored, 2 scored, 3 focal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum ObjectCategory {
+    Fragment,
+    Unscored,
+    Scored,
+    Focal,
+}
+
+impl ObjectCategory {
+    pub fn from_code(code: i64) -> Option<Self> {
+        Some(match code {
+            0 => ObjectCategory::Fragment,
+            1 => ObjectCategory::Unscored,
+            2 => ObjectCategory::Scored,
+            3 => ObjectCategory::Focal,
+            _ => return None,
+        })
+    }
+    pub fn code(self) -> i64 {
+        match self {
+            ObjectCategory::Fragment => 0,
+            ObjectCategory::Unscored => 1,
+            ObjectCategory::Scored => 2,
+            ObjectCategory::Focal => 3,
+        }
+    }
+}
+
+/// One observed state of a track at a timestep (map frame).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrackState {
+    pub timestep: usize,
+    pub observed: bool,
+    pub position: [f64; 2],
+    pub heading: f64,
+    pub velocity: [f64; 2],
+}
+
+/// A track: its states sorted by timestep (timesteps may be missing).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Track {
+    pub track_id: String,
+    pub object_type: ObjectType,
+    pub category: ObjectCategory,
+    pub states: Vec<TrackState>,
+}
+
+impl Track {
+    /// The state at `timestep`, if the track has one.
+    pub fn state_at(&self, timestep: usize) -> Option<&TrackState> {
+        self.states
+            .binary_search_by_key(&timestep, |s| s.timestep)
+            .ok()
+            .map(|i| &self.states[i])
+    }
+}
+
+/// A whole AV2 scenario.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scenario {
+    pub scenario_id: String,
+    pub city: String,
+    pub focal_track_id: String,
+    pub map_id: u64,
+    pub slice_id: String,
+    pub start_timestamp: f64,
+    pub end_timestamp: f64,
+    pub num_timestamps: usize,
+    pub tracks: Vec<Track>,
+}
+
+impl Scenario {
+    pub fn track(&self, track_id: &str) -> Option<&Track> {
+        self.tracks.iter().find(|t| t.track_id == track_id)
+    }
+    pub fn focal_track(&self) -> Option<&Track> {
+        self.track(&self.focal_track_id)
+    }
+    /// Whether any track has a state after `last_history_step` (false on the test split).
+    pub fn has_future(&self, last_history_step: usize) -> bool {
+        self.tracks
+            .iter()
+            .any(|t| t.states.last().is_some_and(|s| s.timestep > last_history_step))
+    }
+    /// Number of tracks of each object type.
+    pub fn object_type_counts(&self) -> std::collections::BTreeMap<&'static str, usize> {
+        let mut counts = std::collections::BTreeMap::new();
+        for track in &self.tracks {
+            *counts.entry(track.object_type.as_str()).or_insert(0) += 1;
+        }
+        counts
+    }
+}

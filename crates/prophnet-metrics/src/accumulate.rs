@@ -1,0 +1,130 @@
+//! Streaming dataset-level metrics: update per agent, compute means, reset.
+
+use std::collections::BTreeMap;
+
+use crate::agent::{agent_metrics, AgentMetrics};
+use crate::error::MetricsError;
+
+/// Dataset means at one k.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MetricsAtK {
+    pub min_ade: f64,
+    pub min_fde: f64,
+    pub miss_rate: f64,
+    pub brier_min_fde: f64,
+    pub min_ade_best: f64,
+}
+
+/// Means at every requested k, and the number of agents.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct DatasetMetrics {
+    pub by_k: BTreeMap<usize, MetricsAtK>,
+    pub count: usize,
+}
+
+impl DatasetMetrics {
+    /// The flat object of `prophnet-cli evaluate --json`: `minADE_k`, `minFDE_k`,
+    /// `MR_k`, `brier_minFDE_k`, `minADE_k_bestADE` for each k, and `count`.
+    pub fn to_flat(&self) -> BTreeMap<String, f64> {
+        let mut out = BTreeMap::new();
+        for (k, m) in &self.by_k {
+            out.insert(format!("minADE_{k}"), m.min_ade);
+            out.insert(format!("minFDE_{k}"), m.min_fde);
+            out.insert(format!("MR_{k}"), m.miss_rate);
+            out.insert(format!("brier_minFDE_{k}"), m.brier_min_fde);
+            out.insert(format!("minADE_{k}_bestADE"), m.min_ade_best);
+        }
+        out.insert("count".into(), self.count as f64);
+        out
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Sums {
+    ade: f64,
+    fde: f64,
+    misses: f64,
+    brier: f64,
+    ade_best: f64,
+}
+
+/// Accumulates per-agent metrics for a set of k values (default 1 and 6).
+#[derive(Debug, Clone)]
+pub struct MetricsAccumulator {
+    ks: Vec<usize>,
+    sums: Vec<Sums>,
+    count: usize,
+}
+
+impl Default for MetricsAccumulator {
+    fn default() -> Self {
+        Self::new(&[1, 6])
+    }
+}
+
+impl MetricsAccumulator {
+    pub fn new(ks: &[usize]) -> Self {
+        Self { ks: ks.to_vec(), sums: vec![Sums::default(); ks.len()], count: 0 }
+    }
+
+    /// Adds one agent's forecast; returns its metrics per k (in the order of `ks`).
+    pub fn update(&mut self, trajectories: &[Vec<[f64; 2]>], probabilities: &[f64], ground_truth: &[[f64; 2]], context: &str) -> Result<Vec<AgentMetrics>, MetricsError> {
+        let per_k = self
+            .ks
+            .iter()
+            .map(|&k| agent_metrics(trajectories, probabilities, ground_truth, k, context))
+            .collect::<Result<Vec<_>, _>>()?;
+        for (sums, m) in self.sums.iter_mut().zip(&per_k) {
+            sums.ade += m.min_ade;
+            sums.fde += m.min_fde;
+            sums.misses += f64::from(u8::from(m.miss));
+            sums.brier += m.brier_min_fde;
+            sums.ade_best += m.min_ade_best;
+        }
+        self.count += 1;
+        Ok(per_k)
+    }
+
+    /// Means so far (zeros when empty).
+    pub fn compute(&self) -> DatasetMetrics {
+        let n = self.count.max(1) as f64;
+        let by_k = self
+            .ks
+            .iter()
+            .zip(&self.sums)
+            .map(|(&k, s)| {
+                (k, MetricsAtK { min_ade: s.ade / n, min_fde: s.fde / n, miss_rate: s.misses / n, brier_min_fde: s.brier / n, min_ade_best: s.ade_best / n })
+            })
+            .collect();
+        DatasetMetrics { by_k, count: self.count }
+    }
+
+    pub fn reset(&mut self) {
+        self.sums.iter_mut().for_each(|s| *s = Sums::default());
+        self.count = 0;
+    }
+
+    pub fn count(&self) -> usize {
+        self.count
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn means_over_agents() {
+        let mut acc = MetricsAccumulator::new(&[1, 6]);
+        let gt = vec![[1.0, 0.0], [2.0, 0.0]];
+        acc.update(&[vec![[1.0, 0.0], [2.0, 0.0]]], &[1.0], &gt, "a").unwrap();
+        acc.update(&[vec![[1.0, 0.0], [6.0, 0.0]]], &[1.0], &gt, "b").unwrap();
+        let m = acc.compute();
+        assert_eq!(m.count, 2);
+        assert_eq!(m.by_k[&6].min_fde, 2.0);
+        assert_eq!(m.by_k[&6].miss_rate, 0.5);
+        assert_eq!(m.by_k[&1].min_ade, 1.0);
+        acc.reset();
+        assert_eq!(acc.compute().count, 0);
+    }
+}

@@ -1,0 +1,73 @@
+//! Anchor learning: self-attention over AcSR; the target token R_1 → an MLP → K
+//! anchor embeddings E_anch, and a linear head predicting one endpoint per anchor.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
+
+use crate::attention::{key_padding_bias, AttentionLayer};
+use crate::config::{AnchorKind, ModelConfig};
+
+#[derive(Debug, Clone)]
+pub struct AnchorLearner {
+    layers: Vec<AttentionLayer>,
+    norm: LayerNorm,
+    anchor_hidden: Linear,
+    anchor_out: Linear,
+    endpoint_head: Linear,
+    /// Re-embeds endpoints for the anchor-point ablation.
+    point_embed: Option<(Linear, Linear)>,
+    k: usize,
+}
+
+/// What anchor learning produces.
+#[derive(Debug, Clone)]
+pub struct AnchorOutput {
+    /// E_anch (A, K, D)
+    pub embeddings: Tensor,
+    /// (A, K, 2) predicted endpoints (agent frame).
+    pub endpoints: Tensor,
+    /// R_1, the target token after self-attention (A, D).
+    pub target_token: Tensor,
+}
+
+impl AnchorLearner {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.d_model;
+        let k = cfg.num_proposals;
+        let layers = (0..cfg.self_attention_layers)
+            .map(|i| AttentionLayer::new(d, cfg.attention_heads, cfg.attention_ffn, cfg.dropout, false, vb.pp(format!("layers.{i}"))))
+            .collect::<Result<_>>()?;
+        let point_embed = match cfg.anchors {
+            AnchorKind::Embedding => None,
+            AnchorKind::Points => Some((linear(2, d, vb.pp("point_embed.fc1"))?, linear(d, d, vb.pp("point_embed.fc2"))?)),
+        };
+        Ok(Self {
+            layers,
+            norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
+            anchor_hidden: linear(d, d, vb.pp("anchor_mlp.fc1"))?,
+            anchor_out: linear(d, k * d, vb.pp("anchor_mlp.fc2"))?,
+            endpoint_head: linear(d, 2, vb.pp("endpoint_head"))?,
+            point_embed,
+            k,
+        })
+    }
+
+    /// `scene`: AcSR S (A, 1 + B + L, D), `scene_mask`: (A, 1 + B + L).
+    pub fn forward(&self, scene: &Tensor, scene_mask: &Tensor, train: bool) -> Result<AnchorOutput> {
+        let (a, _s, d) = scene.dims3()?;
+        let bias = key_padding_bias(scene_mask)?;
+        let mut x = scene.clone();
+        for layer in &self.layers {
+            x = layer.forward(&x, None, Some(&bias), train)?;
+        }
+        let target_token = self.norm.forward(&x.narrow(1, 0, 1)?.squeeze(1)?)?;
+        let hidden = self.anchor_hidden.forward(&target_token)?.gelu()?;
+        let embeddings = self.anchor_out.forward(&hidden)?.reshape((a, self.k, d))?;
+        let endpoints = self.endpoint_head.forward(&embeddings)?;
+        let embeddings = match &self.point_embed {
+            None => embeddings,
+            Some((fc1, fc2)) => fc2.forward(&fc1.forward(&endpoints)?.gelu()?)?,
+        };
+        Ok(AnchorOutput { embeddings, endpoints, target_token })
+    }
+}

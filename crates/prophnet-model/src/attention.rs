@@ -1,0 +1,128 @@
+//! Multi-head attention with a key-padding mask, and the pre-norm transformer
+//! layers built on it (self-attention over AcSR, cross-attention for proposals).
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{layer_norm, linear, ops::softmax_last_dim, Dropout, LayerNorm, Linear, VarBuilder};
+
+/// Multi-head scaled dot-product attention.
+#[derive(Debug, Clone)]
+pub struct MultiHeadAttention {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    output: Linear,
+    heads: usize,
+    head_dim: usize,
+}
+
+/// Additive attention bias from a key mask: (N, S_k) of 1/0 → (N, 1, 1, S_k) of 0/−1e9.
+pub fn key_padding_bias(key_mask: &Tensor) -> Result<Tensor> {
+    let (n, s) = key_mask.dims2()?;
+    ((key_mask - 1.0)? * 1e9)?.reshape((n, 1, 1, s))
+}
+
+impl MultiHeadAttention {
+    pub fn new(d_model: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            query: linear(d_model, d_model, vb.pp("query"))?,
+            key: linear(d_model, d_model, vb.pp("key"))?,
+            value: linear(d_model, d_model, vb.pp("value"))?,
+            output: linear(d_model, d_model, vb.pp("output"))?,
+            heads,
+            head_dim: d_model / heads,
+        })
+    }
+
+    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, s, _d) = x.dims3()?;
+        x.reshape((n, s, self.heads, self.head_dim))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// `queries`: (N, S_q, D), `keys`: (N, S_k, D), `bias`: (N, 1, 1, S_k) from
+    /// [`key_padding_bias`] → (N, S_q, D).
+    pub fn forward(&self, queries: &Tensor, keys: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+        let (n, s_q, d) = queries.dims3()?;
+        let (_n, _s_k, _d) = keys.dims3()?;
+        let q = (self.split_heads(&self.query.forward(queries)?)? / (self.head_dim as f64).sqrt())?;
+        let k = self.split_heads(&self.key.forward(keys)?)?;
+        let v = self.split_heads(&self.value.forward(keys)?)?;
+        let mut scores = q.matmul(&k.t()?)?;
+        if let Some(bias) = bias {
+            scores = scores.broadcast_add(bias)?;
+        }
+        let weights = softmax_last_dim(&scores)?;
+        let context = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, s_q, d))?;
+        self.output.forward(&context)
+    }
+}
+
+/// Position-wise feed-forward: Linear → GELU → Linear.
+#[derive(Debug, Clone)]
+pub struct FeedForward {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl FeedForward {
+    pub fn new(d_model: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: linear(d_model, hidden, vb.pp("fc1"))?,
+            fc2: linear(hidden, d_model, vb.pp("fc2"))?,
+        })
+    }
+}
+
+impl Module for FeedForward {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+    }
+}
+
+/// A pre-norm transformer layer; self-attention when `context` is None, otherwise
+/// cross-attention of the queries to `context`.
+#[derive(Debug, Clone)]
+pub struct AttentionLayer {
+    query_norm: LayerNorm,
+    context_norm: Option<LayerNorm>,
+    attention: MultiHeadAttention,
+    ffn_norm: LayerNorm,
+    ffn: FeedForward,
+    dropout: Dropout,
+}
+
+impl AttentionLayer {
+    pub fn new(d_model: usize, heads: usize, ffn: usize, dropout: f32, cross: bool, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            query_norm: layer_norm(d_model, 1e-5, vb.pp("query_norm"))?,
+            context_norm: if cross {
+                Some(layer_norm(d_model, 1e-5, vb.pp("context_norm"))?)
+            } else {
+                None
+            },
+            attention: MultiHeadAttention::new(d_model, heads, vb.pp("attention"))?,
+            ffn_norm: layer_norm(d_model, 1e-5, vb.pp("ffn_norm"))?,
+            ffn: FeedForward::new(d_model, ffn, vb.pp("ffn"))?,
+            dropout: Dropout::new(dropout),
+        })
+    }
+
+    /// `x`: (N, S_q, D); `context`: (N, S_k, D) for cross-attention; `bias`: key
+    /// padding bias of the keys → (N, S_q, D).
+    pub fn forward(&self, x: &Tensor, context: Option<&Tensor>, bias: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        let (_n, _s, _d) = x.dims3()?;
+        let q = self.query_norm.forward(x)?;
+        let attended = match (context, &self.context_norm) {
+            (Some(context), Some(norm)) => self.attention.forward(&q, &norm.forward(context)?, bias)?,
+            (Some(context), None) => self.attention.forward(&q, context, bias)?,
+            (None, _) => self.attention.forward(&q, &q, bias)?,
+        };
+        let x = (x + self.dropout.forward(&attended, train)?)?;
+        let h = self.ffn.forward(&self.ffn_norm.forward(&x)?)?;
+        x + self.dropout.forward(&h, train)?
+    }
+}
+
+/// Index of the last dimension, re-exported for callers building masks.
+pub const LAST: D = D::Minus1;

@@ -1,0 +1,216 @@
+//! Model configuration: the paper's sizes by default, presets for CPU demos and
+//! tests, and the ablation switches of the paper. The data sizes (T, H, B_max,
+//! L_max, P) come from the embedded [`FeatureConfig`], the one place they live.
+
+use prophnet_data::FeatureConfig;
+use serde::{Deserialize, Serialize};
+
+/// Encoder family for G_hist / G_rela / G_road (ablation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderKind {
+    /// gMLP with a masked spatial gating unit (the paper).
+    Gmlp,
+    /// Per-step residual MLP blocks, no mixing along the sequence.
+    Mlp,
+    /// Residual 1-D convolution blocks (kernel 3) along the sequence.
+    Cnn1d,
+}
+
+/// How proposals and anchors are fused into AiP (ablation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FusionKind {
+    /// E_AiP = E_prop + E_anch (the paper).
+    Sum,
+    /// Proposals attend to anchors (one attention layer, residual).
+    Attention,
+}
+
+/// What the anchors pass on (ablation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AnchorKind {
+    /// Anchor embeddings, the pre-output features of the endpoint head (the paper).
+    Embedding,
+    /// The predicted endpoints themselves, re-embedded by an MLP.
+    Points,
+}
+
+/// Proposal-query initialisation (ablation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QueryInit {
+    Orthogonal,
+    Random,
+}
+
+/// Per-step output distribution of a trajectory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputDistribution {
+    /// Bivariate Gaussian: log σx, log σy and correlation ρ per step (the paper's GMM).
+    Gaussian,
+    /// Independent Laplace per axis: log bx, log by per step.
+    Laplace,
+}
+
+impl OutputDistribution {
+    /// Values per step: 2 means plus the scale parameters.
+    pub fn values_per_step(self) -> usize {
+        match self {
+            OutputDistribution::Gaussian => 5,
+            OutputDistribution::Laplace => 4,
+        }
+    }
+}
+
+/// The whole model configuration, saved as `config.json` beside `model.safetensors`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ModelConfig {
+    /// Featurization sizes shared with the data crate.
+    pub features: FeatureConfig,
+    /// Hidden size D of every gMLP and attention layer.
+    pub d_model: usize,
+    /// Attention heads (head size = d_model / attention_heads).
+    pub attention_heads: usize,
+    /// gMLP inner width D_ffn (the channel projection goes to 2·D_ffn).
+    pub gmlp_ffn: usize,
+    /// gMLP blocks per encoder.
+    pub gmlp_depth: usize,
+    /// Feed-forward width of the attention layers.
+    pub attention_ffn: usize,
+    /// Cross-attention layers of proposal generation.
+    pub cross_attention_layers: usize,
+    /// Self-attention layers over AcSR (anchor learning).
+    pub self_attention_layers: usize,
+    /// Number of proposals / anchors K.
+    pub num_proposals: usize,
+    /// Output modes M.
+    pub num_modes: usize,
+    /// Hydra heads N (1 = ProphNet-S, no NMS).
+    pub num_hydra_heads: usize,
+    /// Seed of the hydra subsets (drawn once at creation, saved with the weights).
+    pub hydra_seed: u64,
+    /// Seed of parameter initialisation.
+    pub init_seed: u64,
+    /// NMS endpoint threshold in metres.
+    pub nms_threshold: f64,
+    /// Dropout probability in attention layers (training only).
+    pub dropout: f32,
+    pub encoder: EncoderKind,
+    pub fusion: FusionKind,
+    pub anchors: AnchorKind,
+    pub query_init: QueryInit,
+    pub output_distribution: OutputDistribution,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+impl ModelConfig {
+    /// The paper's sizes (D = 256, 4 × 64 heads, 1 cross- and 3 self-attention
+    /// layers, K = 12, M = 6, N = 3, T = 50, H = 60, P = 10).
+    pub fn paper() -> Self {
+        Self {
+            features: FeatureConfig::default(),
+            d_model: 256,
+            attention_heads: 4,
+            gmlp_ffn: 256,
+            gmlp_depth: 1,
+            attention_ffn: 512,
+            cross_attention_layers: 1,
+            self_attention_layers: 3,
+            num_proposals: 12,
+            num_modes: 6,
+            num_hydra_heads: 3,
+            hydra_seed: 2023,
+            init_seed: 42,
+            nms_threshold: 2.0,
+            dropout: 0.1,
+            encoder: EncoderKind::Gmlp,
+            fusion: FusionKind::Sum,
+            anchors: AnchorKind::Embedding,
+            query_init: QueryInit::Orthogonal,
+            output_distribution: OutputDistribution::Gaussian,
+        }
+    }
+
+    /// A small model for CPU training demos (D = 64, B_max = 16, L_max = 64).
+    pub fn small() -> Self {
+        let mut c = Self::paper();
+        c.d_model = 64;
+        c.attention_heads = 4;
+        c.gmlp_ffn = 64;
+        c.attention_ffn = 128;
+        c.features.max_neighbors = 16;
+        c.features.max_polylines = 64;
+        c.features.include_scored_targets = true;
+        c.dropout = 0.0;
+        c
+    }
+
+    /// A tiny model for fast tests (D = 16, K = 4, M = 2, N = 2, T = 10, H = 12).
+    pub fn tiny() -> Self {
+        let mut c = Self::paper();
+        c.d_model = 16;
+        c.attention_heads = 2;
+        c.gmlp_ffn = 16;
+        c.attention_ffn = 32;
+        c.self_attention_layers = 2;
+        c.num_proposals = 4;
+        c.num_modes = 2;
+        c.num_hydra_heads = 2;
+        c.features.history_steps = 10;
+        c.features.future_steps = 12;
+        c.features.max_neighbors = 4;
+        c.features.max_polylines = 8;
+        c.features.segments_per_polyline = 4;
+        c.dropout = 0.0;
+        c
+    }
+
+    /// A preset by name: `paper`, `small`, `tiny`.
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "paper" | "default" => Some(Self::paper()),
+            "small" => Some(Self::small()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
+    pub fn head_dim(&self) -> usize {
+        self.d_model / self.attention_heads
+    }
+
+    /// Checks the sizes fit together.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.attention_heads == 0 || self.d_model % self.attention_heads != 0 {
+            return Err(format!(
+                "d_model {} is not divisible by attention_heads {}",
+                self.d_model, self.attention_heads
+            ));
+        }
+        if self.num_modes == 0 || self.num_modes > self.num_proposals {
+            return Err(format!(
+                "num_modes {} must be in 1..=num_proposals {}",
+                self.num_modes, self.num_proposals
+            ));
+        }
+        if self.num_hydra_heads == 0 {
+            return Err("num_hydra_heads must be at least 1".into());
+        }
+        if self.features.history_steps == 0 || self.features.future_steps == 0 {
+            return Err("history_steps and future_steps must be positive".into());
+        }
+        if self.features.segments_per_polyline == 0 {
+            return Err("segments_per_polyline must be positive".into());
+        }
+        Ok(())
+    }
+}

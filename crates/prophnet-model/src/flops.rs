@@ -1,0 +1,75 @@
+//! Analytic FLOP count per agent and parameter count.
+//!
+//! Convention: one multiply-add counts as **two** FLOPs (papers often quote
+//! multiply-adds, i.e. half of this figure; `macs_per_agent` gives that number).
+//! Only matrix products are counted (linear layers, gMLP spatial mixing, attention
+//! scores and weighted sums, 1-D convolutions); element-wise work (norms,
+//! activations, softmax, NMS) is left out — it is below 2 % at the paper's shapes.
+
+use candle_nn::VarMap;
+
+use crate::config::{EncoderKind, FusionKind, ModelConfig};
+
+/// Input sizes a FLOP count depends on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shapes {
+    pub neighbors: usize,
+    pub polylines: usize,
+}
+
+impl Shapes {
+    /// The SPEC latency shapes: B = 32 neighbours, L = 128 polylines.
+    pub fn spec() -> Self {
+        Self { neighbors: 32, polylines: 128 }
+    }
+}
+
+fn encoder_macs(cfg: &ModelConfig, sequence: usize, input: usize) -> u64 {
+    let (s, d, f) = (sequence as u64, cfg.d_model as u64, cfg.gmlp_ffn as u64);
+    let per_block = match cfg.encoder {
+        EncoderKind::Gmlp => s * d * 2 * f + f * s * s + s * f * d,
+        EncoderKind::Mlp => s * d * 2 * f + s * 2 * f * d,
+        EncoderKind::Cnn1d => s * d * f * 3 + s * f * d,
+    };
+    s * input as u64 * d + cfg.gmlp_depth as u64 * per_block
+}
+
+fn attention_macs(cfg: &ModelConfig, queries: usize, keys: usize) -> u64 {
+    let (q, k, d, f) = (queries as u64, keys as u64, cfg.d_model as u64, cfg.attention_ffn as u64);
+    q * d * d + 2 * k * d * d + 2 * q * k * d + q * d * d + 2 * q * d * f
+}
+
+/// Multiply-adds per target agent.
+pub fn macs_per_agent(cfg: &ModelConfig, shapes: Shapes) -> u64 {
+    let t = cfg.features.history_steps;
+    let p = cfg.features.segments_per_polyline;
+    let (d, k) = (cfg.d_model as u64, cfg.num_proposals as u64);
+    let h = cfg.features.future_steps as u64;
+    let mut macs = encoder_macs(cfg, t, 6);
+    macs += shapes.neighbors as u64 * encoder_macs(cfg, t, 6);
+    macs += shapes.polylines as u64 * encoder_macs(cfg, p, cfg.features.segment_features());
+    macs += cfg.cross_attention_layers as u64 * attention_macs(cfg, cfg.num_proposals, t);
+    let tokens = 1 + shapes.neighbors + shapes.polylines;
+    macs += cfg.self_attention_layers as u64 * attention_macs(cfg, tokens, tokens);
+    macs += d * d + d * k * d + k * d * 2;
+    if cfg.fusion == FusionKind::Attention {
+        macs += attention_macs(cfg, cfg.num_proposals, cfg.num_proposals);
+    }
+    let per_mode = d * d + d * h * cfg.output_distribution.values_per_step() as u64 + d * d + d;
+    macs += (cfg.num_hydra_heads * cfg.num_modes) as u64 * per_mode;
+    macs
+}
+
+/// FLOPs per target agent (multiply-add = 2 FLOPs).
+pub fn flops_per_agent(cfg: &ModelConfig, shapes: Shapes) -> u64 {
+    2 * macs_per_agent(cfg, shapes)
+}
+
+/// Number of trainable parameters in a var map.
+pub fn parameter_count(varmap: &VarMap) -> usize {
+    varmap
+        .all_vars()
+        .iter()
+        .map(|v| v.as_tensor().elem_count())
+        .sum()
+}

@@ -1,0 +1,82 @@
+//! gMLP (Liu et al. 2021, "Pay Attention to MLPs") with a masked spatial gating
+//! unit: the uniform encoder of ProphNet's three input sources.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{layer_norm, linear, Init, LayerNorm, Linear, VarBuilder};
+
+/// Spatial gating unit: split z into (u, v), v ← LayerNorm(v), v ← W·v + b across
+/// the S sequence positions (padded positions masked out of the mixing), out = u ⊙ v.
+#[derive(Debug, Clone)]
+pub struct SpatialGatingUnit {
+    norm: LayerNorm,
+    /// (S, S): row s mixes every position into position s.
+    spatial_weight: Tensor,
+    /// (S)
+    spatial_bias: Tensor,
+    ffn: usize,
+}
+
+impl SpatialGatingUnit {
+    pub fn new(sequence: usize, ffn: usize, vb: VarBuilder) -> Result<Self> {
+        let eps = 1e-3 / sequence as f64;
+        let spatial_weight = vb.get_with_hints(
+            (sequence, sequence),
+            "spatial_weight",
+            Init::Uniform { lo: -eps, up: eps },
+        )?;
+        let spatial_bias = vb.get_with_hints(sequence, "spatial_bias", Init::Const(1.0))?;
+        Ok(Self {
+            norm: layer_norm(ffn, 1e-5, vb.pp("norm"))?,
+            spatial_weight,
+            spatial_bias,
+            ffn,
+        })
+    }
+
+    /// `z`: (N, S, 2·D_ffn), `mask`: (N, S) with 1 for valid steps → (N, S, D_ffn).
+    pub fn forward(&self, z: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (n, s, width) = z.dims3()?;
+        if width != 2 * self.ffn {
+            candle_core::bail!("spatial gating expects width {}, got {width}", 2 * self.ffn);
+        }
+        let u = z.narrow(D::Minus1, 0, self.ffn)?;
+        let v = self.norm.forward(&z.narrow(D::Minus1, self.ffn, self.ffn)?)?;
+        let v = v.broadcast_mul(&mask.reshape((n, s, 1))?)?;
+        // One batched matmul: (N·D_ffn, S) × (S, S)ᵀ mixes along the sequence.
+        let v_t = v.transpose(1, 2)?.contiguous()?.reshape((n * self.ffn, s))?;
+        let mixed = v_t.matmul(&self.spatial_weight.t()?)?;
+        let mixed = mixed
+            .reshape((n, self.ffn, s))?
+            .transpose(1, 2)?
+            .broadcast_add(&self.spatial_bias.reshape((1, s, 1))?)?;
+        u.mul(&mixed)
+    }
+}
+
+/// One pre-norm gMLP block: x + W_out(SGU(GELU(W_in(LayerNorm(x))))).
+#[derive(Debug, Clone)]
+pub struct GmlpBlock {
+    norm: LayerNorm,
+    channel_in: Linear,
+    gating: SpatialGatingUnit,
+    channel_out: Linear,
+}
+
+impl GmlpBlock {
+    pub fn new(d_model: usize, ffn: usize, sequence: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            norm: layer_norm(d_model, 1e-5, vb.pp("norm"))?,
+            channel_in: linear(d_model, 2 * ffn, vb.pp("channel_in"))?,
+            gating: SpatialGatingUnit::new(sequence, ffn, vb.pp("gating"))?,
+            channel_out: linear(ffn, d_model, vb.pp("channel_out"))?,
+        })
+    }
+
+    /// `x`: (N, S, D), `mask`: (N, S) → (N, S, D).
+    pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (_n, _s, _d) = x.dims3()?;
+        let z = self.channel_in.forward(&self.norm.forward(x)?)?.gelu()?;
+        let gated = self.gating.forward(&z, mask)?;
+        x + self.channel_out.forward(&gated)?
+    }
+}

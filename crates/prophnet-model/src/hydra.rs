@@ -1,0 +1,107 @@
+//! Hydra prediction heads: N heads, each with its own fixed random subset of M of
+//! the K AiP rows (drawn once from a seed at model creation and saved with the
+//! weights), mapping each embedding to a trajectory distribution and a mode logit.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{linear, Linear, VarBuilder};
+use rand::rngs::StdRng;
+use rand::seq::index::sample;
+use rand::SeedableRng;
+
+use crate::config::ModelConfig;
+
+/// N subsets of M distinct indices out of K, sorted, from `seed`. With N·M ≥ K the
+/// first subsets together cover every index when possible.
+pub fn draw_subsets(k: usize, m: usize, n: usize, seed: u64) -> Vec<Vec<u32>> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            let mut subset: Vec<u32> = sample(&mut rng, k, m).into_iter().map(|i| i as u32).collect();
+            subset.sort_unstable();
+            subset
+        })
+        .collect()
+}
+
+/// One head: a shared per-mode MLP to H × (2 + scale params) and a logit.
+#[derive(Debug, Clone)]
+pub struct PredictionHead {
+    hidden: Linear,
+    trajectory: Linear,
+    logit_hidden: Linear,
+    logit: Linear,
+    /// (M) indices into the K AiP rows.
+    subset: Tensor,
+    horizon: usize,
+    values_per_step: usize,
+}
+
+/// Raw outputs of all heads.
+#[derive(Debug, Clone)]
+pub struct HydraOutput {
+    /// (A, N, M, H, 2) trajectory means (agent frame).
+    pub means: Tensor,
+    /// (A, N, M, H, P) raw scale parameters (Gaussian: log σx, log σy, atanh-ish ρ;
+    /// Laplace: log bx, log by).
+    pub scales: Tensor,
+    /// (A, N, M) mode logits.
+    pub logits: Tensor,
+}
+
+#[derive(Debug, Clone)]
+pub struct HydraHeads {
+    pub heads: Vec<PredictionHead>,
+    pub subsets: Vec<Vec<u32>>,
+}
+
+impl HydraHeads {
+    /// `subsets`: the N index subsets (from [`draw_subsets`] or a checkpoint).
+    pub fn new(cfg: &ModelConfig, subsets: Vec<Vec<u32>>, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.d_model;
+        let h = cfg.features.future_steps;
+        let values_per_step = cfg.output_distribution.values_per_step();
+        let heads = subsets
+            .iter()
+            .enumerate()
+            .map(|(i, subset)| {
+                let vb = vb.pp(format!("heads.{i}"));
+                Ok(PredictionHead {
+                    hidden: linear(d, d, vb.pp("hidden"))?,
+                    trajectory: linear(d, h * values_per_step, vb.pp("trajectory"))?,
+                    logit_hidden: linear(d, d, vb.pp("logit_hidden"))?,
+                    logit: linear(d, 1, vb.pp("logit"))?,
+                    subset: Tensor::new(subset.as_slice(), vb.device())?,
+                    horizon: h,
+                    values_per_step,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self { heads, subsets })
+    }
+
+    /// `aip`: E_AiP (A, K, D) → outputs of every head.
+    pub fn forward(&self, aip: &Tensor) -> Result<HydraOutput> {
+        let (a, _k, _d) = aip.dims3()?;
+        let mut means = Vec::with_capacity(self.heads.len());
+        let mut scales = Vec::with_capacity(self.heads.len());
+        let mut logits = Vec::with_capacity(self.heads.len());
+        for head in &self.heads {
+            let rows = aip.index_select(&head.subset, 1)?;
+            let m = head.subset.dims1()?;
+            let hidden = head.hidden.forward(&rows)?.gelu()?;
+            let out = head
+                .trajectory
+                .forward(&hidden)?
+                .reshape((a, m, head.horizon, head.values_per_step))?;
+            means.push(out.narrow(3, 0, 2)?);
+            scales.push(out.narrow(3, 2, head.values_per_step - 2)?);
+            let logit = head.logit.forward(&head.logit_hidden.forward(&rows)?.gelu()?)?;
+            logits.push(logit.reshape((a, m))?);
+        }
+        Ok(HydraOutput {
+            means: Tensor::stack(&means, 1)?,
+            scales: Tensor::stack(&scales, 1)?,
+            logits: Tensor::stack(&logits, 1)?,
+        })
+    }
+}

@@ -1,0 +1,216 @@
+//! The ProphNet network: encoders → AcSR → proposals and anchors → AiP → hydra
+//! heads, plus inference (probabilities and NMS down to M trajectories).
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{embedding, Embedding, VarBuilder, VarMap};
+use prophnet_data::config::{
+    AGENT_FEATURES, NUM_LANE_TYPES, NUM_MARK_TYPES, NUM_OBJECT_TYPES, NUM_POLYLINE_KINDS,
+};
+use prophnet_data::Batch;
+
+use crate::aip::AipFusion;
+use crate::anchors::AnchorLearner;
+use crate::config::{ModelConfig, QueryInit};
+use crate::encoder::SequenceEncoder;
+use crate::hydra::{draw_subsets, HydraHeads};
+use crate::nms::{nms_select, renormalize};
+use crate::proposals::{orthogonal_rows, ProposalGenerator};
+
+/// Everything a forward pass produces.
+#[derive(Debug, Clone)]
+pub struct ModelOutput {
+    /// (A, N, M, H, 2) trajectory means, agent frame.
+    pub means: Tensor,
+    /// (A, N, M, H, P) raw scale parameters.
+    pub scales: Tensor,
+    /// (A, N, M) mode logits.
+    pub logits: Tensor,
+    /// (A, K, 2) anchor endpoints.
+    pub anchor_endpoints: Tensor,
+    /// (A, K, D) proposals E_prop.
+    pub proposals: Tensor,
+    /// (A, K, D) anchor embeddings E_anch.
+    pub anchors: Tensor,
+}
+
+/// M trajectories of one agent (agent frame) with probabilities summing to 1,
+/// most probable first.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AgentPrediction {
+    /// M × H points.
+    pub trajectories: Vec<Vec<[f32; 2]>>,
+    pub probabilities: Vec<f32>,
+}
+
+#[derive(Debug, Clone)]
+pub struct ProphNet {
+    pub config: ModelConfig,
+    history_encoder: SequenceEncoder,
+    relation_encoder: SequenceEncoder,
+    road_encoder: SequenceEncoder,
+    object_type_embedding: Embedding,
+    polyline_kind_embedding: Embedding,
+    lane_type_embedding: Embedding,
+    mark_type_embedding: Embedding,
+    intersection_embedding: Embedding,
+    proposals: ProposalGenerator,
+    anchors: AnchorLearner,
+    fusion: AipFusion,
+    hydra: HydraHeads,
+}
+
+impl ProphNet {
+    /// Builds the network. `subsets` are the hydra subsets; `None` draws them from
+    /// `config.hydra_seed` (a new model) — a loaded model passes the saved ones.
+    pub fn new(config: &ModelConfig, subsets: Option<Vec<Vec<u32>>>, vb: VarBuilder) -> Result<Self> {
+        config.validate().map_err(candle_core::Error::Msg)?;
+        let d = config.d_model;
+        let f = &config.features;
+        let subsets = subsets.unwrap_or_else(|| {
+            draw_subsets(config.num_proposals, config.num_modes, config.num_hydra_heads, config.hydra_seed)
+        });
+        Ok(Self {
+            config: config.clone(),
+            history_encoder: SequenceEncoder::new(config, AGENT_FEATURES, f.history_steps, vb.pp("history_encoder"))?,
+            relation_encoder: SequenceEncoder::new(config, AGENT_FEATURES, f.history_steps, vb.pp("relation_encoder"))?,
+            road_encoder: SequenceEncoder::new(config, f.segment_features(), f.segments_per_polyline, vb.pp("road_encoder"))?,
+            object_type_embedding: embedding(NUM_OBJECT_TYPES, d, vb.pp("object_type_embedding"))?,
+            polyline_kind_embedding: embedding(NUM_POLYLINE_KINDS, d, vb.pp("polyline_kind_embedding"))?,
+            lane_type_embedding: embedding(NUM_LANE_TYPES, d, vb.pp("lane_type_embedding"))?,
+            mark_type_embedding: embedding(NUM_MARK_TYPES, d, vb.pp("mark_type_embedding"))?,
+            intersection_embedding: embedding(2, d, vb.pp("intersection_embedding"))?,
+            proposals: ProposalGenerator::new(config, vb.pp("proposals"))?,
+            anchors: AnchorLearner::new(config, vb.pp("anchors"))?,
+            fusion: AipFusion::new(config, vb.pp("fusion"))?,
+            hydra: HydraHeads::new(config, subsets, vb.pp("hydra"))?,
+        })
+    }
+
+    /// A freshly initialised model whose parameters live in `varmap` (training).
+    /// Proposal queries get orthonormal rows when `query_init` is orthogonal.
+    pub fn new_trainable(config: &ModelConfig, varmap: &VarMap, device: &Device) -> Result<Self> {
+        let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
+        let model = Self::new(config, None, vb)?;
+        if config.query_init == QueryInit::Orthogonal {
+            let rows = orthogonal_rows(config.num_proposals, config.d_model, config.init_seed);
+            let queries = Tensor::from_vec(rows, (config.num_proposals, config.d_model), device)?;
+            let vars = varmap.data().lock().map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
+            match vars.get("proposals.queries") {
+                Some(var) => var.set(&queries)?,
+                None => candle_core::bail!("proposal queries missing from the var map"),
+            }
+        }
+        Ok(model)
+    }
+
+    /// The hydra subsets (N × M indices into the K AiP rows).
+    pub fn hydra_subsets(&self) -> &[Vec<u32>] {
+        &self.hydra.subsets
+    }
+
+    /// The proposal queries Q_prop (K, D).
+    pub fn proposal_queries(&self) -> &Tensor {
+        &self.proposals.queries
+    }
+
+    /// Encoders and AcSR: returns (F_hist (A, T, D), S (A, 1+B+L, D), S mask (A, 1+B+L)).
+    pub fn encode(&self, batch: &Batch) -> Result<(Tensor, Tensor, Tensor)> {
+        let (a, t, _six) = batch.history.dims3()?;
+        let (_a, b, _t, _f) = batch.neighbors.dims4()?;
+        let (_a, l, p, f) = batch.polylines.dims4()?;
+        let d = self.config.d_model;
+        if t != self.config.features.history_steps || p != self.config.features.segments_per_polyline {
+            candle_core::bail!(
+                "batch has T={t}, P={p} but the model expects T={}, P={}",
+                self.config.features.history_steps,
+                self.config.features.segments_per_polyline
+            );
+        }
+        // G_hist: full encoding F_hist and compact encoding at t0.
+        let history_encoding = self.history_encoder.forward(&batch.history, &batch.history_mask)?;
+        let history_compact = (history_encoding.narrow(1, t - 1, 1)?.squeeze(1)?
+            + self.object_type_embedding.forward(&batch.target_types)?)?;
+        // G_rela over all neighbours as one batch; compact = feature at t0.
+        let neighbors = batch.neighbors.reshape((a * b, t, AGENT_FEATURES))?;
+        let neighbor_mask = batch.neighbor_mask.reshape((a * b, t))?;
+        let relation = self.relation_encoder.forward(&neighbors, &neighbor_mask)?;
+        let relation_compact = (relation.narrow(1, t - 1, 1)?.reshape((a, b, d))?
+            + self.object_type_embedding.forward(&batch.neighbor_types)?)?;
+        // G_road over all polylines as one batch; compact = max-pool over segments.
+        let polylines = batch.polylines.reshape((a * l, p, f))?;
+        let segment_mask = Tensor::ones((a * l, p), DType::F32, polylines.device())?;
+        let road = self.road_encoder.forward(&polylines, &segment_mask)?;
+        let road_compact = road.max(1)?.reshape((a, l, d))?;
+        let road_compact = (((road_compact + self.polyline_kind_embedding.forward(&batch.polyline_kinds)?)?
+            + self.lane_type_embedding.forward(&batch.polyline_lane_types)?)?
+            + (self.mark_type_embedding.forward(&batch.polyline_marks)?
+                + self.intersection_embedding.forward(&batch.polyline_intersections)?)?)?;
+        let scene = Tensor::cat(&[history_compact.unsqueeze(1)?, relation_compact, road_compact], 1)?;
+        let target_valid = Tensor::ones((a, 1), DType::F32, scene.device())?;
+        let scene_mask = Tensor::cat(&[&target_valid, &batch.neighbor_valid, &batch.polyline_valid], 1)?;
+        Ok((history_encoding, scene, scene_mask))
+    }
+
+    /// Full forward pass. `train` enables dropout.
+    pub fn forward_t(&self, batch: &Batch, train: bool) -> Result<ModelOutput> {
+        let (history_encoding, scene, scene_mask) = self.encode(batch)?;
+        let proposals = self.proposals.forward(&history_encoding, &batch.history_mask, train)?;
+        let anchors = self.anchors.forward(&scene, &scene_mask, train)?;
+        let aip = self.fusion.forward(&proposals, &anchors.embeddings, train)?;
+        let hydra = self.hydra.forward(&aip)?;
+        Ok(ModelOutput {
+            means: hydra.means,
+            scales: hydra.scales,
+            logits: hydra.logits,
+            anchor_endpoints: anchors.endpoints,
+            proposals,
+            anchors: anchors.embeddings,
+        })
+    }
+
+    /// Inference: per agent, M trajectories with probabilities summing to 1
+    /// (softmax per head divided by N, NMS on endpoints when N > 1).
+    pub fn predict(&self, batch: &Batch) -> Result<Vec<AgentPrediction>> {
+        let output = self.forward_t(batch, false)?;
+        self.decode(&output)
+    }
+
+    /// Turns raw outputs into per-agent predictions.
+    pub fn decode(&self, output: &ModelOutput) -> Result<Vec<AgentPrediction>> {
+        let (a, n, m, h, _two) = output.means.dims5()?;
+        let probs = candle_nn::ops::softmax(&output.logits, D::Minus1)?;
+        let probs = (probs / n as f64)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let means = output.means.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let per_agent = n * m;
+        let keep = self.config.num_modes;
+        let mut predictions = Vec::with_capacity(a);
+        for agent in 0..a {
+            let candidate_probs = &probs[agent * per_agent..(agent + 1) * per_agent];
+            let trajectory = |c: usize| -> Vec<[f32; 2]> {
+                let base = (agent * per_agent + c) * h * 2;
+                (0..h).map(|s| [means[base + 2 * s], means[base + 2 * s + 1]]).collect()
+            };
+            let endpoints: Vec<[f32; 2]> = (0..per_agent)
+                .map(|c| {
+                    let base = (agent * per_agent + c) * h * 2 + (h - 1) * 2;
+                    [means[base], means[base + 1]]
+                })
+                .collect();
+            let chosen = if n == 1 {
+                let mut order: Vec<usize> = (0..per_agent).collect();
+                order.sort_by(|&x, &y| candidate_probs[y].total_cmp(&candidate_probs[x]).then(x.cmp(&y)));
+                order.truncate(keep);
+                order
+            } else {
+                nms_select(&endpoints, candidate_probs, keep, self.config.nms_threshold as f32)
+            };
+            let mut probabilities: Vec<f32> = chosen.iter().map(|&c| candidate_probs[c]).collect();
+            renormalize(&mut probabilities);
+            predictions.push(AgentPrediction {
+                trajectories: chosen.iter().map(|&c| trajectory(c)).collect(),
+                probabilities,
+            });
+        }
+        Ok(predictions)
+    }
+}

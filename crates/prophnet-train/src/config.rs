@@ -1,0 +1,92 @@
+//! Training settings, saved as `train_config.json` in the run folder.
+
+use serde::{Deserialize, Serialize};
+
+/// Learning-rate schedule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum LrSchedule {
+    /// The paper: `lr` until `drop_epoch`, then `lr · factor` (2e-4 → 2e-5 after 50 of 60).
+    Step { drop_epoch: usize, factor: f64 },
+    /// Cosine decay from `lr` to `min_lr` over all steps.
+    Cosine { min_lr: f64 },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TrainConfig {
+    pub epochs: usize,
+    /// Target agents per batch.
+    pub batch_size: usize,
+    pub lr: f64,
+    pub schedule: LrSchedule,
+    /// Linear warm-up steps (0 = none).
+    pub warmup_steps: usize,
+    pub adam_beta1: f64,
+    pub adam_beta2: f64,
+    pub adam_eps: f64,
+    /// Global gradient-norm clip (0 = off).
+    pub grad_clip: f64,
+    /// Probability of dropping each relation / road element (augmentation).
+    pub element_drop_prob: f64,
+    /// Seed of shuffling and augmentation.
+    pub seed: u64,
+    /// Stop after this many optimizer steps in total (None = all epochs).
+    pub max_steps: Option<usize>,
+    /// Stop (with a checkpoint) once training has run this long, in seconds.
+    pub max_seconds: Option<f64>,
+    /// Checkpoint every this many steps (and at every epoch end).
+    pub checkpoint_every: usize,
+    /// Scenes loaded in parallel per chunk by the loader thread.
+    pub loader_chunk: usize,
+    /// Batches buffered between the loader thread and the step loop.
+    pub queue_depth: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 60,
+            batch_size: 64,
+            lr: 2e-4,
+            schedule: LrSchedule::Step { drop_epoch: 50, factor: 0.1 },
+            warmup_steps: 0,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-8,
+            grad_clip: 5.0,
+            element_drop_prob: 0.1,
+            seed: 0,
+            max_steps: None,
+            max_seconds: None,
+            checkpoint_every: 200,
+            loader_chunk: 64,
+            queue_depth: 4,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Learning rate at (0-based) `step` of `epoch`, with `steps_per_epoch`.
+    pub fn lr_at(&self, step: usize, epoch: usize, steps_per_epoch: usize) -> f64 {
+        let base = match &self.schedule {
+            LrSchedule::Step { drop_epoch, factor } => {
+                if epoch >= *drop_epoch {
+                    self.lr * factor
+                } else {
+                    self.lr
+                }
+            }
+            LrSchedule::Cosine { min_lr } => {
+                let total = (self.epochs * steps_per_epoch.max(1)).max(1) as f64;
+                let progress = (step as f64 / total).min(1.0);
+                min_lr + 0.5 * (self.lr - min_lr) * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        };
+        if self.warmup_steps > 0 && step < self.warmup_steps {
+            base * (step + 1) as f64 / self.warmup_steps as f64
+        } else {
+            base
+        }
+    }
+}

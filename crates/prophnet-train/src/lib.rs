@@ -1,0 +1,18 @@
+//! Training ProphNet: Adam with the paper's step schedule (or warm-up + cosine),
+//! gradient-norm clipping, random dropping of relation and road elements, data
+//! loading overlapped with compute, per-epoch validation with prophnet-metrics,
+//! JSONL logs, atomic checkpoints and exact resume.
+
+pub mod config;
+pub mod error;
+pub mod loader;
+pub mod optimizer;
+pub mod run;
+pub mod step;
+pub mod validate;
+
+pub use config::{LrSchedule, TrainConfig};
+pub use error::TrainError;
+pub use run::{train, RunSummary, TrainData};
+pub use step::{train_step, StepStats};
+pub use validate::{evaluate_samples, predictions_for_samples};
