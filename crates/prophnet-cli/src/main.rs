@@ -1,1 +1,77 @@
-fn main() {}
+//! `prophnet-cli`: synthetic data, scene inspection, prediction, evaluation,
+//! pictures, training and benchmarks for ProphNet-rs.
+
+mod bench;
+mod models;
+mod predict;
+mod scene;
+mod svg;
+mod train;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "prophnet-cli", version, about = "ProphNet motion forecasting on Argoverse 2 data")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write synthetic scenarios in the AV2 on-disk format.
+    Synth(scene::SynthArgs),
+    /// Summarise a scenario (or show its featurized sample with --features).
+    Inspect(scene::InspectArgs),
+    /// Forecast the focal (or every scored) agent of scenes; write submissions and pictures.
+    Predict(predict::PredictArgs),
+    /// Score a submission file against the ground truth in a folder of scenarios.
+    Evaluate(predict::EvaluateArgs),
+    /// Draw a submission file over its scenes, one SVG per scenario.
+    Plot(predict::PlotArgs),
+    /// Train ProphNet on an AV2 root with train/ and val/ splits.
+    Train(train::TrainArgs),
+    /// Measure latency, featurization or training throughput.
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Synth(args) => scene::synth(args),
+        Command::Inspect(args) => scene::inspect(args),
+        Command::Predict(args) => predict::predict(args),
+        Command::Evaluate(args) => predict::evaluate(args),
+        Command::Plot(args) => predict::plot(args),
+        Command::Train(args) => train::train(args),
+        Command::Bench(args) => bench::bench(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Fails early when an output file's folder does not exist.
+pub fn check_output_path(path: &std::path::Path) -> anyhow::Result<()> {
+    let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).map(PathBuf::from).unwrap_or_else(|| PathBuf::from("."));
+    if !parent.is_dir() {
+        anyhow::bail!("{}: the output folder {} does not exist", path.display(), parent.display());
+    }
+    Ok(())
+}
+
+/// Writes a text file atomically (temp file + rename).
+pub fn write_text_atomic(path: &std::path::Path, text: &str) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let temp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
+    std::fs::write(&temp, text).with_context(|| format!("cannot write {}", temp.display()))?;
+    std::fs::rename(&temp, path).with_context(|| format!("cannot write {}", path.display()))
+}

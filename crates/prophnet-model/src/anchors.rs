@@ -17,6 +17,7 @@ pub struct AnchorLearner {
     /// Re-embeds endpoints for the anchor-point ablation.
     point_embed: Option<(Linear, Linear)>,
     k: usize,
+    output_scale: f64,
 }
 
 /// What anchor learning produces.
@@ -49,6 +50,7 @@ impl AnchorLearner {
             endpoint_head: linear(d, 2, vb.pp("endpoint_head"))?,
             point_embed,
             k,
+            output_scale: cfg.output_scale,
         })
     }
 
@@ -63,10 +65,10 @@ impl AnchorLearner {
         let target_token = self.norm.forward(&x.narrow(1, 0, 1)?.squeeze(1)?)?;
         let hidden = self.anchor_hidden.forward(&target_token)?.gelu()?;
         let embeddings = self.anchor_out.forward(&hidden)?.reshape((a, self.k, d))?;
-        let endpoints = self.endpoint_head.forward(&embeddings)?;
+        let endpoints = (self.endpoint_head.forward(&embeddings)? * self.output_scale)?;
         let embeddings = match &self.point_embed {
             None => embeddings,
-            Some((fc1, fc2)) => fc2.forward(&fc1.forward(&endpoints)?.gelu()?)?,
+            Some((fc1, fc2)) => fc2.forward(&fc1.forward(&(&endpoints / self.output_scale)?)?.gelu()?)?,
         };
         Ok(AnchorOutput { embeddings, endpoints, target_token })
     }

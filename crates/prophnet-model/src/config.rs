@@ -104,6 +104,9 @@ pub struct ModelConfig {
     pub anchors: AnchorKind,
     pub query_init: QueryInit,
     pub output_distribution: OutputDistribution,
+    /// Trajectory means are the head's raw outputs times this (metres per unit), so
+    /// a freshly initialised head covers realistic distances.
+    pub output_scale: f64,
 }
 
 impl Default for ModelConfig {
@@ -137,6 +140,7 @@ impl ModelConfig {
             anchors: AnchorKind::Embedding,
             query_init: QueryInit::Orthogonal,
             output_distribution: OutputDistribution::Gaussian,
+            output_scale: 10.0,
         }
     }
 

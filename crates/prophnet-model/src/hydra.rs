@@ -3,7 +3,7 @@
 //! weights), mapping each embedding to a trajectory distribution and a mode logit.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
 use rand::SeedableRng;
@@ -26,6 +26,7 @@ pub fn draw_subsets(k: usize, m: usize, n: usize, seed: u64) -> Vec<Vec<u32>> {
 /// One head: a shared per-mode MLP to H × (2 + scale params) and a logit.
 #[derive(Debug, Clone)]
 pub struct PredictionHead {
+    norm: LayerNorm,
     hidden: Linear,
     trajectory: Linear,
     logit_hidden: Linear,
@@ -34,6 +35,7 @@ pub struct PredictionHead {
     subset: Tensor,
     horizon: usize,
     values_per_step: usize,
+    output_scale: f64,
 }
 
 /// Raw outputs of all heads.
@@ -66,6 +68,7 @@ impl HydraHeads {
             .map(|(i, subset)| {
                 let vb = vb.pp(format!("heads.{i}"));
                 Ok(PredictionHead {
+                    norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
                     hidden: linear(d, d, vb.pp("hidden"))?,
                     trajectory: linear(d, h * values_per_step, vb.pp("trajectory"))?,
                     logit_hidden: linear(d, d, vb.pp("logit_hidden"))?,
@@ -73,6 +76,7 @@ impl HydraHeads {
                     subset: Tensor::new(subset.as_slice(), vb.device())?,
                     horizon: h,
                     values_per_step,
+                    output_scale: cfg.output_scale,
                 })
             })
             .collect::<Result<_>>()?;
@@ -86,14 +90,14 @@ impl HydraHeads {
         let mut scales = Vec::with_capacity(self.heads.len());
         let mut logits = Vec::with_capacity(self.heads.len());
         for head in &self.heads {
-            let rows = aip.index_select(&head.subset, 1)?;
+            let rows = head.norm.forward(&aip.index_select(&head.subset, 1)?)?;
             let m = head.subset.dims1()?;
             let hidden = head.hidden.forward(&rows)?.gelu()?;
             let out = head
                 .trajectory
                 .forward(&hidden)?
                 .reshape((a, m, head.horizon, head.values_per_step))?;
-            means.push(out.narrow(3, 0, 2)?);
+            means.push((out.narrow(3, 0, 2)? * head.output_scale)?);
             scales.push(out.narrow(3, 2, head.values_per_step - 2)?);
             let logit = head.logit.forward(&head.logit_hidden.forward(&rows)?.gelu()?)?;
             logits.push(logit.reshape((a, m))?);

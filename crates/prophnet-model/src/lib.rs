@@ -15,6 +15,7 @@
 pub mod aip;
 pub mod anchors;
 pub mod attention;
+pub mod baselines;
 pub mod checkpoint;
 pub mod config;
 pub mod device;
@@ -30,4 +31,4 @@ pub mod proposals;
 pub use checkpoint::{load_model, save_model, CheckpointError};
 pub use config::ModelConfig;
 pub use loss::{prophnet_loss, LossParts};
-pub use model::{AgentPrediction, ModelOutput, ProphNet};
+pub use model::{AgentPrediction, ModelOutput, ProphNet, StageTimes};

@@ -51,6 +51,12 @@ fn smooth_l1(x: &Tensor) -> Result<Tensor> {
     (quadratic.sqr()? * 0.5)? + (abs - quadratic)?
 }
 
+/// Smoothly bounded log-scale: 3·tanh(raw / 3) ∈ (−3, 3), so σ ∈ (0.05, 20) m and
+/// the gradient never vanishes the way a hard clamp's does.
+pub fn bounded_log_scale(raw: &Tensor) -> Result<Tensor> {
+    (raw / 3.0)?.tanh()? * 3.0
+}
+
 /// Per-step negative log-likelihood (A, N, M, H) of `target` (A, H, 2).
 pub fn step_nll(means: &Tensor, scales: &Tensor, target: &Tensor, distribution: OutputDistribution) -> Result<Tensor> {
     let (a, _n, _m, h, _two) = means.dims5()?;
@@ -59,8 +65,8 @@ pub fn step_nll(means: &Tensor, scales: &Tensor, target: &Tensor, distribution: 
     let dy = diff.narrow(4, 1, 1)?.squeeze(4)?;
     match distribution {
         OutputDistribution::Gaussian => {
-            let log_sx = scales.narrow(4, 0, 1)?.squeeze(4)?.clamp(-4f32, 6f32)?;
-            let log_sy = scales.narrow(4, 1, 1)?.squeeze(4)?.clamp(-4f32, 6f32)?;
+            let log_sx = bounded_log_scale(&scales.narrow(4, 0, 1)?.squeeze(4)?)?;
+            let log_sy = bounded_log_scale(&scales.narrow(4, 1, 1)?.squeeze(4)?)?;
             let rho = (scales.narrow(4, 2, 1)?.squeeze(4)?.tanh()? * 0.9)?;
             let zx = (dx / log_sx.exp()?)?;
             let zy = (dy / log_sy.exp()?)?;
@@ -71,8 +77,8 @@ pub fn step_nll(means: &Tensor, scales: &Tensor, target: &Tensor, distribution: 
             ((quad * 0.5)? + log_det)? + (2.0 * std::f64::consts::PI).ln()
         }
         OutputDistribution::Laplace => {
-            let log_bx = scales.narrow(4, 0, 1)?.squeeze(4)?.clamp(-4f32, 6f32)?;
-            let log_by = scales.narrow(4, 1, 1)?.squeeze(4)?.clamp(-4f32, 6f32)?;
+            let log_bx = bounded_log_scale(&scales.narrow(4, 0, 1)?.squeeze(4)?)?;
+            let log_by = bounded_log_scale(&scales.narrow(4, 1, 1)?.squeeze(4)?)?;
             let x = (dx.abs()? / log_bx.exp()?)?;
             let y = (dy.abs()? / log_by.exp()?)?;
             ((x + y)? + (log_bx + log_by)?)? + 2.0 * 2f64.ln()

@@ -42,6 +42,17 @@ pub struct AgentPrediction {
     pub probabilities: Vec<f32>,
 }
 
+/// Seconds spent per stage of one inference.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimes {
+    pub encoders: f64,
+    pub proposals: f64,
+    pub anchors: f64,
+    pub heads: f64,
+    pub decode: f64,
+    pub total: f64,
+}
+
 #[derive(Debug, Clone)]
 pub struct ProphNet {
     pub config: ModelConfig,
@@ -166,6 +177,47 @@ impl ProphNet {
             proposals,
             anchors: anchors.embeddings,
         })
+    }
+
+    /// Inference with wall-clock seconds per stage (for `prophnet-cli bench`):
+    /// encoders + AcSR, proposals, anchors (self-attention), AiP + heads, decode/NMS.
+    pub fn predict_timed(&self, batch: &Batch) -> Result<(Vec<AgentPrediction>, StageTimes)> {
+        let clock = std::time::Instant::now();
+        let sync = |t: &Tensor| t.device().synchronize();
+        let (history_encoding, scene, scene_mask) = self.encode(batch)?;
+        sync(&scene)?;
+        let encoders = clock.elapsed().as_secs_f64();
+        let proposals = self.proposals.forward(&history_encoding, &batch.history_mask, false)?;
+        sync(&proposals)?;
+        let after_proposals = clock.elapsed().as_secs_f64();
+        let anchors = self.anchors.forward(&scene, &scene_mask, false)?;
+        sync(&anchors.embeddings)?;
+        let after_anchors = clock.elapsed().as_secs_f64();
+        let aip = self.fusion.forward(&proposals, &anchors.embeddings, false)?;
+        let hydra = self.hydra.forward(&aip)?;
+        sync(&hydra.means)?;
+        let after_heads = clock.elapsed().as_secs_f64();
+        let output = ModelOutput {
+            means: hydra.means,
+            scales: hydra.scales,
+            logits: hydra.logits,
+            anchor_endpoints: anchors.endpoints,
+            proposals,
+            anchors: anchors.embeddings,
+        };
+        let predictions = self.decode(&output)?;
+        let total = clock.elapsed().as_secs_f64();
+        Ok((
+            predictions,
+            StageTimes {
+                encoders,
+                proposals: after_proposals - encoders,
+                anchors: after_anchors - after_proposals,
+                heads: after_heads - after_anchors,
+                decode: total - after_heads,
+                total,
+            },
+        ))
     }
 
     /// Inference: per agent, M trajectories with probabilities summing to 1

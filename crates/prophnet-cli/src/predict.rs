@@ -1,0 +1,386 @@
+//! `predict`, `evaluate` and `plot`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use prophnet_data::dataset::featurize_files;
+use prophnet_data::{load_scenario_parquet, scenario_files, AgentSample, ArgoverseMap, ObjectCategory, Scenario, SceneFiles, TargetSelection};
+use prophnet_metrics::columnar::{read_parquet, write_parquet};
+use prophnet_metrics::submission::AV2_HORIZON;
+use prophnet_metrics::{joint_metrics, JointAccumulator, MetricsAccumulator, Submission, TrackPrediction};
+use prophnet_model::device::device_from_name;
+use prophnet_model::AgentPrediction;
+use rayon::prelude::*;
+use serde_json::json;
+
+use crate::models::Forecaster;
+use crate::scene::progress_bar;
+use crate::svg::{render_scene, PlotTarget};
+use crate::{check_output_path, write_text_atomic};
+
+#[derive(Args)]
+pub struct PredictArgs {
+    /// A scenario parquet, a scenario folder, or a split folder of scenarios.
+    input: PathBuf,
+    /// A model folder (config.json + model.safetensors), e.g. a training run folder.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// prophnet | constant-velocity | lane-following
+    #[arg(long, default_value = "prophnet")]
+    model: String,
+    /// Every scored track, not only the focal one.
+    #[arg(long)]
+    multi_agent: bool,
+    /// Write the AV2 submission (.parquet) or the same as JSON (.json).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Draw the scene: an .svg file (one scene) or a folder (one SVG per scenario).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    #[arg(long, default_value_t = 64)]
+    batch_size: usize,
+    /// cpu | cuda | auto
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Print only the summary (batch mode).
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// One featurized scene.
+struct SceneSamples {
+    files: SceneFiles,
+    samples: Vec<AgentSample>,
+}
+
+fn to_f64(trajectory: &[[f32; 2]]) -> Vec<[f64; 2]> {
+    trajectory.iter().map(|p| [f64::from(p[0]), f64::from(p[1])]).collect()
+}
+
+/// Map-frame trajectories and probabilities of a prediction.
+fn to_map_frame(sample: &AgentSample, prediction: &AgentPrediction) -> TrackPrediction {
+    let frame = sample.meta.frame();
+    TrackPrediction {
+        trajectories: prediction.trajectories.iter().map(|t| to_f64(t).into_iter().map(|p| frame.to_map(p)).collect()).collect(),
+        probabilities: prediction.probabilities.iter().map(|p| f64::from(*p)).collect(),
+    }
+}
+
+/// Joint worlds for multi-agent submissions: world w = the w-th most probable mode
+/// of every agent; its probability is the mean of the agents' w-th probabilities,
+/// renormalised. Agents with fewer modes repeat their last one.
+fn joint_worlds(tracks: &mut BTreeMap<String, TrackPrediction>) {
+    let worlds = tracks.values().map(|t| t.trajectories.len()).max().unwrap_or(0);
+    let mut probabilities = vec![0.0; worlds];
+    for track in tracks.values_mut() {
+        while track.trajectories.len() < worlds {
+            let last = track.trajectories.last().cloned().unwrap_or_default();
+            track.trajectories.push(last);
+            track.probabilities.push(0.0);
+        }
+        for (w, p) in track.probabilities.iter().enumerate() {
+            probabilities[w] += p;
+        }
+    }
+    let total: f64 = probabilities.iter().sum();
+    probabilities.iter_mut().for_each(|p| *p /= total.max(1e-12));
+    for track in tracks.values_mut() {
+        track.probabilities = probabilities.clone();
+    }
+}
+
+fn ground_truth(sample: &AgentSample) -> Option<Vec<[f64; 2]>> {
+    sample.future_mask.iter().all(|m| *m == 1).then(|| sample.future.chunks(2).map(|p| [f64::from(p[0]), f64::from(p[1])]).collect())
+}
+
+pub fn predict(args: PredictArgs) -> Result<()> {
+    if let Some(out) = &args.out {
+        check_output_path(out)?;
+        let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
+        if ext != "parquet" && ext != "json" {
+            bail!("{}: --out must end in .parquet or .json", out.display());
+        }
+    }
+    let scenes = scenario_files(&args.input).with_context(|| format!("cannot read scenes from {}", args.input.display()))?;
+    let many = scenes.len() > 1;
+    if let Some(plot) = &args.plot {
+        if many {
+            std::fs::create_dir_all(plot).with_context(|| format!("cannot create the plot folder {}", plot.display()))?;
+        } else {
+            check_output_path(plot)?;
+            if plot.extension().and_then(|e| e.to_str()) != Some("svg") {
+                bail!("{}: --plot writes SVG; give a path ending in .svg", plot.display());
+            }
+        }
+    }
+    let device = device_from_name(&args.device)?;
+    let forecaster = Forecaster::open(&args.model, args.checkpoint.as_deref(), &device)?;
+    let features = forecaster.features();
+    if args.out.as_ref().is_some_and(|o| o.extension().is_some_and(|e| e == "parquet")) && features.future_steps != AV2_HORIZON {
+        bail!("the model predicts {} steps but an AV2 submission needs {AV2_HORIZON}; use a model trained with future_steps = 60", features.future_steps);
+    }
+    eprintln!("model: {}", forecaster.describe());
+    let selection = if args.multi_agent { TargetSelection::FocalAndScored } else { TargetSelection::Focal };
+    let start = std::time::Instant::now();
+    let bar = if many { progress_bar(scenes.len(), "featurize") } else { indicatif::ProgressBar::hidden() };
+    let featurized: Vec<SceneSamples> = scenes
+        .par_iter()
+        .map(|files| {
+            let samples = featurize_files(files, &selection, &features).with_context(|| format!("cannot featurize {}", files.parquet.display()));
+            bar.inc(1);
+            samples.map(|samples| SceneSamples { files: files.clone(), samples })
+        })
+        .collect::<Result<_>>()?;
+    bar.finish_and_clear();
+    let all_samples: Vec<AgentSample> = featurized.iter().flat_map(|s| s.samples.iter().cloned()).collect();
+    let predictions = forecaster.predict(&all_samples, args.batch_size, &device)?;
+    let elapsed = start.elapsed().as_secs_f64();
+
+    let mut submission = Submission::default();
+    let mut accumulator = MetricsAccumulator::new(&[1, 6]);
+    let mut index = 0;
+    for scene in &featurized {
+        for sample in &scene.samples {
+            let prediction = &predictions[index];
+            index += 1;
+            let track = to_map_frame(sample, prediction);
+            let metrics = match ground_truth(sample) {
+                Some(truth) => {
+                    let trajectories: Vec<Vec<[f64; 2]>> = prediction.trajectories.iter().map(|t| to_f64(t)).collect();
+                    let probabilities: Vec<f64> = prediction.probabilities.iter().map(|p| f64::from(*p)).collect();
+                    Some(accumulator.update(&trajectories, &probabilities, &truth, &sample.meta.scenario_id)?)
+                }
+                None => None,
+            };
+            if !args.quiet && !many || (!args.quiet && featurized.len() <= 5) {
+                let role = if sample.meta.category == ObjectCategory::Focal { "focal" } else { "scored" };
+                println!("scenario {}  track {} ({role}, {})", sample.meta.scenario_id, sample.meta.track_id, sample.meta.object_type.as_str());
+                println!("  mode  probability  endpoint x (m)  endpoint y (m)");
+                for (m, (t, p)) in track.trajectories.iter().zip(&track.probabilities).enumerate() {
+                    let end = t.last().copied().unwrap_or([f64::NAN; 2]);
+                    println!("  {:>4}  {:>11.4}  {:>14.2}  {:>14.2}", m + 1, p, end[0], end[1]);
+                }
+                println!("  probabilities sum to {:.6}", track.probabilities.iter().sum::<f64>());
+                if let Some(m) = metrics {
+                    println!("  vs. the future in the file: minADE_6 {:.3} m, minFDE_6 {:.3} m, minADE_1 {:.3} m, minFDE_1 {:.3} m", m[1].min_ade, m[1].min_fde, m[0].min_ade, m[0].min_fde);
+                }
+            }
+            submission.insert(&sample.meta.scenario_id, &sample.meta.track_id, track);
+        }
+    }
+    if args.multi_agent {
+        for scenario in submission.scenarios.values_mut() {
+            joint_worlds(&mut scenario.tracks);
+        }
+    }
+    if let Some(plot) = &args.plot {
+        for scene in &featurized {
+            let scenario = load_scenario_parquet(&scene.files.parquet)?;
+            let map = ArgoverseMap::from_json_file(&scene.files.map)?;
+            let path = if many { plot.join(format!("{}.svg", scenario.scenario_id)) } else { plot.clone() };
+            let title = format!("{} — {}", scenario.scenario_id, forecaster.describe());
+            draw(&scenario, &map, submission.scenarios.get(&scenario.scenario_id), &path, &title, features.t0())?;
+        }
+    }
+    if let Some(out) = &args.out {
+        write_submission(&submission, out, features.future_steps)?;
+        eprintln!("wrote {} ({} tracks)", out.display(), submission.num_tracks());
+    }
+    if let Some(plot) = &args.plot {
+        eprintln!("wrote {}", plot.display());
+    }
+    let metrics = accumulator.compute();
+    if metrics.count > 0 && (many || args.quiet) {
+        let m6 = metrics.by_k[&6];
+        let m1 = metrics.by_k[&1];
+        println!("{} agents with a future: minADE_6 {:.3}, minFDE_6 {:.3}, MR_6 {:.3}, brier-minFDE_6 {:.3}, minADE_1 {:.3}, minFDE_1 {:.3}", metrics.count, m6.min_ade, m6.min_fde, m6.miss_rate, m6.brier_min_fde, m1.min_ade, m1.min_fde);
+    }
+    println!("{} scenes, {} agents in {:.2}s: {:.1} scenes/s (featurize + model{})", featurized.len(), all_samples.len(), elapsed, featurized.len() as f64 / elapsed.max(1e-9), if args.plot.is_some() { ", pictures not included" } else { "" });
+    Ok(())
+}
+
+fn write_submission(submission: &Submission, out: &Path, horizon: usize) -> Result<()> {
+    if out.extension().is_some_and(|e| e == "json") {
+        submission.validate(horizon).with_context(|| format!("invalid submission for {}", out.display()))?;
+        let value: BTreeMap<&String, BTreeMap<&String, serde_json::Value>> = submission
+            .scenarios
+            .iter()
+            .map(|(sid, s)| (sid, s.tracks.iter().map(|(tid, t)| (tid, json!({"probabilities": t.probabilities, "trajectories": t.trajectories}))).collect()))
+            .collect();
+        write_text_atomic(out, &serde_json::to_string(&value)?)
+    } else {
+        write_parquet(submission, out, horizon).map_err(anyhow::Error::from)
+    }
+}
+
+fn read_submission(path: &Path) -> Result<Submission> {
+    if path.extension().is_some_and(|e| e == "json") {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        type Raw = BTreeMap<String, BTreeMap<String, RawTrack>>;
+        #[derive(serde::Deserialize)]
+        struct RawTrack {
+            probabilities: Vec<f64>,
+            trajectories: Vec<Vec<[f64; 2]>>,
+        }
+        let raw: Raw = serde_json::from_str(&text).with_context(|| format!("{}: not a submission JSON", path.display()))?;
+        let mut submission = Submission::default();
+        for (sid, tracks) in raw {
+            for (tid, t) in tracks {
+                submission.insert(&sid, &tid, TrackPrediction { trajectories: t.trajectories, probabilities: t.probabilities });
+            }
+        }
+        submission.validate(AV2_HORIZON).with_context(|| format!("{}: invalid submission", path.display()))?;
+        Ok(submission)
+    } else {
+        Ok(read_parquet(path, AV2_HORIZON)?)
+    }
+}
+
+fn draw(scenario: &Scenario, map: &ArgoverseMap, prediction: Option<&prophnet_metrics::ScenarioPrediction>, path: &Path, title: &str, t0: usize) -> Result<()> {
+    let targets: Vec<PlotTarget<'_>> = prediction
+        .map(|p| p.tracks.iter().map(|(id, t)| PlotTarget { track_id: id, trajectories: &t.trajectories, probabilities: &t.probabilities }).collect())
+        .unwrap_or_default();
+    let svg = render_scene(scenario, map, &targets, t0, title);
+    write_text_atomic(path, &svg)
+}
+
+#[derive(Args)]
+pub struct EvaluateArgs {
+    /// A folder of scenarios (or one scenario) with their futures.
+    #[arg(long)]
+    data: PathBuf,
+    /// The submission (.parquet or .json).
+    #[arg(long)]
+    submission: PathBuf,
+    #[arg(long)]
+    json: bool,
+    /// Multi-agent benchmark: scored + focal tracks, joint worlds.
+    #[arg(long)]
+    multi_agent: bool,
+    /// Skip scenarios without predictions (and predictions without scenarios).
+    #[arg(long)]
+    allow_missing: bool,
+}
+
+fn future_of(scenario: &Scenario, track_id: &str, path: &Path) -> Result<Vec<[f64; 2]>> {
+    let track = scenario.track(track_id).with_context(|| format!("{}: track {track_id} is not in the scenario", path.display()))?;
+    (50..110)
+        .map(|t| track.state_at(t).map(|s| s.position).with_context(|| format!("{}: track {track_id} has no ground truth at timestep {t} (a test-split scene cannot be evaluated)", path.display())))
+        .collect()
+}
+
+pub fn evaluate(args: EvaluateArgs) -> Result<()> {
+    let submission = read_submission(&args.submission)?;
+    let scenes = scenario_files(&args.data).with_context(|| format!("cannot read scenes from {}", args.data.display()))?;
+    let scenarios: Vec<(Scenario, PathBuf)> = scenes
+        .par_iter()
+        .map(|f| load_scenario_parquet(&f.parquet).map(|s| (s, f.parquet.clone())).map_err(anyhow::Error::from))
+        .collect::<Result<_>>()?;
+    let known: std::collections::BTreeSet<&str> = scenarios.iter().map(|(s, _)| s.scenario_id.as_str()).collect();
+    let extra: Vec<&String> = submission.scenarios.keys().filter(|k| !known.contains(k.as_str())).collect();
+    let missing: Vec<&str> = known.iter().copied().filter(|k| !submission.scenarios.contains_key(*k)).collect();
+    if !args.allow_missing && (!extra.is_empty() || !missing.is_empty()) {
+        bail!(
+            "{}: {} scenario(s) in {} have no prediction{}; {} predicted scenario(s) are not in the data{}; pass --allow-missing to skip them",
+            args.submission.display(),
+            missing.len(),
+            args.data.display(),
+            missing.first().map(|m| format!(" (e.g. {m})")).unwrap_or_default(),
+            extra.len(),
+            extra.first().map(|m| format!(" (e.g. {m})")).unwrap_or_default()
+        );
+    }
+    let mut single = MetricsAccumulator::new(&[1, 6]);
+    let mut joint6 = JointAccumulator::default();
+    let mut joint1 = JointAccumulator::default();
+    for (scenario, path) in &scenarios {
+        let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else { continue };
+        if args.multi_agent {
+            let ids: Vec<&str> = scenario.tracks.iter().filter(|t| matches!(t.category, ObjectCategory::Scored | ObjectCategory::Focal)).map(|t| t.track_id.as_str()).collect();
+            let mut agents = Vec::new();
+            let mut truths = Vec::new();
+            let mut probabilities = None;
+            for id in ids {
+                let track = prediction.tracks.get(id).with_context(|| format!("{}: scenario {} track {id} has no prediction", args.submission.display(), scenario.scenario_id))?;
+                agents.push(track.trajectories.clone());
+                truths.push(future_of(scenario, id, path)?);
+                probabilities = Some(track.probabilities.clone());
+            }
+            let probabilities = probabilities.unwrap_or_default();
+            joint6.update(joint_metrics(&agents, &probabilities, &truths, 6, &scenario.scenario_id)?);
+            joint1.update(joint_metrics(&agents, &probabilities, &truths, 1, &scenario.scenario_id)?);
+        } else {
+            let focal = &scenario.focal_track_id;
+            let track = prediction.tracks.get(focal).with_context(|| format!("{}: scenario {} has no prediction for its focal track {focal}", args.submission.display(), scenario.scenario_id))?;
+            let truth = future_of(scenario, focal, path)?;
+            single.update(&track.trajectories, &track.probabilities, &truth, &scenario.scenario_id)?;
+        }
+    }
+    if args.multi_agent {
+        let (m6, count) = joint6.compute();
+        let (m1, _) = joint1.compute();
+        let value = json!({"avgMinADE_6": m6.avg_min_ade, "avgMinFDE_6": m6.avg_min_fde, "actorMR_6": m6.actor_miss_rate, "avgBrierMinFDE_6": m6.avg_brier_min_fde,
+            "avgMinADE_1": m1.avg_min_ade, "avgMinFDE_1": m1.avg_min_fde, "actorMR_1": m1.actor_miss_rate, "avgBrierMinFDE_1": m1.avg_brier_min_fde, "count": count});
+        if args.json {
+            println!("{value}");
+        } else {
+            println!("multi-agent ({count} scenarios)\n  k  avgMinADE  avgMinFDE  actorMR  avgBrierMinFDE");
+            for (k, m) in [(1, m1), (6, m6)] {
+                println!("  {k}  {:>9.4}  {:>9.4}  {:>7.4}  {:>14.4}", m.avg_min_ade, m.avg_min_fde, m.actor_miss_rate, m.avg_brier_min_fde);
+            }
+        }
+        return Ok(());
+    }
+    let metrics = single.compute();
+    if metrics.count == 0 {
+        bail!("no scenario of {} was scored", args.data.display());
+    }
+    if args.json {
+        let flat = metrics.to_flat();
+        let mut value = serde_json::Map::new();
+        for (k, v) in &flat {
+            if k == "count" {
+                value.insert(k.clone(), json!(metrics.count));
+            } else {
+                value.insert(k.clone(), json!(v));
+            }
+        }
+        println!("{}", serde_json::Value::Object(value));
+    } else {
+        println!("single-agent ({} focal tracks)\n  k  minADE    minFDE    MR       brier-minFDE  minADE(best-ADE)", metrics.count);
+        for (k, m) in &metrics.by_k {
+            println!("  {k}  {:>8.4}  {:>8.4}  {:>7.4}  {:>12.4}  {:>16.4}", m.min_ade, m.min_fde, m.miss_rate, m.brier_min_fde, m.min_ade_best);
+        }
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct PlotArgs {
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long)]
+    submission: PathBuf,
+    /// Output folder (one SVG per scenario of the submission).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn plot(args: PlotArgs) -> Result<()> {
+    let submission = read_submission(&args.submission)?;
+    let scenes = scenario_files(&args.data)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut drawn = 0;
+    for files in &scenes {
+        let scenario = load_scenario_parquet(&files.parquet)?;
+        let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else { continue };
+        let map = ArgoverseMap::from_json_file(&files.map)?;
+        let path = args.out.join(format!("{}.svg", scenario.scenario_id));
+        draw(&scenario, &map, Some(prediction), &path, &format!("{} — {}", scenario.scenario_id, args.submission.display()), 49)?;
+        drawn += 1;
+    }
+    println!("drew {drawn} scenarios into {}", args.out.display());
+    Ok(())
+}

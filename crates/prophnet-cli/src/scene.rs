@@ -1,0 +1,125 @@
+//! `synth` and `inspect`.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use prophnet_data::synth::{write_split, SynthConfig};
+use prophnet_data::{featurize_scenario, load_scene, FeatureConfig, TargetSelection};
+use serde_json::json;
+
+#[derive(Args)]
+pub struct SynthArgs {
+    /// Output folder (with --split-val: DIR/train and DIR/val).
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of (training) scenes.
+    #[arg(long, default_value_t = 100)]
+    scenes: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Also write this many validation scenes (seeds disjoint from training).
+    #[arg(long)]
+    split_val: Option<usize>,
+}
+
+pub fn progress_bar(len: usize, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len as u64);
+    bar.set_style(ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} [{{elapsed_precise}}<{{eta_precise}}] {{per_sec}}")).expect("valid template"));
+    bar
+}
+
+pub fn synth(args: SynthArgs) -> Result<()> {
+    let config = SynthConfig::default();
+    let splits: Vec<(PathBuf, usize, u64)> = match args.split_val {
+        Some(val) => vec![(args.out.join("train"), args.scenes, args.seed), (args.out.join("val"), val, args.seed.wrapping_add(1 << 40))],
+        None => vec![(args.out.clone(), args.scenes, args.seed)],
+    };
+    for (folder, count, seed) in splits {
+        let bar = progress_bar(count, "synth");
+        let start = std::time::Instant::now();
+        write_split(&folder, count, seed, &config, &|| bar.inc(1)).with_context(|| format!("cannot write scenes into {}", folder.display()))?;
+        bar.finish_and_clear();
+        println!("wrote {count} scenes to {} in {:.1}s", folder.display(), start.elapsed().as_secs_f64());
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct InspectArgs {
+    /// A scenario folder or scenario parquet.
+    scene: PathBuf,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+    /// Show the featurized sample (arrays with their shapes).
+    #[arg(long)]
+    features: bool,
+    /// The target track for --features (default: the focal track).
+    #[arg(long)]
+    track: Option<String>,
+}
+
+pub fn inspect(args: InspectArgs) -> Result<()> {
+    let (scenario, map) = load_scene(&args.scene)?;
+    if args.features {
+        let config = FeatureConfig::default();
+        let selection = args.track.clone().map_or(TargetSelection::Focal, TargetSelection::Track);
+        let samples = featurize_scenario(&scenario, &map, &selection, &config).with_context(|| format!("cannot featurize {}", args.scene.display()))?;
+        let s = &samples[0];
+        let (t, p, f) = (config.history_steps, config.segments_per_polyline, config.segment_features());
+        let value = json!({
+            "scenario_id": s.meta.scenario_id, "track_id": s.meta.track_id,
+            "object_type": s.meta.object_type.as_str(), "origin": s.meta.origin, "heading": s.meta.heading,
+            "history": {"shape": [t, 6], "data": s.history},
+            "history_mask": {"shape": [t], "data": s.history_mask},
+            "neighbors": {"shape": [s.num_neighbors(), t, 6], "data": s.neighbors},
+            "neighbor_mask": {"shape": [s.num_neighbors(), t], "data": s.neighbor_mask},
+            "neighbor_types": {"shape": [s.num_neighbors()], "data": s.neighbor_types},
+            "polylines": {"shape": [s.num_polylines(), p, f], "data": s.polylines},
+            "polyline_kinds": {"shape": [s.num_polylines()], "data": s.polyline_kinds},
+            "polyline_lane_types": {"shape": [s.num_polylines()], "data": s.polyline_lane_types},
+            "polyline_marks": {"shape": [s.num_polylines()], "data": s.polyline_marks},
+            "polyline_intersections": {"shape": [s.num_polylines()], "data": s.polyline_intersections},
+            "future": {"shape": [config.future_steps, 2], "data": s.future},
+            "future_mask": {"shape": [config.future_steps], "data": s.future_mask},
+        });
+        if args.json {
+            println!("{value}");
+        } else {
+            println!("sample of track {} in scenario {} (agent frame)", s.meta.track_id, s.meta.scenario_id);
+            for key in ["history", "history_mask", "neighbors", "neighbor_mask", "polylines", "future", "future_mask"] {
+                println!("  {key:<14} shape {}", value[key]["shape"]);
+            }
+            println!("  t0 state: {:?}", &s.history[(t - 1) * 6..t * 6]);
+        }
+        return Ok(());
+    }
+    let counts = scenario.object_type_counts();
+    let has_future = scenario.has_future(49);
+    if args.json {
+        println!(
+            "{}",
+            json!({
+                "scenario_id": scenario.scenario_id, "city": scenario.city, "focal_track_id": scenario.focal_track_id,
+                "num_tracks": scenario.tracks.len(), "num_lane_segments": map.lane_segments.len(),
+                "num_crosswalks": map.pedestrian_crossings.len(), "num_drivable_areas": map.drivable_areas.len(),
+                "object_types": counts, "num_timestamps": scenario.num_timestamps, "has_future": has_future,
+                "scored_tracks": scenario.tracks.iter().filter(|t| t.category == prophnet_data::ObjectCategory::Scored).count(),
+            })
+        );
+    } else {
+        println!("scenario {} ({})", scenario.scenario_id, scenario.city);
+        println!("  focal track     {}", scenario.focal_track_id);
+        println!("  tracks          {}", scenario.tracks.len());
+        for (kind, n) in &counts {
+            println!("    {kind:<18} {n}");
+        }
+        println!("  lane segments   {}", map.lane_segments.len());
+        println!("  crosswalks      {}", map.pedestrian_crossings.len());
+        println!("  drivable areas  {}", map.drivable_areas.len());
+        println!("  future rows     {}", if has_future { "yes (train/val)" } else { "no (test split)" });
+    }
+    Ok(())
+}

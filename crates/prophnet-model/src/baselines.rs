@@ -1,0 +1,109 @@
+//! Baselines that run through the same prediction path as ProphNet: constant
+//! velocity, and lane following (our design: follow aligned lane centerlines of
+//! the sample's road graph at the current speed, up to M lane paths).
+
+use prophnet_data::features::KIND_CENTERLINE;
+use prophnet_data::AgentSample;
+
+use crate::model::AgentPrediction;
+
+const DT: f32 = 0.1;
+
+fn current_velocity(sample: &AgentSample) -> [f32; 2] {
+    let t = sample.history_mask.len();
+    let base = (t - 1) * 6;
+    [sample.history[base + 2], sample.history[base + 3]]
+}
+
+/// One trajectory at the t0 velocity (agent frame), probability 1.
+pub fn constant_velocity(sample: &AgentSample, horizon: usize) -> AgentPrediction {
+    let [vx, vy] = current_velocity(sample);
+    let trajectory = (1..=horizon).map(|i| [vx * DT * i as f32, vy * DT * i as f32]).collect();
+    AgentPrediction { trajectories: vec![trajectory], probabilities: vec![1.0] }
+}
+
+fn centerlines(sample: &AgentSample) -> Vec<Vec<[f32; 2]>> {
+    let l = sample.num_polylines();
+    if l == 0 {
+        return vec![];
+    }
+    let width = sample.polyline_points.len() / l;
+    (0..l)
+        .filter(|&i| sample.polyline_kinds[i] == KIND_CENTERLINE)
+        .map(|i| sample.polyline_points[i * width..(i + 1) * width].chunks(2).map(|p| [p[0], p[1]]).collect())
+        .collect()
+}
+
+fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// Follows lane paths: start lanes pass within 3 m of the agent and point within
+/// 45° of its heading; paths extend through lanes whose start touches the current
+/// end (≤ 1.5 m). Each path is travelled at the t0 speed; paths are weighted by
+/// how close their start lane is. Falls back to constant velocity.
+pub fn lane_following(sample: &AgentSample, horizon: usize, max_modes: usize) -> AgentPrediction {
+    let [vx, vy] = current_velocity(sample);
+    let speed = (vx * vx + vy * vy).sqrt();
+    let lanes = centerlines(sample);
+    let mut starts: Vec<(f32, usize, usize)> = Vec::new();
+    for (i, lane) in lanes.iter().enumerate() {
+        for j in 0..lane.len() - 1 {
+            let (a, b) = (lane[j], lane[j + 1]);
+            let heading = (b[1] - a[1]).atan2(b[0] - a[0]);
+            let d = dist(a, [0.0, 0.0]).min(dist(b, [0.0, 0.0]));
+            if d < 3.0 && heading.abs() < std::f32::consts::FRAC_PI_4 {
+                starts.push((d, i, j));
+                break;
+            }
+        }
+    }
+    if starts.is_empty() || speed < 0.5 {
+        return constant_velocity(sample, horizon);
+    }
+    starts.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let needed = speed * DT * horizon as f32 + 1.0;
+    let mut paths: Vec<(f32, Vec<[f32; 2]>)> = Vec::new();
+    let mut stack: Vec<(f32, Vec<[f32; 2]>, usize, usize)> = starts.iter().map(|&(d, i, j)| (d, lanes[i][j..].to_vec(), i, 0)).collect();
+    while let Some((d, path, last, depth)) = stack.pop() {
+        let length: f32 = path.windows(2).map(|w| dist(w[0], w[1])).sum();
+        let end = *path.last().unwrap_or(&[0.0, 0.0]);
+        let next: Vec<usize> = (0..lanes.len()).filter(|&k| k != last && dist(lanes[k][0], end) < 1.5).collect();
+        if length >= needed || next.is_empty() || depth > 6 || paths.len() + stack.len() > 64 {
+            paths.push((d, path));
+            continue;
+        }
+        for k in next {
+            let mut extended = path.clone();
+            extended.extend_from_slice(&lanes[k][1..]);
+            stack.push((d, extended, k, depth + 1));
+        }
+    }
+    paths.sort_by(|a, b| a.0.total_cmp(&b.0));
+    paths.truncate(max_modes.max(1));
+    let mut trajectories = Vec::with_capacity(paths.len());
+    let mut weights = Vec::with_capacity(paths.len());
+    for (d, path) in &paths {
+        // Arc-length walk from the point on the path closest to the agent.
+        let mut cumulative = vec![0f32];
+        for w in path.windows(2) {
+            cumulative.push(cumulative.last().copied().unwrap_or(0.0) + dist(w[0], w[1]));
+        }
+        let offset = (0..path.len()).min_by(|&a, &b| dist(path[a], [0.0, 0.0]).total_cmp(&dist(path[b], [0.0, 0.0]))).map_or(0.0, |i| cumulative[i]);
+        let trajectory: Vec<[f32; 2]> = (1..=horizon)
+            .map(|step| {
+                let s = offset + speed * DT * step as f32;
+                let i = cumulative.partition_point(|c| *c < s).clamp(1, path.len() - 1);
+                let span = (cumulative[i] - cumulative[i - 1]).max(1e-6);
+                let t = ((s - cumulative[i - 1]) / span).clamp(0.0, if i == path.len() - 1 { f32::MAX } else { 1.0 });
+                let (a, b) = (path[i - 1], path[i]);
+                [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
+            })
+            .collect();
+        trajectories.push(trajectory);
+        weights.push(1.0 / (1.0 + d));
+    }
+    let total: f32 = weights.iter().sum();
+    let probabilities = weights.iter().map(|w| w / total).collect();
+    AgentPrediction { trajectories, probabilities }
+}

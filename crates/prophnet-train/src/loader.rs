@@ -1,0 +1,122 @@
+//! Data loading overlapped with compute: a loader thread reads scenes (from the
+//! sample cache, featurizing on a miss) in parallel chunks, applies the element
+//! dropping augmentation, batches, and hands batches over a bounded queue.
+
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use candle_core::Device;
+use prophnet_data::dataset::SplitDataset;
+use prophnet_data::{AgentSample, Batch};
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
+
+use crate::error::TrainError;
+
+/// Settings of one epoch's loader.
+#[derive(Debug, Clone)]
+pub struct EpochPlan {
+    pub epoch: usize,
+    pub batch_size: usize,
+    pub drop_prob: f64,
+    pub seed: u64,
+    /// Batches to skip at the start (resume in the middle of an epoch).
+    pub skip_batches: usize,
+    pub chunk: usize,
+    pub queue_depth: usize,
+}
+
+/// The scene order of an epoch: a permutation seeded by (seed, epoch).
+pub fn epoch_order(scenes: usize, seed: u64, epoch: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..scenes).collect();
+    let mut rng = StdRng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    order.shuffle(&mut rng);
+    order
+}
+
+/// Drops each neighbour and polyline with probability `p` (never all polylines).
+pub fn drop_elements(sample: &mut AgentSample, p: f64, rng: &mut StdRng) {
+    if p <= 0.0 {
+        return;
+    }
+    let keep_neighbors: Vec<bool> = (0..sample.num_neighbors()).map(|_| !rng.random_bool(p)).collect();
+    let mut keep_polylines: Vec<bool> = (0..sample.num_polylines()).map(|_| !rng.random_bool(p)).collect();
+    if !keep_polylines.iter().any(|k| *k) {
+        if let Some(first) = keep_polylines.first_mut() {
+            *first = true;
+        }
+    }
+    sample.retain_elements(&keep_neighbors, &keep_polylines);
+}
+
+/// A running epoch loader.
+pub struct EpochLoader {
+    pub batches: Receiver<Result<(usize, Batch), TrainError>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl Drop for EpochLoader {
+    fn drop(&mut self) {
+        // Closing the receiver makes the producer's next send fail; then join it.
+        let (_tx, rx) = sync_channel(1);
+        self.batches = rx;
+        if let Some(handle) = self.handle.take() {
+            let _ = handle.join();
+        }
+    }
+}
+
+/// Starts the loader thread for one epoch. Batches arrive as (batch index, batch),
+/// in order; the last batch of an epoch may be smaller.
+pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
+    let (sender, receiver) = sync_channel(plan.queue_depth.max(1));
+    let handle = std::thread::spawn(move || {
+        let order = epoch_order(dataset.len(), plan.seed, plan.epoch);
+        let features = dataset.config.clone();
+        let mut pending: Vec<AgentSample> = Vec::with_capacity(plan.batch_size * 2);
+        let mut batch_index = 0usize;
+        let emit = |samples: Vec<AgentSample>, index: usize| -> bool {
+            if index < plan.skip_batches {
+                return true;
+            }
+            let mut rng = StdRng::seed_from_u64(plan.seed ^ ((plan.epoch as u64) << 32) ^ index as u64 ^ 0xA5A5);
+            let mut samples = samples;
+            for s in &mut samples {
+                drop_elements(s, plan.drop_prob, &mut rng);
+            }
+            let batch = Batch::collate(&samples, &features, &Device::Cpu).map_err(TrainError::from);
+            sender.send(batch.map(|b| (index, b))).is_ok()
+        };
+        for chunk in order.chunks(plan.chunk.max(1)) {
+            let loaded: Result<Vec<Vec<AgentSample>>, TrainError> = chunk
+                .par_iter()
+                .map(|&i| dataset.load_scene(i).map(|(s, _)| s).map_err(TrainError::from))
+                .collect();
+            let loaded = match loaded {
+                Ok(l) => l,
+                Err(e) => {
+                    let _ = sender.send(Err(e));
+                    return;
+                }
+            };
+            for samples in loaded {
+                pending.extend(samples.into_iter().filter(AgentSample::has_future));
+                while pending.len() >= plan.batch_size {
+                    let rest = pending.split_off(plan.batch_size);
+                    let full = std::mem::replace(&mut pending, rest);
+                    if !emit(full, batch_index) {
+                        return;
+                    }
+                    batch_index += 1;
+                }
+            }
+        }
+        if !pending.is_empty() {
+            emit(std::mem::take(&mut pending), batch_index);
+        }
+    });
+    EpochLoader { batches: receiver, handle: Some(handle) }
+}

@@ -1,0 +1,272 @@
+//! The training run: run folder, epochs, logging, validation, checkpoints, resume.
+//!
+//! Run folder layout:
+//! - `config.json`, `model.safetensors`: the latest checkpoint (a model folder that
+//!   `prophnet-cli predict --checkpoint` accepts);
+//! - `optimizer.safetensors`, `trainer_state.json`: what resume needs;
+//! - `train_config.json`: the training settings;
+//! - `best/`: the checkpoint with the lowest validation brier-minFDE_6;
+//! - `train_log.jsonl` (one line per step) and `val_log.jsonl` (one per validation).
+//!
+//! Every file is written to a temporary name and renamed, so a crash never leaves a
+//! half-written checkpoint.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::Device;
+use candle_nn::VarMap;
+use indicatif::{ProgressBar, ProgressStyle};
+use prophnet_data::dataset::SplitDataset;
+use prophnet_data::AgentSample;
+use prophnet_metrics::DatasetMetrics;
+use prophnet_model::checkpoint::{load_config, load_into_varmap, save_model, write_atomic};
+use prophnet_model::{ModelConfig, ProphNet};
+use serde::{Deserialize, Serialize};
+
+use crate::config::TrainConfig;
+use crate::error::{io, TrainError};
+use crate::loader::{spawn_epoch, EpochPlan};
+use crate::optimizer::Adam;
+use crate::step::train_step;
+use crate::validate::evaluate_samples;
+
+pub const STATE_FILE: &str = "trainer_state.json";
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+pub const TRAIN_CONFIG_FILE: &str = "train_config.json";
+pub const TRAIN_LOG: &str = "train_log.jsonl";
+pub const VAL_LOG: &str = "val_log.jsonl";
+
+/// Where training stands; saved with every checkpoint.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainerState {
+    /// Epoch in progress (0-based).
+    pub epoch: usize,
+    /// Batches of `epoch` already done.
+    pub batch_in_epoch: usize,
+    /// Optimizer steps done in total.
+    pub global_step: usize,
+    /// Batches per epoch (known after the first epoch).
+    pub steps_per_epoch: Option<usize>,
+    pub best_brier_min_fde_6: Option<f64>,
+    /// Training seconds so far (over all sessions of the run).
+    pub elapsed_seconds: f64,
+    pub samples_seen: usize,
+}
+
+/// The data of a run.
+pub struct TrainData {
+    pub train: Arc<SplitDataset>,
+    /// Focal samples of the validation split (empty = no validation).
+    pub val: Vec<AgentSample>,
+}
+
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    pub state: TrainerState,
+    pub final_val: Option<DatasetMetrics>,
+    pub samples_per_second: f64,
+    pub run_dir: PathBuf,
+    pub parameters: usize,
+    /// Why training stopped: `epochs`, `max_steps` or `max_seconds`.
+    pub stop_reason: String,
+}
+
+fn save_checkpoint(run_dir: &Path, config: &ModelConfig, varmap: &VarMap, model: &ProphNet, optimizer: &Adam, state: &TrainerState) -> Result<(), TrainError> {
+    save_model(run_dir, config, varmap, model.hydra_subsets())?;
+    let temp = run_dir.join(format!("{OPTIMIZER_FILE}.tmp"));
+    optimizer.save(&temp)?;
+    std::fs::rename(&temp, run_dir.join(OPTIMIZER_FILE)).map_err(io(run_dir))?;
+    // The state goes last: it only ever points at files that are complete.
+    let json = serde_json::to_string_pretty(state).expect("state serializes");
+    write_atomic(&run_dir.join(STATE_FILE), json.as_bytes())?;
+    Ok(())
+}
+
+fn append_line(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
+    let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(io(path))?;
+    writeln!(file, "{value}").map_err(io(path))
+}
+
+/// Drops log lines past `global_step` (steps redone after a resume).
+fn truncate_log(path: &Path, global_step: usize) -> Result<(), TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|line| {
+            serde_json::from_str::<serde_json::Value>(line)
+                .ok()
+                .and_then(|v| v.get("step").and_then(serde_json::Value::as_u64))
+                .is_some_and(|s| s as usize <= global_step)
+        })
+        .collect();
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    write_atomic(path, out.as_bytes())?;
+    Ok(())
+}
+
+/// Flat JSON of validation metrics.
+pub fn metrics_json(metrics: &DatasetMetrics) -> serde_json::Value {
+    serde_json::to_value(metrics.to_flat()).expect("metrics serialize")
+}
+
+/// Trains (or resumes when `run_dir` holds a trainer state and `resume` is set).
+pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainConfig, run_dir: &Path, resume: bool, device: &Device, show_progress: bool) -> Result<RunSummary, TrainError> {
+    if data.train.is_empty() {
+        return Err(TrainError::Config("the training split is empty".into()));
+    }
+    if data.train.config != model_config.features {
+        return Err(TrainError::Config("the dataset's feature config differs from the model's".into()));
+    }
+    std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
+    let state_path = run_dir.join(STATE_FILE);
+    let varmap = VarMap::new();
+    let model = ProphNet::new_trainable(model_config, &varmap, device)?;
+    let mut optimizer = Adam::new(&varmap, train_config.adam_beta1, train_config.adam_beta2, train_config.adam_eps)?;
+    let mut state = TrainerState::default();
+    if resume && state_path.is_file() {
+        let saved = load_config(run_dir)?;
+        if &saved != model_config {
+            return Err(TrainError::Run { path: run_dir.join("config.json"), message: "the run was started with another model config".into() });
+        }
+        let text = std::fs::read_to_string(&state_path).map_err(io(&state_path))?;
+        state = serde_json::from_str(&text).map_err(|e| TrainError::Run { path: state_path.clone(), message: e.to_string() })?;
+        let subsets = load_into_varmap(run_dir, model_config, &varmap, device)?;
+        if subsets != model.hydra_subsets() {
+            return Err(TrainError::Run { path: run_dir.to_path_buf(), message: "hydra subsets differ from the config's seed".into() });
+        }
+        optimizer.load(&run_dir.join(OPTIMIZER_FILE), device).map_err(|e| TrainError::Run { path: run_dir.join(OPTIMIZER_FILE), message: e.to_string() })?;
+        optimizer.step = state.global_step;
+        truncate_log(&run_dir.join(TRAIN_LOG), state.global_step)?;
+    } else if state_path.is_file() {
+        return Err(TrainError::Run { path: run_dir.to_path_buf(), message: "holds a previous run; pass --resume to continue it or choose another --out".into() });
+    } else {
+        let _ = std::fs::remove_file(run_dir.join(TRAIN_LOG));
+        let _ = std::fs::remove_file(run_dir.join(VAL_LOG));
+    }
+    let json = serde_json::to_string_pretty(train_config).expect("config serializes");
+    write_atomic(&run_dir.join(TRAIN_CONFIG_FILE), json.as_bytes())?;
+    let parameters = prophnet_model::flops::parameter_count(&varmap);
+
+    let estimate = state.steps_per_epoch.unwrap_or_else(|| data.train.len().div_ceil(train_config.batch_size).max(1));
+    let bar = if show_progress { ProgressBar::new((estimate * train_config.epochs) as u64) } else { ProgressBar::hidden() };
+    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("valid template"));
+    bar.set_position(state.global_step as u64);
+
+    let session_start = Instant::now();
+    let elapsed_before = state.elapsed_seconds;
+    let session_samples_start = state.samples_seen;
+    let mut stop_reason = "epochs".to_string();
+    let mut final_val = None;
+    let validate = |model: &ProphNet, state: &mut TrainerState, varmap: &VarMap| -> Result<Option<DatasetMetrics>, TrainError> {
+        if data.val.is_empty() {
+            return Ok(None);
+        }
+        let metrics = evaluate_samples(model, &data.val, train_config.batch_size, device)?;
+        let brier = metrics.by_k.get(&6).map(|m| m.brier_min_fde);
+        let mut line = metrics_json(&metrics);
+        line["epoch"] = serde_json::json!(state.epoch);
+        line["step"] = serde_json::json!(state.global_step);
+        append_line(&run_dir.join(VAL_LOG), &line)?;
+        if let Some(b) = brier {
+            if state.best_brier_min_fde_6.is_none_or(|best| b < best) {
+                state.best_brier_min_fde_6 = Some(b);
+                save_model(&run_dir.join("best"), model_config, varmap, model.hydra_subsets())?;
+            }
+        }
+        Ok(Some(metrics))
+    };
+
+    'epochs: while state.epoch < train_config.epochs {
+        let plan = EpochPlan {
+            epoch: state.epoch,
+            batch_size: train_config.batch_size,
+            drop_prob: train_config.element_drop_prob,
+            seed: train_config.seed,
+            skip_batches: state.batch_in_epoch,
+            chunk: train_config.loader_chunk,
+            queue_depth: train_config.queue_depth,
+        };
+        let loader = spawn_epoch(data.train.clone(), plan);
+        let epoch_start = Instant::now();
+        let mut epoch_loss = 0f64;
+        let mut epoch_batches = 0usize;
+        for item in loader.batches.iter() {
+            let (index, batch) = item?;
+            let batch = if device.is_cpu() { batch } else { batch.to_device(device)? };
+            let steps_per_epoch = state.steps_per_epoch.unwrap_or(estimate);
+            let lr = train_config.lr_at(state.global_step, state.epoch, steps_per_epoch);
+            let stats = train_step(&model, &mut optimizer, &batch, lr, train_config.grad_clip)?;
+            state.global_step += 1;
+            state.batch_in_epoch = index + 1;
+            state.samples_seen += batch.num_agents();
+            epoch_loss += f64::from(stats.loss);
+            epoch_batches += 1;
+            let elapsed = elapsed_before + session_start.elapsed().as_secs_f64();
+            let rate = (state.samples_seen - session_samples_start) as f64 / session_start.elapsed().as_secs_f64().max(1e-9);
+            append_line(
+                &run_dir.join(TRAIN_LOG),
+                &serde_json::json!({
+                    "step": state.global_step, "epoch": state.epoch, "loss": stats.loss,
+                    "regression": stats.regression, "classification": stats.classification,
+                    "endpoint": stats.endpoint, "lr": lr, "grad_norm": stats.grad_norm,
+                    "samples_per_s": rate, "elapsed_s": elapsed,
+                }),
+            )?;
+            bar.set_position(state.global_step as u64);
+            bar.set_message(format!("epoch {} loss {:.3} lr {:.1e} {:.1} samples/s", state.epoch + 1, stats.loss, lr, rate));
+            state.elapsed_seconds = elapsed;
+            if train_config.checkpoint_every > 0 && state.global_step % train_config.checkpoint_every == 0 {
+                save_checkpoint(run_dir, model_config, &varmap, &model, &optimizer, &state)?;
+            }
+            let out_of_steps = train_config.max_steps.is_some_and(|m| state.global_step >= m);
+            let out_of_time = train_config.max_seconds.is_some_and(|m| session_start.elapsed().as_secs_f64() >= m);
+            if out_of_steps || out_of_time {
+                stop_reason = if out_of_steps { "max_steps" } else { "max_seconds" }.to_string();
+                drop(loader);
+                final_val = validate(&model, &mut state, &varmap)?;
+                save_checkpoint(run_dir, model_config, &varmap, &model, &optimizer, &state)?;
+                break 'epochs;
+            }
+        }
+        drop(loader);
+        if state.steps_per_epoch.is_none() && state.batch_in_epoch > 0 {
+            state.steps_per_epoch = Some(state.batch_in_epoch);
+            bar.set_length((state.batch_in_epoch * train_config.epochs) as u64);
+        }
+        let val = validate(&model, &mut state, &varmap)?;
+        let val_text = val
+            .as_ref()
+            .and_then(|m| m.by_k.get(&6).map(|v| format!(", val minFDE_6 {:.3} MR_6 {:.3} brier-minFDE_6 {:.3}", v.min_fde, v.miss_rate, v.brier_min_fde)))
+            .unwrap_or_default();
+        bar.println(format!(
+            "epoch {}/{}: {} steps, mean loss {:.4}, {:.1}s{}",
+            state.epoch + 1,
+            train_config.epochs,
+            epoch_batches,
+            epoch_loss / epoch_batches.max(1) as f64,
+            epoch_start.elapsed().as_secs_f64(),
+            val_text
+        ));
+        final_val = val;
+        state.epoch += 1;
+        state.batch_in_epoch = 0;
+        save_checkpoint(run_dir, model_config, &varmap, &model, &optimizer, &state)?;
+    }
+    bar.finish_and_clear();
+    let session_seconds = session_start.elapsed().as_secs_f64();
+    Ok(RunSummary {
+        samples_per_second: (state.samples_seen - session_samples_start) as f64 / session_seconds.max(1e-9),
+        state,
+        final_val,
+        run_dir: run_dir.to_path_buf(),
+        parameters,
+        stop_reason,
+    })
+}
