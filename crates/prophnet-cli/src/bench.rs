@@ -35,7 +35,7 @@ pub struct BenchArgs {
     runs: usize,
     /// CPU threads (default: all cores).
     #[arg(long)]
-    threads: Option<usize>,
+    pub threads: Option<usize>,
     #[arg(long, default_value = "cpu")]
     device: String,
     #[arg(long, default_value = "paper")]
@@ -109,11 +109,6 @@ fn matmul_gflops(device: &Device) -> Result<f64> {
 }
 
 pub fn bench(args: BenchArgs) -> Result<()> {
-    if let Some(threads) = args.threads {
-        // candle's CPU kernels size their thread pool from this variable.
-        std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
-        let _ = rayon::ThreadPoolBuilder::new().num_threads(threads).build_global();
-    }
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let device = device_from_name(&args.device)?;
     let mut cfg = ModelConfig::preset(&args.preset).with_context(|| format!("unknown preset `{}`", args.preset))?;

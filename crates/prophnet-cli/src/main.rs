@@ -40,6 +40,23 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Deep stacks for the parquet reader/writer on rayon workers; thread count from
+    // `bench --threads` (candle's CPU kernels read RAYON_NUM_THREADS too).
+    let threads = match &cli.command {
+        Command::Bench(args) => args.threads,
+        _ => None,
+    };
+    if let Some(n) = threads {
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    if std::env::var_os("POLARS_MAX_THREADS").is_none() {
+        std::env::set_var("POLARS_MAX_THREADS", "1");
+    }
+    let mut pool = rayon::ThreadPoolBuilder::new().stack_size(64 << 20);
+    if let Some(n) = threads {
+        pool = pool.num_threads(n);
+    }
+    let _ = pool.build_global();
     let result = match cli.command {
         Command::Synth(args) => scene::synth(args),
         Command::Inspect(args) => scene::inspect(args),

@@ -129,7 +129,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         println!("val: no val/ split under {}; validation skipped", args.data.display());
         Vec::new()
     };
-    let data = TrainData { train: Arc::new(train_set), val };
+    let data = TrainData { train: Arc::new(train_set), val, train_samples: Some(stats.samples) };
     let summary = run_training(&data, &model_config, &train_config, &args.out, args.resume, &device, true)?;
     println!(
         "stopped ({}) at epoch {}, step {}: {:.1} samples/s, {:.0}s of training in total, {} parameters",

@@ -182,7 +182,9 @@ pub fn load_scenario_parquet(path: &Path) -> Result<Scenario> {
         });
     }
     // polars can panic on some malformed files; a panic here must become an error.
-    let read = std::panic::catch_unwind(move || ParquetReader::new(file).finish());
+    // Parallelism is per scene (rayon) upstream; polars' own pool nested inside it
+    // only adds stack depth, so read each file on the calling thread.
+    let read = std::panic::catch_unwind(move || ParquetReader::new(file).read_parallel(ParallelStrategy::None).finish());
     let df = match read {
         Ok(Ok(df)) => df,
         Ok(Err(e)) => {

@@ -758,8 +758,14 @@ pub fn write_scene(scene: &SynthScene, split: &Path) -> Result<PathBuf> {
 /// Generates `count` scenes with seeds `seed, seed+1, ...` into `split` in parallel;
 /// `progress` is called once per finished scene.
 pub fn write_split(split: &Path, count: usize, seed: u64, config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<Vec<PathBuf>> {
-    use rayon::prelude::*;
     std::fs::create_dir_all(split).map_err(|e| DataError::io(split, e))?;
+    // polars' parquet writer uses deep stacks; give the workers room.
+    let pool = rayon::ThreadPoolBuilder::new().stack_size(64 << 20).build().map_err(|e| DataError::Other(e.to_string()))?;
+    pool.install(|| write_all(split, count, seed, config, progress))
+}
+
+fn write_all(split: &Path, count: usize, seed: u64, config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<Vec<PathBuf>> {
+    use rayon::prelude::*;
     (0..count)
         .into_par_iter()
         .map(|i| {

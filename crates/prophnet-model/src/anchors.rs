@@ -2,7 +2,9 @@
 //! anchor embeddings E_anch, and a linear head predicting one endpoint per anchor.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
+use candle_nn::{linear, Linear, VarBuilder};
+
+use crate::norm::{layer_norm, LayerNorm};
 
 use crate::attention::{key_padding_bias, AttentionLayer};
 use crate::config::{AnchorKind, ModelConfig};

@@ -2,7 +2,9 @@
 //! layers built on it (self-attention over AcSR, cross-attention for proposals).
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{layer_norm, linear, ops::softmax_last_dim, Dropout, LayerNorm, Linear, VarBuilder};
+use candle_nn::{linear, Dropout, Linear, VarBuilder};
+
+use crate::norm::{layer_norm, softmax_last, LayerNorm};
 
 /// Multi-head scaled dot-product attention.
 #[derive(Debug, Clone)]
@@ -52,7 +54,7 @@ impl MultiHeadAttention {
         if let Some(bias) = bias {
             scores = scores.broadcast_add(bias)?;
         }
-        let weights = softmax_last_dim(&scores)?;
+        let weights = softmax_last(&scores)?;
         let context = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, s_q, d))?;
         self.output.forward(&context)
     }

@@ -2,10 +2,11 @@
 //! gMLP blocks (or the MLP / 1-D CNN ablations), over a fixed-length sequence.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{conv1d, layer_norm, linear, Conv1d, Conv1dConfig, LayerNorm, Linear, VarBuilder};
+use candle_nn::{conv1d, linear, Conv1d, Conv1dConfig, Linear, VarBuilder};
 
 use crate::config::{EncoderKind, ModelConfig};
 use crate::gmlp::GmlpBlock;
+use crate::norm::{layer_norm, LayerNorm};
 
 /// A residual block of one of the ablation encoders.
 #[derive(Debug, Clone)]

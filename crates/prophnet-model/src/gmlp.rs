@@ -2,7 +2,9 @@
 //! unit: the uniform encoder of ProphNet's three input sources.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{layer_norm, linear, Init, LayerNorm, Linear, VarBuilder};
+use candle_nn::{linear, Init, Linear, VarBuilder};
+
+use crate::norm::{layer_norm, LayerNorm};
 
 /// Spatial gating unit: split z into (u, v), v ← LayerNorm(v), v ← W·v + b across
 /// the S sequence positions (padded positions masked out of the mixing), out = u ⊙ v.

@@ -3,7 +3,9 @@
 //! weights), mapping each embedding to a trajectory distribution and a mode logit.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
+use candle_nn::{linear, Linear, VarBuilder};
+
+use crate::norm::{layer_norm, LayerNorm};
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
 use rand::SeedableRng;
@@ -72,7 +74,7 @@ impl HydraHeads {
                     hidden: linear(d, d, vb.pp("hidden"))?,
                     trajectory: linear(d, h * values_per_step, vb.pp("trajectory"))?,
                     logit_hidden: linear(d, d, vb.pp("logit_hidden"))?,
-                    logit: linear(d, 1, vb.pp("logit"))?,
+                    logit: candle_nn::linear_no_bias(d, 1, vb.pp("logit"))?,
                     subset: Tensor::new(subset.as_slice(), vb.device())?,
                     horizon: h,
                     values_per_step,

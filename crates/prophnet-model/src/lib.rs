@@ -26,6 +26,7 @@ pub mod hydra;
 pub mod loss;
 pub mod model;
 pub mod nms;
+pub mod norm;
 pub mod proposals;
 
 pub use checkpoint::{load_model, save_model, CheckpointError};

@@ -42,6 +42,46 @@ pub struct AgentPrediction {
     pub probabilities: Vec<f32>,
 }
 
+/// Seeded initial values of parameter `name` (None: keep the constant init).
+fn seeded_values(name: &str, dims: &[usize], shapes: &std::collections::HashMap<String, Vec<usize>>, config: &ModelConfig) -> Option<Vec<f32>> {
+    use rand::{Rng, SeedableRng};
+    use rand_distr::StandardNormal;
+    let count: usize = dims.iter().product();
+    let seed = config.init_seed ^ prophnet_data::config::fnv1a(name.as_bytes());
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut normal = |std: f64| -> Vec<f32> { (0..count).map(|_| (rng.sample::<f64, _>(StandardNormal) * std) as f32).collect() };
+    let leaf = name.rsplit('.').next().unwrap_or(name);
+    let is_norm = name.contains("norm.") || name.ends_with("norm");
+    if name == "proposals.queries" {
+        return Some(match config.query_init {
+            QueryInit::Orthogonal => orthogonal_rows(dims[0], dims[1], config.init_seed),
+            QueryInit::Random => normal(1.0 / (dims[1] as f64).sqrt()),
+        });
+    }
+    if is_norm || leaf == "spatial_bias" {
+        return None;
+    }
+    if leaf == "spatial_weight" {
+        let bound = 1e-3 / dims[0] as f64;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        return Some((0..count).map(|_| rng.random_range(-bound..=bound) as f32).collect());
+    }
+    if name.contains("embedding") {
+        return Some(normal(1.0));
+    }
+    let fan_in = |shape: &[usize]| shape.iter().skip(1).product::<usize>().max(1) as f64;
+    match leaf {
+        "weight" => Some(normal(1.0 / fan_in(dims).sqrt())),
+        "bias" => {
+            let weight = shapes.get(&format!("{}weight", &name[..name.len() - 4]))?;
+            let bound = 1.0 / fan_in(weight).sqrt();
+            let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+            Some((0..count).map(|_| rng.random_range(-bound..=bound) as f32).collect())
+        }
+        _ => None,
+    }
+}
+
 /// Seconds spent per stage of one inference.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimes {
@@ -98,17 +138,19 @@ impl ProphNet {
     }
 
     /// A freshly initialised model whose parameters live in `varmap` (training).
-    /// Proposal queries get orthonormal rows when `query_init` is orthogonal.
+    /// Every parameter is drawn from a generator seeded by `config.init_seed` and its
+    /// name (candle's CPU generator cannot be seeded), so a seed gives one model:
+    /// linear/conv weights N(0, 1/fan_in), biases U(±1/√fan_in), embeddings N(0, 1),
+    /// gMLP spatial weights U(±1e-3/S), norms 1/0, spatial biases 1, and orthonormal
+    /// (or N(0, 1/D) with `query_init = random`) proposal queries.
     pub fn new_trainable(config: &ModelConfig, varmap: &VarMap, device: &Device) -> Result<Self> {
         let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
         let model = Self::new(config, None, vb)?;
-        if config.query_init == QueryInit::Orthogonal {
-            let rows = orthogonal_rows(config.num_proposals, config.d_model, config.init_seed);
-            let queries = Tensor::from_vec(rows, (config.num_proposals, config.d_model), device)?;
-            let vars = varmap.data().lock().map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
-            match vars.get("proposals.queries") {
-                Some(var) => var.set(&queries)?,
-                None => candle_core::bail!("proposal queries missing from the var map"),
+        let vars = varmap.data().lock().map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
+        let shapes: std::collections::HashMap<String, Vec<usize>> = vars.iter().map(|(k, v)| (k.clone(), v.dims().to_vec())).collect();
+        for (name, var) in vars.iter() {
+            if let Some(values) = seeded_values(name, var.dims(), &shapes, config) {
+                var.set(&Tensor::from_vec(values, var.dims(), device)?)?;
             }
         }
         Ok(model)

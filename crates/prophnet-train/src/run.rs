@@ -61,6 +61,9 @@ pub struct TrainData {
     pub train: Arc<SplitDataset>,
     /// Focal samples of the validation split (empty = no validation).
     pub val: Vec<AgentSample>,
+    /// Training samples per epoch when known (sizes the schedule before the first
+    /// epoch has been counted).
+    pub train_samples: Option<usize>,
 }
 
 /// What a run did.
@@ -154,7 +157,7 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
     write_atomic(&run_dir.join(TRAIN_CONFIG_FILE), json.as_bytes())?;
     let parameters = prophnet_model::flops::parameter_count(&varmap);
 
-    let estimate = state.steps_per_epoch.unwrap_or_else(|| data.train.len().div_ceil(train_config.batch_size).max(1));
+    let estimate = state.steps_per_epoch.unwrap_or_else(|| data.train_samples.unwrap_or(data.train.len()).div_ceil(train_config.batch_size).max(1));
     let bar = if show_progress { ProgressBar::new((estimate * train_config.epochs) as u64) } else { ProgressBar::hidden() };
     bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("valid template"));
     bar.set_position(state.global_step as u64);
@@ -245,7 +248,7 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
             .as_ref()
             .and_then(|m| m.by_k.get(&6).map(|v| format!(", val minFDE_6 {:.3} MR_6 {:.3} brier-minFDE_6 {:.3}", v.min_fde, v.miss_rate, v.brier_min_fde)))
             .unwrap_or_default();
-        bar.println(format!(
+        let line = format!(
             "epoch {}/{}: {} steps, mean loss {:.4}, {:.1}s{}",
             state.epoch + 1,
             train_config.epochs,
@@ -253,7 +256,12 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
             epoch_loss / epoch_batches.max(1) as f64,
             epoch_start.elapsed().as_secs_f64(),
             val_text
-        ));
+        );
+        if bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            bar.println(line);
+        }
         final_val = val;
         state.epoch += 1;
         state.batch_in_epoch = 0;

@@ -1,0 +1,212 @@
+//! The network on a tiny config: shapes, orthogonal queries, masking, gradients,
+//! overfitting, save/load round trip, FLOPs.
+
+use candle_core::{DType, Device, Tensor, D};
+use candle_nn::VarMap;
+use prophnet_data::synth::{generate_scene, SynthConfig};
+use prophnet_data::{featurize_scenario, AgentSample, Batch, TargetSelection};
+use prophnet_model::checkpoint::{load_model, save_model};
+use prophnet_model::flops::{flops_per_agent, parameter_count, Shapes};
+use prophnet_model::{prophnet_loss, ModelConfig, ProphNet};
+
+fn samples(config: &ModelConfig, scenes: u64) -> Vec<AgentSample> {
+    let mut features = config.features.clone();
+    features.include_scored_targets = true;
+    (0..scenes)
+        .flat_map(|seed| {
+            let scene = generate_scene(seed, &SynthConfig::default());
+            // The tiny config uses T = 10, H = 12: cut the synthetic 110 steps to fit.
+            let mut scenario = scene.scenario;
+            let keep = features.history_steps + features.future_steps;
+            let offset = 50 - features.history_steps;
+            for track in &mut scenario.tracks {
+                track.states.retain(|s| s.timestep >= offset && s.timestep < offset + keep);
+                track.states.iter_mut().for_each(|s| s.timestep -= offset);
+            }
+            featurize_scenario(&scenario, &scene.map, &TargetSelection::FocalAndScored, &features).unwrap()
+        })
+        .collect()
+}
+
+fn tiny() -> (ModelConfig, VarMap, ProphNet) {
+    let config = ModelConfig::tiny();
+    let varmap = VarMap::new();
+    let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+    (config, varmap, model)
+}
+
+#[test]
+fn shapes_at_every_stage() {
+    let (config, _varmap, model) = tiny();
+    let batch = Batch::collate(&samples(&config, 2), &config.features, &Device::Cpu).unwrap();
+    let a = batch.num_agents();
+    let (_, b, _, _) = batch.neighbors.dims4().unwrap();
+    let (_, l, _, _) = batch.polylines.dims4().unwrap();
+    let (history, scene, mask) = model.encode(&batch).unwrap();
+    assert_eq!(history.dims(), &[a, 10, 16]);
+    assert_eq!(scene.dims(), &[a, 1 + b + l, 16]);
+    assert_eq!(mask.dims(), &[a, 1 + b + l]);
+    let out = model.forward_t(&batch, false).unwrap();
+    assert_eq!(out.proposals.dims(), &[a, 4, 16]);
+    assert_eq!(out.anchors.dims(), &[a, 4, 16]);
+    assert_eq!(out.anchor_endpoints.dims(), &[a, 4, 2]);
+    assert_eq!(out.means.dims(), &[a, 2, 2, 12, 2]);
+    assert_eq!(out.scales.dims(), &[a, 2, 2, 12, 3]);
+    assert_eq!(out.logits.dims(), &[a, 2, 2]);
+    let predictions = model.predict(&batch).unwrap();
+    assert_eq!(predictions.len(), a);
+    for p in &predictions {
+        assert_eq!(p.trajectories.len(), 2);
+        assert_eq!(p.trajectories[0].len(), 12);
+        assert!((p.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn proposal_queries_start_orthonormal() {
+    let mut config = ModelConfig::paper();
+    config.d_model = 64;
+    config.gmlp_ffn = 64;
+    let varmap = VarMap::new();
+    let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+    let q = model.proposal_queries();
+    let gram = q.matmul(&q.t().unwrap()).unwrap().to_vec2::<f32>().unwrap();
+    for (i, row) in gram.iter().enumerate() {
+        for (j, v) in row.iter().enumerate() {
+            let expected = if i == j { 1.0 } else { 0.0 };
+            assert!((v - expected).abs() < 1e-4, "QQᵀ[{i}][{j}] = {v}");
+        }
+    }
+}
+
+fn outputs(model: &ProphNet, batch: &Batch) -> Vec<f32> {
+    let out = model.forward_t(batch, false).unwrap();
+    let mut all = out.means.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    all.extend(out.logits.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    all.extend(out.anchor_endpoints.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    all.extend(out.scales.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    all
+}
+
+/// Replaces values where `mask` (broadcast over trailing dims) is 0 with noise.
+fn scramble(values: &Tensor, mask: &Tensor) -> Tensor {
+    let noise = (Tensor::randn(0f32, 50.0, values.shape(), &Device::Cpu).unwrap() + 7.0).unwrap();
+    let mut m = mask.clone();
+    while m.rank() < values.rank() {
+        m = m.unsqueeze(D::Minus1).unwrap();
+    }
+    let m = m.broadcast_as(values.shape()).unwrap();
+    m.where_cond(values, &noise).unwrap_or_else(|_| {
+        let keep = m.to_dtype(DType::F32).unwrap();
+        ((values * &keep).unwrap() + (noise * (1.0 - keep).unwrap()).unwrap()).unwrap()
+    })
+}
+
+#[test]
+fn padding_never_changes_outputs() {
+    let (config, _varmap, model) = tiny();
+    let mut all = samples(&config, 3);
+    // Make padding certain: one agent with few neighbours/polylines and missing steps.
+    all[0].history_mask[0] = 0;
+    all[0].history_mask[1] = 0;
+    all[0].retain_elements(&[true], &[true, true]);
+    let batch = Batch::collate(&all, &config.features, &Device::Cpu).unwrap();
+    let reference = outputs(&model, &batch);
+    let mut changed = batch.clone();
+    changed.history = scramble(&batch.history, &batch.history_mask.to_dtype(DType::U8).unwrap());
+    changed.neighbors = scramble(&batch.neighbors, &batch.neighbor_mask.to_dtype(DType::U8).unwrap());
+    changed.polylines = scramble(&batch.polylines, &batch.polyline_valid.to_dtype(DType::U8).unwrap());
+    assert_ne!(changed.history.to_vec3::<f32>().unwrap(), batch.history.to_vec3::<f32>().unwrap());
+    let after = outputs(&model, &changed);
+    let max_diff = reference.iter().zip(&after).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(max_diff < 1e-4, "padding leaked into the outputs: {max_diff}");
+    // And a real value does change them (the test can fail).
+    let mut real = batch.clone();
+    real.history = (&batch.history + 1.0).unwrap();
+    let moved = outputs(&model, &real);
+    assert!(reference.iter().zip(&moved).any(|(a, b)| (a - b).abs() > 1e-3));
+}
+
+#[test]
+fn every_parameter_gets_a_gradient() {
+    let (config, varmap, model) = tiny();
+    let batch = Batch::collate(&samples(&config, 3), &config.features, &Device::Cpu).unwrap();
+    let out = model.forward_t(&batch, true).unwrap();
+    let loss = prophnet_loss(&out, &batch, &config).unwrap();
+    let grads = loss.total.backward().unwrap();
+    let data = varmap.data().lock().unwrap();
+    let mut missing = Vec::new();
+    for (name, var) in data.iter() {
+        let norm = grads.get(var.as_tensor()).map(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()).unwrap_or(0.0);
+        if norm == 0.0 {
+            missing.push(name.clone());
+        }
+    }
+    assert!(missing.is_empty(), "no gradient for {missing:?}");
+}
+
+#[test]
+fn overfits_a_fixed_batch() {
+    let (config, varmap, model) = tiny();
+    let batch = Batch::collate(&samples(&config, 2)[..4], &config.features, &Device::Cpu).unwrap();
+    let mut optimizer = candle_nn::AdamW::new(varmap.all_vars(), candle_nn::ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
+    use candle_nn::Optimizer;
+    let first = prophnet_loss(&model.forward_t(&batch, true).unwrap(), &batch, &config).unwrap().total.to_scalar::<f32>().unwrap();
+    let mut last = first;
+    for _ in 0..300 {
+        let loss = prophnet_loss(&model.forward_t(&batch, true).unwrap(), &batch, &config).unwrap();
+        last = loss.total.to_scalar::<f32>().unwrap();
+        optimizer.backward_step(&loss.total).unwrap();
+    }
+    assert!(last < first / 10.0, "loss went from {first} to {last}");
+}
+
+#[test]
+fn save_and_load_give_identical_outputs() {
+    let (config, varmap, model) = tiny();
+    let batch = Batch::collate(&samples(&config, 2), &config.features, &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    save_model(dir.path(), &config, &varmap, model.hydra_subsets()).unwrap();
+    let loaded = load_model(dir.path(), &Device::Cpu).unwrap();
+    assert_eq!(loaded.hydra_subsets(), model.hydra_subsets());
+    assert_eq!(outputs(&model, &batch), outputs(&loaded, &batch));
+    // A corrupt weights file is a clear error.
+    std::fs::write(dir.path().join("model.safetensors"), b"garbage").unwrap();
+    let err = load_model(dir.path(), &Device::Cpu).unwrap_err().to_string();
+    assert!(err.contains("model.safetensors"), "{err}");
+}
+
+#[test]
+fn ablations_build_and_run() {
+    use prophnet_model::config::{AnchorKind, EncoderKind, FusionKind, QueryInit};
+    let base = ModelConfig::tiny();
+    let batch = Batch::collate(&samples(&base, 1), &base.features, &Device::Cpu).unwrap();
+    let variants = [
+        { let mut c = base.clone(); c.num_hydra_heads = 1; c },
+        { let mut c = base.clone(); c.fusion = FusionKind::Attention; c },
+        { let mut c = base.clone(); c.anchors = AnchorKind::Points; c },
+        { let mut c = base.clone(); c.encoder = EncoderKind::Mlp; c },
+        { let mut c = base.clone(); c.encoder = EncoderKind::Cnn1d; c },
+        { let mut c = base.clone(); c.query_init = QueryInit::Random; c },
+    ];
+    for config in variants {
+        let varmap = VarMap::new();
+        let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+        let predictions = model.predict(&batch).unwrap();
+        assert!(predictions.iter().all(|p| (p.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-5));
+        let loss = prophnet_loss(&model.forward_t(&batch, true).unwrap(), &batch, &config).unwrap();
+        assert!(loss.total.to_scalar::<f32>().unwrap().is_finite());
+    }
+}
+
+#[test]
+fn flops_and_parameters_at_spec_shapes() {
+    let config = ModelConfig::paper();
+    let flops = flops_per_agent(&config, Shapes::spec());
+    // Dominated by G_rela (32 × 50 steps) and G_road (128 × 10 segments).
+    assert!(flops > 1_000_000_000 && flops < 3_000_000_000, "{flops}");
+    let varmap = VarMap::new();
+    ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+    let params = parameter_count(&varmap);
+    assert!(params > 1_000_000, "{params}");
+}
