@@ -7,7 +7,10 @@ fn main() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/model");
     println!("cargo::rustc-check-cfg=cfg(default_model)");
     println!("cargo::rerun-if-changed={}", dir.display());
-    println!("cargo::rerun-if-changed={}", dir.join("model.safetensors").display());
+    println!(
+        "cargo::rerun-if-changed={}",
+        dir.join("model.safetensors").display()
+    );
     if dir.join("model.safetensors").is_file() && dir.join("config.json").is_file() {
         println!("cargo::rustc-cfg=default_model");
     }

@@ -41,7 +41,7 @@ enum Task {
         #[arg(long)]
         resume: bool,
         /// Training time budget in seconds (0 = no limit).
-        #[arg(long, default_value_t = 780.0)]
+        #[arg(long, default_value_t = 840.0)]
         max_seconds: f64,
         #[arg(long, default_value_t = 32)]
         batch_size: usize,
@@ -59,12 +59,18 @@ enum Task {
 }
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("workspace root")
+        .to_path_buf()
 }
 
 fn run(mut command: Command) -> Result<()> {
     let shown = format!("{command:?}");
-    let status = command.current_dir(root()).status().with_context(|| format!("cannot start {shown}"))?;
+    let status = command
+        .current_dir(root())
+        .status()
+        .with_context(|| format!("cannot start {shown}"))?;
     if !status.success() {
         bail!("{shown} failed with {status}");
     }
@@ -82,37 +88,83 @@ fn cli_json(args: &[&str]) -> Result<Value> {
     c.args(args).current_dir(root());
     let out = c.output().context("cannot run prophnet-cli")?;
     if !out.status.success() {
-        bail!("prophnet-cli {} failed: {}", args.join(" "), String::from_utf8_lossy(&out.stderr));
+        bail!(
+            "prophnet-cli {} failed: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr)
+        );
     }
     let text = String::from_utf8_lossy(&out.stdout);
-    let line = text.lines().rev().find(|l| l.starts_with('{')).context("no JSON in the output")?;
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .context("no JSON in the output")?;
     Ok(serde_json::from_str(line)?)
 }
 
 fn read_jsonl(path: &Path) -> Vec<Value> {
-    std::fs::read_to_string(path).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
 }
 
 /// Loss (per step, smoothed) and validation minFDE_6 / brier-minFDE_6 per epoch.
 fn curves_svg(train_log: &[Value], val_log: &[Value]) -> String {
     let (w, h, pad) = (900.0, 420.0, 50.0);
-    let mut svg = format!(r##"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{}" font-family="sans-serif"><rect width="100%" height="100%" fill="#fff"/>"##, 2.0 * h);
+    let mut svg = format!(
+        r##"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{}" font-family="sans-serif"><rect width="100%" height="100%" fill="#fff"/>"##,
+        2.0 * h
+    );
     let panel = |svg: &mut String, top: f64, title: &str, series: &[(&str, Vec<(f64, f64)>)]| {
-        let xs: Vec<f64> = series.iter().flat_map(|(_, s)| s.iter().map(|p| p.0)).collect();
-        let ys: Vec<f64> = series.iter().flat_map(|(_, s)| s.iter().map(|p| p.1)).filter(|v| v.is_finite()).collect();
+        let xs: Vec<f64> = series
+            .iter()
+            .flat_map(|(_, s)| s.iter().map(|p| p.0))
+            .collect();
+        let ys: Vec<f64> = series
+            .iter()
+            .flat_map(|(_, s)| s.iter().map(|p| p.1))
+            .filter(|v| v.is_finite())
+            .collect();
         if xs.is_empty() || ys.is_empty() {
             return;
         }
-        let (x0, x1) = (xs.iter().cloned().fold(f64::INFINITY, f64::min), xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max).max(1.0));
-        let (y0, y1) = (ys.iter().cloned().fold(f64::INFINITY, f64::min), ys.iter().cloned().fold(f64::NEG_INFINITY, f64::max));
-        let (y0, y1) = if (y1 - y0).abs() < 1e-9 { (y0 - 1.0, y1 + 1.0) } else { (y0, y1) };
+        let (x0, x1) = (
+            xs.iter().cloned().fold(f64::INFINITY, f64::min),
+            xs.iter()
+                .cloned()
+                .fold(f64::NEG_INFINITY, f64::max)
+                .max(1.0),
+        );
+        let (y0, y1) = (
+            ys.iter().cloned().fold(f64::INFINITY, f64::min),
+            ys.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+        );
+        let (y0, y1) = if (y1 - y0).abs() < 1e-9 {
+            (y0 - 1.0, y1 + 1.0)
+        } else {
+            (y0, y1)
+        };
         let px = |x: f64| pad + (x - x0) / (x1 - x0).max(1e-9) * (w - 2.0 * pad);
         let py = |y: f64| top + h - pad - (y - y0) / (y1 - y0) * (h - 2.0 * pad);
         svg.push_str(&format!(r##"<text x="{pad}" y="{}" font-size="15">{title}</text><rect x="{pad}" y="{}" width="{}" height="{}" fill="none" stroke="#999"/>"##, top + 25.0, top + pad, w - 2.0 * pad, h - 2.0 * pad));
         svg.push_str(&format!(r##"<text x="5" y="{:.0}" font-size="11">{y1:.2}</text><text x="5" y="{:.0}" font-size="11">{y0:.2}</text><text x="{:.0}" y="{:.0}" font-size="11">{x1:.0}</text>"##, py(y1) + 4.0, py(y0), px(x1) - 20.0, top + h - pad + 15.0));
         let colors = ["#2e86de", "#e74c3c", "#27ae60", "#8e44ad"];
         for (i, (name, points)) in series.iter().enumerate() {
-            let d: String = points.iter().enumerate().map(|(j, p)| format!("{}{:.1},{:.1} ", if j == 0 { "M" } else { "L" }, px(p.0), py(p.1))).collect();
+            let d: String = points
+                .iter()
+                .enumerate()
+                .map(|(j, p)| {
+                    format!(
+                        "{}{:.1},{:.1} ",
+                        if j == 0 { "M" } else { "L" },
+                        px(p.0),
+                        py(p.1)
+                    )
+                })
+                .collect();
             svg.push_str(&format!(r#"<path d="{d}" fill="none" stroke="{}" stroke-width="1.6"/><text x="{}" y="{}" font-size="12" fill="{}">{name}</text>"#, colors[i % 4], w - 260.0, top + 25.0 + 15.0 * i as f64, colors[i % 4]));
         }
     };
@@ -127,15 +179,57 @@ fn curves_svg(train_log: &[Value], val_log: &[Value]) -> String {
         }
         out
     };
-    panel(&mut svg, 0.0, "training loss (EMA 0.95) vs step", &[("total", smooth("loss")), ("regression (NLL)", smooth("regression")), ("classification", smooth("classification")), ("endpoint", smooth("endpoint"))]);
-    let val = |key: &str| -> Vec<(f64, f64)> { val_log.iter().filter_map(|v| Some((v["step"].as_f64()?, v[key].as_f64()?))).collect() };
-    panel(&mut svg, h, "validation vs step", &[("minFDE_6", val("minFDE_6")), ("brier_minFDE_6", val("brier_minFDE_6")), ("minADE_6", val("minADE_6")), ("MR_6", val("MR_6"))]);
+    panel(
+        &mut svg,
+        0.0,
+        "training loss (EMA 0.95) vs step",
+        &[
+            ("total", smooth("loss")),
+            ("regression (NLL)", smooth("regression")),
+            ("classification", smooth("classification")),
+            ("endpoint", smooth("endpoint")),
+        ],
+    );
+    let val = |key: &str| -> Vec<(f64, f64)> {
+        val_log
+            .iter()
+            .filter_map(|v| Some((v["step"].as_f64()?, v[key].as_f64()?)))
+            .collect()
+    };
+    panel(
+        &mut svg,
+        h,
+        "validation vs step",
+        &[
+            ("minFDE_6", val("minFDE_6")),
+            ("brier_minFDE_6", val("brier_minFDE_6")),
+            ("minADE_6", val("minADE_6")),
+            ("MR_6", val("MR_6")),
+        ],
+    );
     svg.push_str("</svg>");
     svg
 }
 
 fn train_task(args: Task) -> Result<()> {
-    let Task::Train { data, preset, config, epochs, lr, device, out, resume, max_seconds, batch_size, train_scenes, val_scenes, update_default_model } = args else { unreachable!() };
+    let Task::Train {
+        data,
+        preset,
+        config,
+        epochs,
+        lr,
+        device,
+        out,
+        resume,
+        max_seconds,
+        batch_size,
+        train_scenes,
+        val_scenes,
+        update_default_model,
+    } = args
+    else {
+        unreachable!()
+    };
     let started = std::time::Instant::now();
     let data = match data {
         Some(d) => d,
@@ -144,15 +238,41 @@ fn train_task(args: Task) -> Result<()> {
             if !d.join("train").is_dir() || !d.join("val").is_dir() {
                 println!("generating the synthetic dataset under {} ...", d.display());
                 let mut c = cli();
-                c.args(["synth", "--out"]).arg(&d).args(["--scenes", &train_scenes.to_string(), "--seed", "0", "--split-val", &val_scenes.to_string()]);
+                c.args(["synth", "--out"]).arg(&d).args([
+                    "--scenes",
+                    &train_scenes.to_string(),
+                    "--seed",
+                    "0",
+                    "--split-val",
+                    &val_scenes.to_string(),
+                ]);
                 run(c)?;
             }
             d
         }
     };
-    let out = if out.is_absolute() { out } else { root().join(out) };
+    let out = if out.is_absolute() {
+        out
+    } else {
+        root().join(out)
+    };
     let mut c = cli();
-    c.args(["train", "--data"]).arg(&data).arg("--out").arg(&out).args(["--epochs", &epochs.to_string(), "--device", &device, "--batch-size", &batch_size.to_string(), "--lr", &lr.to_string(), "--schedule", "cosine"]);
+    c.args(["train", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .args([
+            "--epochs",
+            &epochs.to_string(),
+            "--device",
+            &device,
+            "--batch-size",
+            &batch_size.to_string(),
+            "--lr",
+            &lr.to_string(),
+            "--schedule",
+            "cosine",
+        ]);
     match &config {
         Some(cfg) => c.arg("--config").arg(cfg),
         None => c.args(["--preset", &preset]),
@@ -164,33 +284,91 @@ fn train_task(args: Task) -> Result<()> {
         c.arg("--resume");
     }
     run(c)?;
-    let checkpoint = if out.join("best/model.safetensors").is_file() { out.join("best") } else { out.clone() };
+    let checkpoint = if out.join("best/model.safetensors").is_file() {
+        out.join("best")
+    } else {
+        out.clone()
+    };
     let val = data.join("val");
     let mut metrics = serde_json::Map::new();
-    for (name, model) in [("prophnet", "prophnet"), ("constant_velocity", "constant-velocity"), ("lane_following", "lane-following")] {
+    for (name, model) in [
+        ("prophnet", "prophnet"),
+        ("constant_velocity", "constant-velocity"),
+        ("lane_following", "lane-following"),
+    ] {
         let submission = out.join(format!("val_{name}.parquet"));
         let mut c = cli();
-        c.args(["predict"]).arg(&val).args(["--model", model, "--quiet", "--device", &device]).arg("--out").arg(&submission).arg("--checkpoint").arg(&checkpoint);
+        c.args(["predict"])
+            .arg(&val)
+            .args(["--model", model, "--quiet", "--device", &device])
+            .arg("--out")
+            .arg(&submission)
+            .arg("--checkpoint")
+            .arg(&checkpoint);
         run(c)?;
-        let value = cli_json(&["evaluate", "--data", &val.to_string_lossy(), "--submission", &submission.to_string_lossy(), "--json"])?;
+        let value = cli_json(&[
+            "evaluate",
+            "--data",
+            &val.to_string_lossy(),
+            "--submission",
+            &submission.to_string_lossy(),
+            "--json",
+        ])?;
         metrics.insert(name.to_string(), value);
     }
-    std::fs::write(out.join("metrics.json"), serde_json::to_string_pretty(&Value::Object(metrics.clone()))?)?;
-    let svg = curves_svg(&read_jsonl(&out.join("train_log.jsonl")), &read_jsonl(&out.join("val_log.jsonl")));
+    std::fs::write(
+        out.join("metrics.json"),
+        serde_json::to_string_pretty(&Value::Object(metrics.clone()))?,
+    )?;
+    let svg = curves_svg(
+        &read_jsonl(&out.join("train_log.jsonl")),
+        &read_jsonl(&out.join("val_log.jsonl")),
+    );
     std::fs::write(out.join("curves.svg"), svg)?;
-    println!("\nvalidation ({} focal tracks of {})", metrics["prophnet"]["count"], val.display());
-    println!("{:<18} {:>9} {:>9} {:>7} {:>13} {:>9} {:>9} {:>7} {:>13}", "model", "minADE_1", "minFDE_1", "MR_1", "brier-minFDE_1", "minADE_6", "minFDE_6", "MR_6", "brier-minFDE_6");
+    println!(
+        "\nvalidation ({} focal tracks of {})",
+        metrics["prophnet"]["count"],
+        val.display()
+    );
+    println!(
+        "{:<18} {:>9} {:>9} {:>7} {:>13} {:>9} {:>9} {:>7} {:>13}",
+        "model",
+        "minADE_1",
+        "minFDE_1",
+        "MR_1",
+        "brier-minFDE_1",
+        "minADE_6",
+        "minFDE_6",
+        "MR_6",
+        "brier-minFDE_6"
+    );
     for name in ["prophnet", "constant_velocity", "lane_following"] {
         let m = &metrics[name];
         let f = |k: &str| m[k].as_f64().unwrap_or(f64::NAN);
-        println!("{name:<18} {:>9.3} {:>9.3} {:>7.3} {:>13.3} {:>9.3} {:>9.3} {:>7.3} {:>13.3}", f("minADE_1"), f("minFDE_1"), f("MR_1"), f("brier_minFDE_1"), f("minADE_6"), f("minFDE_6"), f("MR_6"), f("brier_minFDE_6"));
+        println!(
+            "{name:<18} {:>9.3} {:>9.3} {:>7.3} {:>13.3} {:>9.3} {:>9.3} {:>7.3} {:>13.3}",
+            f("minADE_1"),
+            f("minFDE_1"),
+            f("MR_1"),
+            f("brier_minFDE_1"),
+            f("minADE_6"),
+            f("minFDE_6"),
+            f("MR_6"),
+            f("brier_minFDE_6")
+        );
     }
-    println!("report: {}/metrics.json, {}/curves.svg ({:.0}s wall)", out.display(), out.display(), started.elapsed().as_secs_f64());
+    println!(
+        "report: {}/metrics.json, {}/curves.svg ({:.0}s wall)",
+        out.display(),
+        out.display(),
+        started.elapsed().as_secs_f64()
+    );
     if update_default_model {
         let target = root().join("fixtures/model");
         std::fs::create_dir_all(&target)?;
         for file in ["config.json", "model.safetensors"] {
-            std::fs::copy(checkpoint.join(file), target.join(file)).with_context(|| format!("cannot copy {file}"))?;
+            std::fs::copy(checkpoint.join(file), target.join(file))
+                .with_context(|| format!("cannot copy {file}"))?;
         }
         println!("updated the default model in {}", target.display());
     }
@@ -206,7 +384,14 @@ fn main() -> Result<()> {
             fmt.args(["fmt", "--all", "--check"]);
             run(fmt)?;
             let mut clippy = cargo();
-            clippy.args(["clippy", "--workspace", "--all-targets", "--", "-D", "warnings"]);
+            clippy.args([
+                "clippy",
+                "--workspace",
+                "--all-targets",
+                "--",
+                "-D",
+                "warnings",
+            ]);
             run(clippy)?;
             let mut test = cargo();
             test.args(["test", "--workspace"]);

@@ -52,23 +52,45 @@ pub struct BenchArgs {
 
 /// Random samples at the given shapes with realistic masks: some history steps
 /// missing, neighbours with partial tracks.
-fn random_samples(cfg: &ModelConfig, agents: usize, neighbors: usize, polylines: usize, seed: u64) -> Vec<AgentSample> {
+fn random_samples(
+    cfg: &ModelConfig,
+    agents: usize,
+    neighbors: usize,
+    polylines: usize,
+    seed: u64,
+) -> Vec<AgentSample> {
     let mut rng = StdRng::seed_from_u64(seed);
     let f = &cfg.features;
-    let (t, h, p, w) = (f.history_steps, f.future_steps, f.segments_per_polyline, f.segment_features());
+    let (t, h, p, w) = (
+        f.history_steps,
+        f.future_steps,
+        f.segments_per_polyline,
+        f.segment_features(),
+    );
     (0..agents)
         .map(|a| {
             let start = rng.random_range(0..t / 5);
             let history_mask: Vec<u8> = (0..t).map(|i| u8::from(i >= start)).collect();
-            let mut noise = |n: usize, scale: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(-scale..scale)).collect() };
+            let mut noise = |n: usize, scale: f32| -> Vec<f32> {
+                (0..n).map(|_| rng.random_range(-scale..scale)).collect()
+            };
             let history = noise(t * 6, 10.0);
             let neighbors_data = noise(neighbors * t * 6, 30.0);
             let polyline_data = noise(polylines * p * w, 30.0);
             let points = noise(polylines * (p + 1) * 2, 30.0);
             let future = noise(h * 2, 30.0);
-            let neighbor_mask: Vec<u8> = (0..neighbors * t).map(|i| u8::from(i % t >= (i / t) % (t / 2))).collect();
+            let neighbor_mask: Vec<u8> = (0..neighbors * t)
+                .map(|i| u8::from(i % t >= (i / t) % (t / 2)))
+                .collect();
             AgentSample {
-                meta: SampleMeta { scenario_id: format!("bench-{a}"), track_id: a.to_string(), object_type: ObjectType::Vehicle, category: ObjectCategory::Focal, origin: [0.0, 0.0], heading: 0.0 },
+                meta: SampleMeta {
+                    scenario_id: format!("bench-{a}"),
+                    track_id: a.to_string(),
+                    object_type: ObjectType::Vehicle,
+                    category: ObjectCategory::Focal,
+                    origin: [0.0, 0.0],
+                    heading: 0.0,
+                },
                 history,
                 history_mask,
                 neighbors: neighbors_data,
@@ -109,20 +131,30 @@ fn matmul_gflops(device: &Device) -> Result<f64> {
 }
 
 pub fn bench(args: BenchArgs) -> Result<()> {
-    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let device = device_from_name(&args.device)?;
-    let mut cfg = ModelConfig::preset(&args.preset).with_context(|| format!("unknown preset `{}`", args.preset))?;
+    let mut cfg = ModelConfig::preset(&args.preset)
+        .with_context(|| format!("unknown preset `{}`", args.preset))?;
     cfg.features.segments_per_polyline = args.segments;
     match args.stage.as_str() {
         "model" => bench_model(&args, &cfg, &device, threads),
         "train" => bench_train(&args, &cfg, &device, threads),
         "data" => {
-            let data = args.data.as_ref().context("--stage data needs --data DIR")?;
+            let data = args
+                .data
+                .as_ref()
+                .context("--stage data needs --data DIR")?;
             let set = SplitDataset::open(data, cfg.features.clone(), TargetSelection::Focal, None)?;
             let (samples, stats) = set.load_all(&|_| {})?;
             let value = serde_json::json!({"stage": "data", "scenes": stats.scenes, "samples": samples.len(), "seconds": stats.seconds,
                 "scenes_per_s": stats.scenes as f64 / stats.seconds, "scenes_per_s_per_core": stats.scenes as f64 / stats.seconds / threads as f64, "threads": threads});
-            if args.json { println!("{value}") } else { println!("featurization: {} scenes in {:.2}s = {:.1} scenes/s on {threads} threads ({:.1} per core)", stats.scenes, stats.seconds, value["scenes_per_s"].as_f64().unwrap_or(0.0), value["scenes_per_s_per_core"].as_f64().unwrap_or(0.0)); }
+            if args.json {
+                println!("{value}")
+            } else {
+                println!("featurization: {} scenes in {:.2}s = {:.1} scenes/s on {threads} threads ({:.1} per core)", stats.scenes, stats.seconds, value["scenes_per_s"].as_f64().unwrap_or(0.0), value["scenes_per_s_per_core"].as_f64().unwrap_or(0.0));
+            }
             Ok(())
         }
         other => bail!("unknown stage `{other}` (model, data, train)"),
@@ -141,10 +173,18 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     for _ in 0..args.runs.max(1) {
         runs.push(model.predict_timed(&batch)?.1);
     }
-    let stage = |f: fn(&StageTimes) -> f64| -> f64 { median(&mut runs.iter().map(f).collect::<Vec<_>>()) * 1e3 };
+    let stage = |f: fn(&StageTimes) -> f64| -> f64 {
+        median(&mut runs.iter().map(f).collect::<Vec<_>>()) * 1e3
+    };
     let median_ms = stage(|s| s.total);
     let min_ms = runs.iter().map(|s| s.total).fold(f64::INFINITY, f64::min) * 1e3;
-    let flops = flops_per_agent(cfg, Shapes { neighbors: args.neighbors, polylines: args.polylines }) as f64;
+    let flops = flops_per_agent(
+        cfg,
+        Shapes {
+            neighbors: args.neighbors,
+            polylines: args.polylines,
+        },
+    ) as f64;
     let achieved = flops * args.agents as f64 / (median_ms / 1e3) / 1e9;
     let peak = matmul_gflops(device)?;
     let params = parameter_count(&varmap);
@@ -158,13 +198,34 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     if args.json {
         println!("{value}");
     } else {
-        println!("ProphNet ({}) forward, {} agents × (B={}, L={}×{}), {} on {threads} threads, {} runs", args.preset, args.agents, args.neighbors, args.polylines, args.segments, device_name(device), runs.len());
+        println!(
+            "ProphNet ({}) forward, {} agents × (B={}, L={}×{}), {} on {threads} threads, {} runs",
+            args.preset,
+            args.agents,
+            args.neighbors,
+            args.polylines,
+            args.segments,
+            device_name(device),
+            runs.len()
+        );
         println!("  stage                     median ms");
-        for key in ["encoders", "proposals", "anchors_acsr_attention", "aip_heads", "nms_decode"] {
-            println!("  {key:<24}  {:>9.2}", value["stages_ms"][key].as_f64().unwrap_or(0.0));
+        for key in [
+            "encoders",
+            "proposals",
+            "anchors_acsr_attention",
+            "aip_heads",
+            "nms_decode",
+        ] {
+            println!(
+                "  {key:<24}  {:>9.2}",
+                value["stages_ms"][key].as_f64().unwrap_or(0.0)
+            );
         }
         println!("  total                     {median_ms:>9.2}  (min {min_ms:.2})");
-        println!("  {:.3} GFLOPs/agent (multiply-add = 2), {params} parameters", flops / 1e9);
+        println!(
+            "  {:.3} GFLOPs/agent (multiply-add = 2), {params} parameters",
+            flops / 1e9
+        );
         println!("  achieved {achieved:.1} GFLOP/s vs {peak:.1} GFLOP/s for a 512³ matmul in this run ({:.0} %)", 100.0 * achieved / peak);
     }
     Ok(())
@@ -186,6 +247,16 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     let step = median(&mut times);
     let value = serde_json::json!({"stage": "train", "batch_size": args.batch_size, "median_step_ms": step * 1e3, "samples_per_s": args.batch_size as f64 / step, "threads": threads, "device": device_name(device), "preset": args.preset});
     let _ = DType::F32;
-    if args.json { println!("{value}") } else { println!("training step ({}, batch {}): {:.1} ms median = {:.1} samples/s on {threads} threads", args.preset, args.batch_size, step * 1e3, args.batch_size as f64 / step); }
+    if args.json {
+        println!("{value}")
+    } else {
+        println!(
+            "training step ({}, batch {}): {:.1} ms median = {:.1} samples/s on {threads} threads",
+            args.preset,
+            args.batch_size,
+            step * 1e3,
+            args.batch_size as f64 / step
+        );
+    }
     Ok(())
 }

@@ -14,7 +14,11 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "prophnet-cli", version, about = "ProphNet motion forecasting on Argoverse 2 data")]
+#[command(
+    name = "prophnet-cli",
+    version,
+    about = "ProphNet motion forecasting on Argoverse 2 data"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -77,9 +81,17 @@ fn main() -> ExitCode {
 
 /// Fails early when an output file's folder does not exist.
 pub fn check_output_path(path: &std::path::Path) -> anyhow::Result<()> {
-    let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).map(PathBuf::from).unwrap_or_else(|| PathBuf::from("."));
+    let parent = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("."));
     if !parent.is_dir() {
-        anyhow::bail!("{}: the output folder {} does not exist", path.display(), parent.display());
+        anyhow::bail!(
+            "{}: the output folder {} does not exist",
+            path.display(),
+            parent.display()
+        );
     }
     Ok(())
 }
@@ -87,7 +99,10 @@ pub fn check_output_path(path: &std::path::Path) -> anyhow::Result<()> {
 /// Writes a text file atomically (temp file + rename).
 pub fn write_text_atomic(path: &std::path::Path, text: &str) -> anyhow::Result<()> {
     use anyhow::Context;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let temp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
     std::fs::write(&temp, text).with_context(|| format!("cannot write {}", temp.display()))?;
     std::fs::rename(&temp, path).with_context(|| format!("cannot write {}", path.display()))

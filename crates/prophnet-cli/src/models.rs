@@ -17,9 +17,17 @@ const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../../../fixtures/model/model.saf
 
 /// A forecaster.
 pub enum Forecaster {
-    ProphNet { model: Box<ProphNet>, source: String },
-    ConstantVelocity { features: FeatureConfig },
-    LaneFollowing { features: FeatureConfig, modes: usize },
+    ProphNet {
+        model: Box<ProphNet>,
+        source: String,
+    },
+    ConstantVelocity {
+        features: FeatureConfig,
+    },
+    LaneFollowing {
+        features: FeatureConfig,
+        modes: usize,
+    },
 }
 
 /// The default model embedded at build time.
@@ -52,15 +60,28 @@ impl Forecaster {
         };
         match kind {
             "prophnet" => prophnet(checkpoint),
-            "constant-velocity" => Ok(Forecaster::ConstantVelocity { features: FeatureConfig::default() }),
-            "lane-following" => Ok(Forecaster::LaneFollowing { features: FeatureConfig::default(), modes: 6 }),
-            other => bail!("unknown model `{other}` (expected prophnet, constant-velocity or lane-following)"),
+            "constant-velocity" => Ok(Forecaster::ConstantVelocity {
+                features: FeatureConfig::default(),
+            }),
+            "lane-following" => Ok(Forecaster::LaneFollowing {
+                features: FeatureConfig::default(),
+                modes: 6,
+            }),
+            other => bail!(
+                "unknown model `{other}` (expected prophnet, constant-velocity or lane-following)"
+            ),
         }
     }
 
     pub fn describe(&self) -> String {
         match self {
-            Forecaster::ProphNet { model, source } => format!("ProphNet ({source}; D={}, K={}, M={}, N={})", model.config.d_model, model.config.num_proposals, model.config.num_modes, model.config.num_hydra_heads),
+            Forecaster::ProphNet { model, source } => format!(
+                "ProphNet ({source}; D={}, K={}, M={}, N={})",
+                model.config.d_model,
+                model.config.num_proposals,
+                model.config.num_modes,
+                model.config.num_hydra_heads
+            ),
             Forecaster::ConstantVelocity { .. } => "constant-velocity baseline".into(),
             Forecaster::LaneFollowing { .. } => "lane-following baseline".into(),
         }
@@ -70,12 +91,18 @@ impl Forecaster {
     pub fn features(&self) -> FeatureConfig {
         match self {
             Forecaster::ProphNet { model, .. } => model.config.features.clone(),
-            Forecaster::ConstantVelocity { features } | Forecaster::LaneFollowing { features, .. } => features.clone(),
+            Forecaster::ConstantVelocity { features }
+            | Forecaster::LaneFollowing { features, .. } => features.clone(),
         }
     }
 
     /// Predictions (agent frame) for samples, in batches.
-    pub fn predict(&self, samples: &[AgentSample], batch_size: usize, device: &Device) -> Result<Vec<AgentPrediction>> {
+    pub fn predict(
+        &self,
+        samples: &[AgentSample],
+        batch_size: usize,
+        device: &Device,
+    ) -> Result<Vec<AgentPrediction>> {
         match self {
             Forecaster::ProphNet { model, .. } => {
                 let mut out = Vec::with_capacity(samples.len());
@@ -85,8 +112,14 @@ impl Forecaster {
                 }
                 Ok(out)
             }
-            Forecaster::ConstantVelocity { features } => Ok(samples.iter().map(|s| constant_velocity(s, features.future_steps)).collect()),
-            Forecaster::LaneFollowing { features, modes } => Ok(samples.iter().map(|s| lane_following(s, features.future_steps, *modes)).collect()),
+            Forecaster::ConstantVelocity { features } => Ok(samples
+                .iter()
+                .map(|s| constant_velocity(s, features.future_steps))
+                .collect()),
+            Forecaster::LaneFollowing { features, modes } => Ok(samples
+                .iter()
+                .map(|s| lane_following(s, features.future_steps, *modes))
+                .collect()),
         }
     }
 }
@@ -100,5 +133,8 @@ pub fn resolve_checkpoint(dir: &Path) -> Result<PathBuf> {
     if !dir.exists() {
         bail!("{}: no such checkpoint folder", dir.display());
     }
-    bail!("{}: not a model folder (expected config.json and model.safetensors)", dir.display())
+    bail!(
+        "{}: not a model folder (expected config.json and model.safetensors)",
+        dir.display()
+    )
 }

@@ -6,10 +6,15 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use prophnet_data::dataset::featurize_files;
-use prophnet_data::{load_scenario_parquet, scenario_files, AgentSample, ArgoverseMap, ObjectCategory, Scenario, SceneFiles, TargetSelection};
+use prophnet_data::{
+    load_scenario_parquet, scenario_files, AgentSample, ArgoverseMap, ObjectCategory, Scenario,
+    SceneFiles, TargetSelection,
+};
 use prophnet_metrics::columnar::{read_parquet, write_parquet};
 use prophnet_metrics::submission::AV2_HORIZON;
-use prophnet_metrics::{joint_metrics, JointAccumulator, MetricsAccumulator, Submission, TrackPrediction};
+use prophnet_metrics::{
+    joint_metrics, JointAccumulator, MetricsAccumulator, Submission, TrackPrediction,
+};
 use prophnet_model::device::device_from_name;
 use prophnet_model::AgentPrediction;
 use rayon::prelude::*;
@@ -56,15 +61,26 @@ struct SceneSamples {
 }
 
 fn to_f64(trajectory: &[[f32; 2]]) -> Vec<[f64; 2]> {
-    trajectory.iter().map(|p| [f64::from(p[0]), f64::from(p[1])]).collect()
+    trajectory
+        .iter()
+        .map(|p| [f64::from(p[0]), f64::from(p[1])])
+        .collect()
 }
 
 /// Map-frame trajectories and probabilities of a prediction.
 fn to_map_frame(sample: &AgentSample, prediction: &AgentPrediction) -> TrackPrediction {
     let frame = sample.meta.frame();
     TrackPrediction {
-        trajectories: prediction.trajectories.iter().map(|t| to_f64(t).into_iter().map(|p| frame.to_map(p)).collect()).collect(),
-        probabilities: prediction.probabilities.iter().map(|p| f64::from(*p)).collect(),
+        trajectories: prediction
+            .trajectories
+            .iter()
+            .map(|t| to_f64(t).into_iter().map(|p| frame.to_map(p)).collect())
+            .collect(),
+        probabilities: prediction
+            .probabilities
+            .iter()
+            .map(|p| f64::from(*p))
+            .collect(),
     }
 }
 
@@ -72,7 +88,11 @@ fn to_map_frame(sample: &AgentSample, prediction: &AgentPrediction) -> TrackPred
 /// of every agent; its probability is the mean of the agents' w-th probabilities,
 /// renormalised. Agents with fewer modes repeat their last one.
 fn joint_worlds(tracks: &mut BTreeMap<String, TrackPrediction>) {
-    let worlds = tracks.values().map(|t| t.trajectories.len()).max().unwrap_or(0);
+    let worlds = tracks
+        .values()
+        .map(|t| t.trajectories.len())
+        .max()
+        .unwrap_or(0);
     let mut probabilities = vec![0.0; worlds];
     for track in tracks.values_mut() {
         while track.trajectories.len() < worlds {
@@ -85,14 +105,22 @@ fn joint_worlds(tracks: &mut BTreeMap<String, TrackPrediction>) {
         }
     }
     let total: f64 = probabilities.iter().sum();
-    probabilities.iter_mut().for_each(|p| *p /= total.max(1e-12));
+    probabilities
+        .iter_mut()
+        .for_each(|p| *p /= total.max(1e-12));
     for track in tracks.values_mut() {
         track.probabilities = probabilities.clone();
     }
 }
 
 fn ground_truth(sample: &AgentSample) -> Option<Vec<[f64; 2]>> {
-    sample.future_mask.iter().all(|m| *m == 1).then(|| sample.future.chunks(2).map(|p| [f64::from(p[0]), f64::from(p[1])]).collect())
+    sample.future_mask.iter().all(|m| *m == 1).then(|| {
+        sample
+            .future
+            .chunks(2)
+            .map(|p| [f64::from(p[0]), f64::from(p[1])])
+            .collect()
+    })
 }
 
 pub fn predict(args: PredictArgs) -> Result<()> {
@@ -103,38 +131,63 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             bail!("{}: --out must end in .parquet or .json", out.display());
         }
     }
-    let scenes = scenario_files(&args.input).with_context(|| format!("cannot read scenes from {}", args.input.display()))?;
+    let scenes = scenario_files(&args.input)
+        .with_context(|| format!("cannot read scenes from {}", args.input.display()))?;
     let many = scenes.len() > 1;
     if let Some(plot) = &args.plot {
         if many {
-            std::fs::create_dir_all(plot).with_context(|| format!("cannot create the plot folder {}", plot.display()))?;
+            std::fs::create_dir_all(plot)
+                .with_context(|| format!("cannot create the plot folder {}", plot.display()))?;
         } else {
             check_output_path(plot)?;
             if plot.extension().and_then(|e| e.to_str()) != Some("svg") {
-                bail!("{}: --plot writes SVG; give a path ending in .svg", plot.display());
+                bail!(
+                    "{}: --plot writes SVG; give a path ending in .svg",
+                    plot.display()
+                );
             }
         }
     }
     let device = device_from_name(&args.device)?;
     let forecaster = Forecaster::open(&args.model, args.checkpoint.as_deref(), &device)?;
     let features = forecaster.features();
-    if args.out.as_ref().is_some_and(|o| o.extension().is_some_and(|e| e == "parquet")) && features.future_steps != AV2_HORIZON {
+    if args
+        .out
+        .as_ref()
+        .is_some_and(|o| o.extension().is_some_and(|e| e == "parquet"))
+        && features.future_steps != AV2_HORIZON
+    {
         bail!("the model predicts {} steps but an AV2 submission needs {AV2_HORIZON}; use a model trained with future_steps = 60", features.future_steps);
     }
     eprintln!("model: {}", forecaster.describe());
-    let selection = if args.multi_agent { TargetSelection::FocalAndScored } else { TargetSelection::Focal };
+    let selection = if args.multi_agent {
+        TargetSelection::FocalAndScored
+    } else {
+        TargetSelection::Focal
+    };
     let start = std::time::Instant::now();
-    let bar = if many { progress_bar(scenes.len(), "featurize") } else { indicatif::ProgressBar::hidden() };
+    let bar = if many {
+        progress_bar(scenes.len(), "featurize")
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
     let featurized: Vec<SceneSamples> = scenes
         .par_iter()
         .map(|files| {
-            let samples = featurize_files(files, &selection, &features).with_context(|| format!("cannot featurize {}", files.parquet.display()));
+            let samples = featurize_files(files, &selection, &features)
+                .with_context(|| format!("cannot featurize {}", files.parquet.display()));
             bar.inc(1);
-            samples.map(|samples| SceneSamples { files: files.clone(), samples })
+            samples.map(|samples| SceneSamples {
+                files: files.clone(),
+                samples,
+            })
         })
         .collect::<Result<_>>()?;
     bar.finish_and_clear();
-    let all_samples: Vec<AgentSample> = featurized.iter().flat_map(|s| s.samples.iter().cloned()).collect();
+    let all_samples: Vec<AgentSample> = featurized
+        .iter()
+        .flat_map(|s| s.samples.iter().cloned())
+        .collect();
     let predictions = forecaster.predict(&all_samples, args.batch_size, &device)?;
     let elapsed = start.elapsed().as_secs_f64();
 
@@ -148,21 +201,54 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             let track = to_map_frame(sample, prediction);
             let metrics = match ground_truth(sample) {
                 Some(truth) => {
-                    let trajectories: Vec<Vec<[f64; 2]>> = prediction.trajectories.iter().map(|t| to_f64(t)).collect();
-                    let probabilities: Vec<f64> = prediction.probabilities.iter().map(|p| f64::from(*p)).collect();
-                    Some(accumulator.update(&trajectories, &probabilities, &truth, &sample.meta.scenario_id)?)
+                    let trajectories: Vec<Vec<[f64; 2]>> =
+                        prediction.trajectories.iter().map(|t| to_f64(t)).collect();
+                    let probabilities: Vec<f64> = prediction
+                        .probabilities
+                        .iter()
+                        .map(|p| f64::from(*p))
+                        .collect();
+                    Some(accumulator.update(
+                        &trajectories,
+                        &probabilities,
+                        &truth,
+                        &sample.meta.scenario_id,
+                    )?)
                 }
                 None => None,
             };
             if !args.quiet && !many || (!args.quiet && featurized.len() <= 5) {
-                let role = if sample.meta.category == ObjectCategory::Focal { "focal" } else { "scored" };
-                println!("scenario {}  track {} ({role}, {})", sample.meta.scenario_id, sample.meta.track_id, sample.meta.object_type.as_str());
+                let role = if sample.meta.category == ObjectCategory::Focal {
+                    "focal"
+                } else {
+                    "scored"
+                };
+                println!(
+                    "scenario {}  track {} ({role}, {})",
+                    sample.meta.scenario_id,
+                    sample.meta.track_id,
+                    sample.meta.object_type.as_str()
+                );
                 println!("  mode  probability  endpoint x (m)  endpoint y (m)");
-                for (m, (t, p)) in track.trajectories.iter().zip(&track.probabilities).enumerate() {
+                for (m, (t, p)) in track
+                    .trajectories
+                    .iter()
+                    .zip(&track.probabilities)
+                    .enumerate()
+                {
                     let end = t.last().copied().unwrap_or([f64::NAN; 2]);
-                    println!("  {:>4}  {:>11.4}  {:>14.2}  {:>14.2}", m + 1, p, end[0], end[1]);
+                    println!(
+                        "  {:>4}  {:>11.4}  {:>14.2}  {:>14.2}",
+                        m + 1,
+                        p,
+                        end[0],
+                        end[1]
+                    );
                 }
-                println!("  probabilities sum to {:.6}", track.probabilities.iter().sum::<f64>());
+                println!(
+                    "  probabilities sum to {:.6}",
+                    track.probabilities.iter().sum::<f64>()
+                );
                 if let Some(m) = metrics {
                     println!("  vs. the future in the file: minADE_6 {:.3} m, minFDE_6 {:.3} m, minADE_1 {:.3} m, minFDE_1 {:.3} m", m[1].min_ade, m[1].min_fde, m[0].min_ade, m[0].min_fde);
                 }
@@ -179,14 +265,29 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         for scene in &featurized {
             let scenario = load_scenario_parquet(&scene.files.parquet)?;
             let map = ArgoverseMap::from_json_file(&scene.files.map)?;
-            let path = if many { plot.join(format!("{}.svg", scenario.scenario_id)) } else { plot.clone() };
+            let path = if many {
+                plot.join(format!("{}.svg", scenario.scenario_id))
+            } else {
+                plot.clone()
+            };
             let title = format!("{} — {}", scenario.scenario_id, forecaster.describe());
-            draw(&scenario, &map, submission.scenarios.get(&scenario.scenario_id), &path, &title, features.t0())?;
+            draw(
+                &scenario,
+                &map,
+                submission.scenarios.get(&scenario.scenario_id),
+                &path,
+                &title,
+                features.t0(),
+            )?;
         }
     }
     if let Some(out) = &args.out {
         write_submission(&submission, out, features.future_steps)?;
-        eprintln!("wrote {} ({} tracks)", out.display(), submission.num_tracks());
+        eprintln!(
+            "wrote {} ({} tracks)",
+            out.display(),
+            submission.num_tracks()
+        );
     }
     if let Some(plot) = &args.plot {
         eprintln!("wrote {}", plot.display());
@@ -197,13 +298,26 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         let m1 = metrics.by_k[&1];
         println!("{} agents with a future: minADE_6 {:.3}, minFDE_6 {:.3}, MR_6 {:.3}, brier-minFDE_6 {:.3}, minADE_1 {:.3}, minFDE_1 {:.3}", metrics.count, m6.min_ade, m6.min_fde, m6.miss_rate, m6.brier_min_fde, m1.min_ade, m1.min_fde);
     }
-    println!("{} scenes, {} agents in {:.2}s: {:.1} scenes/s (featurize + model{})", featurized.len(), all_samples.len(), elapsed, featurized.len() as f64 / elapsed.max(1e-9), if args.plot.is_some() { ", pictures not included" } else { "" });
+    println!(
+        "{} scenes, {} agents in {:.2}s: {:.1} scenes/s (featurize + model{})",
+        featurized.len(),
+        all_samples.len(),
+        elapsed,
+        featurized.len() as f64 / elapsed.max(1e-9),
+        if args.plot.is_some() {
+            ", pictures not included"
+        } else {
+            ""
+        }
+    );
     Ok(())
 }
 
 fn write_submission(submission: &Submission, out: &Path, horizon: usize) -> Result<()> {
     if out.extension().is_some_and(|e| e == "json") {
-        submission.validate(horizon).with_context(|| format!("invalid submission for {}", out.display()))?;
+        submission
+            .validate(horizon)
+            .with_context(|| format!("invalid submission for {}", out.display()))?;
         let value: BTreeMap<&String, BTreeMap<&String, serde_json::Value>> = submission
             .scenarios
             .iter()
@@ -217,30 +331,57 @@ fn write_submission(submission: &Submission, out: &Path, horizon: usize) -> Resu
 
 fn read_submission(path: &Path) -> Result<Submission> {
     if path.extension().is_some_and(|e| e == "json") {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
         type Raw = BTreeMap<String, BTreeMap<String, RawTrack>>;
         #[derive(serde::Deserialize)]
         struct RawTrack {
             probabilities: Vec<f64>,
             trajectories: Vec<Vec<[f64; 2]>>,
         }
-        let raw: Raw = serde_json::from_str(&text).with_context(|| format!("{}: not a submission JSON", path.display()))?;
+        let raw: Raw = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a submission JSON", path.display()))?;
         let mut submission = Submission::default();
         for (sid, tracks) in raw {
             for (tid, t) in tracks {
-                submission.insert(&sid, &tid, TrackPrediction { trajectories: t.trajectories, probabilities: t.probabilities });
+                submission.insert(
+                    &sid,
+                    &tid,
+                    TrackPrediction {
+                        trajectories: t.trajectories,
+                        probabilities: t.probabilities,
+                    },
+                );
             }
         }
-        submission.validate(AV2_HORIZON).with_context(|| format!("{}: invalid submission", path.display()))?;
+        submission
+            .validate(AV2_HORIZON)
+            .with_context(|| format!("{}: invalid submission", path.display()))?;
         Ok(submission)
     } else {
         Ok(read_parquet(path, AV2_HORIZON)?)
     }
 }
 
-fn draw(scenario: &Scenario, map: &ArgoverseMap, prediction: Option<&prophnet_metrics::ScenarioPrediction>, path: &Path, title: &str, t0: usize) -> Result<()> {
+fn draw(
+    scenario: &Scenario,
+    map: &ArgoverseMap,
+    prediction: Option<&prophnet_metrics::ScenarioPrediction>,
+    path: &Path,
+    title: &str,
+    t0: usize,
+) -> Result<()> {
     let targets: Vec<PlotTarget<'_>> = prediction
-        .map(|p| p.tracks.iter().map(|(id, t)| PlotTarget { track_id: id, trajectories: &t.trajectories, probabilities: &t.probabilities }).collect())
+        .map(|p| {
+            p.tracks
+                .iter()
+                .map(|(id, t)| PlotTarget {
+                    track_id: id,
+                    trajectories: &t.trajectories,
+                    probabilities: &t.probabilities,
+                })
+                .collect()
+        })
         .unwrap_or_default();
     let svg = render_scene(scenario, map, &targets, t0, title);
     write_text_atomic(path, &svg)
@@ -265,7 +406,12 @@ pub struct EvaluateArgs {
 }
 
 fn future_of(scenario: &Scenario, track_id: &str, path: &Path) -> Result<Vec<[f64; 2]>> {
-    let track = scenario.track(track_id).with_context(|| format!("{}: track {track_id} is not in the scenario", path.display()))?;
+    let track = scenario.track(track_id).with_context(|| {
+        format!(
+            "{}: track {track_id} is not in the scenario",
+            path.display()
+        )
+    })?;
     (50..110)
         .map(|t| track.state_at(t).map(|s| s.position).with_context(|| format!("{}: track {track_id} has no ground truth at timestep {t} (a test-split scene cannot be evaluated)", path.display())))
         .collect()
@@ -273,14 +419,30 @@ fn future_of(scenario: &Scenario, track_id: &str, path: &Path) -> Result<Vec<[f6
 
 pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     let submission = read_submission(&args.submission)?;
-    let scenes = scenario_files(&args.data).with_context(|| format!("cannot read scenes from {}", args.data.display()))?;
+    let scenes = scenario_files(&args.data)
+        .with_context(|| format!("cannot read scenes from {}", args.data.display()))?;
     let scenarios: Vec<(Scenario, PathBuf)> = scenes
         .par_iter()
-        .map(|f| load_scenario_parquet(&f.parquet).map(|s| (s, f.parquet.clone())).map_err(anyhow::Error::from))
+        .map(|f| {
+            load_scenario_parquet(&f.parquet)
+                .map(|s| (s, f.parquet.clone()))
+                .map_err(anyhow::Error::from)
+        })
         .collect::<Result<_>>()?;
-    let known: std::collections::BTreeSet<&str> = scenarios.iter().map(|(s, _)| s.scenario_id.as_str()).collect();
-    let extra: Vec<&String> = submission.scenarios.keys().filter(|k| !known.contains(k.as_str())).collect();
-    let missing: Vec<&str> = known.iter().copied().filter(|k| !submission.scenarios.contains_key(*k)).collect();
+    let known: std::collections::BTreeSet<&str> = scenarios
+        .iter()
+        .map(|(s, _)| s.scenario_id.as_str())
+        .collect();
+    let extra: Vec<&String> = submission
+        .scenarios
+        .keys()
+        .filter(|k| !known.contains(k.as_str()))
+        .collect();
+    let missing: Vec<&str> = known
+        .iter()
+        .copied()
+        .filter(|k| !submission.scenarios.contains_key(*k))
+        .collect();
     if !args.allow_missing && (!extra.is_empty() || !missing.is_empty()) {
         bail!(
             "{}: {} scenario(s) in {} have no prediction{}; {} predicted scenario(s) are not in the data{}; pass --allow-missing to skip them",
@@ -296,26 +458,62 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     let mut joint6 = JointAccumulator::default();
     let mut joint1 = JointAccumulator::default();
     for (scenario, path) in &scenarios {
-        let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else { continue };
+        let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else {
+            continue;
+        };
         if args.multi_agent {
-            let ids: Vec<&str> = scenario.tracks.iter().filter(|t| matches!(t.category, ObjectCategory::Scored | ObjectCategory::Focal)).map(|t| t.track_id.as_str()).collect();
+            let ids: Vec<&str> = scenario
+                .tracks
+                .iter()
+                .filter(|t| matches!(t.category, ObjectCategory::Scored | ObjectCategory::Focal))
+                .map(|t| t.track_id.as_str())
+                .collect();
             let mut agents = Vec::new();
             let mut truths = Vec::new();
             let mut probabilities = None;
             for id in ids {
-                let track = prediction.tracks.get(id).with_context(|| format!("{}: scenario {} track {id} has no prediction", args.submission.display(), scenario.scenario_id))?;
+                let track = prediction.tracks.get(id).with_context(|| {
+                    format!(
+                        "{}: scenario {} track {id} has no prediction",
+                        args.submission.display(),
+                        scenario.scenario_id
+                    )
+                })?;
                 agents.push(track.trajectories.clone());
                 truths.push(future_of(scenario, id, path)?);
                 probabilities = Some(track.probabilities.clone());
             }
             let probabilities = probabilities.unwrap_or_default();
-            joint6.update(joint_metrics(&agents, &probabilities, &truths, 6, &scenario.scenario_id)?);
-            joint1.update(joint_metrics(&agents, &probabilities, &truths, 1, &scenario.scenario_id)?);
+            joint6.update(joint_metrics(
+                &agents,
+                &probabilities,
+                &truths,
+                6,
+                &scenario.scenario_id,
+            )?);
+            joint1.update(joint_metrics(
+                &agents,
+                &probabilities,
+                &truths,
+                1,
+                &scenario.scenario_id,
+            )?);
         } else {
             let focal = &scenario.focal_track_id;
-            let track = prediction.tracks.get(focal).with_context(|| format!("{}: scenario {} has no prediction for its focal track {focal}", args.submission.display(), scenario.scenario_id))?;
+            let track = prediction.tracks.get(focal).with_context(|| {
+                format!(
+                    "{}: scenario {} has no prediction for its focal track {focal}",
+                    args.submission.display(),
+                    scenario.scenario_id
+                )
+            })?;
             let truth = future_of(scenario, focal, path)?;
-            single.update(&track.trajectories, &track.probabilities, &truth, &scenario.scenario_id)?;
+            single.update(
+                &track.trajectories,
+                &track.probabilities,
+                &truth,
+                &scenario.scenario_id,
+            )?;
         }
     }
     if args.multi_agent {
@@ -328,7 +526,10 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         } else {
             println!("multi-agent ({count} scenarios)\n  k  avgMinADE  avgMinFDE  actorMR  avgBrierMinFDE");
             for (k, m) in [(1, m1), (6, m6)] {
-                println!("  {k}  {:>9.4}  {:>9.4}  {:>7.4}  {:>14.4}", m.avg_min_ade, m.avg_min_fde, m.actor_miss_rate, m.avg_brier_min_fde);
+                println!(
+                    "  {k}  {:>9.4}  {:>9.4}  {:>7.4}  {:>14.4}",
+                    m.avg_min_ade, m.avg_min_fde, m.actor_miss_rate, m.avg_brier_min_fde
+                );
             }
         }
         return Ok(());
@@ -351,7 +552,10 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     } else {
         println!("single-agent ({} focal tracks)\n  k  minADE    minFDE    MR       brier-minFDE  minADE(best-ADE)", metrics.count);
         for (k, m) in &metrics.by_k {
-            println!("  {k}  {:>8.4}  {:>8.4}  {:>7.4}  {:>12.4}  {:>16.4}", m.min_ade, m.min_fde, m.miss_rate, m.brier_min_fde, m.min_ade_best);
+            println!(
+                "  {k}  {:>8.4}  {:>8.4}  {:>7.4}  {:>12.4}  {:>16.4}",
+                m.min_ade, m.min_fde, m.miss_rate, m.brier_min_fde, m.min_ade_best
+            );
         }
     }
     Ok(())
@@ -371,14 +575,24 @@ pub struct PlotArgs {
 pub fn plot(args: PlotArgs) -> Result<()> {
     let submission = read_submission(&args.submission)?;
     let scenes = scenario_files(&args.data)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut drawn = 0;
     for files in &scenes {
         let scenario = load_scenario_parquet(&files.parquet)?;
-        let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else { continue };
+        let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else {
+            continue;
+        };
         let map = ArgoverseMap::from_json_file(&files.map)?;
         let path = args.out.join(format!("{}.svg", scenario.scenario_id));
-        draw(&scenario, &map, Some(prediction), &path, &format!("{} — {}", scenario.scenario_id, args.submission.display()), 49)?;
+        draw(
+            &scenario,
+            &map,
+            Some(prediction),
+            &path,
+            &format!("{} — {}", scenario.scenario_id, args.submission.display()),
+            49,
+        )?;
         drawn += 1;
     }
     println!("drew {drawn} scenarios into {}", args.out.display());

@@ -26,22 +26,35 @@ pub struct SynthArgs {
 
 pub fn progress_bar(len: usize, what: &str) -> ProgressBar {
     let bar = ProgressBar::new(len as u64);
-    bar.set_style(ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} [{{elapsed_precise}}<{{eta_precise}}] {{per_sec}}")).expect("valid template"));
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:30}} {{pos}}/{{len}} [{{elapsed_precise}}<{{eta_precise}}] {{per_sec}}"
+        ))
+        .expect("valid template"),
+    );
     bar
 }
 
 pub fn synth(args: SynthArgs) -> Result<()> {
     let config = SynthConfig::default();
     let splits: Vec<(PathBuf, usize, u64)> = match args.split_val {
-        Some(val) => vec![(args.out.join("train"), args.scenes, args.seed), (args.out.join("val"), val, args.seed.wrapping_add(1 << 40))],
+        Some(val) => vec![
+            (args.out.join("train"), args.scenes, args.seed),
+            (args.out.join("val"), val, args.seed.wrapping_add(1 << 40)),
+        ],
         None => vec![(args.out.clone(), args.scenes, args.seed)],
     };
     for (folder, count, seed) in splits {
         let bar = progress_bar(count, "synth");
         let start = std::time::Instant::now();
-        write_split(&folder, count, seed, &config, &|| bar.inc(1)).with_context(|| format!("cannot write scenes into {}", folder.display()))?;
+        write_split(&folder, count, seed, &config, &|| bar.inc(1))
+            .with_context(|| format!("cannot write scenes into {}", folder.display()))?;
         bar.finish_and_clear();
-        println!("wrote {count} scenes to {} in {:.1}s", folder.display(), start.elapsed().as_secs_f64());
+        println!(
+            "wrote {count} scenes to {} in {:.1}s",
+            folder.display(),
+            start.elapsed().as_secs_f64()
+        );
     }
     Ok(())
 }
@@ -65,10 +78,18 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
     let (scenario, map) = load_scene(&args.scene)?;
     if args.features {
         let config = FeatureConfig::default();
-        let selection = args.track.clone().map_or(TargetSelection::Focal, TargetSelection::Track);
-        let samples = featurize_scenario(&scenario, &map, &selection, &config).with_context(|| format!("cannot featurize {}", args.scene.display()))?;
+        let selection = args
+            .track
+            .clone()
+            .map_or(TargetSelection::Focal, TargetSelection::Track);
+        let samples = featurize_scenario(&scenario, &map, &selection, &config)
+            .with_context(|| format!("cannot featurize {}", args.scene.display()))?;
         let s = &samples[0];
-        let (t, p, f) = (config.history_steps, config.segments_per_polyline, config.segment_features());
+        let (t, p, f) = (
+            config.history_steps,
+            config.segments_per_polyline,
+            config.segment_features(),
+        );
         let value = json!({
             "scenario_id": s.meta.scenario_id, "track_id": s.meta.track_id,
             "object_type": s.meta.object_type.as_str(), "origin": s.meta.origin, "heading": s.meta.heading,
@@ -88,8 +109,19 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         if args.json {
             println!("{value}");
         } else {
-            println!("sample of track {} in scenario {} (agent frame)", s.meta.track_id, s.meta.scenario_id);
-            for key in ["history", "history_mask", "neighbors", "neighbor_mask", "polylines", "future", "future_mask"] {
+            println!(
+                "sample of track {} in scenario {} (agent frame)",
+                s.meta.track_id, s.meta.scenario_id
+            );
+            for key in [
+                "history",
+                "history_mask",
+                "neighbors",
+                "neighbor_mask",
+                "polylines",
+                "future",
+                "future_mask",
+            ] {
                 println!("  {key:<14} shape {}", value[key]["shape"]);
             }
             println!("  t0 state: {:?}", &s.history[(t - 1) * 6..t * 6]);
@@ -119,7 +151,14 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         println!("  lane segments   {}", map.lane_segments.len());
         println!("  crosswalks      {}", map.pedestrian_crossings.len());
         println!("  drivable areas  {}", map.drivable_areas.len());
-        println!("  future rows     {}", if has_future { "yes (train/val)" } else { "no (test split)" });
+        println!(
+            "  future rows     {}",
+            if has_future {
+                "yes (train/val)"
+            } else {
+                "no (test split)"
+            }
+        );
     }
     Ok(())
 }

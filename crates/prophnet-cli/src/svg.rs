@@ -22,7 +22,10 @@ struct View {
 impl View {
     fn px(&self, p: [f64; 2]) -> (f64, f64) {
         let s = self.size / (2.0 * self.half);
-        ((p[0] - self.center[0] + self.half) * s, (self.center[1] + self.half - p[1]) * s)
+        (
+            (p[0] - self.center[0] + self.half) * s,
+            (self.center[1] + self.half - p[1]) * s,
+        )
     }
     fn path(&self, points: &[[f64; 2]]) -> String {
         let mut d = String::new();
@@ -43,88 +46,207 @@ fn type_color(t: ObjectType) -> &'static str {
     }
 }
 
-const MODE_COLORS: [&str; 6] = ["#e74c3c", "#e67e22", "#f1c40f", "#d35400", "#c0392b", "#f39c12"];
+const MODE_COLORS: [&str; 6] = [
+    "#e74c3c", "#e67e22", "#f1c40f", "#d35400", "#c0392b", "#f39c12",
+];
 
 /// Renders the scene around the first target (±60 m) to an SVG document.
-pub fn render_scene(scenario: &Scenario, map: &ArgoverseMap, targets: &[PlotTarget<'_>], t0: usize, title: &str) -> String {
+pub fn render_scene(
+    scenario: &Scenario,
+    map: &ArgoverseMap,
+    targets: &[PlotTarget<'_>],
+    t0: usize,
+    title: &str,
+) -> String {
     let focus = targets
         .first()
         .and_then(|t| scenario.track(t.track_id))
         .or_else(|| scenario.focal_track())
         .and_then(|t| t.state_at(t0).or(t.states.last()))
         .map_or([0.0, 0.0], |s| s.position);
-    let view = View { center: focus, half: 60.0, size: 900.0 };
+    let view = View {
+        center: focus,
+        half: 60.0,
+        size: 900.0,
+    };
     let mut svg = String::new();
-    let _ = writeln!(svg, r#"<svg xmlns="http://www.w3.org/2000/svg" width="900" height="960" viewBox="0 0 900 960" font-family="sans-serif">"#);
-    let _ = writeln!(svg, r##"<rect width="900" height="960" fill="#ffffff"/><g>"##);
+    let _ = writeln!(
+        svg,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="900" height="960" viewBox="0 0 900 960" font-family="sans-serif">"#
+    );
+    let _ = writeln!(
+        svg,
+        r##"<rect width="900" height="960" fill="#ffffff"/><g>"##
+    );
     for area in map.drivable_areas.values() {
         let pts: Vec<[f64; 2]> = area.area_boundary.iter().map(|p| p.xy()).collect();
-        let _ = writeln!(svg, r##"<path d="{}Z" fill="#eceff1" stroke="none"/>"##, view.path(&pts));
+        let _ = writeln!(
+            svg,
+            r##"<path d="{}Z" fill="#eceff1" stroke="none"/>"##,
+            view.path(&pts)
+        );
     }
     for crossing in map.pedestrian_crossings.values() {
-        if let (Some(a), Some(b)) = (crossing.edge1.first().zip(crossing.edge1.last()), crossing.edge2.first().zip(crossing.edge2.last())) {
+        if let (Some(a), Some(b)) = (
+            crossing.edge1.first().zip(crossing.edge1.last()),
+            crossing.edge2.first().zip(crossing.edge2.last()),
+        ) {
             let pts = [a.0.xy(), a.1.xy(), b.1.xy(), b.0.xy()];
-            let _ = writeln!(svg, r##"<path d="{}Z" fill="#fff3c4" stroke="#e0c060" stroke-width="1"/>"##, view.path(&pts));
+            let _ = writeln!(
+                svg,
+                r##"<path d="{}Z" fill="#fff3c4" stroke="#e0c060" stroke-width="1"/>"##,
+                view.path(&pts)
+            );
         }
     }
     for lane in map.lane_segments.values() {
-        for (boundary, mark) in [(&lane.left_lane_boundary, &lane.left_lane_mark_type), (&lane.right_lane_boundary, &lane.right_lane_mark_type)] {
+        for (boundary, mark) in [
+            (&lane.left_lane_boundary, &lane.left_lane_mark_type),
+            (&lane.right_lane_boundary, &lane.right_lane_mark_type),
+        ] {
             let pts: Vec<[f64; 2]> = boundary.iter().map(|p| p.xy()).collect();
-            let color = if mark.contains("YELLOW") { "#d4ac0d" } else if mark == "NONE" { "#d5d8dc" } else { "#95a5a6" };
-            let dash = if mark.contains("DASH") { r#" stroke-dasharray="6,5""# } else { "" };
-            let _ = writeln!(svg, r#"<path d="{}" fill="none" stroke="{color}" stroke-width="1.2"{dash}/>"#, view.path(&pts));
+            let color = if mark.contains("YELLOW") {
+                "#d4ac0d"
+            } else if mark == "NONE" {
+                "#d5d8dc"
+            } else {
+                "#95a5a6"
+            };
+            let dash = if mark.contains("DASH") {
+                r#" stroke-dasharray="6,5""#
+            } else {
+                ""
+            };
+            let _ = writeln!(
+                svg,
+                r#"<path d="{}" fill="none" stroke="{color}" stroke-width="1.2"{dash}/>"#,
+                view.path(&pts)
+            );
         }
         let pts: Vec<[f64; 2]> = lane.centerline.iter().map(|p| p.xy()).collect();
-        let _ = writeln!(svg, r##"<path d="{}" fill="none" stroke="#c8d6e5" stroke-width="0.8" stroke-dasharray="2,4"/>"##, view.path(&pts));
+        let _ = writeln!(
+            svg,
+            r##"<path d="{}" fill="none" stroke="#c8d6e5" stroke-width="0.8" stroke-dasharray="2,4"/>"##,
+            view.path(&pts)
+        );
     }
     let target_ids: Vec<&str> = targets.iter().map(|t| t.track_id).collect();
     for track in &scenario.tracks {
-        let history: Vec<[f64; 2]> = track.states.iter().filter(|s| s.timestep <= t0).map(|s| s.position).collect();
-        let Some(last) = history.last().copied() else { continue };
+        let history: Vec<[f64; 2]> = track
+            .states
+            .iter()
+            .filter(|s| s.timestep <= t0)
+            .map(|s| s.position)
+            .collect();
+        let Some(last) = history.last().copied() else {
+            continue;
+        };
         if target_ids.contains(&track.track_id.as_str()) {
             continue;
         }
         let color = type_color(track.object_type);
-        let _ = writeln!(svg, r#"<path d="{}" fill="none" stroke="{color}" stroke-width="1.5" opacity="0.8"/>"#, view.path(&history));
+        let _ = writeln!(
+            svg,
+            r#"<path d="{}" fill="none" stroke="{color}" stroke-width="1.5" opacity="0.8"/>"#,
+            view.path(&history)
+        );
         let (x, y) = view.px(last);
-        let _ = writeln!(svg, r#"<circle cx="{x:.1}" cy="{y:.1}" r="3" fill="{color}"/>"#);
+        let _ = writeln!(
+            svg,
+            r#"<circle cx="{x:.1}" cy="{y:.1}" r="3" fill="{color}"/>"#
+        );
     }
     for target in targets {
-        let Some(track) = scenario.track(target.track_id) else { continue };
-        for (m, (trajectory, p)) in target.trajectories.iter().zip(target.probabilities).enumerate() {
+        let Some(track) = scenario.track(target.track_id) else {
+            continue;
+        };
+        for (m, (trajectory, p)) in target
+            .trajectories
+            .iter()
+            .zip(target.probabilities)
+            .enumerate()
+        {
             let color = MODE_COLORS[m % MODE_COLORS.len()];
             let start = track.state_at(t0).map_or(trajectory[0], |s| s.position);
             let mut pts = vec![start];
             pts.extend_from_slice(trajectory);
             let width = 1.5 + 3.0 * p;
-            let _ = writeln!(svg, r#"<path d="{}" fill="none" stroke="{color}" stroke-width="{width:.1}" opacity="0.85"/>"#, view.path(&pts));
+            let _ = writeln!(
+                svg,
+                r#"<path d="{}" fill="none" stroke="{color}" stroke-width="{width:.1}" opacity="0.85"/>"#,
+                view.path(&pts)
+            );
             if let Some(end) = trajectory.last() {
                 let (x, y) = view.px(*end);
-                let _ = writeln!(svg, r##"<circle cx="{x:.1}" cy="{y:.1}" r="4" fill="{color}"/><text x="{:.1}" y="{:.1}" font-size="13" fill="#222">{p:.2}</text>"##, x + 6.0, y - 4.0);
+                let _ = writeln!(
+                    svg,
+                    r##"<circle cx="{x:.1}" cy="{y:.1}" r="4" fill="{color}"/><text x="{:.1}" y="{:.1}" font-size="13" fill="#222">{p:.2}</text>"##,
+                    x + 6.0,
+                    y - 4.0
+                );
             }
         }
-        let history: Vec<[f64; 2]> = track.states.iter().filter(|s| s.timestep <= t0).map(|s| s.position).collect();
-        let future: Vec<[f64; 2]> = track.states.iter().filter(|s| s.timestep >= t0).map(|s| s.position).collect();
+        let history: Vec<[f64; 2]> = track
+            .states
+            .iter()
+            .filter(|s| s.timestep <= t0)
+            .map(|s| s.position)
+            .collect();
+        let future: Vec<[f64; 2]> = track
+            .states
+            .iter()
+            .filter(|s| s.timestep >= t0)
+            .map(|s| s.position)
+            .collect();
         if future.len() > 1 {
-            let _ = writeln!(svg, r##"<path d="{}" fill="none" stroke="#27ae60" stroke-width="3" stroke-dasharray="7,4"/>"##, view.path(&future));
+            let _ = writeln!(
+                svg,
+                r##"<path d="{}" fill="none" stroke="#27ae60" stroke-width="3" stroke-dasharray="7,4"/>"##,
+                view.path(&future)
+            );
         }
-        let _ = writeln!(svg, r##"<path d="{}" fill="none" stroke="#2e86de" stroke-width="3.5"/>"##, view.path(&history));
+        let _ = writeln!(
+            svg,
+            r##"<path d="{}" fill="none" stroke="#2e86de" stroke-width="3.5"/>"##,
+            view.path(&history)
+        );
         if let Some(now) = history.last() {
             let (x, y) = view.px(*now);
-            let _ = writeln!(svg, r##"<circle cx="{x:.1}" cy="{y:.1}" r="6" fill="#2e86de" stroke="#fff" stroke-width="2"/>"##);
+            let _ = writeln!(
+                svg,
+                r##"<circle cx="{x:.1}" cy="{y:.1}" r="6" fill="#2e86de" stroke="#fff" stroke-width="2"/>"##
+            );
         }
     }
     let _ = writeln!(svg, "</g>");
-    let legend = [("#2e86de", "target history"), ("#27ae60", "true future"), ("#e74c3c", "predictions (width ∝ probability)"), ("#6c7a89", "other agents (5 s history)")];
-    let _ = writeln!(svg, r##"<rect x="0" y="900" width="900" height="60" fill="#fafafa"/><text x="12" y="922" font-size="15" fill="#111">{}</text>"##, escape(title));
+    let legend = [
+        ("#2e86de", "target history"),
+        ("#27ae60", "true future"),
+        ("#e74c3c", "predictions (width ∝ probability)"),
+        ("#6c7a89", "other agents (5 s history)"),
+    ];
+    let _ = writeln!(
+        svg,
+        r##"<rect x="0" y="900" width="900" height="60" fill="#fafafa"/><text x="12" y="922" font-size="15" fill="#111">{}</text>"##,
+        escape(title)
+    );
     for (i, (color, label)) in legend.iter().enumerate() {
         let x = 12.0 + i as f64 * 220.0;
-        let _ = writeln!(svg, r##"<rect x="{x}" y="936" width="18" height="6" fill="{color}"/><text x="{:.0}" y="944" font-size="12" fill="#333">{label}</text>"##, x + 24.0);
+        let _ = writeln!(
+            svg,
+            r##"<rect x="{x}" y="936" width="18" height="6" fill="{color}"/><text x="{:.0}" y="944" font-size="12" fill="#333">{label}</text>"##,
+            x + 24.0
+        );
     }
-    let _ = writeln!(svg, r##"<text x="800" y="895" font-size="11" fill="#777">grid-free, 120 m wide</text></svg>"##);
+    let _ = writeln!(
+        svg,
+        r##"<text x="800" y="895" font-size="11" fill="#777">view 120 m × 120 m</text></svg>"##
+    );
     svg
 }
 
 fn escape(text: &str) -> String {
-    text.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+    text.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
 }

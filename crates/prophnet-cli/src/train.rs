@@ -65,19 +65,24 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let model_config = if args.resume && args.out.join("config.json").is_file() {
         load_config(&args.out)?
     } else if let Some(path) = &args.config {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
         prophnet_model::checkpoint::config_from_json(&text, path)?
     } else {
-        ModelConfig::preset(&args.preset).with_context(|| format!("unknown preset `{}` (paper, small, tiny)", args.preset))?
+        ModelConfig::preset(&args.preset)
+            .with_context(|| format!("unknown preset `{}` (paper, small, tiny)", args.preset))?
     };
     let mut train_config = match &args.train_config {
         Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("{}: invalid training config", path.display()))?
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("{}: invalid training config", path.display()))?
         }
         None if args.resume && args.out.join("train_config.json").is_file() => {
             let path = args.out.join("train_config.json");
-            serde_json::from_str(&std::fs::read_to_string(&path)?).with_context(|| format!("{}: invalid training config", path.display()))?
+            serde_json::from_str(&std::fs::read_to_string(&path)?)
+                .with_context(|| format!("{}: invalid training config", path.display()))?
         }
         None => TrainConfig::default(),
     };
@@ -92,8 +97,17 @@ pub fn train(args: TrainArgs) -> Result<()> {
     }
     match args.schedule.as_deref() {
         None => {}
-        Some("step") => train_config.schedule = prophnet_train::LrSchedule::Step { drop_epoch: train_config.epochs * 5 / 6, factor: 0.1 },
-        Some("cosine") => train_config.schedule = prophnet_train::LrSchedule::Cosine { min_lr: train_config.lr * 0.01 },
+        Some("step") => {
+            train_config.schedule = prophnet_train::LrSchedule::Step {
+                drop_epoch: train_config.epochs * 5 / 6,
+                factor: 0.1,
+            }
+        }
+        Some("cosine") => {
+            train_config.schedule = prophnet_train::LrSchedule::Cosine {
+                min_lr: train_config.lr * 0.01,
+            }
+        }
         Some(other) => bail!("unknown schedule `{other}` (step, cosine)"),
     }
     if let Some(v) = args.seed {
@@ -106,44 +120,84 @@ pub fn train(args: TrainArgs) -> Result<()> {
     if !train_dir.is_dir() {
         bail!("{}: no train/ split folder", args.data.display());
     }
-    let cache = args.cache.clone().unwrap_or_else(|| args.data.join(".prophnet-cache"));
+    let cache = args
+        .cache
+        .clone()
+        .unwrap_or_else(|| args.data.join(".prophnet-cache"));
     let device = device_from_name(&args.device)?;
     let selection = TargetSelection::for_training(&model_config.features);
-    let train_set = SplitDataset::open(&train_dir, model_config.features.clone(), selection, Some(&cache))?;
+    let train_set = SplitDataset::open(
+        &train_dir,
+        model_config.features.clone(),
+        selection,
+        Some(&cache),
+    )?;
     // Warm the cache in parallel with a progress bar (later epochs only read it).
     let bar = progress_bar(train_set.len(), "featurize train");
     let (_, stats) = train_set.load_all(&|_| bar.inc(1))?;
     bar.finish_and_clear();
-    println!("train: {} scenes, {} samples ({} from cache) in {:.1}s", stats.scenes, stats.samples, stats.cache_hits, stats.seconds);
+    println!(
+        "train: {} scenes, {} samples ({} from cache) in {:.1}s",
+        stats.scenes, stats.samples, stats.cache_hits, stats.seconds
+    );
     let val = if val_dir.is_dir() {
-        let mut val_set = SplitDataset::open(&val_dir, model_config.features.clone(), TargetSelection::Focal, Some(&cache))?;
+        let mut val_set = SplitDataset::open(
+            &val_dir,
+            model_config.features.clone(),
+            TargetSelection::Focal,
+            Some(&cache),
+        )?;
         if let Some(limit) = args.val_scenes {
             val_set.scenes.truncate(limit);
         }
         let bar = progress_bar(val_set.len(), "featurize val");
         let (samples, stats) = val_set.load_all(&|_| bar.inc(1))?;
         bar.finish_and_clear();
-        println!("val: {} scenes, {} focal samples in {:.1}s", stats.scenes, stats.samples, stats.seconds);
+        println!(
+            "val: {} scenes, {} focal samples in {:.1}s",
+            stats.scenes, stats.samples, stats.seconds
+        );
         samples
     } else {
-        println!("val: no val/ split under {}; validation skipped", args.data.display());
+        println!(
+            "val: no val/ split under {}; validation skipped",
+            args.data.display()
+        );
         Vec::new()
     };
-    let data = TrainData { train: Arc::new(train_set), val, train_samples: Some(stats.samples) };
-    let summary = run_training(&data, &model_config, &train_config, &args.out, args.resume, &device, true)?;
+    let data = TrainData {
+        train: Arc::new(train_set),
+        val,
+        train_samples: Some(stats.samples),
+    };
+    let summary = run_training(
+        &data,
+        &model_config,
+        &train_config,
+        &args.out,
+        args.resume,
+        &device,
+        true,
+    )?;
     println!(
         "stopped ({}) at epoch {}, step {}: {:.1} samples/s, {:.0}s of training in total, {} parameters",
         summary.stop_reason, summary.state.epoch, summary.state.global_step, summary.samples_per_second, summary.state.elapsed_seconds, summary.parameters
     );
     if let Some(m) = summary.final_val.as_ref().and_then(|m| m.by_k.get(&6)) {
-        println!("val: minADE_6 {:.3} minFDE_6 {:.3} MR_6 {:.3} brier-minFDE_6 {:.3}", m.min_ade, m.min_fde, m.miss_rate, m.brier_min_fde);
+        println!(
+            "val: minADE_6 {:.3} minFDE_6 {:.3} MR_6 {:.3} brier-minFDE_6 {:.3}",
+            m.min_ade, m.min_fde, m.miss_rate, m.brier_min_fde
+        );
     }
     let value = serde_json::json!({
         "stop_reason": summary.stop_reason, "epoch": summary.state.epoch, "global_step": summary.state.global_step,
         "samples_per_second": summary.samples_per_second, "training_seconds": summary.state.elapsed_seconds,
         "parameters": summary.parameters, "best_brier_minFDE_6": summary.state.best_brier_min_fde_6,
     });
-    crate::write_text_atomic(&args.out.join("summary.json"), &serde_json::to_string_pretty(&value)?)?;
+    crate::write_text_atomic(
+        &args.out.join("summary.json"),
+        &serde_json::to_string_pretty(&value)?,
+    )?;
     println!("run folder: {}", args.out.display());
     Ok(())
 }

@@ -52,7 +52,11 @@ impl Batch {
     }
 
     /// Collates samples (all featurized with `config`) on `device`.
-    pub fn collate(samples: &[AgentSample], config: &FeatureConfig, device: &Device) -> Result<Self> {
+    pub fn collate(
+        samples: &[AgentSample],
+        config: &FeatureConfig,
+        device: &Device,
+    ) -> Result<Self> {
         if samples.is_empty() {
             return Err(DataError::Other("cannot batch zero samples".into()));
         }
@@ -61,8 +65,18 @@ impl Batch {
         let h = config.future_steps;
         let p = config.segments_per_polyline;
         let f = config.segment_features();
-        let b = samples.iter().map(AgentSample::num_neighbors).max().unwrap_or(0).max(1);
-        let l = samples.iter().map(AgentSample::num_polylines).max().unwrap_or(0).max(1);
+        let b = samples
+            .iter()
+            .map(AgentSample::num_neighbors)
+            .max()
+            .unwrap_or(0)
+            .max(1);
+        let l = samples
+            .iter()
+            .map(AgentSample::num_polylines)
+            .max()
+            .unwrap_or(0)
+            .max(1);
         for s in samples {
             let consistent = s.history.len() == t * AGENT_FEATURES
                 && s.history_mask.len() == t
@@ -134,7 +148,10 @@ impl Batch {
             future: tensor(future, &[a, h, 2])?,
             future_mask: tensor(future_mask, &[a, h])?,
             target_types: index(
-                samples.iter().map(|s| s.meta.object_type.index() as u32).collect(),
+                samples
+                    .iter()
+                    .map(|s| s.meta.object_type.index() as u32)
+                    .collect(),
                 &[a],
             )?,
             meta: samples.iter().map(|s| s.meta.clone()).collect(),

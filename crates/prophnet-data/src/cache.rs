@@ -46,8 +46,12 @@ impl SampleCache {
                 (m.len(), modified)
             })
             .unwrap_or((0, 0));
-        let key = format!("{}|{size}|{modified}|{selection_tag}", scenario_parquet.display());
-        self.folder.join(format!("{:016x}.bin", fnv1a(key.as_bytes())))
+        let key = format!(
+            "{}|{size}|{modified}|{selection_tag}",
+            scenario_parquet.display()
+        );
+        self.folder
+            .join(format!("{:016x}.bin", fnv1a(key.as_bytes())))
     }
 
     /// Reads an entry; `Ok(None)` when absent.
@@ -159,7 +163,10 @@ impl Reader<'_> {
 }
 
 /// Inverse of [`encode_samples`]; checks the magic and the config fingerprint.
-pub fn decode_samples(bytes: &[u8], fingerprint: u64) -> std::result::Result<Vec<AgentSample>, String> {
+pub fn decode_samples(
+    bytes: &[u8],
+    fingerprint: u64,
+) -> std::result::Result<Vec<AgentSample>, String> {
     let mut r = Reader { bytes, at: 0 };
     if r.take(4)? != MAGIC {
         return Err("not a ProphNet cache entry".into());

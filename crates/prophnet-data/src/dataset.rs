@@ -42,7 +42,12 @@ impl SplitDataset {
     ) -> Result<Self> {
         let scenes = scenario_files(root)?;
         let tag = format!("{selection:?}");
-        let cache = cache_root.map(|r| SampleCache::new(r, config.fingerprint() ^ crate::config::fnv1a(tag.as_bytes())));
+        let cache = cache_root.map(|r| {
+            SampleCache::new(
+                r,
+                config.fingerprint() ^ crate::config::fnv1a(tag.as_bytes()),
+            )
+        });
         Ok(Self {
             root: root.to_path_buf(),
             scenes,
@@ -77,12 +82,18 @@ impl SplitDataset {
             cache.store(&entry, &samples)?;
             return Ok((samples, false));
         }
-        Ok((featurize_files(files, &self.selection, &self.config)?, false))
+        Ok((
+            featurize_files(files, &self.selection, &self.config)?,
+            false,
+        ))
     }
 
     /// Loads every scene in parallel; `progress` is called with the number of scenes
     /// done so far (from worker threads). Samples keep the scene order.
-    pub fn load_all(&self, progress: &(dyn Fn(usize) + Sync)) -> Result<(Vec<AgentSample>, LoadStats)> {
+    pub fn load_all(
+        &self,
+        progress: &(dyn Fn(usize) + Sync),
+    ) -> Result<(Vec<AgentSample>, LoadStats)> {
         let start = std::time::Instant::now();
         let done = AtomicUsize::new(0);
         let hits = AtomicUsize::new(0);

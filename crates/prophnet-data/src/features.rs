@@ -112,7 +112,9 @@ impl AgentSample {
         let mut neighbor_types = Vec::with_capacity(n);
         for i in 0..n {
             if keep_neighbor.get(i).copied().unwrap_or(true) {
-                neighbors.extend_from_slice(&self.neighbors[i * t * AGENT_FEATURES..(i + 1) * t * AGENT_FEATURES]);
+                neighbors.extend_from_slice(
+                    &self.neighbors[i * t * AGENT_FEATURES..(i + 1) * t * AGENT_FEATURES],
+                );
                 neighbor_mask.extend_from_slice(&self.neighbor_mask[i * t..(i + 1) * t]);
                 neighbor_types.push(self.neighbor_types[i]);
             }
@@ -132,7 +134,9 @@ impl AgentSample {
         for i in 0..l {
             if keep_polyline.get(i).copied().unwrap_or(true) {
                 polylines.extend_from_slice(&self.polylines[i * seg_width..(i + 1) * seg_width]);
-                points.extend_from_slice(&self.polyline_points[i * point_width..(i + 1) * point_width]);
+                points.extend_from_slice(
+                    &self.polyline_points[i * point_width..(i + 1) * point_width],
+                );
                 kinds.push(self.polyline_kinds[i]);
                 lanes.push(self.polyline_lane_types[i]);
                 marks.push(self.polyline_marks[i]);
@@ -158,7 +162,8 @@ struct RawPolyline<'a> {
 }
 
 fn map_polylines(map: &ArgoverseMap) -> Vec<RawPolyline<'_>> {
-    let mut out = Vec::with_capacity(map.lane_segments.len() * 3 + map.pedestrian_crossings.len() * 2);
+    let mut out =
+        Vec::with_capacity(map.lane_segments.len() * 3 + map.pedestrian_crossings.len() * 2);
     for lane in map.lane_segments.values() {
         let lane_type = lane_type_index(&lane.lane_type) as u8;
         let intersection = u8::from(lane.is_intersection);
@@ -170,8 +175,16 @@ fn map_polylines(map: &ArgoverseMap) -> Vec<RawPolyline<'_>> {
             intersection,
         });
         for (points, kind, mark) in [
-            (&lane.left_lane_boundary, KIND_LEFT_BOUNDARY, &lane.left_lane_mark_type),
-            (&lane.right_lane_boundary, KIND_RIGHT_BOUNDARY, &lane.right_lane_mark_type),
+            (
+                &lane.left_lane_boundary,
+                KIND_LEFT_BOUNDARY,
+                &lane.left_lane_mark_type,
+            ),
+            (
+                &lane.right_lane_boundary,
+                KIND_RIGHT_BOUNDARY,
+                &lane.right_lane_mark_type,
+            ),
         ] {
             if !points.is_empty() {
                 out.push(RawPolyline {
@@ -265,7 +278,10 @@ pub fn featurize_target(
             (distance <= config.agent_radius).then_some((distance, t))
         })
         .collect();
-    candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.track_id.cmp(&b.1.track_id)));
+    candidates.sort_by(|a, b| {
+        a.0.total_cmp(&b.0)
+            .then_with(|| a.1.track_id.cmp(&b.1.track_id))
+    });
     candidates.truncate(config.max_neighbors);
     let mut neighbors = Vec::with_capacity(candidates.len() * steps * AGENT_FEATURES);
     let mut neighbor_mask = Vec::with_capacity(candidates.len() * steps);
@@ -279,7 +295,11 @@ pub fn featurize_target(
     let mut selected: Vec<(f64, Vec<[f64; 2]>, &RawPolyline<'_>)> = Vec::new();
     let raw = map_polylines(map);
     for polyline in &raw {
-        let local: Vec<[f64; 2]> = polyline.points.iter().map(|p| frame.to_local(p.xy())).collect();
+        let local: Vec<[f64; 2]> = polyline
+            .points
+            .iter()
+            .map(|p| frame.to_local(p.xy()))
+            .collect();
         let distance = polyline_distance_to_origin(&local);
         if distance <= config.map_radius {
             selected.push((distance, local, polyline));

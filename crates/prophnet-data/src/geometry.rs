@@ -24,7 +24,10 @@ impl AgentFrame {
     pub fn to_local(&self, point: [f64; 2]) -> [f64; 2] {
         let dx = point[0] - self.origin[0];
         let dy = point[1] - self.origin[1];
-        [self.cos * dx + self.sin * dy, -self.sin * dx + self.cos * dy]
+        [
+            self.cos * dx + self.sin * dy,
+            -self.sin * dx + self.cos * dy,
+        ]
     }
     /// Map-frame vector (velocity) → agent frame.
     pub fn rotate_to_local(&self, vector: [f64; 2]) -> [f64; 2] {
@@ -54,10 +57,7 @@ pub fn wrap_angle(angle: f64) -> f64 {
 
 /// Length of a polyline.
 pub fn polyline_length(points: &[[f64; 2]]) -> f64 {
-    points
-        .windows(2)
-        .map(|w| distance(w[0], w[1]))
-        .sum::<f64>()
+    points.windows(2).map(|w| distance(w[0], w[1])).sum::<f64>()
 }
 
 pub fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -67,7 +67,10 @@ pub fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
 /// Resamples a polyline to `segments + 1` points equally spaced by arc length.
 /// A polyline of one point (or zero length) repeats that point.
 pub fn resample_polyline(points: &[[f64; 2]], segments: usize) -> Vec<[f64; 2]> {
-    assert!(!points.is_empty(), "resample_polyline needs at least one point");
+    assert!(
+        !points.is_empty(),
+        "resample_polyline needs at least one point"
+    );
     let total = polyline_length(points);
     if points.len() == 1 || total <= 1e-9 {
         return vec![points[0]; segments + 1];
@@ -93,7 +96,10 @@ pub fn resample_polyline(points: &[[f64; 2]], segments: usize) -> Vec<[f64; 2]> 
         };
         let a = points[index];
         let b = points[index + 1];
-        out.push([a[0] + fraction * (b[0] - a[0]), a[1] + fraction * (b[1] - a[1])]);
+        out.push([
+            a[0] + fraction * (b[0] - a[0]),
+            a[1] + fraction * (b[1] - a[1]),
+        ]);
     }
     out
 }

@@ -30,4 +30,4 @@ pub use map::ArgoverseMap;
 pub use scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
 
 #[cfg(feature = "parquet")]
-pub use parquet_io::{load_scene, load_scenario_parquet, scenario_files, SceneFiles};
+pub use parquet_io::{load_scenario_parquet, load_scene, scenario_files, SceneFiles};

@@ -94,7 +94,10 @@ impl ArgoverseMap {
                 .iter()
                 .chain(&lane.left_lane_boundary)
                 .chain(&lane.right_lane_boundary);
-            if all.into_iter().any(|p| !p.x.is_finite() || !p.y.is_finite()) {
+            if all
+                .into_iter()
+                .any(|p| !p.x.is_finite() || !p.y.is_finite())
+            {
                 return Err(DataError::MapJson {
                     path: path.to_path_buf(),
                     message: format!("lane segment {key} has a non-finite coordinate"),

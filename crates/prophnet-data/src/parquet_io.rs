@@ -24,8 +24,10 @@ impl SceneFiles {
     pub fn locate(path: &Path) -> Result<Self> {
         let metadata = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?;
         let (folder, parquet) = if metadata.is_dir() {
-            let parquet = find_in(path, "scenario_", ".parquet")?
-                .ok_or_else(|| DataError::NoScenario { path: path.to_path_buf() })?;
+            let parquet =
+                find_in(path, "scenario_", ".parquet")?.ok_or_else(|| DataError::NoScenario {
+                    path: path.to_path_buf(),
+                })?;
             (path.to_path_buf(), parquet)
         } else {
             let folder = path.parent().map(Path::to_path_buf).unwrap_or_default();
@@ -41,8 +43,11 @@ impl SceneFiles {
         let named = stem.map(|id| folder.join(format!("log_map_archive_{id}.json")));
         let map = match named {
             Some(candidate) if candidate.is_file() => candidate,
-            _ => find_in(&folder, "log_map_archive_", ".json")?
-                .ok_or_else(|| DataError::MissingMap { path: parquet.clone() })?,
+            _ => find_in(&folder, "log_map_archive_", ".json")?.ok_or_else(|| {
+                DataError::MissingMap {
+                    path: parquet.clone(),
+                }
+            })?,
         };
         Ok(Self { parquet, map })
     }
@@ -184,7 +189,11 @@ pub fn load_scenario_parquet(path: &Path) -> Result<Scenario> {
     // polars can panic on some malformed files; a panic here must become an error.
     // Parallelism is per scene (rayon) upstream; polars' own pool nested inside it
     // only adds stack depth, so read each file on the calling thread.
-    let read = std::panic::catch_unwind(move || ParquetReader::new(file).read_parallel(ParallelStrategy::None).finish());
+    let read = std::panic::catch_unwind(move || {
+        ParquetReader::new(file)
+            .read_parallel(ParallelStrategy::None)
+            .finish()
+    });
     let df = match read {
         Ok(Ok(df)) => df,
         Ok(Err(e)) => {
@@ -270,9 +279,15 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
         let state = TrackState {
             timestep: step as usize,
             observed: required(observed[row], path, "observed", row)?,
-            position: [position_x[row].unwrap_or(0.0), position_y[row].unwrap_or(0.0)],
+            position: [
+                position_x[row].unwrap_or(0.0),
+                position_y[row].unwrap_or(0.0),
+            ],
             heading: heading[row].unwrap_or(0.0),
-            velocity: [velocity_x[row].unwrap_or(0.0), velocity_y[row].unwrap_or(0.0)],
+            velocity: [
+                velocity_x[row].unwrap_or(0.0),
+                velocity_y[row].unwrap_or(0.0),
+            ],
         };
         let entry = tracks.entry(id.clone()).or_insert_with(|| {
             order.push(id.clone());
@@ -289,7 +304,11 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
     for id in order {
         let mut track = tracks.remove(&id).expect("track present");
         track.states.sort_by_key(|s| s.timestep);
-        if track.states.windows(2).any(|w| w[0].timestep == w[1].timestep) {
+        if track
+            .states
+            .windows(2)
+            .any(|w| w[0].timestep == w[1].timestep)
+        {
             return Err(DataError::invalid(
                 path,
                 format!("track {id} has two rows for the same timestep"),
@@ -353,13 +372,19 @@ pub fn write_scenario_parquet(scenario: &Scenario, path: &Path) -> Result<()> {
         Column::new("velocity_x".into(), velocity_x),
         Column::new("velocity_y".into(), velocity_y),
         Column::new("scenario_id".into(), repeat_str(&scenario.scenario_id)),
-        Column::new("start_timestamp".into(), vec![scenario.start_timestamp; rows]),
+        Column::new(
+            "start_timestamp".into(),
+            vec![scenario.start_timestamp; rows],
+        ),
         Column::new("end_timestamp".into(), vec![scenario.end_timestamp; rows]),
         Column::new(
             "num_timestamps".into(),
             vec![scenario.num_timestamps as i64; rows],
         ),
-        Column::new("focal_track_id".into(), repeat_str(&scenario.focal_track_id)),
+        Column::new(
+            "focal_track_id".into(),
+            repeat_str(&scenario.focal_track_id),
+        ),
         Column::new("city".into(), repeat_str(&scenario.city)),
         Column::new("map_id".into(), vec![scenario.map_id; rows]),
         Column::new("slice_id".into(), repeat_str(&scenario.slice_id)),

@@ -144,9 +144,11 @@ impl Scenario {
     }
     /// Whether any track has a state after `last_history_step` (false on the test split).
     pub fn has_future(&self, last_history_step: usize) -> bool {
-        self.tracks
-            .iter()
-            .any(|t| t.states.last().is_some_and(|s| s.timestep > last_history_step))
+        self.tracks.iter().any(|t| {
+            t.states
+                .last()
+                .is_some_and(|s| s.timestep > last_history_step)
+        })
     }
     /// Number of tracks of each object type.
     pub fn object_type_counts(&self) -> std::collections::BTreeMap<&'static str, usize> {

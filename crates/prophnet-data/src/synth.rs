@@ -22,9 +22,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
 use crate::error::{DataError, Result};
-use crate::map::{
-    ArgoverseMap, DrivableArea, LaneSegment, MapPoint, PedestrianCrossing,
-};
+use crate::map::{ArgoverseMap, DrivableArea, LaneSegment, MapPoint, PedestrianCrossing};
 use crate::parquet_io::{temp_path, write_scenario_parquet};
 use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
 
@@ -155,7 +153,14 @@ impl IdSource {
 }
 
 impl SynthMap {
-    fn new_lane(&mut self, ids: &mut IdSource, points: Vec<[f64; 2]>, left_mark: &'static str, right_mark: &'static str, is_intersection: bool) -> i64 {
+    fn new_lane(
+        &mut self,
+        ids: &mut IdSource,
+        points: Vec<[f64; 2]>,
+        left_mark: &'static str,
+        right_mark: &'static str,
+        is_intersection: bool,
+    ) -> i64 {
         let id = ids.next();
         self.lanes.insert(
             id,
@@ -208,13 +213,27 @@ impl SynthMap {
         let n = center.len();
         for lane in 0..lanes {
             let centerline = offset_polyline(center, (lane as f64 + 0.5) * LANE_WIDTH);
-            let left_mark = if lane == 0 { "DOUBLE_SOLID_YELLOW" } else { "DASHED_WHITE" };
-            let right_mark = if lane + 1 == lanes { "SOLID_WHITE" } else { "DASHED_WHITE" };
+            let left_mark = if lane == 0 {
+                "DOUBLE_SOLID_YELLOW"
+            } else {
+                "DASHED_WHITE"
+            };
+            let right_mark = if lane + 1 == lanes {
+                "SOLID_WHITE"
+            } else {
+                "DASHED_WHITE"
+            };
             let mut previous: Option<i64> = None;
             for (piece, row) in grid.iter_mut().enumerate() {
                 let start = piece * (n - 1) / pieces;
                 let end = (piece + 1) * (n - 1) / pieces;
-                let id = self.new_lane(ids, centerline[start..=end].to_vec(), left_mark, right_mark, false);
+                let id = self.new_lane(
+                    ids,
+                    centerline[start..=end].to_vec(),
+                    left_mark,
+                    right_mark,
+                    false,
+                );
                 if let Some(lane) = self.lanes.get_mut(&id) {
                     lane.lane_type = lane_type;
                 }
@@ -234,7 +253,13 @@ impl SynthMap {
     }
 
     /// An intersection with arms at the given angles (3 or 4), `lanes` per direction.
-    fn intersection(rng: &mut StdRng, ids: &mut IdSource, origin: [f64; 2], arm_angles: &[f64], lanes: usize) -> Self {
+    fn intersection(
+        rng: &mut StdRng,
+        ids: &mut IdSource,
+        origin: [f64; 2],
+        arm_angles: &[f64],
+        lanes: usize,
+    ) -> Self {
         let mut map = SynthMap::default();
         let inner = 7.0 + lanes as f64 * LANE_WIDTH;
         let arm_length = 100.0;
@@ -274,8 +299,10 @@ impl SynthMap {
             ]);
             // Sidewalks on both sides.
             let side = width + 2.5;
-            map.sidewalks.push([add(near, scale(r, side)), add(far, scale(r, side))]);
-            map.sidewalks.push([add(far, scale(r, -side)), add(near, scale(r, -side))]);
+            map.sidewalks
+                .push([add(near, scale(r, side)), add(far, scale(r, side))]);
+            map.sidewalks
+                .push([add(far, scale(r, -side)), add(near, scale(r, -side))]);
         }
         let box_half = inner;
         map.areas.push(vec![
@@ -319,7 +346,11 @@ impl SynthMap {
     fn road(rng: &mut StdRng, ids: &mut IdSource, origin: [f64; 2], lanes: usize) -> Self {
         let mut map = SynthMap::default();
         let angle: f64 = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
-        let curvature: f64 = if rng.random_bool(0.5) { rng.random_range(-1.0 / 120.0..1.0 / 120.0) } else { 0.0 };
+        let curvature: f64 = if rng.random_bool(0.5) {
+            rng.random_range(-1.0 / 120.0..1.0 / 120.0)
+        } else {
+            0.0
+        };
         let length = 300.0;
         let n = 150;
         let mut center = Vec::with_capacity(n + 1);
@@ -336,14 +367,18 @@ impl SynthMap {
         for row in forward.iter().chain(backward.iter()).take(3) {
             map.entry_lanes.extend(row.iter().copied());
         }
-        map.entry_lanes.extend(backward.iter().take(2).flatten().copied());
+        map.entry_lanes
+            .extend(backward.iter().take(2).flatten().copied());
         let width = lanes as f64 * LANE_WIDTH + 0.5;
         let left = offset_polyline(&center, -width);
         let right = offset_polyline(&center, width);
         let mut area: Vec<[f64; 2]> = left.clone();
         area.extend(right.iter().rev());
         map.areas.push(area);
-        map.sidewalks.push([offset_polyline(&center, width + 2.5)[0], offset_polyline(&center, width + 2.5)[n]]);
+        map.sidewalks.push([
+            offset_polyline(&center, width + 2.5)[0],
+            offset_polyline(&center, width + 2.5)[n],
+        ]);
         map.sidewalks.push([left[n], left[0]]);
         // A mid-block crosswalk.
         let mid = center[n / 2];
@@ -359,7 +394,11 @@ impl SynthMap {
     }
 
     fn to_av2(&self) -> ArgoverseMap {
-        let point = |p: &[f64; 2]| MapPoint { x: round2(p[0]), y: round2(p[1]), z: 0.0 };
+        let point = |p: &[f64; 2]| MapPoint {
+            x: round2(p[0]),
+            y: round2(p[1]),
+            z: 0.0,
+        };
         let mut lane_segments = BTreeMap::new();
         for lane in self.lanes.values() {
             let half = LANE_WIDTH / 2.0;
@@ -368,8 +407,14 @@ impl SynthMap {
                 LaneSegment {
                     id: lane.id,
                     centerline: lane.points.iter().map(point).collect(),
-                    left_lane_boundary: offset_polyline(&lane.points, -half).iter().map(point).collect(),
-                    right_lane_boundary: offset_polyline(&lane.points, half).iter().map(point).collect(),
+                    left_lane_boundary: offset_polyline(&lane.points, -half)
+                        .iter()
+                        .map(point)
+                        .collect(),
+                    right_lane_boundary: offset_polyline(&lane.points, half)
+                        .iter()
+                        .map(point)
+                        .collect(),
                     lane_type: lane.lane_type.to_string(),
                     left_lane_mark_type: lane.left_mark.to_string(),
                     right_lane_mark_type: lane.right_mark.to_string(),
@@ -390,7 +435,11 @@ impl SynthMap {
                 let id = base + i as i64;
                 (
                     id.to_string(),
-                    PedestrianCrossing { id, edge1: vec![point(&c[0]), point(&c[1])], edge2: vec![point(&c[2]), point(&c[3])] },
+                    PedestrianCrossing {
+                        id,
+                        edge1: vec![point(&c[0]), point(&c[1])],
+                        edge2: vec![point(&c[2]), point(&c[3])],
+                    },
                 )
             })
             .collect();
@@ -400,10 +449,20 @@ impl SynthMap {
             .enumerate()
             .map(|(i, a)| {
                 let id = base + 500 + i as i64;
-                (id.to_string(), DrivableArea { id, area_boundary: a.iter().map(point).collect() })
+                (
+                    id.to_string(),
+                    DrivableArea {
+                        id,
+                        area_boundary: a.iter().map(point).collect(),
+                    },
+                )
             })
             .collect();
-        ArgoverseMap { lane_segments, pedestrian_crossings, drivable_areas }
+        ArgoverseMap {
+            lane_segments,
+            pedestrian_crossings,
+            drivable_areas,
+        }
     }
 }
 
@@ -447,7 +506,12 @@ impl Route {
 }
 
 /// Random route from a lane: follows random successors for at least `min_length` m.
-fn random_route(map: &SynthMap, start: i64, min_length: f64, rng: &mut StdRng) -> (Route, Vec<i64>) {
+fn random_route(
+    map: &SynthMap,
+    start: i64,
+    min_length: f64,
+    rng: &mut StdRng,
+) -> (Route, Vec<i64>) {
     let mut lanes = vec![start];
     let mut points = map.lanes[&start].points.clone();
     let mut length = crate::geometry::polyline_length(&points);
@@ -529,7 +593,9 @@ fn simulate(vehicles: &mut [Vehicle]) {
             let (a_max, b_comf, s0, headway) = (1.5, 2.0, 2.0, 1.2);
             let free = 1.0 - (v.speed / v.desired_speed.max(0.1)).powi(4);
             let interaction = if gap.is_finite() {
-                let s_star = s0 + v.speed * headway + v.speed * (v.speed - leader_speed) / (2.0 * (a_max * b_comf as f64).sqrt());
+                let s_star = s0
+                    + v.speed * headway
+                    + v.speed * (v.speed - leader_speed) / (2.0 * (a_max * b_comf as f64).sqrt());
                 (s_star.max(0.0) / gap.max(0.5)).powi(2)
             } else {
                 0.0
@@ -542,9 +608,18 @@ fn simulate(vehicles: &mut [Vehicle]) {
 }
 
 fn uuid_like(rng: &mut StdRng) -> String {
-    let hex: Vec<char> = (0..32).map(|_| char::from_digit(rng.random_range(0..16), 16).unwrap_or('0')).collect();
+    let hex: Vec<char> = (0..32)
+        .map(|_| char::from_digit(rng.random_range(0..16), 16).unwrap_or('0'))
+        .collect();
     let s: String = hex.into_iter().collect();
-    format!("{}-{}-{}-{}-{}", &s[0..8], &s[8..12], &s[12..16], &s[16..20], &s[20..32])
+    format!(
+        "{}-{}-{}-{}-{}",
+        &s[0..8],
+        &s[8..12],
+        &s[12..16],
+        &s[16..20],
+        &s[20..32]
+    )
 }
 
 /// One generated scene.
@@ -557,15 +632,22 @@ pub struct SynthScene {
 pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
     let mut rng = StdRng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5EED);
     let mut ids = IdSource(rng.random_range(100_000_000..400_000_000));
-    let origin = [rng.random_range(-3000.0..3000.0), rng.random_range(-3000.0..3000.0)];
+    let origin = [
+        rng.random_range(-3000.0..3000.0),
+        rng.random_range(-3000.0..3000.0),
+    ];
     let rotation: f64 = rng.random_range(0.0..std::f64::consts::TAU);
     let lanes = rng.random_range(1..=2);
     let kind = rng.random_range(0..10);
     let map = if kind < 5 {
-        let angles: Vec<f64> = (0..4).map(|i| rotation + i as f64 * std::f64::consts::FRAC_PI_2).collect();
+        let angles: Vec<f64> = (0..4)
+            .map(|i| rotation + i as f64 * std::f64::consts::FRAC_PI_2)
+            .collect();
         SynthMap::intersection(&mut rng, &mut ids, origin, &angles, lanes)
     } else if kind < 8 {
-        let angles: Vec<f64> = (0..3).map(|i| rotation + i as f64 * std::f64::consts::FRAC_PI_2).collect();
+        let angles: Vec<f64> = (0..3)
+            .map(|i| rotation + i as f64 * std::f64::consts::FRAC_PI_2)
+            .collect();
         SynthMap::intersection(&mut rng, &mut ids, origin, &angles, lanes)
     } else {
         let road_lanes = rng.random_range(2..=3);
@@ -582,7 +664,11 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
         attempts += 1;
         let important = vehicles.len() <= config.scored_tracks;
         let start = map.entry_lanes[rng.random_range(0..map.entry_lanes.len())];
-        let speed: f64 = if important { rng.random_range(5.0..12.0) } else { rng.random_range(2.0..13.0) };
+        let speed: f64 = if important {
+            rng.random_range(5.0..12.0)
+        } else {
+            rng.random_range(2.0..13.0)
+        };
         let (route, route_lanes) = random_route(&map, start, 40.0 + speed * 12.0, &mut rng);
         let first_len = crate::geometry::polyline_length(&map.lanes[&start].points);
         let s = rng.random_range(0.0..first_len.max(1.0) * 0.9);
@@ -602,22 +688,40 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
         } else {
             ObjectType::Vehicle
         };
-        let desired = if object_type == ObjectType::Cyclist { rng.random_range(3.0..6.0) } else { (speed + rng.random_range(-1.0..3.0)).max(2.0) };
+        let desired = if object_type == ObjectType::Cyclist {
+            rng.random_range(3.0..6.0)
+        } else {
+            (speed + rng.random_range(-1.0..3.0)).max(2.0)
+        };
         let speed_change = if rng.random_bool(0.35) {
             let at = rng.random_range(30..80);
-            let new_speed = if rng.random_bool(0.5) { desired * rng.random_range(0.0..0.5) } else { desired * rng.random_range(1.2..1.6) };
+            let new_speed = if rng.random_bool(0.5) {
+                desired * rng.random_range(0.0..0.5)
+            } else {
+                desired * rng.random_range(1.2..1.6)
+            };
             Some((at, new_speed))
         } else {
             None
         };
         // Lane change onto an existing neighbour of the starting lane.
         let lane = &map.lanes[&start];
-        let lane_change = if !lane.is_intersection && rng.random_bool(0.3) && route_lanes.len() <= 3 {
-            let options: Vec<f64> = [(lane.left_neighbor, LANE_WIDTH), (lane.right_neighbor, -LANE_WIDTH)]
-                .iter()
-                .filter_map(|(n, d)| n.map(|_| *d))
-                .collect();
-            (!options.is_empty()).then(|| (rng.random_range(20..70), rng.random_range(25..45), options[rng.random_range(0..options.len())]))
+        let lane_change = if !lane.is_intersection && rng.random_bool(0.3) && route_lanes.len() <= 3
+        {
+            let options: Vec<f64> = [
+                (lane.left_neighbor, LANE_WIDTH),
+                (lane.right_neighbor, -LANE_WIDTH),
+            ]
+            .iter()
+            .filter_map(|(n, d)| n.map(|_| *d))
+            .collect();
+            (!options.is_empty()).then(|| {
+                (
+                    rng.random_range(20..70),
+                    rng.random_range(25..45),
+                    options[rng.random_range(0..options.len())],
+                )
+            })
         } else {
             None
         };
@@ -667,19 +771,34 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
                 TrackState {
                     timestep: step,
                     observed: step < OBSERVED_STEPS,
-                    position: [p[0] + pos_noise.sample(&mut rng), p[1] + pos_noise.sample(&mut rng)],
+                    position: [
+                        p[0] + pos_noise.sample(&mut rng),
+                        p[1] + pos_noise.sample(&mut rng),
+                    ],
                     heading: crate::geometry::wrap_angle(noisy_heading),
-                    velocity: [speed * h.cos() + pos_noise.sample(&mut rng), speed * h.sin() + pos_noise.sample(&mut rng)],
+                    velocity: [
+                        speed * h.cos() + pos_noise.sample(&mut rng),
+                        speed * h.sin() + pos_noise.sample(&mut rng),
+                    ],
                 }
             })
             .collect();
-        tracks.push(Track { track_id, object_type: v.object_type, category, states });
+        tracks.push(Track {
+            track_id,
+            object_type: v.object_type,
+            category,
+            states,
+        });
     }
     // Pedestrians along sidewalks or across crosswalks.
     for _ in 0..config.pedestrians {
         let (a, b) = if !map.crossings.is_empty() && rng.random_bool(0.4) {
             let c = map.crossings[rng.random_range(0..map.crossings.len())];
-            if rng.random_bool(0.5) { (c[0], c[1]) } else { (c[1], c[0]) }
+            if rng.random_bool(0.5) {
+                (c[0], c[1])
+            } else {
+                (c[1], c[0])
+            }
         } else {
             let w = map.sidewalks[rng.random_range(0..map.sidewalks.len())];
             (w[0], w[1])
@@ -699,38 +818,70 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
                 TrackState {
                     timestep: step,
                     observed: step < OBSERVED_STEPS,
-                    position: [p[0] + pos_noise.sample(&mut rng), p[1] + pos_noise.sample(&mut rng)],
+                    position: [
+                        p[0] + pos_noise.sample(&mut rng),
+                        p[1] + pos_noise.sample(&mut rng),
+                    ],
                     heading: crate::geometry::wrap_angle(h + heading_noise.sample(&mut rng) * 3.0),
                     velocity: [v * h.cos(), v * h.sin()],
                 }
             })
             .collect();
-        tracks.push(Track { track_id: make_id(), object_type: ObjectType::Pedestrian, category: ObjectCategory::Unscored, states });
+        tracks.push(Track {
+            track_id: make_id(),
+            object_type: ObjectType::Pedestrian,
+            category: ObjectCategory::Unscored,
+            states,
+        });
     }
     // Parked vehicles and static objects on the shoulder (observed only in the past).
     for k in 0..rng.random_range(1..4) {
         let w = map.sidewalks[rng.random_range(0..map.sidewalks.len())];
         let t: f64 = rng.random_range(0.1..0.9);
-        let p = [w[0][0] + t * (w[1][0] - w[0][0]), w[0][1] + t * (w[1][1] - w[0][1])];
+        let p = [
+            w[0][0] + t * (w[1][0] - w[0][0]),
+            w[0][1] + t * (w[1][1] - w[0][1]),
+        ];
         let h = (w[1][1] - w[0][1]).atan2(w[1][0] - w[0][0]);
-        let object_type = if k % 2 == 0 { ObjectType::Static } else { ObjectType::Vehicle };
+        let object_type = if k % 2 == 0 {
+            ObjectType::Static
+        } else {
+            ObjectType::Vehicle
+        };
         let steps = rng.random_range(10..OBSERVED_STEPS);
         let states = (0..steps)
             .map(|step| TrackState {
                 timestep: step,
                 observed: true,
-                position: [p[0] + pos_noise.sample(&mut rng), p[1] + pos_noise.sample(&mut rng)],
+                position: [
+                    p[0] + pos_noise.sample(&mut rng),
+                    p[1] + pos_noise.sample(&mut rng),
+                ],
                 heading: h,
                 velocity: [0.0, 0.0],
             })
             .collect();
-        tracks.push(Track { track_id: make_id(), object_type, category: ObjectCategory::Fragment, states });
+        tracks.push(Track {
+            track_id: make_id(),
+            object_type,
+            category: ObjectCategory::Fragment,
+            states,
+        });
     }
     let scenario_id = uuid_like(&mut rng);
-    let start_timestamp = 315_970_000_000_000_000.0 + (rng.random_range(0..1_000_000_000u64) as f64) * 1e3;
+    let start_timestamp =
+        315_970_000_000_000_000.0 + (rng.random_range(0..1_000_000_000u64) as f64) * 1e3;
     let scenario = Scenario {
         scenario_id,
-        city: ["austin", "miami", "pittsburgh", "dearborn", "washington-dc", "palo-alto"][rng.random_range(0..6)].to_string(),
+        city: [
+            "austin",
+            "miami",
+            "pittsburgh",
+            "dearborn",
+            "washington-dc",
+            "palo-alto",
+        ][rng.random_range(0..6)]
+        .to_string(),
         focal_track_id: focal_id,
         map_id: rng.random_range(10_000..99_999),
         slice_id: uuid_like(&mut rng),
@@ -739,7 +890,10 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
         num_timestamps: STEPS,
         tracks,
     };
-    SynthScene { scenario, map: map.to_av2() }
+    SynthScene {
+        scenario,
+        map: map.to_av2(),
+    }
 }
 
 /// Writes one scene as `<split>/<id>/scenario_<id>.parquet` + `log_map_archive_<id>.json`.
@@ -747,7 +901,10 @@ pub fn write_scene(scene: &SynthScene, split: &Path) -> Result<PathBuf> {
     let id = &scene.scenario.scenario_id;
     let folder = split.join(id);
     std::fs::create_dir_all(&folder).map_err(|e| DataError::io(&folder, e))?;
-    write_scenario_parquet(&scene.scenario, &folder.join(format!("scenario_{id}.parquet")))?;
+    write_scenario_parquet(
+        &scene.scenario,
+        &folder.join(format!("scenario_{id}.parquet")),
+    )?;
     let map_path = folder.join(format!("log_map_archive_{id}.json"));
     let temp = temp_path(&map_path);
     std::fs::write(&temp, scene.map.to_json_string()).map_err(|e| DataError::io(&temp, e))?;
@@ -757,14 +914,29 @@ pub fn write_scene(scene: &SynthScene, split: &Path) -> Result<PathBuf> {
 
 /// Generates `count` scenes with seeds `seed, seed+1, ...` into `split` in parallel;
 /// `progress` is called once per finished scene.
-pub fn write_split(split: &Path, count: usize, seed: u64, config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<Vec<PathBuf>> {
+pub fn write_split(
+    split: &Path,
+    count: usize,
+    seed: u64,
+    config: &SynthConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(split).map_err(|e| DataError::io(split, e))?;
     // polars' parquet writer uses deep stacks; give the workers room.
-    let pool = rayon::ThreadPoolBuilder::new().stack_size(64 << 20).build().map_err(|e| DataError::Other(e.to_string()))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .stack_size(64 << 20)
+        .build()
+        .map_err(|e| DataError::Other(e.to_string()))?;
     pool.install(|| write_all(split, count, seed, config, progress))
 }
 
-fn write_all(split: &Path, count: usize, seed: u64, config: &SynthConfig, progress: &(dyn Fn() + Sync)) -> Result<Vec<PathBuf>> {
+fn write_all(
+    split: &Path,
+    count: usize,
+    seed: u64,
+    config: &SynthConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<PathBuf>> {
     use rayon::prelude::*;
     (0..count)
         .into_par_iter()

@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use prophnet_data::{featurize_scenario, load_scene, FeatureConfig, TargetSelection};
 
 fn fixture_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/av2/0a1e6f0a-1817-4a98-b02e-db8c9327d151")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures/av2/0a1e6f0a-1817-4a98-b02e-db8c9327d151")
 }
 
 #[test]
@@ -46,7 +47,10 @@ fn focal_sample_matches_independent_computation() {
     // Independent frame: rotate by −θ0 about the t0 position.
     let local = |x: f64, y: f64| {
         let (dx, dy) = (x - x0, y - y0);
-        (dx * th.cos() + dy * th.sin(), -dx * th.sin() + dy * th.cos())
+        (
+            dx * th.cos() + dy * th.sin(),
+            -dx * th.sin() + dy * th.cos(),
+        )
     };
     // t0 of the history is the origin, heading east.
     let t0 = 49 * 6;
@@ -81,15 +85,34 @@ fn focal_sample_matches_independent_computation() {
     // Recompute the first segment of the first polyline from its stored points:
     // [(a−b)/|a−b|, |c|, c/|c|, |a−c|, α, sin α, cos α].
     let pts = &s.polyline_points;
-    let (ax, ay, bx, by) = (f64::from(pts[0]), f64::from(pts[1]), f64::from(pts[2]), f64::from(pts[3]));
+    let (ax, ay, bx, by) = (
+        f64::from(pts[0]),
+        f64::from(pts[1]),
+        f64::from(pts[2]),
+        f64::from(pts[3]),
+    );
     let len = ((ax - bx).powi(2) + (ay - by).powi(2)).sqrt();
     let t = (-(ax * (bx - ax) + ay * (by - ay)) / (len * len)).clamp(0.0, 1.0);
     let (cx, cy) = (ax + t * (bx - ax), ay + t * (by - ay));
     let cn = (cx * cx + cy * cy).sqrt();
     let alpha = (by - ay).atan2(bx - ax);
-    let expected = [(ax - bx) / len, (ay - by) / len, cn, cx / cn, cy / cn, ((ax - cx).powi(2) + (ay - cy).powi(2)).sqrt(), alpha, alpha.sin(), alpha.cos()];
+    let expected = [
+        (ax - bx) / len,
+        (ay - by) / len,
+        cn,
+        cx / cn,
+        cy / cn,
+        ((ax - cx).powi(2) + (ay - cy).powi(2)).sqrt(),
+        alpha,
+        alpha.sin(),
+        alpha.cos(),
+    ];
     for (i, e) in expected.iter().enumerate() {
-        assert!((f64::from(s.polylines[i]) - e).abs() < 2e-3, "feature {i}: {} vs {e}", s.polylines[i]);
+        assert!(
+            (f64::from(s.polylines[i]) - e).abs() < 2e-3,
+            "feature {i}: {} vs {e}",
+            s.polylines[i]
+        );
     }
     // The resampled points of a polyline are equally spaced.
     let seg = |j: usize| {
@@ -100,13 +123,20 @@ fn focal_sample_matches_independent_computation() {
         assert!((seg(j) - seg(0)).abs() < 1e-2 * seg(0).max(1.0));
     }
     // The first polyline is the nearest: no other is closer to the origin than its |c| minimum.
-    let min_c = (0..10).map(|j| s.polylines[j * 9 + 2]).fold(f32::INFINITY, f32::min);
+    let min_c = (0..10)
+        .map(|j| s.polylines[j * 9 + 2])
+        .fold(f32::INFINITY, f32::min);
     for l in 1..s.num_polylines() {
-        let other = (0..10).map(|j| s.polylines[(l * 10 + j) * 9 + 2]).fold(f32::INFINITY, f32::min);
+        let other = (0..10)
+            .map(|j| s.polylines[(l * 10 + j) * 9 + 2])
+            .fold(f32::INFINITY, f32::min);
         assert!(other + 1e-3 >= min_c);
     }
     // Round trip to the map frame.
-    let back = s.meta.frame().to_map([f64::from(s.future[118]), f64::from(s.future[119])]);
+    let back = s
+        .meta
+        .frame()
+        .to_map([f64::from(s.future[118]), f64::from(s.future[119])]);
     assert!((back[0] - last.position[0]).abs() < 1e-3 && (back[1] - last.position[1]).abs() < 1e-3);
 }
 
@@ -114,9 +144,16 @@ fn focal_sample_matches_independent_computation() {
 fn scored_targets_and_track_selection() {
     let (scenario, map) = load_scene(&fixture_dir()).unwrap();
     let config = FeatureConfig::default();
-    let all = featurize_scenario(&scenario, &map, &TargetSelection::FocalAndScored, &config).unwrap();
+    let all =
+        featurize_scenario(&scenario, &map, &TargetSelection::FocalAndScored, &config).unwrap();
     assert_eq!(all[0].meta.track_id, "138951");
     assert!(all.len() >= 2, "the fixture has a scored track");
-    let one = featurize_scenario(&scenario, &map, &TargetSelection::Track(all[1].meta.track_id.clone()), &config).unwrap();
+    let one = featurize_scenario(
+        &scenario,
+        &map,
+        &TargetSelection::Track(all[1].meta.track_id.clone()),
+        &config,
+    )
+    .unwrap();
     assert_eq!(one[0], all[1]);
 }

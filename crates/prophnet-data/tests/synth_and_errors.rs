@@ -5,7 +5,9 @@ use std::path::Path;
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::parquet_io::write_scenario_parquet;
 use prophnet_data::synth::{generate_scene, write_scene, write_split, SynthConfig};
-use prophnet_data::{featurize_scenario, load_scene, scenario_files, FeatureConfig, ObjectCategory, TargetSelection};
+use prophnet_data::{
+    featurize_scenario, load_scene, scenario_files, FeatureConfig, ObjectCategory, TargetSelection,
+};
 
 const FIXTURE: &str = "../../fixtures/av2/0a1e6f0a-1817-4a98-b02e-db8c9327d151";
 
@@ -19,7 +21,11 @@ fn synthetic_scenes_round_trip_and_are_deterministic() {
     let config = SynthConfig::default();
     for seed in 0..12 {
         let scene = generate_scene(seed, &config);
-        assert_eq!(generate_scene(seed, &config).scenario, scene.scenario, "deterministic by seed");
+        assert_eq!(
+            generate_scene(seed, &config).scenario,
+            scene.scenario,
+            "deterministic by seed"
+        );
         let folder = write_scene(&scene, dir.path()).unwrap();
         let (scenario, map) = load_scene(&folder).unwrap();
         assert_eq!(scenario.tracks.len(), scene.scenario.tracks.len());
@@ -31,9 +37,22 @@ fn synthetic_scenes_round_trip_and_are_deterministic() {
         assert_eq!(map, scene.map);
         let focal = scenario.focal_track().unwrap();
         assert_eq!(focal.states.len(), 110);
-        assert!(scenario.tracks.iter().filter(|t| t.category == ObjectCategory::Scored).count() >= 1);
+        assert!(
+            scenario
+                .tracks
+                .iter()
+                .filter(|t| t.category == ObjectCategory::Scored)
+                .count()
+                >= 1
+        );
         assert!(!map.pedestrian_crossings.is_empty() && !map.lane_segments.is_empty());
-        featurize_scenario(&scenario, &map, &TargetSelection::FocalAndScored, &FeatureConfig::default()).unwrap();
+        featurize_scenario(
+            &scenario,
+            &map,
+            &TargetSelection::FocalAndScored,
+            &FeatureConfig::default(),
+        )
+        .unwrap();
     }
 }
 
@@ -43,12 +62,39 @@ fn synthetic_parquet_has_the_fixture_schema() {
     let dir = tempfile::tempdir().unwrap();
     let folder = write_scene(&generate_scene(3, &SynthConfig::default()), dir.path()).unwrap();
     let files = scenario_files(&folder).unwrap();
-    let real = std::fs::read(fixture().join("scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet")).unwrap();
+    let real =
+        std::fs::read(fixture().join("scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet"))
+            .unwrap();
     let synthetic = std::fs::read(&files[0].parquet).unwrap();
-    for column in ["observed", "track_id", "object_type", "object_category", "timestep", "position_x", "position_y", "heading", "velocity_x", "velocity_y", "scenario_id", "start_timestamp", "end_timestamp", "num_timestamps", "focal_track_id", "city", "map_id", "slice_id"] {
+    for column in [
+        "observed",
+        "track_id",
+        "object_type",
+        "object_category",
+        "timestep",
+        "position_x",
+        "position_y",
+        "heading",
+        "velocity_x",
+        "velocity_y",
+        "scenario_id",
+        "start_timestamp",
+        "end_timestamp",
+        "num_timestamps",
+        "focal_track_id",
+        "city",
+        "map_id",
+        "slice_id",
+    ] {
         let needle = column.as_bytes();
-        assert!(real.windows(needle.len()).any(|w| w == needle), "{column} in the fixture");
-        assert!(synthetic.windows(needle.len()).any(|w| w == needle), "{column} in the synthetic file");
+        assert!(
+            real.windows(needle.len()).any(|w| w == needle),
+            "{column} in the fixture"
+        );
+        assert!(
+            synthetic.windows(needle.len()).any(|w| w == needle),
+            "{column} in the synthetic file"
+        );
     }
 }
 
@@ -58,7 +104,13 @@ fn split_dataset_with_cache() {
     let split = dir.path().join("train");
     write_split(&split, 6, 100, &SynthConfig::default(), &|| {}).unwrap();
     let cache = dir.path().join("cache");
-    let set = SplitDataset::open(&split, FeatureConfig::default(), TargetSelection::FocalAndScored, Some(&cache)).unwrap();
+    let set = SplitDataset::open(
+        &split,
+        FeatureConfig::default(),
+        TargetSelection::FocalAndScored,
+        Some(&cache),
+    )
+    .unwrap();
     assert_eq!(set.len(), 6);
     let (first, stats) = set.load_all(&|_| {}).unwrap();
     assert_eq!(stats.cache_hits, 0);
@@ -77,11 +129,25 @@ fn test_split_scene_without_future_loads() {
     }
     let folder = dir.path().join(&scenario.scenario_id);
     std::fs::create_dir_all(&folder).unwrap();
-    write_scenario_parquet(&scenario, &folder.join(format!("scenario_{}.parquet", scenario.scenario_id))).unwrap();
-    std::fs::copy(fixture().join(format!("log_map_archive_{}.json", scenario.scenario_id)), folder.join(format!("log_map_archive_{}.json", scenario.scenario_id))).unwrap();
+    write_scenario_parquet(
+        &scenario,
+        &folder.join(format!("scenario_{}.parquet", scenario.scenario_id)),
+    )
+    .unwrap();
+    std::fs::copy(
+        fixture().join(format!("log_map_archive_{}.json", scenario.scenario_id)),
+        folder.join(format!("log_map_archive_{}.json", scenario.scenario_id)),
+    )
+    .unwrap();
     let (loaded, _) = load_scene(&folder).unwrap();
     assert!(!loaded.has_future(49));
-    let samples = featurize_scenario(&loaded, &map, &TargetSelection::Focal, &FeatureConfig::default()).unwrap();
+    let samples = featurize_scenario(
+        &loaded,
+        &map,
+        &TargetSelection::Focal,
+        &FeatureConfig::default(),
+    )
+    .unwrap();
     assert!(!samples[0].has_future());
 }
 
@@ -108,27 +174,46 @@ fn bad_input_errors_name_the_file() {
     let bytes = std::fs::read(&parquet).unwrap();
     std::fs::write(&parquet, &bytes[..bytes.len() / 2]).unwrap();
     let err = load_scene(&folder).unwrap_err().to_string();
-    assert!(err.contains("scenario_0a1e6f0a") && err.contains("parquet"), "{err}");
+    assert!(
+        err.contains("scenario_0a1e6f0a") && err.contains("parquet"),
+        "{err}"
+    );
     // Empty parquet.
     std::fs::write(&parquet, b"").unwrap();
-    assert!(load_scene(&folder).unwrap_err().to_string().contains("empty"));
+    assert!(load_scene(&folder)
+        .unwrap_err()
+        .to_string()
+        .contains("empty"));
     // Missing map.
     let folder = copy_fixture(&dir.path().join("b"));
-    std::fs::remove_file(folder.join("log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json")).unwrap();
+    std::fs::remove_file(folder.join("log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json"))
+        .unwrap();
     let err = load_scene(&folder).unwrap_err().to_string();
     assert!(err.contains("no map file"), "{err}");
     // Missing file.
-    let err = load_scene(&dir.path().join("nothing.parquet")).unwrap_err().to_string();
+    let err = load_scene(&dir.path().join("nothing.parquet"))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("nothing.parquet"), "{err}");
     // Broken map JSON.
     let folder = copy_fixture(&dir.path().join("c"));
-    std::fs::write(folder.join("log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json"), "{\"lane_segments\": 3}").unwrap();
+    std::fs::write(
+        folder.join("log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json"),
+        "{\"lane_segments\": 3}",
+    )
+    .unwrap();
     let err = load_scene(&folder).unwrap_err().to_string();
-    assert!(err.contains("log_map_archive") && err.contains("invalid map JSON"), "{err}");
+    assert!(
+        err.contains("log_map_archive") && err.contains("invalid map JSON"),
+        "{err}"
+    );
     // Empty split folder.
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    assert!(scenario_files(&empty).unwrap_err().to_string().contains("no scenario parquet"));
+    assert!(scenario_files(&empty)
+        .unwrap_err()
+        .to_string()
+        .contains("no scenario parquet"));
 }
 
 #[test]
@@ -140,18 +225,46 @@ fn bad_values_and_focal_track() {
     nan.tracks[0].states[3].position[0] = f64::NAN;
     let path = dir.path().join("scenario_nan.parquet");
     write_scenario_parquet(&nan, &path).unwrap();
-    let err = prophnet_data::load_scenario_parquet(&path).unwrap_err().to_string();
-    assert!(err.contains("scenario_nan.parquet") && err.contains("position_x") && err.contains("non-finite"), "{err}");
+    let err = prophnet_data::load_scenario_parquet(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("scenario_nan.parquet")
+            && err.contains("position_x")
+            && err.contains("non-finite"),
+        "{err}"
+    );
     // Focal track absent.
     let mut absent = scenario.clone();
-    absent.tracks.retain(|t| t.track_id != absent.focal_track_id);
-    let err = featurize_scenario(&absent, &map, &TargetSelection::Focal, &FeatureConfig::default()).unwrap_err().to_string();
+    absent
+        .tracks
+        .retain(|t| t.track_id != absent.focal_track_id);
+    let err = featurize_scenario(
+        &absent,
+        &map,
+        &TargetSelection::Focal,
+        &FeatureConfig::default(),
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("focal track 138951 is absent"), "{err}");
     // Focal track unobserved at t0.
     let mut late = scenario;
     let focal = late.focal_track_id.clone();
-    late.tracks.iter_mut().find(|t| t.track_id == focal).unwrap().states.retain(|s| s.timestep != 49);
-    let err = featurize_scenario(&late, &map, &TargetSelection::Focal, &FeatureConfig::default()).unwrap_err().to_string();
+    late.tracks
+        .iter_mut()
+        .find(|t| t.track_id == focal)
+        .unwrap()
+        .states
+        .retain(|s| s.timestep != 49);
+    let err = featurize_scenario(
+        &late,
+        &map,
+        &TargetSelection::Focal,
+        &FeatureConfig::default(),
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("not observed at t0"), "{err}");
 }
 
@@ -160,17 +273,39 @@ fn missing_and_mistyped_columns() {
     use polars::prelude::*;
     let dir = tempfile::tempdir().unwrap();
     let source = fixture().join("scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet");
-    let df = ParquetReader::new(std::fs::File::open(&source).unwrap()).finish().unwrap();
+    let df = ParquetReader::new(std::fs::File::open(&source).unwrap())
+        .finish()
+        .unwrap();
     let mut missing = df.drop("heading").unwrap();
     let path = dir.path().join("scenario_missing.parquet");
-    ParquetWriter::new(std::fs::File::create(&path).unwrap()).finish(&mut missing).unwrap();
-    let err = prophnet_data::load_scenario_parquet(&path).unwrap_err().to_string();
-    assert!(err.contains("scenario_missing.parquet") && err.contains("`heading`") && err.contains("missing"), "{err}");
+    ParquetWriter::new(std::fs::File::create(&path).unwrap())
+        .finish(&mut missing)
+        .unwrap();
+    let err = prophnet_data::load_scenario_parquet(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("scenario_missing.parquet")
+            && err.contains("`heading`")
+            && err.contains("missing"),
+        "{err}"
+    );
     let mut mistyped = df.clone();
-    let as_text = mistyped.column("timestep").unwrap().cast(&DataType::String).unwrap();
+    let as_text = mistyped
+        .column("timestep")
+        .unwrap()
+        .cast(&DataType::String)
+        .unwrap();
     mistyped.with_column(as_text).unwrap();
     let path = dir.path().join("scenario_mistyped.parquet");
-    ParquetWriter::new(std::fs::File::create(&path).unwrap()).finish(&mut mistyped).unwrap();
-    let err = prophnet_data::load_scenario_parquet(&path).unwrap_err().to_string();
-    assert!(err.contains("`timestep`") && err.contains("expected an integer"), "{err}");
+    ParquetWriter::new(std::fs::File::create(&path).unwrap())
+        .finish(&mut mistyped)
+        .unwrap();
+    let err = prophnet_data::load_scenario_parquet(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("`timestep`") && err.contains("expected an integer"),
+        "{err}"
+    );
 }

@@ -64,11 +64,21 @@ impl Default for MetricsAccumulator {
 
 impl MetricsAccumulator {
     pub fn new(ks: &[usize]) -> Self {
-        Self { ks: ks.to_vec(), sums: vec![Sums::default(); ks.len()], count: 0 }
+        Self {
+            ks: ks.to_vec(),
+            sums: vec![Sums::default(); ks.len()],
+            count: 0,
+        }
     }
 
     /// Adds one agent's forecast; returns its metrics per k (in the order of `ks`).
-    pub fn update(&mut self, trajectories: &[Vec<[f64; 2]>], probabilities: &[f64], ground_truth: &[[f64; 2]], context: &str) -> Result<Vec<AgentMetrics>, MetricsError> {
+    pub fn update(
+        &mut self,
+        trajectories: &[Vec<[f64; 2]>],
+        probabilities: &[f64],
+        ground_truth: &[[f64; 2]],
+        context: &str,
+    ) -> Result<Vec<AgentMetrics>, MetricsError> {
         let per_k = self
             .ks
             .iter()
@@ -93,10 +103,22 @@ impl MetricsAccumulator {
             .iter()
             .zip(&self.sums)
             .map(|(&k, s)| {
-                (k, MetricsAtK { min_ade: s.ade / n, min_fde: s.fde / n, miss_rate: s.misses / n, brier_min_fde: s.brier / n, min_ade_best: s.ade_best / n })
+                (
+                    k,
+                    MetricsAtK {
+                        min_ade: s.ade / n,
+                        min_fde: s.fde / n,
+                        miss_rate: s.misses / n,
+                        brier_min_fde: s.brier / n,
+                        min_ade_best: s.ade_best / n,
+                    },
+                )
             })
             .collect();
-        DatasetMetrics { by_k, count: self.count }
+        DatasetMetrics {
+            by_k,
+            count: self.count,
+        }
     }
 
     pub fn reset(&mut self) {
@@ -117,8 +139,10 @@ mod tests {
     fn means_over_agents() {
         let mut acc = MetricsAccumulator::new(&[1, 6]);
         let gt = vec![[1.0, 0.0], [2.0, 0.0]];
-        acc.update(&[vec![[1.0, 0.0], [2.0, 0.0]]], &[1.0], &gt, "a").unwrap();
-        acc.update(&[vec![[1.0, 0.0], [6.0, 0.0]]], &[1.0], &gt, "b").unwrap();
+        acc.update(&[vec![[1.0, 0.0], [2.0, 0.0]]], &[1.0], &gt, "a")
+            .unwrap();
+        acc.update(&[vec![[1.0, 0.0], [6.0, 0.0]]], &[1.0], &gt, "b")
+            .unwrap();
         let m = acc.compute();
         assert_eq!(m.count, 2);
         assert_eq!(m.by_k[&6].min_fde, 2.0);

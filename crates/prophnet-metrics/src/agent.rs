@@ -27,27 +27,45 @@ fn l2(a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 /// Checks one agent's forecast: counts, lengths, NaN, probabilities in [0, 1].
-pub fn validate_forecast(trajectories: &[Vec<[f64; 2]>], probabilities: &[f64], horizon: usize, context: &str) -> Result<(), MetricsError> {
+pub fn validate_forecast(
+    trajectories: &[Vec<[f64; 2]>],
+    probabilities: &[f64],
+    horizon: usize,
+    context: &str,
+) -> Result<(), MetricsError> {
     if trajectories.is_empty() {
         return Err(MetricsError::invalid(context, "no trajectories"));
     }
     if trajectories.len() != probabilities.len() {
         return Err(MetricsError::invalid(
             context,
-            format!("{} trajectories but {} probabilities", trajectories.len(), probabilities.len()),
+            format!(
+                "{} trajectories but {} probabilities",
+                trajectories.len(),
+                probabilities.len()
+            ),
         ));
     }
     for (i, p) in probabilities.iter().enumerate() {
         if !p.is_finite() || !(0.0..=1.0).contains(p) {
-            return Err(MetricsError::invalid(context, format!("probability {i} is {p}, outside [0, 1]")));
+            return Err(MetricsError::invalid(
+                context,
+                format!("probability {i} is {p}, outside [0, 1]"),
+            ));
         }
     }
     for (i, t) in trajectories.iter().enumerate() {
         if t.len() != horizon {
-            return Err(MetricsError::invalid(context, format!("trajectory {i} has {} steps, expected {horizon}", t.len())));
+            return Err(MetricsError::invalid(
+                context,
+                format!("trajectory {i} has {} steps, expected {horizon}", t.len()),
+            ));
         }
         if t.iter().any(|p| !p[0].is_finite() || !p[1].is_finite()) {
-            return Err(MetricsError::invalid(context, format!("trajectory {i} contains NaN or infinite values")));
+            return Err(MetricsError::invalid(
+                context,
+                format!("trajectory {i} contains NaN or infinite values"),
+            ));
         }
     }
     Ok(())
@@ -55,25 +73,41 @@ pub fn validate_forecast(trajectories: &[Vec<[f64; 2]>], probabilities: &[f64], 
 
 /// Indices of the k most probable trajectories (stable sort, descending) and their
 /// renormalised probabilities.
-pub fn top_k(probabilities: &[f64], k: usize, context: &str) -> Result<(Vec<usize>, Vec<f64>), MetricsError> {
+pub fn top_k(
+    probabilities: &[f64],
+    k: usize,
+    context: &str,
+) -> Result<(Vec<usize>, Vec<f64>), MetricsError> {
     let mut order: Vec<usize> = (0..probabilities.len()).collect();
     // Stable sort keeps the original order among equal probabilities.
     order.sort_by(|&a, &b| probabilities[b].total_cmp(&probabilities[a]));
     order.truncate(k.max(1));
     let total: f64 = order.iter().map(|&i| probabilities[i]).sum();
     if total <= 0.0 {
-        return Err(MetricsError::invalid(context, "the kept probabilities sum to 0"));
+        return Err(MetricsError::invalid(
+            context,
+            "the kept probabilities sum to 0",
+        ));
     }
     let kept = order.iter().map(|&i| probabilities[i] / total).collect();
     Ok((order, kept))
 }
 
 /// Metrics of one agent at `k` against `ground_truth` (H points).
-pub fn agent_metrics(trajectories: &[Vec<[f64; 2]>], probabilities: &[f64], ground_truth: &[[f64; 2]], k: usize, context: &str) -> Result<AgentMetrics, MetricsError> {
+pub fn agent_metrics(
+    trajectories: &[Vec<[f64; 2]>],
+    probabilities: &[f64],
+    ground_truth: &[[f64; 2]],
+    k: usize,
+    context: &str,
+) -> Result<AgentMetrics, MetricsError> {
     if ground_truth.is_empty() {
         return Err(MetricsError::invalid(context, "empty ground truth"));
     }
-    if ground_truth.iter().any(|p| !p[0].is_finite() || !p[1].is_finite()) {
+    if ground_truth
+        .iter()
+        .any(|p| !p[0].is_finite() || !p[1].is_finite())
+    {
         return Err(MetricsError::invalid(context, "ground truth contains NaN"));
     }
     validate_forecast(trajectories, probabilities, ground_truth.len(), context)?;
@@ -84,7 +118,12 @@ pub fn agent_metrics(trajectories: &[Vec<[f64; 2]>], probabilities: &[f64], grou
     for (slot, &i) in kept.iter().enumerate() {
         let trajectory = &trajectories[i];
         let fde = l2(trajectory[last], ground_truth[last]);
-        let ade = trajectory.iter().zip(ground_truth).map(|(p, g)| l2(*p, *g)).sum::<f64>() / ground_truth.len() as f64;
+        let ade = trajectory
+            .iter()
+            .zip(ground_truth)
+            .map(|(p, g)| l2(*p, *g))
+            .sum::<f64>()
+            / ground_truth.len() as f64;
         min_ade_best = min_ade_best.min(ade);
         if best.is_none_or(|(_, f)| fde < f) {
             best = Some((slot, fde));
@@ -92,7 +131,12 @@ pub fn agent_metrics(trajectories: &[Vec<[f64; 2]>], probabilities: &[f64], grou
     }
     let (slot, min_fde) = best.expect("at least one kept trajectory");
     let chosen = &trajectories[kept[slot]];
-    let min_ade = chosen.iter().zip(ground_truth).map(|(p, g)| l2(*p, *g)).sum::<f64>() / ground_truth.len() as f64;
+    let min_ade = chosen
+        .iter()
+        .zip(ground_truth)
+        .map(|(p, g)| l2(*p, *g))
+        .sum::<f64>()
+        / ground_truth.len() as f64;
     let probability = kept_probabilities[slot];
     Ok(AgentMetrics {
         min_ade,
@@ -109,7 +153,9 @@ mod tests {
     use super::*;
 
     fn straight(end_x: f64, steps: usize) -> Vec<[f64; 2]> {
-        (1..=steps).map(|i| [end_x * i as f64 / steps as f64, 0.0]).collect()
+        (1..=steps)
+            .map(|i| [end_x * i as f64 / steps as f64, 0.0])
+            .collect()
     }
 
     #[test]
@@ -174,7 +220,12 @@ mod tests {
         let err = agent_metrics(&[t.clone()], &[1.5], &gt, 6, "scene a").unwrap_err();
         assert!(err.to_string().contains("scene a") && err.to_string().contains("outside [0, 1]"));
         assert!(agent_metrics(&[t.clone()], &[f64::NAN], &gt, 6, "x").is_err());
-        assert!(agent_metrics(&[vec![[f64::NAN, 0.0], [1.0, 0.0]]], &[1.0], &gt, 6, "x").unwrap_err().to_string().contains("NaN"));
+        assert!(
+            agent_metrics(&[vec![[f64::NAN, 0.0], [1.0, 0.0]]], &[1.0], &gt, 6, "x")
+                .unwrap_err()
+                .to_string()
+                .contains("NaN")
+        );
         assert!(agent_metrics(&[t.clone(), t.clone()], &[1.0], &gt, 6, "x").is_err());
         assert!(agent_metrics(&[vec![[0.0, 0.0]]], &[1.0], &gt, 6, "x").is_err());
         assert!(agent_metrics(&[t], &[0.0], &gt, 6, "x").is_err());

@@ -7,7 +7,9 @@ use std::fs::File;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, AsArray, Float64Array, Float64Builder, ListBuilder, RecordBatch, StringArray};
+use arrow::array::{
+    Array, ArrayRef, AsArray, Float64Array, Float64Builder, ListBuilder, RecordBatch, StringArray,
+};
 use arrow::datatypes::{DataType, Field, Float64Type, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
@@ -15,7 +17,13 @@ use parquet::arrow::ArrowWriter;
 use crate::error::MetricsError;
 use crate::submission::{Submission, TrackPrediction};
 
-pub const COLUMNS: [&str; 5] = ["scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y"];
+pub const COLUMNS: [&str; 5] = [
+    "scenario_id",
+    "track_id",
+    "probability",
+    "predicted_trajectory_x",
+    "predicted_trajectory_y",
+];
 
 /// The submission schema.
 pub fn submission_schema() -> Arc<Schema> {
@@ -24,7 +32,11 @@ pub fn submission_schema() -> Arc<Schema> {
         Field::new("scenario_id", DataType::Utf8, false),
         Field::new("track_id", DataType::Utf8, false),
         Field::new("probability", DataType::Float64, false),
-        Field::new("predicted_trajectory_x", DataType::List(item.clone()), false),
+        Field::new(
+            "predicted_trajectory_x",
+            DataType::List(item.clone()),
+            false,
+        ),
         Field::new("predicted_trajectory_y", DataType::List(item), false),
     ]))
 }
@@ -69,7 +81,12 @@ fn list_values(array: &dyn Array, row: usize, context: &str) -> Result<Vec<f64>,
     let values = match array.data_type() {
         DataType::List(_) => array.as_list::<i32>().value(row),
         DataType::LargeList(_) => array.as_list::<i64>().value(row),
-        other => return Err(MetricsError::invalid(context, format!("trajectory column is {other}, expected a list of floats"))),
+        other => {
+            return Err(MetricsError::invalid(
+                context,
+                format!("trajectory column is {other}, expected a list of floats"),
+            ))
+        }
     };
     let values = arrow::compute::cast(&values, &DataType::Float64).map_err(arrow_error(context))?;
     let values = values.as_primitive::<Float64Type>();
@@ -79,36 +96,65 @@ fn list_values(array: &dyn Array, row: usize, context: &str) -> Result<Vec<f64>,
     Ok(values.values().to_vec())
 }
 
-fn string_column<'a>(batch: &'a RecordBatch, name: &str, context: &str) -> Result<Vec<Option<&'a str>>, MetricsError> {
-    let column = batch.column_by_name(name).ok_or_else(|| MetricsError::invalid(context, format!("missing column `{name}`")))?;
+fn string_column<'a>(
+    batch: &'a RecordBatch,
+    name: &str,
+    context: &str,
+) -> Result<Vec<Option<&'a str>>, MetricsError> {
+    let column = batch
+        .column_by_name(name)
+        .ok_or_else(|| MetricsError::invalid(context, format!("missing column `{name}`")))?;
     match column.data_type() {
         DataType::Utf8 => Ok(column.as_string::<i32>().iter().collect()),
         DataType::LargeUtf8 => Ok(column.as_string::<i64>().iter().collect()),
         DataType::Utf8View => Ok(column.as_string_view().iter().collect()),
-        other => Err(MetricsError::invalid(context, format!("column `{name}` is {other}, expected strings"))),
+        other => Err(MetricsError::invalid(
+            context,
+            format!("column `{name}` is {other}, expected strings"),
+        )),
     }
 }
 
 /// Appends the rows of a RecordBatch in the submission schema to `submission`.
-pub fn append_record_batch(submission: &mut Submission, batch: &RecordBatch, context: &str) -> Result<(), MetricsError> {
+pub fn append_record_batch(
+    submission: &mut Submission,
+    batch: &RecordBatch,
+    context: &str,
+) -> Result<(), MetricsError> {
     let scenario_ids = string_column(batch, "scenario_id", context)?;
     let track_ids = string_column(batch, "track_id", context)?;
-    let probability = batch.column_by_name("probability").ok_or_else(|| MetricsError::invalid(context, "missing column `probability`"))?;
-    let probability = arrow::compute::cast(probability, &DataType::Float64).map_err(arrow_error(context))?;
+    let probability = batch
+        .column_by_name("probability")
+        .ok_or_else(|| MetricsError::invalid(context, "missing column `probability`"))?;
+    let probability =
+        arrow::compute::cast(probability, &DataType::Float64).map_err(arrow_error(context))?;
     let probability = probability.as_primitive::<Float64Type>();
-    let xs = batch.column_by_name("predicted_trajectory_x").ok_or_else(|| MetricsError::invalid(context, "missing column `predicted_trajectory_x`"))?;
-    let ys = batch.column_by_name("predicted_trajectory_y").ok_or_else(|| MetricsError::invalid(context, "missing column `predicted_trajectory_y`"))?;
+    let xs = batch
+        .column_by_name("predicted_trajectory_x")
+        .ok_or_else(|| MetricsError::invalid(context, "missing column `predicted_trajectory_x`"))?;
+    let ys = batch
+        .column_by_name("predicted_trajectory_y")
+        .ok_or_else(|| MetricsError::invalid(context, "missing column `predicted_trajectory_y`"))?;
     for row in 0..batch.num_rows() {
         let (Some(scenario_id), Some(track_id)) = (scenario_ids[row], track_ids[row]) else {
-            return Err(MetricsError::invalid(context, format!("row {row}: null id")));
+            return Err(MetricsError::invalid(
+                context,
+                format!("row {row}: null id"),
+            ));
         };
         if probability.is_null(row) {
-            return Err(MetricsError::invalid(context, format!("row {row}: null probability")));
+            return Err(MetricsError::invalid(
+                context,
+                format!("row {row}: null probability"),
+            ));
         }
         let x = list_values(xs.as_ref(), row, context)?;
         let y = list_values(ys.as_ref(), row, context)?;
         if x.len() != y.len() {
-            return Err(MetricsError::invalid(context, format!("row {row}: {} x values but {} y values", x.len(), y.len())));
+            return Err(MetricsError::invalid(
+                context,
+                format!("row {row}: {} x values but {} y values", x.len(), y.len()),
+            ));
         }
         let entry = submission
             .scenarios
@@ -116,8 +162,13 @@ pub fn append_record_batch(submission: &mut Submission, batch: &RecordBatch, con
             .or_default()
             .tracks
             .entry(track_id.to_string())
-            .or_insert_with(|| TrackPrediction { trajectories: vec![], probabilities: vec![] });
-        entry.trajectories.push(x.into_iter().zip(y).map(|(a, b)| [a, b]).collect());
+            .or_insert_with(|| TrackPrediction {
+                trajectories: vec![],
+                probabilities: vec![],
+            });
+        entry
+            .trajectories
+            .push(x.into_iter().zip(y).map(|(a, b)| [a, b]).collect());
         entry.probabilities.push(probability.value(row));
     }
     Ok(())
@@ -131,19 +182,32 @@ pub fn from_record_batch(batch: &RecordBatch) -> Result<Submission, MetricsError
 }
 
 fn file_error(path: &Path, message: impl ToString) -> MetricsError {
-    MetricsError::File { path: path.display().to_string(), message: message.to_string() }
+    MetricsError::File {
+        path: path.display().to_string(),
+        message: message.to_string(),
+    }
 }
 
 /// Validates and writes a parquet submission file (temp file + rename: a failure
 /// leaves no partial file).
-pub fn write_parquet(submission: &Submission, path: &Path, horizon: usize) -> Result<(), MetricsError> {
-    submission.validate(horizon).map_err(|e| file_error(path, e))?;
+pub fn write_parquet(
+    submission: &Submission,
+    path: &Path,
+    horizon: usize,
+) -> Result<(), MetricsError> {
+    submission
+        .validate(horizon)
+        .map_err(|e| file_error(path, e))?;
     let batch = to_record_batch(submission)?;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let temp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
     let result = (|| -> Result<(), MetricsError> {
         let file = File::create(&temp).map_err(|e| file_error(path, e))?;
-        let mut writer = ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| file_error(path, e))?;
+        let mut writer =
+            ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| file_error(path, e))?;
         writer.write(&batch).map_err(|e| file_error(path, e))?;
         writer.close().map_err(|e| file_error(path, e))?;
         std::fs::rename(&temp, path).map_err(|e| file_error(path, e))
@@ -157,7 +221,8 @@ pub fn write_parquet(submission: &Submission, path: &Path, horizon: usize) -> Re
 /// Reads and validates a parquet submission file.
 pub fn read_parquet(path: &Path, horizon: usize) -> Result<Submission, MetricsError> {
     let file = File::open(path).map_err(|e| file_error(path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| file_error(path, format!("not a readable parquet file: {e}")))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| file_error(path, format!("not a readable parquet file: {e}")))?;
     let reader = reader.build().map_err(|e| file_error(path, e))?;
     let mut submission = Submission::default();
     let context = path.display().to_string();
@@ -165,7 +230,9 @@ pub fn read_parquet(path: &Path, horizon: usize) -> Result<Submission, MetricsEr
         let batch = batch.map_err(|e| file_error(path, e))?;
         append_record_batch(&mut submission, &batch, &context)?;
     }
-    submission.validate(horizon).map_err(|e| file_error(path, e))?;
+    submission
+        .validate(horizon)
+        .map_err(|e| file_error(path, e))?;
     Ok(submission)
 }
 
@@ -175,9 +242,27 @@ mod tests {
 
     fn example() -> Submission {
         let mut s = Submission::default();
-        let trajectory = |dx: f64| (0..60).map(|i| [i as f64 + dx, 0.5 * i as f64]).collect::<Vec<_>>();
-        s.insert("scene-a", "17", TrackPrediction { trajectories: vec![trajectory(0.0), trajectory(1.0)], probabilities: vec![0.75, 0.25] });
-        s.insert("scene-b", "3", TrackPrediction { trajectories: vec![trajectory(2.0)], probabilities: vec![1.0] });
+        let trajectory = |dx: f64| {
+            (0..60)
+                .map(|i| [i as f64 + dx, 0.5 * i as f64])
+                .collect::<Vec<_>>()
+        };
+        s.insert(
+            "scene-a",
+            "17",
+            TrackPrediction {
+                trajectories: vec![trajectory(0.0), trajectory(1.0)],
+                probabilities: vec![0.75, 0.25],
+            },
+        );
+        s.insert(
+            "scene-b",
+            "3",
+            TrackPrediction {
+                trajectories: vec![trajectory(2.0)],
+                probabilities: vec![1.0],
+            },
+        );
         s
     }
 
@@ -195,14 +280,32 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bad.parquet");
         let mut s = example();
-        s.scenarios.get_mut("scene-a").unwrap().tracks.get_mut("17").unwrap().probabilities = vec![0.5, 0.2];
+        s.scenarios
+            .get_mut("scene-a")
+            .unwrap()
+            .tracks
+            .get_mut("17")
+            .unwrap()
+            .probabilities = vec![0.5, 0.2];
         let err = write_parquet(&s, &path, 60).unwrap_err().to_string();
         assert!(err.contains("sum to"), "{err}");
         assert!(!path.exists());
         let mut s = example();
-        s.scenarios.get_mut("scene-b").unwrap().tracks.get_mut("3").unwrap().trajectories[0][5][0] = f64::NAN;
-        assert!(write_parquet(&s, &path, 60).unwrap_err().to_string().contains("NaN"));
+        s.scenarios
+            .get_mut("scene-b")
+            .unwrap()
+            .tracks
+            .get_mut("3")
+            .unwrap()
+            .trajectories[0][5][0] = f64::NAN;
+        assert!(write_parquet(&s, &path, 60)
+            .unwrap_err()
+            .to_string()
+            .contains("NaN"));
         std::fs::write(&path, b"not parquet").unwrap();
-        assert!(read_parquet(&path, 60).unwrap_err().to_string().contains("not a readable parquet"));
+        assert!(read_parquet(&path, 60)
+            .unwrap_err()
+            .to_string()
+            .contains("not a readable parquet"));
     }
 }

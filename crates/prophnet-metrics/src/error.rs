@@ -10,6 +10,9 @@ pub enum MetricsError {
 
 impl MetricsError {
     pub fn invalid(context: impl Into<String>, message: impl Into<String>) -> Self {
-        MetricsError::Invalid { context: context.into(), message: message.into() }
+        MetricsError::Invalid {
+            context: context.into(),
+            message: message.into(),
+        }
     }
 }

@@ -21,9 +21,22 @@ fn l2(a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 /// `agents[a][w]`: trajectory of agent a in world w; `ground_truth[a]`: its future.
-pub fn joint_metrics(agents: &[Vec<Vec<[f64; 2]>>], world_probabilities: &[f64], ground_truth: &[Vec<[f64; 2]>], k: usize, context: &str) -> Result<JointMetrics, MetricsError> {
+pub fn joint_metrics(
+    agents: &[Vec<Vec<[f64; 2]>>],
+    world_probabilities: &[f64],
+    ground_truth: &[Vec<[f64; 2]>],
+    k: usize,
+    context: &str,
+) -> Result<JointMetrics, MetricsError> {
     if agents.is_empty() || agents.len() != ground_truth.len() {
-        return Err(MetricsError::invalid(context, format!("{} agents predicted, {} in the ground truth", agents.len(), ground_truth.len())));
+        return Err(MetricsError::invalid(
+            context,
+            format!(
+                "{} agents predicted, {} in the ground truth",
+                agents.len(),
+                ground_truth.len()
+            ),
+        ));
     }
     for (a, worlds) in agents.iter().enumerate() {
         validate_forecast(worlds, world_probabilities, ground_truth[a].len(), context)?;
@@ -47,7 +60,12 @@ pub fn joint_metrics(agents: &[Vec<Vec<[f64; 2]>>], world_probabilities: &[f64],
         }
     }
     let (slot, fde, ade, mr) = best.expect("a kept world");
-    Ok(JointMetrics { avg_min_ade: ade, avg_min_fde: fde, actor_miss_rate: mr, avg_brier_min_fde: fde + (1.0 - probabilities[slot]).powi(2) })
+    Ok(JointMetrics {
+        avg_min_ade: ade,
+        avg_min_fde: fde,
+        actor_miss_rate: mr,
+        avg_brier_min_fde: fde + (1.0 - probabilities[slot]).powi(2),
+    })
 }
 
 /// Means of joint metrics over scenarios.

@@ -38,7 +38,11 @@ pub const PROBABILITY_SUM_TOLERANCE: f64 = 1e-3;
 
 impl Submission {
     pub fn insert(&mut self, scenario_id: &str, track_id: &str, prediction: TrackPrediction) {
-        self.scenarios.entry(scenario_id.to_string()).or_default().tracks.insert(track_id.to_string(), prediction);
+        self.scenarios
+            .entry(scenario_id.to_string())
+            .or_default()
+            .tracks
+            .insert(track_id.to_string(), prediction);
     }
 
     /// Number of predicted tracks.
@@ -52,15 +56,26 @@ impl Submission {
             let mut reference: Option<&Vec<f64>> = None;
             for (track_id, track) in &scenario.tracks {
                 let context = format!("scenario {scenario_id}, track {track_id}");
-                crate::agent::validate_forecast(&track.trajectories, &track.probabilities, horizon, &context)?;
+                crate::agent::validate_forecast(
+                    &track.trajectories,
+                    &track.probabilities,
+                    horizon,
+                    &context,
+                )?;
                 let sum: f64 = track.probabilities.iter().sum();
                 if (sum - 1.0).abs() > PROBABILITY_SUM_TOLERANCE {
-                    return Err(MetricsError::invalid(context, format!("probabilities sum to {sum}, not 1")));
+                    return Err(MetricsError::invalid(
+                        context,
+                        format!("probabilities sum to {sum}, not 1"),
+                    ));
                 }
                 match reference {
                     None => reference = Some(&track.probabilities),
                     Some(r) if r.len() != track.probabilities.len() => {
-                        return Err(MetricsError::invalid(context, "tracks of a scenario have different numbers of trajectories"));
+                        return Err(MetricsError::invalid(
+                            context,
+                            "tracks of a scenario have different numbers of trajectories",
+                        ));
                     }
                     Some(_) => {}
                 }

@@ -16,7 +16,14 @@ impl AipFusion {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let attention = match cfg.fusion {
             FusionKind::Sum => None,
-            FusionKind::Attention => Some(AttentionLayer::new(cfg.d_model, cfg.attention_heads, cfg.attention_ffn, cfg.dropout, true, vb.pp("attention"))?),
+            FusionKind::Attention => Some(AttentionLayer::new(
+                cfg.d_model,
+                cfg.attention_heads,
+                cfg.attention_ffn,
+                cfg.dropout,
+                true,
+                vb.pp("attention"),
+            )?),
         };
         Ok(Self { attention })
     }

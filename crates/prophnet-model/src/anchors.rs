@@ -38,11 +38,23 @@ impl AnchorLearner {
         let d = cfg.d_model;
         let k = cfg.num_proposals;
         let layers = (0..cfg.self_attention_layers)
-            .map(|i| AttentionLayer::new(d, cfg.attention_heads, cfg.attention_ffn, cfg.dropout, false, vb.pp(format!("layers.{i}"))))
+            .map(|i| {
+                AttentionLayer::new(
+                    d,
+                    cfg.attention_heads,
+                    cfg.attention_ffn,
+                    cfg.dropout,
+                    false,
+                    vb.pp(format!("layers.{i}")),
+                )
+            })
             .collect::<Result<_>>()?;
         let point_embed = match cfg.anchors {
             AnchorKind::Embedding => None,
-            AnchorKind::Points => Some((linear(2, d, vb.pp("point_embed.fc1"))?, linear(d, d, vb.pp("point_embed.fc2"))?)),
+            AnchorKind::Points => Some((
+                linear(2, d, vb.pp("point_embed.fc1"))?,
+                linear(d, d, vb.pp("point_embed.fc2"))?,
+            )),
         };
         Ok(Self {
             layers,
@@ -57,7 +69,12 @@ impl AnchorLearner {
     }
 
     /// `scene`: AcSR S (A, 1 + B + L, D), `scene_mask`: (A, 1 + B + L).
-    pub fn forward(&self, scene: &Tensor, scene_mask: &Tensor, train: bool) -> Result<AnchorOutput> {
+    pub fn forward(
+        &self,
+        scene: &Tensor,
+        scene_mask: &Tensor,
+        train: bool,
+    ) -> Result<AnchorOutput> {
         let (a, _s, d) = scene.dims3()?;
         let bias = key_padding_bias(scene_mask)?;
         let mut x = scene.clone();
@@ -70,8 +87,14 @@ impl AnchorLearner {
         let endpoints = (self.endpoint_head.forward(&embeddings)? * self.output_scale)?;
         let embeddings = match &self.point_embed {
             None => embeddings,
-            Some((fc1, fc2)) => fc2.forward(&fc1.forward(&(&endpoints / self.output_scale)?)?.gelu()?)?,
+            Some((fc1, fc2)) => {
+                fc2.forward(&fc1.forward(&(&endpoints / self.output_scale)?)?.gelu()?)?
+            }
         };
-        Ok(AnchorOutput { embeddings, endpoints, target_token })
+        Ok(AnchorOutput {
+            embeddings,
+            endpoints,
+            target_token,
+        })
     }
 }

@@ -44,7 +44,12 @@ impl MultiHeadAttention {
 
     /// `queries`: (N, S_q, D), `keys`: (N, S_k, D), `bias`: (N, 1, 1, S_k) from
     /// [`key_padding_bias`] → (N, S_q, D).
-    pub fn forward(&self, queries: &Tensor, keys: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        queries: &Tensor,
+        keys: &Tensor,
+        bias: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let (n, s_q, d) = queries.dims3()?;
         let (_n, _s_k, _d) = keys.dims3()?;
         let q = (self.split_heads(&self.query.forward(queries)?)? / (self.head_dim as f64).sqrt())?;
@@ -95,7 +100,14 @@ pub struct AttentionLayer {
 }
 
 impl AttentionLayer {
-    pub fn new(d_model: usize, heads: usize, ffn: usize, dropout: f32, cross: bool, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        d_model: usize,
+        heads: usize,
+        ffn: usize,
+        dropout: f32,
+        cross: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(Self {
             query_norm: layer_norm(d_model, 1e-5, vb.pp("query_norm"))?,
             context_norm: if cross {
@@ -112,11 +124,19 @@ impl AttentionLayer {
 
     /// `x`: (N, S_q, D); `context`: (N, S_k, D) for cross-attention; `bias`: key
     /// padding bias of the keys → (N, S_q, D).
-    pub fn forward(&self, x: &Tensor, context: Option<&Tensor>, bias: Option<&Tensor>, train: bool) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        context: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
         let (_n, _s, _d) = x.dims3()?;
         let q = self.query_norm.forward(x)?;
         let attended = match (context, &self.context_norm) {
-            (Some(context), Some(norm)) => self.attention.forward(&q, &norm.forward(context)?, bias)?,
+            (Some(context), Some(norm)) => {
+                self.attention.forward(&q, &norm.forward(context)?, bias)?
+            }
             (Some(context), None) => self.attention.forward(&q, context, bias)?,
             (None, _) => self.attention.forward(&q, &q, bias)?,
         };

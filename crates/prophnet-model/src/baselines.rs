@@ -18,8 +18,13 @@ fn current_velocity(sample: &AgentSample) -> [f32; 2] {
 /// One trajectory at the t0 velocity (agent frame), probability 1.
 pub fn constant_velocity(sample: &AgentSample, horizon: usize) -> AgentPrediction {
     let [vx, vy] = current_velocity(sample);
-    let trajectory = (1..=horizon).map(|i| [vx * DT * i as f32, vy * DT * i as f32]).collect();
-    AgentPrediction { trajectories: vec![trajectory], probabilities: vec![1.0] }
+    let trajectory = (1..=horizon)
+        .map(|i| [vx * DT * i as f32, vy * DT * i as f32])
+        .collect();
+    AgentPrediction {
+        trajectories: vec![trajectory],
+        probabilities: vec![1.0],
+    }
 }
 
 fn centerlines(sample: &AgentSample) -> Vec<Vec<[f32; 2]>> {
@@ -30,7 +35,12 @@ fn centerlines(sample: &AgentSample) -> Vec<Vec<[f32; 2]>> {
     let width = sample.polyline_points.len() / l;
     (0..l)
         .filter(|&i| sample.polyline_kinds[i] == KIND_CENTERLINE)
-        .map(|i| sample.polyline_points[i * width..(i + 1) * width].chunks(2).map(|p| [p[0], p[1]]).collect())
+        .map(|i| {
+            sample.polyline_points[i * width..(i + 1) * width]
+                .chunks(2)
+                .map(|p| [p[0], p[1]])
+                .collect()
+        })
         .collect()
 }
 
@@ -64,11 +74,16 @@ pub fn lane_following(sample: &AgentSample, horizon: usize, max_modes: usize) ->
     starts.sort_by(|a, b| a.0.total_cmp(&b.0));
     let needed = speed * DT * horizon as f32 + 1.0;
     let mut paths: Vec<(f32, Vec<[f32; 2]>)> = Vec::new();
-    let mut stack: Vec<(f32, Vec<[f32; 2]>, usize, usize)> = starts.iter().map(|&(d, i, j)| (d, lanes[i][j..].to_vec(), i, 0)).collect();
+    let mut stack: Vec<(f32, Vec<[f32; 2]>, usize, usize)> = starts
+        .iter()
+        .map(|&(d, i, j)| (d, lanes[i][j..].to_vec(), i, 0))
+        .collect();
     while let Some((d, path, last, depth)) = stack.pop() {
         let length: f32 = path.windows(2).map(|w| dist(w[0], w[1])).sum();
         let end = *path.last().unwrap_or(&[0.0, 0.0]);
-        let next: Vec<usize> = (0..lanes.len()).filter(|&k| k != last && dist(lanes[k][0], end) < 1.5).collect();
+        let next: Vec<usize> = (0..lanes.len())
+            .filter(|&k| k != last && dist(lanes[k][0], end) < 1.5)
+            .collect();
         if length >= needed || next.is_empty() || depth > 6 || paths.len() + stack.len() > 64 {
             paths.push((d, path));
             continue;
@@ -89,13 +104,18 @@ pub fn lane_following(sample: &AgentSample, horizon: usize, max_modes: usize) ->
         for w in path.windows(2) {
             cumulative.push(cumulative.last().copied().unwrap_or(0.0) + dist(w[0], w[1]));
         }
-        let offset = (0..path.len()).min_by(|&a, &b| dist(path[a], [0.0, 0.0]).total_cmp(&dist(path[b], [0.0, 0.0]))).map_or(0.0, |i| cumulative[i]);
+        let offset = (0..path.len())
+            .min_by(|&a, &b| dist(path[a], [0.0, 0.0]).total_cmp(&dist(path[b], [0.0, 0.0])))
+            .map_or(0.0, |i| cumulative[i]);
         let trajectory: Vec<[f32; 2]> = (1..=horizon)
             .map(|step| {
                 let s = offset + speed * DT * step as f32;
-                let i = cumulative.partition_point(|c| *c < s).clamp(1, path.len() - 1);
+                let i = cumulative
+                    .partition_point(|c| *c < s)
+                    .clamp(1, path.len() - 1);
                 let span = (cumulative[i] - cumulative[i - 1]).max(1e-6);
-                let t = ((s - cumulative[i - 1]) / span).clamp(0.0, if i == path.len() - 1 { f32::MAX } else { 1.0 });
+                let t = ((s - cumulative[i - 1]) / span)
+                    .clamp(0.0, if i == path.len() - 1 { f32::MAX } else { 1.0 });
                 let (a, b) = (path[i - 1], path[i]);
                 [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
             })
@@ -105,5 +125,8 @@ pub fn lane_following(sample: &AgentSample, horizon: usize, max_modes: usize) ->
     }
     let total: f32 = weights.iter().sum();
     let probabilities = weights.iter().map(|w| w / total).collect();
-    AgentPrediction { trajectories, probabilities }
+    AgentPrediction {
+        trajectories,
+        probabilities,
+    }
 }

@@ -17,7 +17,10 @@ const SUBSETS_KEY: &str = "hydra.subsets";
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: invalid model config: {message}")]
     Config { path: PathBuf, message: String },
     #[error("{path}: invalid weights: {message}")]
@@ -25,7 +28,10 @@ pub enum CheckpointError {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
-    move |source| CheckpointError::Io { path: path.to_path_buf(), source }
+    move |source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// Writes `bytes` to `path` through a temporary file in the same folder.
@@ -36,23 +42,45 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
 }
 
 /// Every tensor to save: the variables plus the hydra subsets.
-pub fn named_tensors(varmap: &VarMap, subsets: &[Vec<u32>]) -> Result<HashMap<String, Tensor>, candle_core::Error> {
-    let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
-    let mut tensors: HashMap<String, Tensor> = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+pub fn named_tensors(
+    varmap: &VarMap,
+    subsets: &[Vec<u32>],
+) -> Result<HashMap<String, Tensor>, candle_core::Error> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
+    let mut tensors: HashMap<String, Tensor> = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
     let flat: Vec<u32> = subsets.iter().flatten().copied().collect();
     let m = subsets.first().map_or(0, Vec::len);
-    tensors.insert(SUBSETS_KEY.to_string(), Tensor::from_vec(flat, (subsets.len(), m), &Device::Cpu)?);
+    tensors.insert(
+        SUBSETS_KEY.to_string(),
+        Tensor::from_vec(flat, (subsets.len(), m), &Device::Cpu)?,
+    );
     Ok(tensors)
 }
 
 /// Saves `config.json` and `model.safetensors` into `dir` (created if needed).
-pub fn save_model(dir: &Path, config: &ModelConfig, varmap: &VarMap, subsets: &[Vec<u32>]) -> Result<(), CheckpointError> {
+pub fn save_model(
+    dir: &Path,
+    config: &ModelConfig,
+    varmap: &VarMap,
+    subsets: &[Vec<u32>],
+) -> Result<(), CheckpointError> {
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let weights = dir.join(WEIGHTS_FILE);
-    let tensors = named_tensors(varmap, subsets).map_err(|e| CheckpointError::Weights { path: weights.clone(), message: e.to_string() })?;
+    let tensors = named_tensors(varmap, subsets).map_err(|e| CheckpointError::Weights {
+        path: weights.clone(),
+        message: e.to_string(),
+    })?;
     let temp = weights.with_extension(format!("tmp{}", std::process::id()));
-    candle_core::safetensors::save(&tensors, &temp)
-        .map_err(|e| CheckpointError::Weights { path: temp.clone(), message: e.to_string() })?;
+    candle_core::safetensors::save(&tensors, &temp).map_err(|e| CheckpointError::Weights {
+        path: temp.clone(),
+        message: e.to_string(),
+    })?;
     std::fs::rename(&temp, &weights).map_err(io(&weights))?;
     let json = serde_json::to_string_pretty(config).expect("config serializes");
     write_atomic(&dir.join(CONFIG_FILE), json.as_bytes())
@@ -67,16 +95,40 @@ pub fn load_config(dir: &Path) -> Result<ModelConfig, CheckpointError> {
 
 /// Parses and validates a model config.
 pub fn config_from_json(text: &str, path: &Path) -> Result<ModelConfig, CheckpointError> {
-    let config: ModelConfig = serde_json::from_str(text).map_err(|e| CheckpointError::Config { path: path.to_path_buf(), message: e.to_string() })?;
-    config.validate().map_err(|message| CheckpointError::Config { path: path.to_path_buf(), message })?;
+    let config: ModelConfig = serde_json::from_str(text).map_err(|e| CheckpointError::Config {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    config
+        .validate()
+        .map_err(|message| CheckpointError::Config {
+            path: path.to_path_buf(),
+            message,
+        })?;
     Ok(config)
 }
 
-fn subsets_from(tensors: &HashMap<String, Tensor>, config: &ModelConfig, path: &Path) -> Result<Vec<Vec<u32>>, CheckpointError> {
-    let bad = |message: String| CheckpointError::Weights { path: path.to_path_buf(), message };
-    let tensor = tensors.get(SUBSETS_KEY).ok_or_else(|| bad(format!("missing `{SUBSETS_KEY}`")))?;
-    let subsets = tensor.to_dtype(DType::U32).and_then(|t| t.to_vec2::<u32>()).map_err(|e| bad(e.to_string()))?;
-    if subsets.len() != config.num_hydra_heads || subsets.iter().any(|s| s.len() != config.num_modes || s.iter().any(|&i| i as usize >= config.num_proposals)) {
+fn subsets_from(
+    tensors: &HashMap<String, Tensor>,
+    config: &ModelConfig,
+    path: &Path,
+) -> Result<Vec<Vec<u32>>, CheckpointError> {
+    let bad = |message: String| CheckpointError::Weights {
+        path: path.to_path_buf(),
+        message,
+    };
+    let tensor = tensors
+        .get(SUBSETS_KEY)
+        .ok_or_else(|| bad(format!("missing `{SUBSETS_KEY}`")))?;
+    let subsets = tensor
+        .to_dtype(DType::U32)
+        .and_then(|t| t.to_vec2::<u32>())
+        .map_err(|e| bad(e.to_string()))?;
+    if subsets.len() != config.num_hydra_heads
+        || subsets.iter().any(|s| {
+            s.len() != config.num_modes || s.iter().any(|&i| i as usize >= config.num_proposals)
+        })
+    {
         return Err(bad("hydra subsets do not match the config".into()));
     }
     Ok(subsets)
@@ -84,9 +136,18 @@ fn subsets_from(tensors: &HashMap<String, Tensor>, config: &ModelConfig, path: &
 
 /// Builds a model from in-memory safetensors bytes and a config (used for the
 /// embedded default model and for loading folders).
-pub fn model_from_bytes(config: &ModelConfig, weights: &[u8], device: &Device, path: &Path) -> Result<ProphNet, CheckpointError> {
-    let bad = |message: String| CheckpointError::Weights { path: path.to_path_buf(), message };
-    let tensors = candle_core::safetensors::load_buffer(weights, device).map_err(|e| bad(e.to_string()))?;
+pub fn model_from_bytes(
+    config: &ModelConfig,
+    weights: &[u8],
+    device: &Device,
+    path: &Path,
+) -> Result<ProphNet, CheckpointError> {
+    let bad = |message: String| CheckpointError::Weights {
+        path: path.to_path_buf(),
+        message,
+    };
+    let tensors =
+        candle_core::safetensors::load_buffer(weights, device).map_err(|e| bad(e.to_string()))?;
     let subsets = subsets_from(&tensors, config, path)?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
     ProphNet::new(config, Some(subsets), vb).map_err(|e| bad(e.to_string()))
@@ -101,14 +162,27 @@ pub fn load_model(dir: &Path, device: &Device) -> Result<ProphNet, CheckpointErr
 }
 
 /// Loads saved weights into a training var map (for resuming); returns the subsets.
-pub fn load_into_varmap(dir: &Path, config: &ModelConfig, varmap: &VarMap, device: &Device) -> Result<Vec<Vec<u32>>, CheckpointError> {
+pub fn load_into_varmap(
+    dir: &Path,
+    config: &ModelConfig,
+    varmap: &VarMap,
+    device: &Device,
+) -> Result<Vec<Vec<u32>>, CheckpointError> {
     let path = dir.join(WEIGHTS_FILE);
-    let bad = |message: String| CheckpointError::Weights { path: path.clone(), message };
+    let bad = |message: String| CheckpointError::Weights {
+        path: path.clone(),
+        message,
+    };
     let tensors = candle_core::safetensors::load(&path, device).map_err(|e| bad(e.to_string()))?;
     let subsets = subsets_from(&tensors, config, &path)?;
-    let data = varmap.data().lock().map_err(|_| bad("var map lock poisoned".into()))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| bad("var map lock poisoned".into()))?;
     for (name, var) in data.iter() {
-        let value = tensors.get(name).ok_or_else(|| bad(format!("missing tensor `{name}`")))?;
+        let value = tensors
+            .get(name)
+            .ok_or_else(|| bad(format!("missing tensor `{name}`")))?;
         var.set(value).map_err(|e| bad(format!("{name}: {e}")))?;
     }
     Ok(subsets)

@@ -11,8 +11,16 @@ use crate::norm::{layer_norm, LayerNorm};
 /// A residual block of one of the ablation encoders.
 #[derive(Debug, Clone)]
 enum AblationBlock {
-    Mlp { norm: LayerNorm, fc1: Linear, fc2: Linear },
-    Cnn { norm: LayerNorm, conv: Conv1d, fc: Linear },
+    Mlp {
+        norm: LayerNorm,
+        fc1: Linear,
+        fc2: Linear,
+    },
+    Cnn {
+        norm: LayerNorm,
+        conv: Conv1d,
+        fc: Linear,
+    },
 }
 
 impl AblationBlock {
@@ -25,7 +33,9 @@ impl AblationBlock {
             AblationBlock::Cnn { norm, conv, fc } => {
                 // Padded steps are zeroed before the convolution so they don't leak.
                 let h = norm.forward(x)?.broadcast_mul(&mask.reshape((n, s, 1))?)?;
-                let h = conv.forward(&h.transpose(1, 2)?.contiguous()?)?.transpose(1, 2)?;
+                let h = conv
+                    .forward(&h.transpose(1, 2)?.contiguous()?)?
+                    .transpose(1, 2)?;
                 x + fc.forward(&h.gelu()?)?
             }
         }
@@ -47,12 +57,19 @@ pub struct SequenceEncoder {
 }
 
 impl SequenceEncoder {
-    pub fn new(cfg: &ModelConfig, input_features: usize, sequence: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        cfg: &ModelConfig,
+        input_features: usize,
+        sequence: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let d = cfg.d_model;
         let blocks = match cfg.encoder {
             EncoderKind::Gmlp => Blocks::Gmlp(
                 (0..cfg.gmlp_depth)
-                    .map(|i| GmlpBlock::new(d, cfg.gmlp_ffn, sequence, vb.pp(format!("blocks.{i}"))))
+                    .map(|i| {
+                        GmlpBlock::new(d, cfg.gmlp_ffn, sequence, vb.pp(format!("blocks.{i}")))
+                    })
                     .collect::<Result<_>>()?,
             ),
             EncoderKind::Mlp => Blocks::Ablation(
@@ -71,7 +88,10 @@ impl SequenceEncoder {
                 (0..cfg.gmlp_depth)
                     .map(|i| {
                         let vb = vb.pp(format!("blocks.{i}"));
-                        let conv_cfg = Conv1dConfig { padding: 1, ..Default::default() };
+                        let conv_cfg = Conv1dConfig {
+                            padding: 1,
+                            ..Default::default()
+                        };
                         Ok(AblationBlock::Cnn {
                             norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
                             conv: conv1d(d, cfg.gmlp_ffn, 3, conv_cfg, vb.pp("conv"))?,

@@ -20,7 +20,10 @@ pub struct Shapes {
 impl Shapes {
     /// The SPEC latency shapes: B = 32 neighbours, L = 128 polylines.
     pub fn spec() -> Self {
-        Self { neighbors: 32, polylines: 128 }
+        Self {
+            neighbors: 32,
+            polylines: 128,
+        }
     }
 }
 
@@ -35,7 +38,12 @@ fn encoder_macs(cfg: &ModelConfig, sequence: usize, input: usize) -> u64 {
 }
 
 fn attention_macs(cfg: &ModelConfig, queries: usize, keys: usize) -> u64 {
-    let (q, k, d, f) = (queries as u64, keys as u64, cfg.d_model as u64, cfg.attention_ffn as u64);
+    let (q, k, d, f) = (
+        queries as u64,
+        keys as u64,
+        cfg.d_model as u64,
+        cfg.attention_ffn as u64,
+    );
     q * d * d + 2 * k * d * d + 2 * q * k * d + q * d * d + 2 * q * d * f
 }
 

@@ -42,10 +42,15 @@ impl SpatialGatingUnit {
             candle_core::bail!("spatial gating expects width {}, got {width}", 2 * self.ffn);
         }
         let u = z.narrow(D::Minus1, 0, self.ffn)?;
-        let v = self.norm.forward(&z.narrow(D::Minus1, self.ffn, self.ffn)?)?;
+        let v = self
+            .norm
+            .forward(&z.narrow(D::Minus1, self.ffn, self.ffn)?)?;
         let v = v.broadcast_mul(&mask.reshape((n, s, 1))?)?;
         // One batched matmul: (N·D_ffn, S) × (S, S)ᵀ mixes along the sequence.
-        let v_t = v.transpose(1, 2)?.contiguous()?.reshape((n * self.ffn, s))?;
+        let v_t = v
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((n * self.ffn, s))?;
         let mixed = v_t.matmul(&self.spatial_weight.t()?)?;
         let mixed = mixed
             .reshape((n, self.ffn, s))?

@@ -18,7 +18,10 @@ pub fn draw_subsets(k: usize, m: usize, n: usize, seed: u64) -> Vec<Vec<u32>> {
     let mut rng = StdRng::seed_from_u64(seed);
     (0..n)
         .map(|_| {
-            let mut subset: Vec<u32> = sample(&mut rng, k, m).into_iter().map(|i| i as u32).collect();
+            let mut subset: Vec<u32> = sample(&mut rng, k, m)
+                .into_iter()
+                .map(|i| i as u32)
+                .collect();
             subset.sort_unstable();
             subset
         })
@@ -95,13 +98,17 @@ impl HydraHeads {
             let rows = head.norm.forward(&aip.index_select(&head.subset, 1)?)?;
             let m = head.subset.dims1()?;
             let hidden = head.hidden.forward(&rows)?.gelu()?;
-            let out = head
-                .trajectory
-                .forward(&hidden)?
-                .reshape((a, m, head.horizon, head.values_per_step))?;
+            let out = head.trajectory.forward(&hidden)?.reshape((
+                a,
+                m,
+                head.horizon,
+                head.values_per_step,
+            ))?;
             means.push((out.narrow(3, 0, 2)? * head.output_scale)?);
             scales.push(out.narrow(3, 2, head.values_per_step - 2)?);
-            let logit = head.logit.forward(&head.logit_hidden.forward(&rows)?.gelu()?)?;
+            let logit = head
+                .logit
+                .forward(&head.logit_hidden.forward(&rows)?.gelu()?)?;
             logits.push(logit.reshape((a, m))?);
         }
         Ok(HydraOutput {

@@ -41,7 +41,9 @@ fn one_hot(indices: &Tensor, n: usize) -> Result<Tensor> {
     let range = Tensor::arange(0u32, n as u32, indices.device())?;
     let mut shape = vec![1; indices.rank() - 1];
     shape.push(n);
-    indices.broadcast_eq(&range.reshape(shape)?)?.to_dtype(DType::F32)
+    indices
+        .broadcast_eq(&range.reshape(shape)?)?
+        .to_dtype(DType::F32)
 }
 
 /// Smooth L1 with β = 1, element-wise.
@@ -58,7 +60,12 @@ pub fn bounded_log_scale(raw: &Tensor) -> Result<Tensor> {
 }
 
 /// Per-step negative log-likelihood (A, N, M, H) of `target` (A, H, 2).
-pub fn step_nll(means: &Tensor, scales: &Tensor, target: &Tensor, distribution: OutputDistribution) -> Result<Tensor> {
+pub fn step_nll(
+    means: &Tensor,
+    scales: &Tensor,
+    target: &Tensor,
+    distribution: OutputDistribution,
+) -> Result<Tensor> {
     let (a, _n, _m, h, _two) = means.dims5()?;
     let diff = target.reshape((a, 1, 1, h, 2))?.broadcast_sub(means)?;
     let dx = diff.narrow(4, 0, 1)?.squeeze(4)?;
@@ -87,14 +94,20 @@ pub fn step_nll(means: &Tensor, scales: &Tensor, target: &Tensor, distribution: 
 }
 
 /// Computes the loss of `output` against the batch's ground-truth future.
-pub fn prophnet_loss(output: &ModelOutput, batch: &Batch, config: &ModelConfig) -> Result<LossParts> {
+pub fn prophnet_loss(
+    output: &ModelOutput,
+    batch: &Batch,
+    config: &ModelConfig,
+) -> Result<LossParts> {
     let (a, _n, m, h, _two) = output.means.dims5()?;
     let (_a, k, _two) = output.anchor_endpoints.dims3()?;
     let mask = &batch.future_mask; // (A, H)
     let future = &batch.future; // (A, H, 2)
-    // Endpoint = last known future step: argmax of mask · (1..H).
+                                // Endpoint = last known future step: argmax of mask · (1..H).
     let steps = Tensor::arange(1f32, h as f32 + 1.0, mask.device())?;
-    let last = mask.broadcast_mul(&steps.unsqueeze(0)?)?.argmax_keepdim(1)?; // (A, 1)
+    let last = mask
+        .broadcast_mul(&steps.unsqueeze(0)?)?
+        .argmax_keepdim(1)?; // (A, 1)
     let endpoint_hot = one_hot(&last, h)?; // (A, H)
     let gt_end = future.broadcast_mul(&endpoint_hot.unsqueeze(2)?)?.sum(1)?; // (A, 2)
     let known_steps = mask.sum(1)?; // (A)
@@ -106,17 +119,26 @@ pub fn prophnet_loss(output: &ModelOutput, batch: &Batch, config: &ModelConfig) 
         .means
         .broadcast_mul(&endpoint_hot.reshape((a, 1, 1, h, 1))?)?
         .sum(3)?; // (A, N, M, 2)
-    let end_dist = pred_end.broadcast_sub(&gt_end.reshape((a, 1, 1, 2))?)?.sqr()?.sum(D::Minus1)?;
+    let end_dist = pred_end
+        .broadcast_sub(&gt_end.reshape((a, 1, 1, 2))?)?
+        .sqr()?
+        .sum(D::Minus1)?;
     let positive = one_hot(&end_dist.argmin_keepdim(2)?, m)?; // (A, N, M)
 
-    let nll = step_nll(&output.means, &output.scales, future, config.output_distribution)?;
+    let nll = step_nll(
+        &output.means,
+        &output.scales,
+        future,
+        config.output_distribution,
+    )?;
     let nll = nll.broadcast_mul(&mask.reshape((a, 1, 1, h))?)?.sum(3)?; // (A, N, M)
     let nll = nll.broadcast_div(&known_steps.clamp(1f32, f32::MAX)?.reshape((a, 1, 1))?)?;
     let regression_per = (nll * &positive)?.sum(2)?; // (A, N)
-    let ce_per = (log_softmax(&output.logits, 2)? * &positive)?.sum(2)?.neg()?; // (A, N)
-    let per_sample = |x: &Tensor| -> Result<Tensor> {
-        x.sum(1)?.mul(&weight)?.sum_all()?.div(&weight_sum)
-    };
+    let ce_per = (log_softmax(&output.logits, 2)? * &positive)?
+        .sum(2)?
+        .neg()?; // (A, N)
+    let per_sample =
+        |x: &Tensor| -> Result<Tensor> { x.sum(1)?.mul(&weight)?.sum_all()?.div(&weight_sum) };
     let regression = per_sample(&regression_per)?;
     let classification = per_sample(&ce_per)?;
 
@@ -127,9 +149,21 @@ pub fn prophnet_loss(output: &ModelOutput, batch: &Batch, config: &ModelConfig) 
         .sqr()?
         .sum(D::Minus1)?; // (A, K)
     let closest = one_hot(&anchor_dist.argmin_keepdim(1)?, k)?; // (A, K)
-    let chosen = output.anchor_endpoints.broadcast_mul(&closest.unsqueeze(2)?)?.sum(1)?; // (A, 2)
-    let endpoint = smooth_l1(&(chosen - &gt_end)?)?.sum(1)?.mul(&weight)?.sum_all()?.div(&weight_sum)?;
+    let chosen = output
+        .anchor_endpoints
+        .broadcast_mul(&closest.unsqueeze(2)?)?
+        .sum(1)?; // (A, 2)
+    let endpoint = smooth_l1(&(chosen - &gt_end)?)?
+        .sum(1)?
+        .mul(&weight)?
+        .sum_all()?
+        .div(&weight_sum)?;
 
     let total = ((&regression + &classification)? + &endpoint)?;
-    Ok(LossParts { total, regression, classification, endpoint })
+    Ok(LossParts {
+        total,
+        regression,
+        classification,
+        endpoint,
+    })
 }

@@ -43,13 +43,22 @@ pub struct AgentPrediction {
 }
 
 /// Seeded initial values of parameter `name` (None: keep the constant init).
-fn seeded_values(name: &str, dims: &[usize], shapes: &std::collections::HashMap<String, Vec<usize>>, config: &ModelConfig) -> Option<Vec<f32>> {
+fn seeded_values(
+    name: &str,
+    dims: &[usize],
+    shapes: &std::collections::HashMap<String, Vec<usize>>,
+    config: &ModelConfig,
+) -> Option<Vec<f32>> {
     use rand::{Rng, SeedableRng};
     use rand_distr::StandardNormal;
     let count: usize = dims.iter().product();
     let seed = config.init_seed ^ prophnet_data::config::fnv1a(name.as_bytes());
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let mut normal = |std: f64| -> Vec<f32> { (0..count).map(|_| (rng.sample::<f64, _>(StandardNormal) * std) as f32).collect() };
+    let mut normal = |std: f64| -> Vec<f32> {
+        (0..count)
+            .map(|_| (rng.sample::<f64, _>(StandardNormal) * std) as f32)
+            .collect()
+    };
     let leaf = name.rsplit('.').next().unwrap_or(name);
     let is_norm = name.contains("norm.") || name.ends_with("norm");
     if name == "proposals.queries" {
@@ -64,7 +73,11 @@ fn seeded_values(name: &str, dims: &[usize], shapes: &std::collections::HashMap<
     if leaf == "spatial_weight" {
         let bound = 1e-3 / dims[0] as f64;
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        return Some((0..count).map(|_| rng.random_range(-bound..=bound) as f32).collect());
+        return Some(
+            (0..count)
+                .map(|_| rng.random_range(-bound..=bound) as f32)
+                .collect(),
+        );
     }
     if name.contains("embedding") {
         return Some(normal(1.0));
@@ -76,7 +89,11 @@ fn seeded_values(name: &str, dims: &[usize], shapes: &std::collections::HashMap<
             let weight = shapes.get(&format!("{}weight", &name[..name.len() - 4]))?;
             let bound = 1.0 / fan_in(weight).sqrt();
             let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-            Some((0..count).map(|_| rng.random_range(-bound..=bound) as f32).collect())
+            Some(
+                (0..count)
+                    .map(|_| rng.random_range(-bound..=bound) as f32)
+                    .collect(),
+            )
         }
         _ => None,
     }
@@ -113,20 +130,48 @@ pub struct ProphNet {
 impl ProphNet {
     /// Builds the network. `subsets` are the hydra subsets; `None` draws them from
     /// `config.hydra_seed` (a new model) — a loaded model passes the saved ones.
-    pub fn new(config: &ModelConfig, subsets: Option<Vec<Vec<u32>>>, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        config: &ModelConfig,
+        subsets: Option<Vec<Vec<u32>>>,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         config.validate().map_err(candle_core::Error::Msg)?;
         let d = config.d_model;
         let f = &config.features;
         let subsets = subsets.unwrap_or_else(|| {
-            draw_subsets(config.num_proposals, config.num_modes, config.num_hydra_heads, config.hydra_seed)
+            draw_subsets(
+                config.num_proposals,
+                config.num_modes,
+                config.num_hydra_heads,
+                config.hydra_seed,
+            )
         });
         Ok(Self {
             config: config.clone(),
-            history_encoder: SequenceEncoder::new(config, AGENT_FEATURES, f.history_steps, vb.pp("history_encoder"))?,
-            relation_encoder: SequenceEncoder::new(config, AGENT_FEATURES, f.history_steps, vb.pp("relation_encoder"))?,
-            road_encoder: SequenceEncoder::new(config, f.segment_features(), f.segments_per_polyline, vb.pp("road_encoder"))?,
+            history_encoder: SequenceEncoder::new(
+                config,
+                AGENT_FEATURES,
+                f.history_steps,
+                vb.pp("history_encoder"),
+            )?,
+            relation_encoder: SequenceEncoder::new(
+                config,
+                AGENT_FEATURES,
+                f.history_steps,
+                vb.pp("relation_encoder"),
+            )?,
+            road_encoder: SequenceEncoder::new(
+                config,
+                f.segment_features(),
+                f.segments_per_polyline,
+                vb.pp("road_encoder"),
+            )?,
             object_type_embedding: embedding(NUM_OBJECT_TYPES, d, vb.pp("object_type_embedding"))?,
-            polyline_kind_embedding: embedding(NUM_POLYLINE_KINDS, d, vb.pp("polyline_kind_embedding"))?,
+            polyline_kind_embedding: embedding(
+                NUM_POLYLINE_KINDS,
+                d,
+                vb.pp("polyline_kind_embedding"),
+            )?,
             lane_type_embedding: embedding(NUM_LANE_TYPES, d, vb.pp("lane_type_embedding"))?,
             mark_type_embedding: embedding(NUM_MARK_TYPES, d, vb.pp("mark_type_embedding"))?,
             intersection_embedding: embedding(2, d, vb.pp("intersection_embedding"))?,
@@ -146,8 +191,14 @@ impl ProphNet {
     pub fn new_trainable(config: &ModelConfig, varmap: &VarMap, device: &Device) -> Result<Self> {
         let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
         let model = Self::new(config, None, vb)?;
-        let vars = varmap.data().lock().map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
-        let shapes: std::collections::HashMap<String, Vec<usize>> = vars.iter().map(|(k, v)| (k.clone(), v.dims().to_vec())).collect();
+        let vars = varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
+        let shapes: std::collections::HashMap<String, Vec<usize>> = vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+            .collect();
         for (name, var) in vars.iter() {
             if let Some(values) = seeded_values(name, var.dims(), &shapes, config) {
                 var.set(&Tensor::from_vec(values, var.dims(), device)?)?;
@@ -172,7 +223,9 @@ impl ProphNet {
         let (_a, b, _t, _f) = batch.neighbors.dims4()?;
         let (_a, l, p, f) = batch.polylines.dims4()?;
         let d = self.config.d_model;
-        if t != self.config.features.history_steps || p != self.config.features.segments_per_polyline {
+        if t != self.config.features.history_steps
+            || p != self.config.features.segments_per_polyline
+        {
             candle_core::bail!(
                 "batch has T={t}, P={p} but the model expects T={}, P={}",
                 self.config.features.history_steps,
@@ -180,7 +233,9 @@ impl ProphNet {
             );
         }
         // G_hist: full encoding F_hist and compact encoding at t0.
-        let history_encoding = self.history_encoder.forward(&batch.history, &batch.history_mask)?;
+        let history_encoding = self
+            .history_encoder
+            .forward(&batch.history, &batch.history_mask)?;
         let history_compact = (history_encoding.narrow(1, t - 1, 1)?.squeeze(1)?
             + self.object_type_embedding.forward(&batch.target_types)?)?;
         // G_rela over all neighbours as one batch; compact = feature at t0.
@@ -194,22 +249,43 @@ impl ProphNet {
         let segment_mask = Tensor::ones((a * l, p), DType::F32, polylines.device())?;
         let road = self.road_encoder.forward(&polylines, &segment_mask)?;
         let road_compact = road.max(1)?.reshape((a, l, d))?;
-        let road_compact = (((road_compact + self.polyline_kind_embedding.forward(&batch.polyline_kinds)?)?
-            + self.lane_type_embedding.forward(&batch.polyline_lane_types)?)?
+        let road_compact = (((road_compact
+            + self
+                .polyline_kind_embedding
+                .forward(&batch.polyline_kinds)?)?
+            + self
+                .lane_type_embedding
+                .forward(&batch.polyline_lane_types)?)?
             + (self.mark_type_embedding.forward(&batch.polyline_marks)?
-                + self.intersection_embedding.forward(&batch.polyline_intersections)?)?)?;
-        let scene = Tensor::cat(&[history_compact.unsqueeze(1)?, relation_compact, road_compact], 1)?;
+                + self
+                    .intersection_embedding
+                    .forward(&batch.polyline_intersections)?)?)?;
+        let scene = Tensor::cat(
+            &[
+                history_compact.unsqueeze(1)?,
+                relation_compact,
+                road_compact,
+            ],
+            1,
+        )?;
         let target_valid = Tensor::ones((a, 1), DType::F32, scene.device())?;
-        let scene_mask = Tensor::cat(&[&target_valid, &batch.neighbor_valid, &batch.polyline_valid], 1)?;
+        let scene_mask = Tensor::cat(
+            &[&target_valid, &batch.neighbor_valid, &batch.polyline_valid],
+            1,
+        )?;
         Ok((history_encoding, scene, scene_mask))
     }
 
     /// Full forward pass. `train` enables dropout.
     pub fn forward_t(&self, batch: &Batch, train: bool) -> Result<ModelOutput> {
         let (history_encoding, scene, scene_mask) = self.encode(batch)?;
-        let proposals = self.proposals.forward(&history_encoding, &batch.history_mask, train)?;
+        let proposals = self
+            .proposals
+            .forward(&history_encoding, &batch.history_mask, train)?;
         let anchors = self.anchors.forward(&scene, &scene_mask, train)?;
-        let aip = self.fusion.forward(&proposals, &anchors.embeddings, train)?;
+        let aip = self
+            .fusion
+            .forward(&proposals, &anchors.embeddings, train)?;
         let hydra = self.hydra.forward(&aip)?;
         Ok(ModelOutput {
             means: hydra.means,
@@ -229,13 +305,17 @@ impl ProphNet {
         let (history_encoding, scene, scene_mask) = self.encode(batch)?;
         sync(&scene)?;
         let encoders = clock.elapsed().as_secs_f64();
-        let proposals = self.proposals.forward(&history_encoding, &batch.history_mask, false)?;
+        let proposals = self
+            .proposals
+            .forward(&history_encoding, &batch.history_mask, false)?;
         sync(&proposals)?;
         let after_proposals = clock.elapsed().as_secs_f64();
         let anchors = self.anchors.forward(&scene, &scene_mask, false)?;
         sync(&anchors.embeddings)?;
         let after_anchors = clock.elapsed().as_secs_f64();
-        let aip = self.fusion.forward(&proposals, &anchors.embeddings, false)?;
+        let aip = self
+            .fusion
+            .forward(&proposals, &anchors.embeddings, false)?;
         let hydra = self.hydra.forward(&aip)?;
         sync(&hydra.means)?;
         let after_heads = clock.elapsed().as_secs_f64();
@@ -273,8 +353,15 @@ impl ProphNet {
     pub fn decode(&self, output: &ModelOutput) -> Result<Vec<AgentPrediction>> {
         let (a, n, m, h, _two) = output.means.dims5()?;
         let probs = candle_nn::ops::softmax(&output.logits, D::Minus1)?;
-        let probs = (probs / n as f64)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-        let means = output.means.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let probs = (probs / n as f64)?
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let means = output
+            .means
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let per_agent = n * m;
         let keep = self.config.num_modes;
         let mut predictions = Vec::with_capacity(a);
@@ -282,7 +369,9 @@ impl ProphNet {
             let candidate_probs = &probs[agent * per_agent..(agent + 1) * per_agent];
             let trajectory = |c: usize| -> Vec<[f32; 2]> {
                 let base = (agent * per_agent + c) * h * 2;
-                (0..h).map(|s| [means[base + 2 * s], means[base + 2 * s + 1]]).collect()
+                (0..h)
+                    .map(|s| [means[base + 2 * s], means[base + 2 * s + 1]])
+                    .collect()
             };
             let endpoints: Vec<[f32; 2]> = (0..per_agent)
                 .map(|c| {
@@ -292,11 +381,20 @@ impl ProphNet {
                 .collect();
             let chosen = if n == 1 {
                 let mut order: Vec<usize> = (0..per_agent).collect();
-                order.sort_by(|&x, &y| candidate_probs[y].total_cmp(&candidate_probs[x]).then(x.cmp(&y)));
+                order.sort_by(|&x, &y| {
+                    candidate_probs[y]
+                        .total_cmp(&candidate_probs[x])
+                        .then(x.cmp(&y))
+                });
                 order.truncate(keep);
                 order
             } else {
-                nms_select(&endpoints, candidate_probs, keep, self.config.nms_threshold as f32)
+                nms_select(
+                    &endpoints,
+                    candidate_probs,
+                    keep,
+                    self.config.nms_threshold as f32,
+                )
             };
             let mut probabilities: Vec<f32> = chosen.iter().map(|&c| candidate_probs[c]).collect();
             renormalize(&mut probabilities);

@@ -5,10 +5,23 @@
 /// endpoint lies within `threshold` metres of an already kept one; when fewer than
 /// `m` survive, the most probable suppressed ones fill up. Returns indices in
 /// descending probability order of selection. Ties keep the earlier index.
-pub fn nms_select(endpoints: &[[f32; 2]], probabilities: &[f32], m: usize, threshold: f32) -> Vec<usize> {
-    assert_eq!(endpoints.len(), probabilities.len(), "one endpoint per probability");
+pub fn nms_select(
+    endpoints: &[[f32; 2]],
+    probabilities: &[f32],
+    m: usize,
+    threshold: f32,
+) -> Vec<usize> {
+    assert_eq!(
+        endpoints.len(),
+        probabilities.len(),
+        "one endpoint per probability"
+    );
     let mut order: Vec<usize> = (0..probabilities.len()).collect();
-    order.sort_by(|&a, &b| probabilities[b].total_cmp(&probabilities[a]).then(a.cmp(&b)));
+    order.sort_by(|&a, &b| {
+        probabilities[b]
+            .total_cmp(&probabilities[a])
+            .then(a.cmp(&b))
+    });
     let mut kept: Vec<usize> = Vec::with_capacity(m);
     let mut suppressed = Vec::new();
     let threshold2 = threshold * threshold;

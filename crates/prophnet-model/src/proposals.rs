@@ -4,8 +4,8 @@
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use rand::rngs::StdRng;
-use rand::SeedableRng;
 use rand::Rng;
+use rand::SeedableRng;
 use rand_distr::StandardNormal;
 
 use crate::attention::{key_padding_bias, AttentionLayer};
@@ -19,7 +19,9 @@ pub fn orthogonal_rows(rows: usize, cols: usize, seed: u64) -> Vec<f32> {
     let mut out = Vec::with_capacity(rows * cols);
     for r in 0..rows {
         let block_start = (r / cols) * cols;
-        let mut v: Vec<f64> = (0..cols).map(|_| rng.sample::<f64, _>(StandardNormal)).collect();
+        let mut v: Vec<f64> = (0..cols)
+            .map(|_| rng.sample::<f64, _>(StandardNormal))
+            .collect();
         for _pass in 0..2 {
             for b in &basis[block_start.min(basis.len())..] {
                 let dot: f64 = v.iter().zip(b).map(|(x, y)| x * y).sum();
@@ -47,23 +49,42 @@ impl ProposalGenerator {
         let init = match cfg.query_init {
             // Overwritten with orthonormal rows by `ProphNet::initialize`.
             QueryInit::Orthogonal => Init::Const(0.0),
-            QueryInit::Random => Init::Randn { mean: 0.0, stdev: 1.0 / (d as f64).sqrt() },
+            QueryInit::Random => Init::Randn {
+                mean: 0.0,
+                stdev: 1.0 / (d as f64).sqrt(),
+            },
         };
         let queries = vb.get_with_hints((k, d), "queries", init)?;
         let layers = (0..cfg.cross_attention_layers)
             .map(|i| {
-                AttentionLayer::new(d, cfg.attention_heads, cfg.attention_ffn, cfg.dropout, true, vb.pp(format!("layers.{i}")))
+                AttentionLayer::new(
+                    d,
+                    cfg.attention_heads,
+                    cfg.attention_ffn,
+                    cfg.dropout,
+                    true,
+                    vb.pp(format!("layers.{i}")),
+                )
             })
             .collect::<Result<_>>()?;
         Ok(Self { queries, layers })
     }
 
     /// `history_encoding`: F_hist (A, T, D), `history_mask`: (A, T) → E_prop (A, K, D).
-    pub fn forward(&self, history_encoding: &Tensor, history_mask: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        history_encoding: &Tensor,
+        history_mask: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
         let (a, _t, d) = history_encoding.dims3()?;
         let (k, _) = self.queries.dims2()?;
         let bias = key_padding_bias(history_mask)?;
-        let mut x = self.queries.unsqueeze(0)?.broadcast_as((a, k, d))?.contiguous()?;
+        let mut x = self
+            .queries
+            .unsqueeze(0)?
+            .broadcast_as((a, k, d))?
+            .contiguous()?;
         for layer in &self.layers {
             x = layer.forward(&x, Some(history_encoding), Some(&bias), train)?;
         }

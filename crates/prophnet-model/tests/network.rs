@@ -20,10 +20,18 @@ fn samples(config: &ModelConfig, scenes: u64) -> Vec<AgentSample> {
             let keep = features.history_steps + features.future_steps;
             let offset = 50 - features.history_steps;
             for track in &mut scenario.tracks {
-                track.states.retain(|s| s.timestep >= offset && s.timestep < offset + keep);
+                track
+                    .states
+                    .retain(|s| s.timestep >= offset && s.timestep < offset + keep);
                 track.states.iter_mut().for_each(|s| s.timestep -= offset);
             }
-            featurize_scenario(&scenario, &scene.map, &TargetSelection::FocalAndScored, &features).unwrap()
+            featurize_scenario(
+                &scenario,
+                &scene.map,
+                &TargetSelection::FocalAndScored,
+                &features,
+            )
+            .unwrap()
         })
         .collect()
 }
@@ -83,7 +91,13 @@ fn outputs(model: &ProphNet, batch: &Batch) -> Vec<f32> {
     let out = model.forward_t(batch, false).unwrap();
     let mut all = out.means.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     all.extend(out.logits.flatten_all().unwrap().to_vec1::<f32>().unwrap());
-    all.extend(out.anchor_endpoints.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    all.extend(
+        out.anchor_endpoints
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+    );
     all.extend(out.scales.flatten_all().unwrap().to_vec1::<f32>().unwrap());
     all
 }
@@ -113,18 +127,40 @@ fn padding_never_changes_outputs() {
     let batch = Batch::collate(&all, &config.features, &Device::Cpu).unwrap();
     let reference = outputs(&model, &batch);
     let mut changed = batch.clone();
-    changed.history = scramble(&batch.history, &batch.history_mask.to_dtype(DType::U8).unwrap());
-    changed.neighbors = scramble(&batch.neighbors, &batch.neighbor_mask.to_dtype(DType::U8).unwrap());
-    changed.polylines = scramble(&batch.polylines, &batch.polyline_valid.to_dtype(DType::U8).unwrap());
-    assert_ne!(changed.history.to_vec3::<f32>().unwrap(), batch.history.to_vec3::<f32>().unwrap());
+    changed.history = scramble(
+        &batch.history,
+        &batch.history_mask.to_dtype(DType::U8).unwrap(),
+    );
+    changed.neighbors = scramble(
+        &batch.neighbors,
+        &batch.neighbor_mask.to_dtype(DType::U8).unwrap(),
+    );
+    changed.polylines = scramble(
+        &batch.polylines,
+        &batch.polyline_valid.to_dtype(DType::U8).unwrap(),
+    );
+    assert_ne!(
+        changed.history.to_vec3::<f32>().unwrap(),
+        batch.history.to_vec3::<f32>().unwrap()
+    );
     let after = outputs(&model, &changed);
-    let max_diff = reference.iter().zip(&after).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-    assert!(max_diff < 1e-4, "padding leaked into the outputs: {max_diff}");
+    let max_diff = reference
+        .iter()
+        .zip(&after)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        max_diff < 1e-4,
+        "padding leaked into the outputs: {max_diff}"
+    );
     // And a real value does change them (the test can fail).
     let mut real = batch.clone();
     real.history = (&batch.history + 1.0).unwrap();
     let moved = outputs(&model, &real);
-    assert!(reference.iter().zip(&moved).any(|(a, b)| (a - b).abs() > 1e-3));
+    assert!(reference
+        .iter()
+        .zip(&moved)
+        .any(|(a, b)| (a - b).abs() > 1e-3));
 }
 
 #[test]
@@ -137,7 +173,17 @@ fn every_parameter_gets_a_gradient() {
     let data = varmap.data().lock().unwrap();
     let mut missing = Vec::new();
     for (name, var) in data.iter() {
-        let norm = grads.get(var.as_tensor()).map(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()).unwrap_or(0.0);
+        let norm = grads
+            .get(var.as_tensor())
+            .map(|g| {
+                g.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            })
+            .unwrap_or(0.0);
         if norm == 0.0 {
             missing.push(name.clone());
         }
@@ -149,9 +195,21 @@ fn every_parameter_gets_a_gradient() {
 fn overfits_a_fixed_batch() {
     let (config, varmap, model) = tiny();
     let batch = Batch::collate(&samples(&config, 2)[..4], &config.features, &Device::Cpu).unwrap();
-    let mut optimizer = candle_nn::AdamW::new(varmap.all_vars(), candle_nn::ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
+    let mut optimizer = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: 3e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     use candle_nn::Optimizer;
-    let first = prophnet_loss(&model.forward_t(&batch, true).unwrap(), &batch, &config).unwrap().total.to_scalar::<f32>().unwrap();
+    let first = prophnet_loss(&model.forward_t(&batch, true).unwrap(), &batch, &config)
+        .unwrap()
+        .total
+        .to_scalar::<f32>()
+        .unwrap();
     let mut last = first;
     for _ in 0..300 {
         let loss = prophnet_loss(&model.forward_t(&batch, true).unwrap(), &batch, &config).unwrap();
@@ -172,7 +230,9 @@ fn save_and_load_give_identical_outputs() {
     assert_eq!(outputs(&model, &batch), outputs(&loaded, &batch));
     // A corrupt weights file is a clear error.
     std::fs::write(dir.path().join("model.safetensors"), b"garbage").unwrap();
-    let err = load_model(dir.path(), &Device::Cpu).unwrap_err().to_string();
+    let err = load_model(dir.path(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("model.safetensors"), "{err}");
 }
 
@@ -182,18 +242,44 @@ fn ablations_build_and_run() {
     let base = ModelConfig::tiny();
     let batch = Batch::collate(&samples(&base, 1), &base.features, &Device::Cpu).unwrap();
     let variants = [
-        { let mut c = base.clone(); c.num_hydra_heads = 1; c },
-        { let mut c = base.clone(); c.fusion = FusionKind::Attention; c },
-        { let mut c = base.clone(); c.anchors = AnchorKind::Points; c },
-        { let mut c = base.clone(); c.encoder = EncoderKind::Mlp; c },
-        { let mut c = base.clone(); c.encoder = EncoderKind::Cnn1d; c },
-        { let mut c = base.clone(); c.query_init = QueryInit::Random; c },
+        {
+            let mut c = base.clone();
+            c.num_hydra_heads = 1;
+            c
+        },
+        {
+            let mut c = base.clone();
+            c.fusion = FusionKind::Attention;
+            c
+        },
+        {
+            let mut c = base.clone();
+            c.anchors = AnchorKind::Points;
+            c
+        },
+        {
+            let mut c = base.clone();
+            c.encoder = EncoderKind::Mlp;
+            c
+        },
+        {
+            let mut c = base.clone();
+            c.encoder = EncoderKind::Cnn1d;
+            c
+        },
+        {
+            let mut c = base.clone();
+            c.query_init = QueryInit::Random;
+            c
+        },
     ];
     for config in variants {
         let varmap = VarMap::new();
         let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
         let predictions = model.predict(&batch).unwrap();
-        assert!(predictions.iter().all(|p| (p.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-5));
+        assert!(predictions
+            .iter()
+            .all(|p| (p.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-5));
         let loss = prophnet_loss(&model.forward_t(&batch, true).unwrap(), &batch, &config).unwrap();
         assert!(loss.total.to_scalar::<f32>().unwrap().is_finite());
     }

@@ -49,7 +49,10 @@ impl Default for TrainConfig {
             epochs: 60,
             batch_size: 64,
             lr: 2e-4,
-            schedule: LrSchedule::Step { drop_epoch: 50, factor: 0.1 },
+            schedule: LrSchedule::Step {
+                drop_epoch: 50,
+                factor: 0.1,
+            },
             warmup_steps: 0,
             adam_beta1: 0.9,
             adam_beta2: 0.999,

@@ -13,7 +13,10 @@ pub enum TrainError {
     #[error(transparent)]
     Metrics(#[from] prophnet_metrics::MetricsError),
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: {message}")]
     Run { path: PathBuf, message: String },
     #[error("{0}")]
@@ -21,5 +24,8 @@ pub enum TrainError {
 }
 
 pub(crate) fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
-    move |source| TrainError::Io { path: path.to_path_buf(), source }
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }

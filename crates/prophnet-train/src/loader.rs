@@ -42,8 +42,12 @@ pub fn drop_elements(sample: &mut AgentSample, p: f64, rng: &mut StdRng) {
     if p <= 0.0 {
         return;
     }
-    let keep_neighbors: Vec<bool> = (0..sample.num_neighbors()).map(|_| !rng.random_bool(p)).collect();
-    let mut keep_polylines: Vec<bool> = (0..sample.num_polylines()).map(|_| !rng.random_bool(p)).collect();
+    let keep_neighbors: Vec<bool> = (0..sample.num_neighbors())
+        .map(|_| !rng.random_bool(p))
+        .collect();
+    let mut keep_polylines: Vec<bool> = (0..sample.num_polylines())
+        .map(|_| !rng.random_bool(p))
+        .collect();
     if !keep_polylines.iter().any(|k| *k) {
         if let Some(first) = keep_polylines.first_mut() {
             *first = true;
@@ -82,7 +86,9 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
             if index < plan.skip_batches {
                 return true;
             }
-            let mut rng = StdRng::seed_from_u64(plan.seed ^ ((plan.epoch as u64) << 32) ^ index as u64 ^ 0xA5A5);
+            let mut rng = StdRng::seed_from_u64(
+                plan.seed ^ ((plan.epoch as u64) << 32) ^ index as u64 ^ 0xA5A5,
+            );
             let mut samples = samples;
             for s in &mut samples {
                 drop_elements(s, plan.drop_prob, &mut rng);
@@ -93,7 +99,12 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
         for chunk in order.chunks(plan.chunk.max(1)) {
             let loaded: Result<Vec<Vec<AgentSample>>, TrainError> = chunk
                 .par_iter()
-                .map(|&i| dataset.load_scene(i).map(|(s, _)| s).map_err(TrainError::from))
+                .map(|&i| {
+                    dataset
+                        .load_scene(i)
+                        .map(|(s, _)| s)
+                        .map_err(TrainError::from)
+                })
                 .collect();
             let loaded = match loaded {
                 Ok(l) => l,
@@ -118,5 +129,8 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
             emit(std::mem::take(&mut pending), batch_index);
         }
     });
-    EpochLoader { batches: receiver, handle: Some(handle) }
+    EpochLoader {
+        batches: receiver,
+        handle: Some(handle),
+    }
 }

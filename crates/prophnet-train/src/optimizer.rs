@@ -20,12 +20,30 @@ pub struct Adam {
 
 impl Adam {
     pub fn new(varmap: &VarMap, beta1: f64, beta2: f64, eps: f64) -> Result<Self> {
-        let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
-        let mut vars: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
+        let mut vars: Vec<(String, Var)> =
+            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let first_moment = vars.iter().map(|(_, v)| v.zeros_like()).collect::<Result<_>>()?;
-        let second_moment = vars.iter().map(|(_, v)| v.zeros_like()).collect::<Result<_>>()?;
-        Ok(Self { vars, first_moment, second_moment, step: 0, beta1, beta2, eps })
+        let first_moment = vars
+            .iter()
+            .map(|(_, v)| v.zeros_like())
+            .collect::<Result<_>>()?;
+        let second_moment = vars
+            .iter()
+            .map(|(_, v)| v.zeros_like())
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            vars,
+            first_moment,
+            second_moment,
+            step: 0,
+            beta1,
+            beta2,
+            eps,
+        })
     }
 
     /// Global L2 norm of the gradients.
@@ -47,7 +65,9 @@ impl Adam {
         let correction1 = 1.0 - self.beta1.powi(t);
         let correction2 = 1.0 - self.beta2.powi(t);
         for (i, (_, var)) in self.vars.iter().enumerate() {
-            let Some(grad) = grads.get(var.as_tensor()) else { continue };
+            let Some(grad) = grads.get(var.as_tensor()) else {
+                continue;
+            };
             let grad = (grad * grad_scale)?;
             let m = ((&self.first_moment[i] * self.beta1)? + (&grad * (1.0 - self.beta1))?)?;
             let v = ((&self.second_moment[i] * self.beta2)? + (grad.sqr()? * (1.0 - self.beta2))?)?;
@@ -77,7 +97,10 @@ impl Adam {
     pub fn load(&mut self, path: &Path, device: &Device) -> Result<()> {
         let tensors = candle_core::safetensors::load(path, device)?;
         for (i, (name, _)) in self.vars.iter().enumerate() {
-            let (Some(m), Some(v)) = (tensors.get(&format!("m.{name}")), tensors.get(&format!("v.{name}"))) else {
+            let (Some(m), Some(v)) = (
+                tensors.get(&format!("m.{name}")),
+                tensors.get(&format!("v.{name}")),
+            ) else {
                 candle_core::bail!("optimizer state lacks `{name}`")
             };
             self.first_moment[i] = m.clone();

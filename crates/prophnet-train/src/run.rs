@@ -78,7 +78,14 @@ pub struct RunSummary {
     pub stop_reason: String,
 }
 
-fn save_checkpoint(run_dir: &Path, config: &ModelConfig, varmap: &VarMap, model: &ProphNet, optimizer: &Adam, state: &TrainerState) -> Result<(), TrainError> {
+fn save_checkpoint(
+    run_dir: &Path,
+    config: &ModelConfig,
+    varmap: &VarMap,
+    model: &ProphNet,
+    optimizer: &Adam,
+    state: &TrainerState,
+) -> Result<(), TrainError> {
     save_model(run_dir, config, varmap, model.hydra_subsets())?;
     let temp = run_dir.join(format!("{OPTIMIZER_FILE}.tmp"));
     optimizer.save(&temp)?;
@@ -90,13 +97,19 @@ fn save_checkpoint(run_dir: &Path, config: &ModelConfig, varmap: &VarMap, model:
 }
 
 fn append_line(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
-    let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(io(path))?;
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(io(path))?;
     writeln!(file, "{value}").map_err(io(path))
 }
 
 /// Drops log lines past `global_step` (steps redone after a resume).
 fn truncate_log(path: &Path, global_step: usize) -> Result<(), TrainError> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
     let kept: Vec<&str> = text
         .lines()
         .filter(|line| {
@@ -120,35 +133,68 @@ pub fn metrics_json(metrics: &DatasetMetrics) -> serde_json::Value {
 }
 
 /// Trains (or resumes when `run_dir` holds a trainer state and `resume` is set).
-pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainConfig, run_dir: &Path, resume: bool, device: &Device, show_progress: bool) -> Result<RunSummary, TrainError> {
+pub fn train(
+    data: &TrainData,
+    model_config: &ModelConfig,
+    train_config: &TrainConfig,
+    run_dir: &Path,
+    resume: bool,
+    device: &Device,
+    show_progress: bool,
+) -> Result<RunSummary, TrainError> {
     if data.train.is_empty() {
         return Err(TrainError::Config("the training split is empty".into()));
     }
     if data.train.config != model_config.features {
-        return Err(TrainError::Config("the dataset's feature config differs from the model's".into()));
+        return Err(TrainError::Config(
+            "the dataset's feature config differs from the model's".into(),
+        ));
     }
     std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
     let state_path = run_dir.join(STATE_FILE);
     let varmap = VarMap::new();
     let model = ProphNet::new_trainable(model_config, &varmap, device)?;
-    let mut optimizer = Adam::new(&varmap, train_config.adam_beta1, train_config.adam_beta2, train_config.adam_eps)?;
+    let mut optimizer = Adam::new(
+        &varmap,
+        train_config.adam_beta1,
+        train_config.adam_beta2,
+        train_config.adam_eps,
+    )?;
     let mut state = TrainerState::default();
     if resume && state_path.is_file() {
         let saved = load_config(run_dir)?;
         if &saved != model_config {
-            return Err(TrainError::Run { path: run_dir.join("config.json"), message: "the run was started with another model config".into() });
+            return Err(TrainError::Run {
+                path: run_dir.join("config.json"),
+                message: "the run was started with another model config".into(),
+            });
         }
         let text = std::fs::read_to_string(&state_path).map_err(io(&state_path))?;
-        state = serde_json::from_str(&text).map_err(|e| TrainError::Run { path: state_path.clone(), message: e.to_string() })?;
+        state = serde_json::from_str(&text).map_err(|e| TrainError::Run {
+            path: state_path.clone(),
+            message: e.to_string(),
+        })?;
         let subsets = load_into_varmap(run_dir, model_config, &varmap, device)?;
         if subsets != model.hydra_subsets() {
-            return Err(TrainError::Run { path: run_dir.to_path_buf(), message: "hydra subsets differ from the config's seed".into() });
+            return Err(TrainError::Run {
+                path: run_dir.to_path_buf(),
+                message: "hydra subsets differ from the config's seed".into(),
+            });
         }
-        optimizer.load(&run_dir.join(OPTIMIZER_FILE), device).map_err(|e| TrainError::Run { path: run_dir.join(OPTIMIZER_FILE), message: e.to_string() })?;
+        optimizer
+            .load(&run_dir.join(OPTIMIZER_FILE), device)
+            .map_err(|e| TrainError::Run {
+                path: run_dir.join(OPTIMIZER_FILE),
+                message: e.to_string(),
+            })?;
         optimizer.step = state.global_step;
         truncate_log(&run_dir.join(TRAIN_LOG), state.global_step)?;
     } else if state_path.is_file() {
-        return Err(TrainError::Run { path: run_dir.to_path_buf(), message: "holds a previous run; pass --resume to continue it or choose another --out".into() });
+        return Err(TrainError::Run {
+            path: run_dir.to_path_buf(),
+            message: "holds a previous run; pass --resume to continue it or choose another --out"
+                .into(),
+        });
     } else {
         let _ = std::fs::remove_file(run_dir.join(TRAIN_LOG));
         let _ = std::fs::remove_file(run_dir.join(VAL_LOG));
@@ -157,9 +203,23 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
     write_atomic(&run_dir.join(TRAIN_CONFIG_FILE), json.as_bytes())?;
     let parameters = prophnet_model::flops::parameter_count(&varmap);
 
-    let estimate = state.steps_per_epoch.unwrap_or_else(|| data.train_samples.unwrap_or(data.train.len()).div_ceil(train_config.batch_size).max(1));
-    let bar = if show_progress { ProgressBar::new((estimate * train_config.epochs) as u64) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("valid template"));
+    let estimate = state.steps_per_epoch.unwrap_or_else(|| {
+        data.train_samples
+            .unwrap_or(data.train.len())
+            .div_ceil(train_config.batch_size)
+            .max(1)
+    });
+    let bar = if show_progress {
+        ProgressBar::new((estimate * train_config.epochs) as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]",
+        )
+        .expect("valid template"),
+    );
     bar.set_position(state.global_step as u64);
 
     let session_start = Instant::now();
@@ -167,7 +227,10 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
     let session_samples_start = state.samples_seen;
     let mut stop_reason = "epochs".to_string();
     let mut final_val = None;
-    let validate = |model: &ProphNet, state: &mut TrainerState, varmap: &VarMap| -> Result<Option<DatasetMetrics>, TrainError> {
+    let validate = |model: &ProphNet,
+                    state: &mut TrainerState,
+                    varmap: &VarMap|
+     -> Result<Option<DatasetMetrics>, TrainError> {
         if data.val.is_empty() {
             return Ok(None);
         }
@@ -180,7 +243,12 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
         if let Some(b) = brier {
             if state.best_brier_min_fde_6.is_none_or(|best| b < best) {
                 state.best_brier_min_fde_6 = Some(b);
-                save_model(&run_dir.join("best"), model_config, varmap, model.hydra_subsets())?;
+                save_model(
+                    &run_dir.join("best"),
+                    model_config,
+                    varmap,
+                    model.hydra_subsets(),
+                )?;
             }
         }
         Ok(Some(metrics))
@@ -202,7 +270,11 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
         let mut epoch_batches = 0usize;
         for item in loader.batches.iter() {
             let (index, batch) = item?;
-            let batch = if device.is_cpu() { batch } else { batch.to_device(device)? };
+            let batch = if device.is_cpu() {
+                batch
+            } else {
+                batch.to_device(device)?
+            };
             let steps_per_epoch = state.steps_per_epoch.unwrap_or(estimate);
             let lr = train_config.lr_at(state.global_step, state.epoch, steps_per_epoch);
             let stats = train_step(&model, &mut optimizer, &batch, lr, train_config.grad_clip)?;
@@ -212,7 +284,8 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
             epoch_loss += f64::from(stats.loss);
             epoch_batches += 1;
             let elapsed = elapsed_before + session_start.elapsed().as_secs_f64();
-            let rate = (state.samples_seen - session_samples_start) as f64 / session_start.elapsed().as_secs_f64().max(1e-9);
+            let rate = (state.samples_seen - session_samples_start) as f64
+                / session_start.elapsed().as_secs_f64().max(1e-9);
             append_line(
                 &run_dir.join(TRAIN_LOG),
                 &serde_json::json!({
@@ -223,15 +296,32 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
                 }),
             )?;
             bar.set_position(state.global_step as u64);
-            bar.set_message(format!("epoch {} loss {:.3} lr {:.1e} {:.1} samples/s", state.epoch + 1, stats.loss, lr, rate));
+            bar.set_message(format!(
+                "epoch {} loss {:.3} lr {:.1e} {:.1} samples/s",
+                state.epoch + 1,
+                stats.loss,
+                lr,
+                rate
+            ));
             state.elapsed_seconds = elapsed;
-            if train_config.checkpoint_every > 0 && state.global_step % train_config.checkpoint_every == 0 {
+            if train_config.checkpoint_every > 0
+                && state.global_step % train_config.checkpoint_every == 0
+            {
                 save_checkpoint(run_dir, model_config, &varmap, &model, &optimizer, &state)?;
             }
-            let out_of_steps = train_config.max_steps.is_some_and(|m| state.global_step >= m);
-            let out_of_time = train_config.max_seconds.is_some_and(|m| session_start.elapsed().as_secs_f64() >= m);
+            let out_of_steps = train_config
+                .max_steps
+                .is_some_and(|m| state.global_step >= m);
+            let out_of_time = train_config
+                .max_seconds
+                .is_some_and(|m| session_start.elapsed().as_secs_f64() >= m);
             if out_of_steps || out_of_time {
-                stop_reason = if out_of_steps { "max_steps" } else { "max_seconds" }.to_string();
+                stop_reason = if out_of_steps {
+                    "max_steps"
+                } else {
+                    "max_seconds"
+                }
+                .to_string();
                 drop(loader);
                 final_val = validate(&model, &mut state, &varmap)?;
                 save_checkpoint(run_dir, model_config, &varmap, &model, &optimizer, &state)?;
@@ -246,7 +336,14 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
         let val = validate(&model, &mut state, &varmap)?;
         let val_text = val
             .as_ref()
-            .and_then(|m| m.by_k.get(&6).map(|v| format!(", val minFDE_6 {:.3} MR_6 {:.3} brier-minFDE_6 {:.3}", v.min_fde, v.miss_rate, v.brier_min_fde)))
+            .and_then(|m| {
+                m.by_k.get(&6).map(|v| {
+                    format!(
+                        ", val minFDE_6 {:.3} MR_6 {:.3} brier-minFDE_6 {:.3}",
+                        v.min_fde, v.miss_rate, v.brier_min_fde
+                    )
+                })
+            })
             .unwrap_or_default();
         let line = format!(
             "epoch {}/{}: {} steps, mean loss {:.4}, {:.1}s{}",
@@ -270,7 +367,8 @@ pub fn train(data: &TrainData, model_config: &ModelConfig, train_config: &TrainC
     bar.finish_and_clear();
     let session_seconds = session_start.elapsed().as_secs_f64();
     Ok(RunSummary {
-        samples_per_second: (state.samples_seen - session_samples_start) as f64 / session_seconds.max(1e-9),
+        samples_per_second: (state.samples_seen - session_samples_start) as f64
+            / session_seconds.max(1e-9),
         state,
         final_val,
         run_dir: run_dir.to_path_buf(),

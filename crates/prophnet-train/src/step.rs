@@ -19,16 +19,33 @@ pub struct StepStats {
 }
 
 /// Runs one optimizer step on `batch`.
-pub fn train_step(model: &ProphNet, optimizer: &mut Adam, batch: &Batch, lr: f64, grad_clip: f64) -> Result<StepStats> {
+pub fn train_step(
+    model: &ProphNet,
+    optimizer: &mut Adam,
+    batch: &Batch,
+    lr: f64,
+    grad_clip: f64,
+) -> Result<StepStats> {
     let output = model.forward_t(batch, true)?;
     let loss = prophnet_loss(&output, batch, &model.config)?;
     let grads = loss.total.backward()?;
     let grad_norm = optimizer.grad_norm(&grads)?;
-    let scale = if grad_clip > 0.0 && grad_norm > grad_clip { grad_clip / grad_norm } else { 1.0 };
+    let scale = if grad_clip > 0.0 && grad_norm > grad_clip {
+        grad_clip / grad_norm
+    } else {
+        1.0
+    };
     let [total, regression, classification, endpoint] = loss.values()?;
     if !total.is_finite() {
         candle_core::bail!("the loss became {total}");
     }
     optimizer.step(&grads, lr, scale)?;
-    Ok(StepStats { loss: total, regression, classification, endpoint, grad_norm, lr })
+    Ok(StepStats {
+        loss: total,
+        regression,
+        classification,
+        endpoint,
+        grad_norm,
+        lr,
+    })
 }

@@ -9,7 +9,12 @@ use prophnet_model::{AgentPrediction, ProphNet};
 use crate::error::TrainError;
 
 /// Runs the model over samples in batches of `batch_size`.
-pub fn predictions_for_samples(model: &ProphNet, samples: &[AgentSample], batch_size: usize, device: &Device) -> Result<Vec<AgentPrediction>, TrainError> {
+pub fn predictions_for_samples(
+    model: &ProphNet,
+    samples: &[AgentSample],
+    batch_size: usize,
+    device: &Device,
+) -> Result<Vec<AgentPrediction>, TrainError> {
     let mut out = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(batch_size.max(1)) {
         let batch = Batch::collate(chunk, &model.config.features, device)?;
@@ -20,15 +25,43 @@ pub fn predictions_for_samples(model: &ProphNet, samples: &[AgentSample], batch_
 
 /// minADE / minFDE / MR / brier-minFDE at k = 1 and 6 over the samples that have a
 /// complete future.
-pub fn evaluate_samples(model: &ProphNet, samples: &[AgentSample], batch_size: usize, device: &Device) -> Result<DatasetMetrics, TrainError> {
-    let complete: Vec<AgentSample> = samples.iter().filter(|s| s.future_mask.iter().all(|m| *m == 1)).cloned().collect();
+pub fn evaluate_samples(
+    model: &ProphNet,
+    samples: &[AgentSample],
+    batch_size: usize,
+    device: &Device,
+) -> Result<DatasetMetrics, TrainError> {
+    let complete: Vec<AgentSample> = samples
+        .iter()
+        .filter(|s| s.future_mask.iter().all(|m| *m == 1))
+        .cloned()
+        .collect();
     let predictions = predictions_for_samples(model, &complete, batch_size, device)?;
     let mut accumulator = MetricsAccumulator::new(&[1, 6]);
     for (sample, prediction) in complete.iter().zip(&predictions) {
-        let truth: Vec<[f64; 2]> = sample.future.chunks(2).map(|p| [f64::from(p[0]), f64::from(p[1])]).collect();
-        let trajectories: Vec<Vec<[f64; 2]>> = prediction.trajectories.iter().map(|t| t.iter().map(|p| [f64::from(p[0]), f64::from(p[1])]).collect()).collect();
-        let probabilities: Vec<f64> = prediction.probabilities.iter().map(|p| f64::from(*p)).collect();
-        let context = format!("scenario {}, track {}", sample.meta.scenario_id, sample.meta.track_id);
+        let truth: Vec<[f64; 2]> = sample
+            .future
+            .chunks(2)
+            .map(|p| [f64::from(p[0]), f64::from(p[1])])
+            .collect();
+        let trajectories: Vec<Vec<[f64; 2]>> = prediction
+            .trajectories
+            .iter()
+            .map(|t| {
+                t.iter()
+                    .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                    .collect()
+            })
+            .collect();
+        let probabilities: Vec<f64> = prediction
+            .probabilities
+            .iter()
+            .map(|p| f64::from(*p))
+            .collect();
+        let context = format!(
+            "scenario {}, track {}",
+            sample.meta.scenario_id, sample.meta.track_id
+        );
         accumulator.update(&trajectories, &probabilities, &truth, &context)?;
     }
     Ok(accumulator.compute())

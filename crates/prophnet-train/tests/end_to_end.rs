@@ -15,27 +15,73 @@ fn setup() -> (tempfile::TempDir, TrainData, ModelConfig, TrainConfig) {
     let dir = tempfile::tempdir().unwrap();
     let mut model = ModelConfig::tiny();
     model.features.include_scored_targets = true;
-    write_split(&dir.path().join("train"), 8, 5, &SynthConfig::default(), &|| {}).unwrap();
-    write_split(&dir.path().join("val"), 3, 500, &SynthConfig::default(), &|| {}).unwrap();
+    write_split(
+        &dir.path().join("train"),
+        8,
+        5,
+        &SynthConfig::default(),
+        &|| {},
+    )
+    .unwrap();
+    write_split(
+        &dir.path().join("val"),
+        3,
+        500,
+        &SynthConfig::default(),
+        &|| {},
+    )
+    .unwrap();
     let cache = dir.path().join("cache");
-    let train_set = SplitDataset::open(&dir.path().join("train"), model.features.clone(), TargetSelection::FocalAndScored, Some(&cache)).unwrap();
-    let val_set = SplitDataset::open(&dir.path().join("val"), model.features.clone(), TargetSelection::Focal, Some(&cache)).unwrap();
+    let train_set = SplitDataset::open(
+        &dir.path().join("train"),
+        model.features.clone(),
+        TargetSelection::FocalAndScored,
+        Some(&cache),
+    )
+    .unwrap();
+    let val_set = SplitDataset::open(
+        &dir.path().join("val"),
+        model.features.clone(),
+        TargetSelection::Focal,
+        Some(&cache),
+    )
+    .unwrap();
     let (val, _) = val_set.load_all(&|_| {}).unwrap();
     let config = TrainConfig {
         epochs: 100,
         batch_size: 8,
         lr: 3e-3,
-        schedule: LrSchedule::Step { drop_epoch: 50, factor: 0.1 },
+        schedule: LrSchedule::Step {
+            drop_epoch: 50,
+            factor: 0.1,
+        },
         max_steps: Some(24),
         checkpoint_every: 4,
         loader_chunk: 4,
         ..TrainConfig::default()
     };
-    (dir, TrainData { train: Arc::new(train_set), val, train_samples: None }, model, config)
+    (
+        dir,
+        TrainData {
+            train: Arc::new(train_set),
+            val,
+            train_samples: None,
+        },
+        model,
+        config,
+    )
 }
 
 fn losses(run: &std::path::Path) -> Vec<f64> {
-    std::fs::read_to_string(run.join("train_log.jsonl")).unwrap().lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"].as_f64().unwrap()).collect()
+    std::fs::read_to_string(run.join("train_log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect()
 }
 
 #[test]
@@ -49,7 +95,14 @@ fn train_checkpoint_resume() {
     let head: f64 = l[..4].iter().sum::<f64>() / 4.0;
     let tail: f64 = l[20..].iter().sum::<f64>() / 4.0;
     assert!(tail < head * 0.8, "loss did not fall: {head} → {tail}");
-    for file in ["config.json", "model.safetensors", "optimizer.safetensors", "trainer_state.json", "best/model.safetensors", "val_log.jsonl"] {
+    for file in [
+        "config.json",
+        "model.safetensors",
+        "optimizer.safetensors",
+        "trainer_state.json",
+        "best/model.safetensors",
+        "val_log.jsonl",
+    ] {
         assert!(full.join(file).is_file(), "{file} missing");
     }
     load_model(&full, &Device::Cpu).unwrap();
@@ -61,7 +114,10 @@ fn train_checkpoint_resume() {
     train(&data, &model, &first, &split, false, &Device::Cpu, false).unwrap();
     // Simulate the crash: roll the state back to the step-8 checkpoint by rerunning
     // from a copy made at that point is not possible here, so resume from step 10.
-    let err = train(&data, &model, &config, &split, false, &Device::Cpu, false).err().unwrap().to_string();
+    let err = train(&data, &model, &config, &split, false, &Device::Cpu, false)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("--resume"), "{err}");
     let la = losses(&full);
     let resumed = train(&data, &model, &config, &split, true, &Device::Cpu, false).unwrap();
@@ -71,9 +127,21 @@ fn train_checkpoint_resume() {
     assert_eq!(la, lb, "the resumed run's losses differ");
     let a = std::fs::read(full.join("model.safetensors")).unwrap();
     let b = std::fs::read(split.join("model.safetensors")).unwrap();
-    let (ta, tb) = (candle_core::safetensors::load_buffer(&a, &Device::Cpu).unwrap(), candle_core::safetensors::load_buffer(&b, &Device::Cpu).unwrap());
+    let (ta, tb) = (
+        candle_core::safetensors::load_buffer(&a, &Device::Cpu).unwrap(),
+        candle_core::safetensors::load_buffer(&b, &Device::Cpu).unwrap(),
+    );
     for (name, x) in &ta {
-        let diff = (x - &tb[name]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap_or(0.0);
+        let diff = (x - &tb[name])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap_or(0.0);
         assert!(diff < 1e-4, "{name} differs by {diff} after resume");
     }
 }

@@ -1,0 +1,295 @@
+//! The command line as a user runs it: on the real fixture and synthetic scenes,
+//! and with bad input (clear error, non-zero exit, no partial output).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_prophnet-cli"))
+}
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures/av2/0a1e6f0a-1817-4a98-b02e-db8c9327d151")
+}
+
+fn parquet() -> PathBuf {
+    fixture().join("scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet")
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("the binary runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(
+        out.status.success(),
+        "{args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn fails(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(!out.status.success(), "{args:?} should fail");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    stderr
+}
+
+fn json_line(text: &str) -> serde_json::Value {
+    serde_json::from_str(
+        text.lines()
+            .rev()
+            .find(|l| l.starts_with('{'))
+            .expect("a JSON line"),
+    )
+    .unwrap()
+}
+
+#[test]
+fn inspect_the_real_fixture() {
+    let v = json_line(&ok(&["inspect", fixture().to_str().unwrap(), "--json"]));
+    assert_eq!(v["scenario_id"], "0a1e6f0a-1817-4a98-b02e-db8c9327d151");
+    assert_eq!(v["city"], "austin");
+    assert_eq!(v["focal_track_id"], "138951");
+    assert_eq!(v["num_tracks"], 58);
+    assert_eq!(v["num_lane_segments"], 71);
+    assert_eq!(v["num_crosswalks"], 6);
+    assert_eq!(v["object_types"]["vehicle"], 32);
+    let f = json_line(&ok(&[
+        "inspect",
+        parquet().to_str().unwrap(),
+        "--features",
+        "--json",
+    ]));
+    assert_eq!(f["history"]["shape"], serde_json::json!([50, 6]));
+    assert_eq!(f["future"]["shape"], serde_json::json!([60, 2]));
+    assert_eq!(f["track_id"], "138951");
+}
+
+#[test]
+fn predict_evaluate_and_plot_with_baselines() {
+    let dir = tempfile::tempdir().unwrap();
+    let sub = dir.path().join("sub.parquet");
+    let svg = dir.path().join("scene.svg");
+    let out = ok(&[
+        "predict",
+        parquet().to_str().unwrap(),
+        "--model",
+        "constant-velocity",
+        "--out",
+        sub.to_str().unwrap(),
+        "--plot",
+        svg.to_str().unwrap(),
+    ]);
+    assert!(
+        out.contains("track 138951") && out.contains("probabilities sum to 1.000000"),
+        "{out}"
+    );
+    assert!(std::fs::read_to_string(&svg).unwrap().starts_with("<svg"));
+    let v = json_line(&ok(&[
+        "evaluate",
+        "--data",
+        fixture().parent().unwrap().to_str().unwrap(),
+        "--submission",
+        sub.to_str().unwrap(),
+        "--json",
+    ]));
+    for key in [
+        "minADE_1",
+        "minFDE_1",
+        "MR_1",
+        "brier_minFDE_1",
+        "minADE_6",
+        "minFDE_6",
+        "MR_6",
+        "brier_minFDE_6",
+        "count",
+    ] {
+        assert!(v.get(key).is_some(), "{key} missing from {v}");
+    }
+    assert_eq!(v["count"], 1);
+    // Constant velocity is a single mode: k = 1 and k = 6 agree, brier = minFDE.
+    assert_eq!(v["minFDE_1"], v["minFDE_6"]);
+    assert_eq!(v["brier_minFDE_6"], v["minFDE_6"]);
+    // JSON output and a lane-following forecast go through the same path.
+    let json = dir.path().join("sub.json");
+    ok(&[
+        "predict",
+        fixture().to_str().unwrap(),
+        "--model",
+        "lane-following",
+        "--out",
+        json.to_str().unwrap(),
+    ]);
+    let v = json_line(&ok(&[
+        "evaluate",
+        "--data",
+        fixture().to_str().unwrap(),
+        "--submission",
+        json.to_str().unwrap(),
+        "--json",
+    ]));
+    assert_eq!(v["count"], 1);
+    let pictures = dir.path().join("pictures");
+    ok(&[
+        "plot",
+        "--data",
+        fixture().to_str().unwrap(),
+        "--submission",
+        sub.to_str().unwrap(),
+        "--out",
+        pictures.to_str().unwrap(),
+    ]);
+    assert!(pictures
+        .join("0a1e6f0a-1817-4a98-b02e-db8c9327d151.svg")
+        .is_file());
+}
+
+#[test]
+fn synthetic_split_in_batch_mode() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("syn");
+    ok(&[
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--scenes",
+        "5",
+        "--seed",
+        "3",
+        "--split-val",
+        "2",
+    ]);
+    let sub = dir.path().join("cv.parquet");
+    let out = ok(&[
+        "predict",
+        data.join("train").to_str().unwrap(),
+        "--model",
+        "constant-velocity",
+        "--multi-agent",
+        "--out",
+        sub.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(out.contains("scenes/s"), "{out}");
+    let v = json_line(&ok(&[
+        "evaluate",
+        "--data",
+        data.join("train").to_str().unwrap(),
+        "--submission",
+        sub.to_str().unwrap(),
+        "--multi-agent",
+        "--json",
+    ]));
+    assert_eq!(v["count"], 5);
+    assert!(v["avgMinFDE_6"].as_f64().unwrap() > 0.0);
+    // A scenario without prediction is reported unless --allow-missing.
+    let single = dir.path().join("one.parquet");
+    ok(&[
+        "predict",
+        data.join("val").to_str().unwrap(),
+        "--model",
+        "constant-velocity",
+        "--out",
+        single.to_str().unwrap(),
+        "--quiet",
+    ]);
+    let err = fails(&[
+        "evaluate",
+        "--data",
+        data.join("train").to_str().unwrap(),
+        "--submission",
+        single.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("no prediction") && err.contains("--allow-missing"),
+        "{err}"
+    );
+}
+
+#[test]
+fn bad_input_is_a_clear_error_without_partial_files() {
+    let dir = tempfile::tempdir().unwrap();
+    // Missing map.
+    let scene = dir.path().join("scene");
+    std::fs::create_dir_all(&scene).unwrap();
+    std::fs::copy(parquet(), scene.join("scenario_x.parquet")).unwrap();
+    let out_file = dir.path().join("out.parquet");
+    let err = fails(&[
+        "predict",
+        scene.join("scenario_x.parquet").to_str().unwrap(),
+        "--model",
+        "constant-velocity",
+        "--out",
+        out_file.to_str().unwrap(),
+    ]);
+    assert!(err.contains("no map file"), "{err}");
+    assert!(!out_file.exists());
+    // Output in a missing folder.
+    let err = fails(&[
+        "predict",
+        parquet().to_str().unwrap(),
+        "--model",
+        "constant-velocity",
+        "--out",
+        dir.path().join("nope/out.parquet").to_str().unwrap(),
+    ]);
+    assert!(err.contains("does not exist"), "{err}");
+    // Unreadable checkpoint.
+    let bad = dir.path().join("ckpt");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::write(bad.join("config.json"), "{}").unwrap();
+    std::fs::write(bad.join("model.safetensors"), "junk").unwrap();
+    let err = fails(&[
+        "predict",
+        parquet().to_str().unwrap(),
+        "--checkpoint",
+        bad.to_str().unwrap(),
+    ]);
+    assert!(err.contains("model.safetensors"), "{err}");
+    // A checkpoint whose horizon does not fit a submission.
+    let mut tiny = serde_json::to_value(prophnet_model_config_tiny()).unwrap();
+    tiny["features"]["future_steps"] = serde_json::json!(12);
+    std::fs::write(bad.join("config.json"), tiny.to_string()).unwrap();
+    let err = fails(&[
+        "predict",
+        parquet().to_str().unwrap(),
+        "--checkpoint",
+        bad.to_str().unwrap(),
+        "--out",
+        out_file.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("model.safetensors") || err.contains("60"),
+        "{err}"
+    );
+    assert!(!out_file.exists());
+    // Truncated parquet.
+    let bytes = std::fs::read(parquet()).unwrap();
+    std::fs::write(scene.join("scenario_x.parquet"), &bytes[..1000]).unwrap();
+    std::fs::copy(
+        fixture().join("log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json"),
+        scene.join("log_map_archive_x.json"),
+    )
+    .unwrap();
+    let err = fails(&["inspect", scene.to_str().unwrap()]);
+    assert!(err.contains("scenario_x.parquet"), "{err}");
+    // Empty split folder.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    assert!(fails(&[
+        "predict",
+        empty.to_str().unwrap(),
+        "--model",
+        "constant-velocity"
+    ])
+    .contains("no scenario parquet"));
+}
+
+fn prophnet_model_config_tiny() -> serde_json::Value {
+    serde_json::json!({"d_model": 16, "attention_heads": 2})
+}
