@@ -65,6 +65,17 @@ impl OutputDistribution {
     }
 }
 
+/// What trajectory means are relative to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrajectoryPrior {
+    /// Means are absolute positions in the agent frame.
+    None,
+    /// Means are offsets from the constant-velocity extrapolation of the t0
+    /// velocity (and so are the anchor endpoints): the heads learn corrections.
+    ConstantVelocity,
+}
+
 /// The whole model configuration, saved as `config.json` beside `model.safetensors`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -107,6 +118,7 @@ pub struct ModelConfig {
     /// Trajectory means are the head's raw outputs times this (metres per unit), so
     /// a freshly initialised head covers realistic distances.
     pub output_scale: f64,
+    pub trajectory_prior: TrajectoryPrior,
 }
 
 impl Default for ModelConfig {
@@ -141,18 +153,21 @@ impl ModelConfig {
             query_init: QueryInit::Orthogonal,
             output_distribution: OutputDistribution::Gaussian,
             output_scale: 10.0,
+            trajectory_prior: TrajectoryPrior::None,
         }
     }
 
-    /// A small model for CPU training demos (D = 64, B_max = 16, L_max = 64).
+    /// A small model for CPU training demos (D = 64, B_max = 8, L_max = 48, means
+    /// relative to constant velocity).
     pub fn small() -> Self {
         let mut c = Self::paper();
         c.d_model = 64;
         c.attention_heads = 4;
         c.gmlp_ffn = 64;
         c.attention_ffn = 128;
-        c.features.max_neighbors = 16;
-        c.features.max_polylines = 64;
+        c.features.max_neighbors = 8;
+        c.features.max_polylines = 48;
+        c.trajectory_prior = TrajectoryPrior::ConstantVelocity;
         c.features.include_scored_targets = true;
         c.dropout = 0.0;
         c

@@ -10,7 +10,7 @@ use prophnet_data::Batch;
 
 use crate::aip::AipFusion;
 use crate::anchors::AnchorLearner;
-use crate::config::{ModelConfig, QueryInit};
+use crate::config::{ModelConfig, QueryInit, TrajectoryPrior};
 use crate::encoder::SequenceEncoder;
 use crate::hydra::{draw_subsets, HydraHeads};
 use crate::nms::{nms_select, renormalize};
@@ -287,14 +287,33 @@ impl ProphNet {
             .fusion
             .forward(&proposals, &anchors.embeddings, train)?;
         let hydra = self.hydra.forward(&aip)?;
+        let (means, anchor_endpoints) = self.apply_prior(batch, hydra.means, anchors.endpoints)?;
         Ok(ModelOutput {
-            means: hydra.means,
+            means,
             scales: hydra.scales,
             logits: hydra.logits,
-            anchor_endpoints: anchors.endpoints,
+            anchor_endpoints,
             proposals,
             anchors: anchors.embeddings,
         })
+    }
+
+    /// Adds the trajectory prior (if any) to means (A, N, M, H, 2) and anchor
+    /// endpoints (A, K, 2).
+    fn apply_prior(&self, batch: &Batch, means: Tensor, endpoints: Tensor) -> Result<(Tensor, Tensor)> {
+        match self.config.trajectory_prior {
+            TrajectoryPrior::None => Ok((means, endpoints)),
+            TrajectoryPrior::ConstantVelocity => {
+                let (a, t, _six) = batch.history.dims3()?;
+                let h = self.config.features.future_steps;
+                let velocity = batch.history.narrow(1, t - 1, 1)?.narrow(2, 2, 2)?; // (A, 1, 2)
+                let times = (Tensor::arange(1f32, h as f32 + 1.0, velocity.device())? * 0.1)?.reshape((1, h, 1))?;
+                let prior = velocity.broadcast_mul(&times)?; // (A, H, 2)
+                let means = means.broadcast_add(&prior.reshape((a, 1, 1, h, 2))?)?;
+                let endpoints = endpoints.broadcast_add(&prior.narrow(1, h - 1, 1)?)?;
+                Ok((means, endpoints))
+            }
+        }
     }
 
     /// Inference with wall-clock seconds per stage (for `prophnet-cli bench`):
@@ -317,13 +336,14 @@ impl ProphNet {
             .fusion
             .forward(&proposals, &anchors.embeddings, false)?;
         let hydra = self.hydra.forward(&aip)?;
-        sync(&hydra.means)?;
+        let (means, anchor_endpoints) = self.apply_prior(batch, hydra.means, anchors.endpoints)?;
+        sync(&means)?;
         let after_heads = clock.elapsed().as_secs_f64();
         let output = ModelOutput {
-            means: hydra.means,
+            means,
             scales: hydra.scales,
             logits: hydra.logits,
-            anchor_endpoints: anchors.endpoints,
+            anchor_endpoints,
             proposals,
             anchors: anchors.embeddings,
         };
