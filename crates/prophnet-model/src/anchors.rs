@@ -2,8 +2,10 @@
 //! anchor embeddings E_anch, and a linear head predicting one endpoint per anchor.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
+use crate::activation::FastGelu;
+use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 
 use crate::attention::{key_padding_bias, AttentionLayer};
@@ -13,11 +15,11 @@ use crate::config::{AnchorKind, ModelConfig};
 pub struct AnchorLearner {
     layers: Vec<AttentionLayer>,
     norm: LayerNorm,
-    anchor_hidden: Linear,
-    anchor_out: Linear,
-    endpoint_head: Linear,
+    anchor_hidden: Dense,
+    anchor_out: Dense,
+    endpoint_head: Dense,
     /// Re-embeds endpoints for the anchor-point ablation.
-    point_embed: Option<(Linear, Linear)>,
+    point_embed: Option<(Dense, Dense)>,
     k: usize,
     output_scale: f64,
 }
@@ -52,16 +54,16 @@ impl AnchorLearner {
         let point_embed = match cfg.anchors {
             AnchorKind::Embedding => None,
             AnchorKind::Points => Some((
-                linear(2, d, vb.pp("point_embed.fc1"))?,
-                linear(d, d, vb.pp("point_embed.fc2"))?,
+                dense(2, d, vb.pp("point_embed.fc1"))?,
+                dense(d, d, vb.pp("point_embed.fc2"))?,
             )),
         };
         Ok(Self {
             layers,
             norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
-            anchor_hidden: linear(d, d, vb.pp("anchor_mlp.fc1"))?,
-            anchor_out: linear(d, k * d, vb.pp("anchor_mlp.fc2"))?,
-            endpoint_head: linear(d, 2, vb.pp("endpoint_head"))?,
+            anchor_hidden: dense(d, d, vb.pp("anchor_mlp.fc1"))?,
+            anchor_out: dense(d, k * d, vb.pp("anchor_mlp.fc2"))?,
+            endpoint_head: dense(d, 2, vb.pp("endpoint_head"))?,
             point_embed,
             k,
             output_scale: cfg.output_scale,
@@ -78,18 +80,25 @@ impl AnchorLearner {
         let (a, _s, d) = scene.dims3()?;
         let bias = key_padding_bias(scene_mask)?;
         let mut x = scene.clone();
-        for layer in &self.layers {
+        // Only R_1 is read after the last layer: it runs for the target token alone
+        // (same result as the full layer at token 0, a third of the work).
+        let Some((last, rest)) = self.layers.split_last() else {
+            candle_core::bail!("anchor learning needs at least one self-attention layer")
+        };
+        for layer in rest {
             x = layer.forward(&x, None, Some(&bias), train)?;
         }
-        let target_token = self.norm.forward(&x.narrow(1, 0, 1)?.squeeze(1)?)?;
-        let hidden = self.anchor_hidden.forward(&target_token)?.gelu()?;
+        let first = last.forward_first(&x, Some(&bias), train)?;
+        let target_token = self.norm.forward_t(&first.squeeze(1)?, train)?;
+        let hidden = self.anchor_hidden.forward(&target_token)?.fast_gelu()?;
         let embeddings = self.anchor_out.forward(&hidden)?.reshape((a, self.k, d))?;
         let endpoints = (self.endpoint_head.forward(&embeddings)? * self.output_scale)?;
         let embeddings = match &self.point_embed {
             None => embeddings,
-            Some((fc1, fc2)) => {
-                fc2.forward(&fc1.forward(&(&endpoints / self.output_scale)?)?.gelu()?)?
-            }
+            Some((fc1, fc2)) => fc2.forward(
+                &fc1.forward(&(&endpoints / self.output_scale)?)?
+                    .fast_gelu()?,
+            )?,
         };
         Ok(AnchorOutput {
             embeddings,

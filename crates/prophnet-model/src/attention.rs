@@ -2,17 +2,19 @@
 //! layers built on it (self-attention over AcSR, cross-attention for proposals).
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{linear, Dropout, Linear, VarBuilder};
+use candle_nn::{Dropout, VarBuilder};
 
+use crate::activation::FastGelu;
+use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, softmax_last, LayerNorm};
 
 /// Multi-head scaled dot-product attention.
 #[derive(Debug, Clone)]
 pub struct MultiHeadAttention {
-    query: Linear,
-    key: Linear,
-    value: Linear,
-    output: Linear,
+    query: Dense,
+    key: Dense,
+    value: Dense,
+    output: Dense,
     heads: usize,
     head_dim: usize,
 }
@@ -26,10 +28,10 @@ pub fn key_padding_bias(key_mask: &Tensor) -> Result<Tensor> {
 impl MultiHeadAttention {
     pub fn new(d_model: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            query: linear(d_model, d_model, vb.pp("query"))?,
-            key: linear(d_model, d_model, vb.pp("key"))?,
-            value: linear(d_model, d_model, vb.pp("value"))?,
-            output: linear(d_model, d_model, vb.pp("output"))?,
+            query: dense(d_model, d_model, vb.pp("query"))?,
+            key: dense(d_model, d_model, vb.pp("key"))?,
+            value: dense(d_model, d_model, vb.pp("value"))?,
+            output: dense(d_model, d_model, vb.pp("output"))?,
             heads,
             head_dim: d_model / heads,
         })
@@ -49,6 +51,7 @@ impl MultiHeadAttention {
         queries: &Tensor,
         keys: &Tensor,
         bias: Option<&Tensor>,
+        train: bool,
     ) -> Result<Tensor> {
         let (n, s_q, d) = queries.dims3()?;
         let (_n, _s_k, _d) = keys.dims3()?;
@@ -59,31 +62,31 @@ impl MultiHeadAttention {
         if let Some(bias) = bias {
             scores = scores.broadcast_add(bias)?;
         }
-        let weights = softmax_last(&scores)?;
+        let weights = softmax_last(&scores, train)?;
         let context = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, s_q, d))?;
         self.output.forward(&context)
     }
 }
 
-/// Position-wise feed-forward: Linear → GELU → Linear.
+/// Position-wise feed-forward: Dense → GELU → Dense.
 #[derive(Debug, Clone)]
 pub struct FeedForward {
-    fc1: Linear,
-    fc2: Linear,
+    fc1: Dense,
+    fc2: Dense,
 }
 
 impl FeedForward {
     pub fn new(d_model: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            fc1: linear(d_model, hidden, vb.pp("fc1"))?,
-            fc2: linear(hidden, d_model, vb.pp("fc2"))?,
+            fc1: dense(d_model, hidden, vb.pp("fc1"))?,
+            fc2: dense(hidden, d_model, vb.pp("fc2"))?,
         })
     }
 }
 
 impl Module for FeedForward {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+        self.fc2.forward(&self.fc1.forward(x)?.fast_gelu()?)
     }
 }
 
@@ -132,17 +135,32 @@ impl AttentionLayer {
         train: bool,
     ) -> Result<Tensor> {
         let (_n, _s, _d) = x.dims3()?;
-        let q = self.query_norm.forward(x)?;
+        let q = self.query_norm.forward_t(x, train)?;
         let attended = match (context, &self.context_norm) {
             (Some(context), Some(norm)) => {
-                self.attention.forward(&q, &norm.forward(context)?, bias)?
+                self.attention
+                    .forward(&q, &norm.forward_t(context, train)?, bias, train)?
             }
-            (Some(context), None) => self.attention.forward(&q, context, bias)?,
-            (None, _) => self.attention.forward(&q, &q, bias)?,
+            (Some(context), None) => self.attention.forward(&q, context, bias, train)?,
+            (None, _) => self.attention.forward(&q, &q, bias, train)?,
         };
         let x = (x + self.dropout.forward(&attended, train)?)?;
-        let h = self.ffn.forward(&self.ffn_norm.forward(&x)?)?;
+        let h = self.ffn.forward(&self.ffn_norm.forward_t(&x, train)?)?;
         x + self.dropout.forward(&h, train)?
+    }
+}
+
+impl AttentionLayer {
+    /// A self-attention layer's output for the first token only: `x`: (N, S, D) →
+    /// (N, 1, D), equal to `forward(x, None, ..)` at token 0.
+    pub fn forward_first(&self, x: &Tensor, bias: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        let (_n, _s, _d) = x.dims3()?;
+        let normed = self.query_norm.forward_t(x, train)?;
+        let query = normed.narrow(1, 0, 1)?;
+        let attended = self.attention.forward(&query, &normed, bias, train)?;
+        let first = (x.narrow(1, 0, 1)? + self.dropout.forward(&attended, train)?)?;
+        let h = self.ffn.forward(&self.ffn_norm.forward_t(&first, train)?)?;
+        first + self.dropout.forward(&h, train)?
     }
 }
 

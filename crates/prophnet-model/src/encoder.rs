@@ -2,9 +2,11 @@
 //! gMLP blocks (or the MLP / 1-D CNN ablations), over a fixed-length sequence.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{conv1d, linear, Conv1d, Conv1dConfig, Linear, VarBuilder};
+use candle_nn::{conv1d, Conv1d, Conv1dConfig, VarBuilder};
 
+use crate::activation::FastGelu;
 use crate::config::{EncoderKind, ModelConfig};
+use crate::dense::{dense, Dense};
 use crate::gmlp::GmlpBlock;
 use crate::norm::{layer_norm, LayerNorm};
 
@@ -13,30 +15,32 @@ use crate::norm::{layer_norm, LayerNorm};
 enum AblationBlock {
     Mlp {
         norm: LayerNorm,
-        fc1: Linear,
-        fc2: Linear,
+        fc1: Dense,
+        fc2: Dense,
     },
     Cnn {
         norm: LayerNorm,
         conv: Conv1d,
-        fc: Linear,
+        fc: Dense,
     },
 }
 
 impl AblationBlock {
-    fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (n, s, _d) = x.dims3()?;
         match self {
             AblationBlock::Mlp { norm, fc1, fc2 } => {
-                x + fc2.forward(&fc1.forward(&norm.forward(x)?)?.gelu()?)?
+                x + fc2.forward(&fc1.forward(&norm.forward_t(x, train)?)?.fast_gelu()?)?
             }
             AblationBlock::Cnn { norm, conv, fc } => {
                 // Padded steps are zeroed before the convolution so they don't leak.
-                let h = norm.forward(x)?.broadcast_mul(&mask.reshape((n, s, 1))?)?;
+                let h = norm
+                    .forward_t(x, train)?
+                    .broadcast_mul(&mask.reshape((n, s, 1))?)?;
                 let h = conv
                     .forward(&h.transpose(1, 2)?.contiguous()?)?
                     .transpose(1, 2)?;
-                x + fc.forward(&h.gelu()?)?
+                x + fc.forward(&h.fast_gelu()?)?
             }
         }
     }
@@ -51,7 +55,7 @@ enum Blocks {
 /// Encodes (N, S, F_in) sequences to (N, S, D).
 #[derive(Debug, Clone)]
 pub struct SequenceEncoder {
-    input: Linear,
+    input: Dense,
     blocks: Blocks,
     norm: LayerNorm,
 }
@@ -78,8 +82,8 @@ impl SequenceEncoder {
                         let vb = vb.pp(format!("blocks.{i}"));
                         Ok(AblationBlock::Mlp {
                             norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
-                            fc1: linear(d, 2 * cfg.gmlp_ffn, vb.pp("fc1"))?,
-                            fc2: linear(2 * cfg.gmlp_ffn, d, vb.pp("fc2"))?,
+                            fc1: dense(d, 2 * cfg.gmlp_ffn, vb.pp("fc1"))?,
+                            fc2: dense(2 * cfg.gmlp_ffn, d, vb.pp("fc2"))?,
                         })
                     })
                     .collect::<Result<_>>()?,
@@ -95,35 +99,96 @@ impl SequenceEncoder {
                         Ok(AblationBlock::Cnn {
                             norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
                             conv: conv1d(d, cfg.gmlp_ffn, 3, conv_cfg, vb.pp("conv"))?,
-                            fc: linear(cfg.gmlp_ffn, d, vb.pp("fc"))?,
+                            fc: dense(cfg.gmlp_ffn, d, vb.pp("fc"))?,
                         })
                     })
                     .collect::<Result<_>>()?,
             ),
         };
         Ok(Self {
-            input: linear(input_features, d, vb.pp("input"))?,
+            input: dense(input_features, d, vb.pp("input"))?,
             blocks,
             norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
         })
     }
 
     /// `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D).
-    pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (_n, _s, _f) = x.dims3()?;
         let mut h = self.input.forward(x)?;
         match &self.blocks {
             Blocks::Gmlp(blocks) => {
                 for block in blocks {
-                    h = block.forward(&h, mask)?;
+                    h = block.forward(&h, mask, train)?;
                 }
             }
             Blocks::Ablation(blocks) => {
                 for block in blocks {
-                    h = block.forward(&h, mask)?;
+                    h = block.forward(&h, mask, train)?;
                 }
             }
         }
-        self.norm.forward(&h)
+        self.norm.forward_t(&h, train)
+    }
+
+    /// The encoding at position `at` only (the compact encoding at t0): `x`:
+    /// (N, S, F_in) → (N, D). Equal to `forward(..)` at `at`, but the last gMLP
+    /// block computes its output (channel projection, mixing, norm) for that one
+    /// position only.
+    pub fn forward_at(&self, x: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
+        let (_n, _s, _f) = x.dims3()?;
+        match &self.blocks {
+            Blocks::Gmlp(blocks) if !blocks.is_empty() => {
+                let mut h = self.input.forward(x)?;
+                let (last, rest) = blocks.split_last().expect("non-empty");
+                for block in rest {
+                    h = block.forward(&h, mask, train)?;
+                }
+                self.norm
+                    .forward_t(&last.forward_at(&h, mask, at, train)?, train)
+            }
+            _ => self.forward(x, mask, train)?.narrow(1, at, 1)?.squeeze(1),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor};
+    use candle_nn::{VarBuilder, VarMap};
+
+    use super::SequenceEncoder;
+    use crate::config::ModelConfig;
+
+    #[test]
+    fn forward_at_equals_full_forward_at_that_position() {
+        let mut cfg = ModelConfig::tiny();
+        cfg.gmlp_depth = 2;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let encoder = SequenceEncoder::new(&cfg, 6, 10, vb).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (5, 10, 6), &Device::Cpu).unwrap();
+        let mask = Tensor::ones((5, 10), DType::F32, &Device::Cpu).unwrap();
+        for train in [false, true] {
+            let full = encoder
+                .forward(&x, &mask, train)
+                .unwrap()
+                .narrow(1, 9, 1)
+                .unwrap()
+                .squeeze(1)
+                .unwrap();
+            let at = encoder.forward_at(&x, &mask, 9, train).unwrap();
+            let diff = (full - at)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-5, "{diff}");
+        }
     }
 }

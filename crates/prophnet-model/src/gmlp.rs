@@ -2,8 +2,10 @@
 //! unit: the uniform encoder of ProphNet's three input sources.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{linear, Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 
+use crate::activation::FastGelu;
+use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 
 /// Spatial gating unit: split z into (u, v), v ← LayerNorm(v), v ← W·v + b across
@@ -36,7 +38,7 @@ impl SpatialGatingUnit {
     }
 
     /// `z`: (N, S, 2·D_ffn), `mask`: (N, S) with 1 for valid steps → (N, S, D_ffn).
-    pub fn forward(&self, z: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    pub fn forward(&self, z: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (n, s, width) = z.dims3()?;
         if width != 2 * self.ffn {
             candle_core::bail!("spatial gating expects width {}, got {width}", 2 * self.ffn);
@@ -44,7 +46,7 @@ impl SpatialGatingUnit {
         let u = z.narrow(D::Minus1, 0, self.ffn)?;
         let v = self
             .norm
-            .forward(&z.narrow(D::Minus1, self.ffn, self.ffn)?)?;
+            .forward_t(&z.narrow(D::Minus1, self.ffn, self.ffn)?, train)?;
         let v = v.broadcast_mul(&mask.reshape((n, s, 1))?)?;
         // One batched matmul: (N·D_ffn, S) × (S, S)ᵀ mixes along the sequence.
         let v_t = v
@@ -60,30 +62,64 @@ impl SpatialGatingUnit {
     }
 }
 
+impl SpatialGatingUnit {
+    /// Like [`SpatialGatingUnit::forward`] but only for sequence position `at`:
+    /// `z`: (N, S, 2·D_ffn) → (N, D_ffn). One row of the spatial weight instead of
+    /// the whole S × S mixing.
+    pub fn forward_at(&self, z: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
+        let (n, s, _width) = z.dims3()?;
+        let u = z
+            .narrow(1, at, 1)?
+            .narrow(D::Minus1, 0, self.ffn)?
+            .squeeze(1)?;
+        let v = self
+            .norm
+            .forward_t(&z.narrow(D::Minus1, self.ffn, self.ffn)?, train)?;
+        let v = v.broadcast_mul(&mask.reshape((n, s, 1))?)?;
+        let row = self.spatial_weight.narrow(0, at, 1)?; // (1, S)
+        let mixed = row.broadcast_left(n)?.matmul(&v)?.squeeze(1)?; // (N, D_ffn)
+        let mixed = mixed.broadcast_add(&self.spatial_bias.narrow(0, at, 1)?)?;
+        u.mul(&mixed)
+    }
+}
+
 /// One pre-norm gMLP block: x + W_out(SGU(GELU(W_in(LayerNorm(x))))).
 #[derive(Debug, Clone)]
 pub struct GmlpBlock {
     norm: LayerNorm,
-    channel_in: Linear,
+    channel_in: Dense,
     gating: SpatialGatingUnit,
-    channel_out: Linear,
+    channel_out: Dense,
 }
 
 impl GmlpBlock {
     pub fn new(d_model: usize, ffn: usize, sequence: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             norm: layer_norm(d_model, 1e-5, vb.pp("norm"))?,
-            channel_in: linear(d_model, 2 * ffn, vb.pp("channel_in"))?,
+            channel_in: dense(d_model, 2 * ffn, vb.pp("channel_in"))?,
             gating: SpatialGatingUnit::new(sequence, ffn, vb.pp("gating"))?,
-            channel_out: linear(ffn, d_model, vb.pp("channel_out"))?,
+            channel_out: dense(ffn, d_model, vb.pp("channel_out"))?,
         })
     }
 
     /// `x`: (N, S, D), `mask`: (N, S) → (N, S, D).
-    pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (_n, _s, _d) = x.dims3()?;
-        let z = self.channel_in.forward(&self.norm.forward(x)?)?.gelu()?;
-        let gated = self.gating.forward(&z, mask)?;
+        let z = self
+            .channel_in
+            .forward(&self.norm.forward_t(x, train)?)?
+            .fast_gelu()?;
+        let gated = self.gating.forward(&z, mask, train)?;
         x + self.channel_out.forward(&gated)?
+    }
+
+    /// The block's output at position `at` only: `x`: (N, S, D) → (N, D).
+    pub fn forward_at(&self, x: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
+        let z = self
+            .channel_in
+            .forward(&self.norm.forward_t(x, train)?)?
+            .fast_gelu()?;
+        let gated = self.gating.forward_at(&z, mask, at, train)?;
+        x.narrow(1, at, 1)?.squeeze(1)? + self.channel_out.forward(&gated)?
     }
 }

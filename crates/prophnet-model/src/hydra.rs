@@ -3,8 +3,10 @@
 //! weights), mapping each embedding to a trajectory distribution and a mode logit.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
+use crate::activation::FastGelu;
+use crate::dense::{dense, dense_no_bias, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 use rand::rngs::StdRng;
 use rand::seq::index::sample;
@@ -32,10 +34,10 @@ pub fn draw_subsets(k: usize, m: usize, n: usize, seed: u64) -> Vec<Vec<u32>> {
 #[derive(Debug, Clone)]
 pub struct PredictionHead {
     norm: LayerNorm,
-    hidden: Linear,
-    trajectory: Linear,
-    logit_hidden: Linear,
-    logit: Linear,
+    hidden: Dense,
+    trajectory: Dense,
+    logit_hidden: Dense,
+    logit: Dense,
     /// (M) indices into the K AiP rows.
     subset: Tensor,
     horizon: usize,
@@ -74,10 +76,10 @@ impl HydraHeads {
                 let vb = vb.pp(format!("heads.{i}"));
                 Ok(PredictionHead {
                     norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
-                    hidden: linear(d, d, vb.pp("hidden"))?,
-                    trajectory: linear(d, h * values_per_step, vb.pp("trajectory"))?,
-                    logit_hidden: linear(d, d, vb.pp("logit_hidden"))?,
-                    logit: candle_nn::linear_no_bias(d, 1, vb.pp("logit"))?,
+                    hidden: dense(d, d, vb.pp("hidden"))?,
+                    trajectory: dense(d, h * values_per_step, vb.pp("trajectory"))?,
+                    logit_hidden: dense(d, d, vb.pp("logit_hidden"))?,
+                    logit: dense_no_bias(d, 1, vb.pp("logit"))?,
                     subset: Tensor::new(subset.as_slice(), vb.device())?,
                     horizon: h,
                     values_per_step,
@@ -89,15 +91,17 @@ impl HydraHeads {
     }
 
     /// `aip`: E_AiP (A, K, D) → outputs of every head.
-    pub fn forward(&self, aip: &Tensor) -> Result<HydraOutput> {
+    pub fn forward(&self, aip: &Tensor, train: bool) -> Result<HydraOutput> {
         let (a, _k, _d) = aip.dims3()?;
         let mut means = Vec::with_capacity(self.heads.len());
         let mut scales = Vec::with_capacity(self.heads.len());
         let mut logits = Vec::with_capacity(self.heads.len());
         for head in &self.heads {
-            let rows = head.norm.forward(&aip.index_select(&head.subset, 1)?)?;
+            let rows = head
+                .norm
+                .forward_t(&aip.index_select(&head.subset, 1)?, train)?;
             let m = head.subset.dims1()?;
-            let hidden = head.hidden.forward(&rows)?.gelu()?;
+            let hidden = head.hidden.forward(&rows)?.fast_gelu()?;
             let out = head.trajectory.forward(&hidden)?.reshape((
                 a,
                 m,
@@ -108,7 +112,7 @@ impl HydraHeads {
             scales.push(out.narrow(3, 2, head.values_per_step - 2)?);
             let logit = head
                 .logit
-                .forward(&head.logit_hidden.forward(&rows)?.gelu()?)?;
+                .forward(&head.logit_hidden.forward(&rows)?.fast_gelu()?)?;
             logits.push(logit.reshape((a, m))?);
         }
         Ok(HydraOutput {

@@ -12,12 +12,14 @@
 //! - [`nms`]: NMS ensembling down to M trajectories;
 //! - [`loss`]: hard-assigned NLL + mode CE + anchor smooth-L1.
 
+pub mod activation;
 pub mod aip;
 pub mod anchors;
 pub mod attention;
 pub mod baselines;
 pub mod checkpoint;
 pub mod config;
+pub mod dense;
 pub mod device;
 pub mod encoder;
 pub mod flops;

@@ -218,7 +218,7 @@ impl ProphNet {
     }
 
     /// Encoders and AcSR: returns (F_hist (A, T, D), S (A, 1+B+L, D), S mask (A, 1+B+L)).
-    pub fn encode(&self, batch: &Batch) -> Result<(Tensor, Tensor, Tensor)> {
+    pub fn encode(&self, batch: &Batch, train: bool) -> Result<(Tensor, Tensor, Tensor)> {
         let (a, t, _six) = batch.history.dims3()?;
         let (_a, b, _t, _f) = batch.neighbors.dims4()?;
         let (_a, l, p, f) = batch.polylines.dims4()?;
@@ -233,21 +233,25 @@ impl ProphNet {
             );
         }
         // G_hist: full encoding F_hist and compact encoding at t0.
-        let history_encoding = self
-            .history_encoder
-            .forward(&batch.history, &batch.history_mask)?;
+        let history_encoding =
+            self.history_encoder
+                .forward(&batch.history, &batch.history_mask, train)?;
         let history_compact = (history_encoding.narrow(1, t - 1, 1)?.squeeze(1)?
             + self.object_type_embedding.forward(&batch.target_types)?)?;
         // G_rela over all neighbours as one batch; compact = feature at t0.
         let neighbors = batch.neighbors.reshape((a * b, t, AGENT_FEATURES))?;
         let neighbor_mask = batch.neighbor_mask.reshape((a * b, t))?;
-        let relation = self.relation_encoder.forward(&neighbors, &neighbor_mask)?;
-        let relation_compact = (relation.narrow(1, t - 1, 1)?.reshape((a, b, d))?
+        let relation =
+            self.relation_encoder
+                .forward_at(&neighbors, &neighbor_mask, t - 1, train)?;
+        let relation_compact = (relation.reshape((a, b, d))?
             + self.object_type_embedding.forward(&batch.neighbor_types)?)?;
         // G_road over all polylines as one batch; compact = max-pool over segments.
         let polylines = batch.polylines.reshape((a * l, p, f))?;
         let segment_mask = Tensor::ones((a * l, p), DType::F32, polylines.device())?;
-        let road = self.road_encoder.forward(&polylines, &segment_mask)?;
+        let road = self
+            .road_encoder
+            .forward(&polylines, &segment_mask, train)?;
         let road_compact = road.max(1)?.reshape((a, l, d))?;
         let road_compact = (((road_compact
             + self
@@ -278,7 +282,7 @@ impl ProphNet {
 
     /// Full forward pass. `train` enables dropout.
     pub fn forward_t(&self, batch: &Batch, train: bool) -> Result<ModelOutput> {
-        let (history_encoding, scene, scene_mask) = self.encode(batch)?;
+        let (history_encoding, scene, scene_mask) = self.encode(batch, train)?;
         let proposals = self
             .proposals
             .forward(&history_encoding, &batch.history_mask, train)?;
@@ -286,7 +290,7 @@ impl ProphNet {
         let aip = self
             .fusion
             .forward(&proposals, &anchors.embeddings, train)?;
-        let hydra = self.hydra.forward(&aip)?;
+        let hydra = self.hydra.forward(&aip, train)?;
         let (means, anchor_endpoints) = self.apply_prior(batch, hydra.means, anchors.endpoints)?;
         Ok(ModelOutput {
             means,
@@ -300,14 +304,20 @@ impl ProphNet {
 
     /// Adds the trajectory prior (if any) to means (A, N, M, H, 2) and anchor
     /// endpoints (A, K, 2).
-    fn apply_prior(&self, batch: &Batch, means: Tensor, endpoints: Tensor) -> Result<(Tensor, Tensor)> {
+    fn apply_prior(
+        &self,
+        batch: &Batch,
+        means: Tensor,
+        endpoints: Tensor,
+    ) -> Result<(Tensor, Tensor)> {
         match self.config.trajectory_prior {
             TrajectoryPrior::None => Ok((means, endpoints)),
             TrajectoryPrior::ConstantVelocity => {
                 let (a, t, _six) = batch.history.dims3()?;
                 let h = self.config.features.future_steps;
                 let velocity = batch.history.narrow(1, t - 1, 1)?.narrow(2, 2, 2)?; // (A, 1, 2)
-                let times = (Tensor::arange(1f32, h as f32 + 1.0, velocity.device())? * 0.1)?.reshape((1, h, 1))?;
+                let times = (Tensor::arange(1f32, h as f32 + 1.0, velocity.device())? * 0.1)?
+                    .reshape((1, h, 1))?;
                 let prior = velocity.broadcast_mul(&times)?; // (A, H, 2)
                 let means = means.broadcast_add(&prior.reshape((a, 1, 1, h, 2))?)?;
                 let endpoints = endpoints.broadcast_add(&prior.narrow(1, h - 1, 1)?)?;
@@ -319,9 +329,10 @@ impl ProphNet {
     /// Inference with wall-clock seconds per stage (for `prophnet-cli bench`):
     /// encoders + AcSR, proposals, anchors (self-attention), AiP + heads, decode/NMS.
     pub fn predict_timed(&self, batch: &Batch) -> Result<(Vec<AgentPrediction>, StageTimes)> {
+        let train = false;
         let clock = std::time::Instant::now();
         let sync = |t: &Tensor| t.device().synchronize();
-        let (history_encoding, scene, scene_mask) = self.encode(batch)?;
+        let (history_encoding, scene, scene_mask) = self.encode(batch, train)?;
         sync(&scene)?;
         let encoders = clock.elapsed().as_secs_f64();
         let proposals = self
@@ -335,7 +346,7 @@ impl ProphNet {
         let aip = self
             .fusion
             .forward(&proposals, &anchors.embeddings, false)?;
-        let hydra = self.hydra.forward(&aip)?;
+        let hydra = self.hydra.forward(&aip, train)?;
         let (means, anchor_endpoints) = self.apply_prior(batch, hydra.means, anchors.endpoints)?;
         sync(&means)?;
         let after_heads = clock.elapsed().as_secs_f64();

@@ -1,7 +1,9 @@
-//! Differentiable LayerNorm and softmax. candle's fused `ops::layer_norm` /
-//! `ops::softmax_last_dim` kernels have no backward pass (gradients silently stop
-//! there), so these compose primitive ops. Training and inference use the same
-//! path, so a saved and reloaded model gives bit-identical outputs.
+//! LayerNorm and softmax with a train/eval switch. candle's fused
+//! `ops::layer_norm` / `ops::softmax_last_dim` kernels have no backward pass
+//! (gradients silently stop there), so training (`train = true`) composes
+//! primitive ops; evaluation uses the fused single-pass kernels. The choice depends
+//! only on the flag, so a model and its saved-and-reloaded copy give bit-identical
+//! outputs in either mode.
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
@@ -23,7 +25,19 @@ pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
     })
 }
 
+impl LayerNorm {
+    /// `x`: (…, size).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if !train {
+            let x = x.contiguous()?;
+            return candle_nn::ops::layer_norm(&x, &self.weight, &self.bias, self.eps as f32);
+        }
+        self.forward(x)
+    }
+}
+
 impl Module for LayerNorm {
+    /// The differentiable (composed) path.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mean = x.mean_keepdim(D::Minus1)?;
         let centered = x.broadcast_sub(&mean)?;
@@ -35,7 +49,11 @@ impl Module for LayerNorm {
     }
 }
 
-/// Softmax over the last dimension.
-pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
-    candle_nn::ops::softmax(x, D::Minus1)
+/// Softmax over the last dimension (fused kernel when not training).
+pub fn softmax_last(x: &Tensor, train: bool) -> Result<Tensor> {
+    if train {
+        candle_nn::ops::softmax(x, D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(&x.contiguous()?)
+    }
 }

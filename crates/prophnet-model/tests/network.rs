@@ -50,7 +50,7 @@ fn shapes_at_every_stage() {
     let a = batch.num_agents();
     let (_, b, _, _) = batch.neighbors.dims4().unwrap();
     let (_, l, _, _) = batch.polylines.dims4().unwrap();
-    let (history, scene, mask) = model.encode(&batch).unwrap();
+    let (history, scene, mask) = model.encode(&batch, false).unwrap();
     assert_eq!(history.dims(), &[a, 10, 16]);
     assert_eq!(scene.dims(), &[a, 1 + b + l, 16]);
     assert_eq!(mask.dims(), &[a, 1 + b + l]);
@@ -295,4 +295,26 @@ fn flops_and_parameters_at_spec_shapes() {
     ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
     let params = parameter_count(&varmap);
     assert!(params > 1_000_000, "{params}");
+}
+
+#[test]
+fn fast_eval_path_matches_the_training_path() {
+    // Eval uses fused LayerNorm/softmax; training composes primitive ops. With
+    // dropout off (tiny config) both must agree.
+    let (config, _varmap, model) = tiny();
+    assert_eq!(config.dropout, 0.0);
+    let batch = Batch::collate(&samples(&config, 2), &config.features, &Device::Cpu).unwrap();
+    let fast = model.forward_t(&batch, false).unwrap();
+    let slow = model.forward_t(&batch, true).unwrap();
+    let diff = (fast.means - slow.means)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(diff < 1e-3, "eval and train paths differ by {diff}");
 }

@@ -1,0 +1,142 @@
+//! GELU (tanh approximation, as candle's `gelu`) computed in parallel on the CPU.
+//! candle's CPU unary ops run on one thread with a scalar `tanh`; on the encoders'
+//! (A·B·T, 2·D_ffn) activations that was a third of the forward time. This op
+//! splits the work over rayon threads and uses a Padé tanh; its backward is the
+//! analytic derivative. Other devices use candle's own `gelu`.
+
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+const COEFF: f32 = 0.044_715;
+
+/// tanh: a [7/6] Padé approximant for |x| < 3 (error below 1e-6 there), the
+/// exponential form beyond.
+#[inline]
+fn tanh_pade(x: f32) -> f32 {
+    if x.abs() >= 3.0 {
+        return 1.0 - 2.0 / ((2.0 * x).exp() + 1.0);
+    }
+    let x2 = x * x;
+    let p = x * (135_135.0 + x2 * (17_325.0 + x2 * (378.0 + x2)));
+    let q = 135_135.0 + x2 * (62_370.0 + x2 * (3_150.0 + x2 * 28.0));
+    (p / q).clamp(-1.0, 1.0)
+}
+
+#[inline]
+fn gelu_scalar(x: f32) -> f32 {
+    0.5 * x * (1.0 + tanh_pade(SQRT_2_OVER_PI * (x + COEFF * x * x * x)))
+}
+
+struct ParallelGelu;
+
+impl CustomOp1 for ParallelGelu {
+    fn name(&self) -> &'static str {
+        "parallel-gelu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(values) = storage else {
+            candle_core::bail!("parallel-gelu supports f32 only")
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("parallel-gelu needs a contiguous input")
+        };
+        let input = &values[start..end];
+        let mut output = vec![0f32; input.len()];
+        output
+            .par_chunks_mut(1 << 14)
+            .zip(input.par_chunks(1 << 14))
+            .for_each(|(out, inp)| {
+                for (o, i) in out.iter_mut().zip(inp) {
+                    *o = gelu_scalar(*i);
+                }
+            });
+        Ok((CpuStorage::F32(output), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        // d/dx ½x(1 + tanh(u)), u = √(2/π)(x + 0.044715x³).
+        let x2 = arg.sqr()?;
+        let u = ((arg + (arg * &x2)? * f64::from(COEFF))? * f64::from(SQRT_2_OVER_PI))?;
+        let t = u.tanh()?;
+        let du = ((&x2 * (3.0 * f64::from(COEFF)))? + 1.0)? * f64::from(SQRT_2_OVER_PI);
+        let left = ((&t + 1.0)? * 0.5)?;
+        let right = (((arg * 0.5)? * (t.sqr()?.neg()? + 1.0)?)? * du?)?;
+        Ok(Some(grad_res.mul(&(left + right)?)?))
+    }
+}
+
+/// GELU (tanh approximation).
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+        x.contiguous()?.apply_op1(ParallelGelu)
+    } else {
+        x.gelu()
+    }
+}
+
+/// `.fast_gelu()` in method chains.
+pub trait FastGelu {
+    fn fast_gelu(&self) -> Result<Tensor>;
+}
+
+impl FastGelu for Tensor {
+    fn fast_gelu(&self) -> Result<Tensor> {
+        gelu(self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn matches_candle_gelu_and_its_gradient() {
+        let x = Tensor::arange(-800i64, 800, &Device::Cpu)
+            .unwrap()
+            .to_dtype(candle_core::DType::F32)
+            .unwrap();
+        let x = (x / 80.0).unwrap();
+        let ours = gelu(&x).unwrap().to_vec1::<f32>().unwrap();
+        let theirs = x.gelu().unwrap().to_vec1::<f32>().unwrap();
+        let max = ours
+            .iter()
+            .zip(&theirs)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(max < 1e-5, "{max}");
+        let var = candle_core::Var::from_tensor(&x).unwrap();
+        let g_ours = gelu(var.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g_theirs = var
+            .as_tensor()
+            .gelu()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let a = g_ours
+            .get(var.as_tensor())
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let b = g_theirs
+            .get(var.as_tensor())
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let max = a
+            .iter()
+            .zip(&b)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(max < 1e-4, "{max}");
+    }
+}

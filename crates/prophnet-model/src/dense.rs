@@ -1,0 +1,45 @@
+//! A linear layer that multiplies all leading dimensions as one matrix product.
+//! candle's `Linear` on a rank-3/4 input broadcasts the weight and runs one small
+//! GEMM per batch row; flattening to (rows, in) gives one large GEMM instead, which
+//! is several times faster for the encoders' (A·B·T, D) activations.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Linear, VarBuilder};
+
+#[derive(Debug, Clone)]
+pub struct Dense {
+    inner: Linear,
+}
+
+/// Same keys as `candle_nn::linear` (`weight`, `bias`).
+pub fn dense(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Dense> {
+    Ok(Dense {
+        inner: candle_nn::linear(in_dim, out_dim, vb)?,
+    })
+}
+
+/// Without bias.
+pub fn dense_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Dense> {
+    Ok(Dense {
+        inner: candle_nn::linear_no_bias(in_dim, out_dim, vb)?,
+    })
+}
+
+impl Module for Dense {
+    /// `x`: (…, in) → (…, out).
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.rank() <= 2 {
+            return self.inner.forward(x);
+        }
+        let dims = x.dims().to_vec();
+        let in_dim = dims[dims.len() - 1];
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let out = self
+            .inner
+            .forward(&x.contiguous()?.reshape((rows, in_dim))?)?;
+        let mut shape = dims;
+        let last = shape.len() - 1;
+        shape[last] = out.dim(1)?;
+        out.reshape(shape)
+    }
+}
