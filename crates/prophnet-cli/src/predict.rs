@@ -217,7 +217,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
                 }
                 None => None,
             };
-            if !args.quiet && !many || (!args.quiet && featurized.len() <= 5) {
+            if !args.quiet && (!many || featurized.len() <= 5) {
                 let role = if sample.meta.category == ObjectCategory::Focal {
                     "focal"
                 } else {

@@ -590,12 +590,12 @@ fn simulate(vehicles: &mut [Vehicle]) {
                     leader_speed = *speed;
                 }
             }
-            let (a_max, b_comf, s0, headway) = (1.5, 2.0, 2.0, 1.2);
+            let (a_max, b_comf, s0, headway): (f64, f64, f64, f64) = (1.5, 2.0, 2.0, 1.2);
             let free = 1.0 - (v.speed / v.desired_speed.max(0.1)).powi(4);
             let interaction = if gap.is_finite() {
                 let s_star = s0
                     + v.speed * headway
-                    + v.speed * (v.speed - leader_speed) / (2.0 * (a_max * b_comf as f64).sqrt());
+                    + v.speed * (v.speed - leader_speed) / (2.0 * (a_max * b_comf).sqrt());
                 (s_star.max(0.0) / gap.max(0.5)).powi(2)
             } else {
                 0.0

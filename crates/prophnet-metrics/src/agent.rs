@@ -217,9 +217,9 @@ mod tests {
     fn invalid_inputs_are_rejected() {
         let gt = straight(4.0, 2);
         let t = straight(4.0, 2);
-        let err = agent_metrics(&[t.clone()], &[1.5], &gt, 6, "scene a").unwrap_err();
+        let err = agent_metrics(std::slice::from_ref(&t), &[1.5], &gt, 6, "scene a").unwrap_err();
         assert!(err.to_string().contains("scene a") && err.to_string().contains("outside [0, 1]"));
-        assert!(agent_metrics(&[t.clone()], &[f64::NAN], &gt, 6, "x").is_err());
+        assert!(agent_metrics(std::slice::from_ref(&t), &[f64::NAN], &gt, 6, "x").is_err());
         assert!(
             agent_metrics(&[vec![[f64::NAN, 0.0], [1.0, 0.0]]], &[1.0], &gt, 6, "x")
                 .unwrap_err()

@@ -209,7 +209,7 @@ impl ModelConfig {
 
     /// Checks the sizes fit together.
     pub fn validate(&self) -> Result<(), String> {
-        if self.attention_heads == 0 || self.d_model % self.attention_heads != 0 {
+        if self.attention_heads == 0 || !self.d_model.is_multiple_of(self.attention_heads) {
             return Err(format!(
                 "d_model {} is not divisible by attention_heads {}",
                 self.d_model, self.attention_heads
