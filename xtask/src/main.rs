@@ -30,7 +30,7 @@ enum Task {
         /// Model config JSON.
         #[arg(long)]
         config: Option<PathBuf>,
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, default_value_t = 3)]
         epochs: usize,
         #[arg(long, default_value_t = 1e-3)]
         lr: f64,
