@@ -270,7 +270,9 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             } else {
                 plot.clone()
             };
-            let title = format!("{} — {}", scenario.scenario_id, forecaster.describe());
+            let description = forecaster.describe();
+            let short = description.split(" (").next().unwrap_or(&description);
+            let title = format!("{} — {short}", scenario.scenario_id);
             draw(
                 &scenario,
                 &map,

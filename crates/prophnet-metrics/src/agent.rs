@@ -22,7 +22,8 @@ pub struct AgentMetrics {
     pub probability: f64,
 }
 
-fn l2(a: [f64; 2], b: [f64; 2]) -> f64 {
+/// Euclidean distance of two points.
+pub(crate) fn l2(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 

@@ -5,7 +5,7 @@
 //! actorMR = its fraction of agents with FDE > 2 m, avgBrierMinFDE = avgMinFDE +
 //! (1 − p_world)².
 
-use crate::agent::{top_k, validate_forecast, MISS_THRESHOLD_M};
+use crate::agent::{l2, top_k, validate_forecast, MISS_THRESHOLD_M};
 use crate::error::MetricsError;
 
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -14,10 +14,6 @@ pub struct JointMetrics {
     pub avg_min_fde: f64,
     pub actor_miss_rate: f64,
     pub avg_brier_min_fde: f64,
-}
-
-fn l2(a: [f64; 2], b: [f64; 2]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 
 /// `agents[a][w]`: trajectory of agent a in world w; `ground_truth[a]`: its future.

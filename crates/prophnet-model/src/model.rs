@@ -280,18 +280,33 @@ impl ProphNet {
         Ok((history_encoding, scene, scene_mask))
     }
 
-    /// Full forward pass. `train` enables dropout.
+    /// Full forward pass. `train` enables dropout and the differentiable norm path.
     pub fn forward_t(&self, batch: &Batch, train: bool) -> Result<ModelOutput> {
+        self.run_stages(batch, train, &mut |_| Ok(()))
+    }
+
+    /// The forward pass; `stage_done` sees the output of each stage (encoders,
+    /// proposals, anchors, heads) as it completes, for timing.
+    fn run_stages(
+        &self,
+        batch: &Batch,
+        train: bool,
+        stage_done: &mut dyn FnMut(&Tensor) -> Result<()>,
+    ) -> Result<ModelOutput> {
         let (history_encoding, scene, scene_mask) = self.encode(batch, train)?;
+        stage_done(&scene)?;
         let proposals = self
             .proposals
             .forward(&history_encoding, &batch.history_mask, train)?;
+        stage_done(&proposals)?;
         let anchors = self.anchors.forward(&scene, &scene_mask, train)?;
+        stage_done(&anchors.embeddings)?;
         let aip = self
             .fusion
             .forward(&proposals, &anchors.embeddings, train)?;
         let hydra = self.hydra.forward(&aip, train)?;
         let (means, anchor_endpoints) = self.apply_prior(batch, hydra.means, anchors.endpoints)?;
+        stage_done(&means)?;
         Ok(ModelOutput {
             means,
             scales: hydra.scales,
@@ -329,48 +344,27 @@ impl ProphNet {
     /// Inference with wall-clock seconds per stage (for `prophnet-cli bench`):
     /// encoders + AcSR, proposals, anchors (self-attention), AiP + heads, decode/NMS.
     pub fn predict_timed(&self, batch: &Batch) -> Result<(Vec<AgentPrediction>, StageTimes)> {
-        let train = false;
         let clock = std::time::Instant::now();
-        let sync = |t: &Tensor| t.device().synchronize();
-        let (history_encoding, scene, scene_mask) = self.encode(batch, train)?;
-        sync(&scene)?;
-        let encoders = clock.elapsed().as_secs_f64();
-        let proposals = self
-            .proposals
-            .forward(&history_encoding, &batch.history_mask, false)?;
-        sync(&proposals)?;
-        let after_proposals = clock.elapsed().as_secs_f64();
-        let anchors = self.anchors.forward(&scene, &scene_mask, false)?;
-        sync(&anchors.embeddings)?;
-        let after_anchors = clock.elapsed().as_secs_f64();
-        let aip = self
-            .fusion
-            .forward(&proposals, &anchors.embeddings, false)?;
-        let hydra = self.hydra.forward(&aip, train)?;
-        let (means, anchor_endpoints) = self.apply_prior(batch, hydra.means, anchors.endpoints)?;
-        sync(&means)?;
-        let after_heads = clock.elapsed().as_secs_f64();
-        let output = ModelOutput {
-            means,
-            scales: hydra.scales,
-            logits: hydra.logits,
-            anchor_endpoints,
-            proposals,
-            anchors: anchors.embeddings,
-        };
+        let mut marks = Vec::with_capacity(4);
+        let output = self.run_stages(batch, false, &mut |t| {
+            t.device().synchronize()?;
+            marks.push(clock.elapsed().as_secs_f64());
+            Ok(())
+        })?;
         let predictions = self.decode(&output)?;
         let total = clock.elapsed().as_secs_f64();
-        Ok((
-            predictions,
-            StageTimes {
-                encoders,
-                proposals: after_proposals - encoders,
-                anchors: after_anchors - after_proposals,
-                heads: after_heads - after_anchors,
-                decode: total - after_heads,
-                total,
-            },
-        ))
+        let [encoders, proposals, anchors, heads] = marks[..] else {
+            candle_core::bail!("expected four stages, timed {}", marks.len())
+        };
+        let times = StageTimes {
+            encoders,
+            proposals: proposals - encoders,
+            anchors: anchors - proposals,
+            heads: heads - anchors,
+            decode: total - heads,
+            total,
+        };
+        Ok((predictions, times))
     }
 
     /// Inference: per agent, M trajectories with probabilities summing to 1
