@@ -132,12 +132,7 @@ pub fn render_scene(
     }
     let target_ids: Vec<&str> = targets.iter().map(|t| t.track_id).collect();
     for track in &scenario.tracks {
-        let history: Vec<[f64; 2]> = track
-            .states
-            .iter()
-            .filter(|s| s.timestep <= t0)
-            .map(|s| s.position)
-            .collect();
+        let history = positions(track, |t| t <= t0);
         let Some(last) = history.last().copied() else {
             continue;
         };
@@ -186,18 +181,8 @@ pub fn render_scene(
                 );
             }
         }
-        let history: Vec<[f64; 2]> = track
-            .states
-            .iter()
-            .filter(|s| s.timestep <= t0)
-            .map(|s| s.position)
-            .collect();
-        let future: Vec<[f64; 2]> = track
-            .states
-            .iter()
-            .filter(|s| s.timestep >= t0)
-            .map(|s| s.position)
-            .collect();
+        let history = positions(track, |t| t <= t0);
+        let future = positions(track, |t| t >= t0);
         if future.len() > 1 {
             let _ = writeln!(
                 svg,
@@ -243,6 +228,16 @@ pub fn render_scene(
         r##"<text x="800" y="895" font-size="11" fill="#777">view 120 m × 120 m</text></svg>"##
     );
     svg
+}
+
+/// Map-frame positions of a track at the timesteps `keep` accepts.
+fn positions(track: &prophnet_data::Track, keep: impl Fn(usize) -> bool) -> Vec<[f64; 2]> {
+    track
+        .states
+        .iter()
+        .filter(|s| keep(s.timestep))
+        .map(|s| s.position)
+        .collect()
 }
 
 fn escape(text: &str) -> String {
