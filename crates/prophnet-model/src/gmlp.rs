@@ -47,16 +47,14 @@ impl SpatialGatingUnit {
         let v = self
             .norm
             .forward_t(&z.narrow(D::Minus1, self.ffn, self.ffn)?, train)?;
-        let v = v.broadcast_mul(&mask.reshape((n, s, 1))?)?;
-        // One batched matmul: (N·D_ffn, S) × (S, S)ᵀ mixes along the sequence.
-        let v_t = v
-            .transpose(1, 2)?
-            .contiguous()?
-            .reshape((n * self.ffn, s))?;
-        let mixed = v_t.matmul(&self.spatial_weight.t()?)?;
-        let mixed = mixed
-            .reshape((n, self.ffn, s))?
-            .transpose(1, 2)?
+        // W·(mask ⊙ v) = (W ⊙ mask as columns)·v: the mask goes into the (N, S, S)
+        // mixing weights, so v is mixed by one batched matmul without transposes.
+        let weights = self
+            .spatial_weight
+            .unsqueeze(0)?
+            .broadcast_mul(&mask.reshape((n, 1, s))?)?;
+        let mixed = weights
+            .matmul(&v.contiguous()?)?
             .broadcast_add(&self.spatial_bias.reshape((1, s, 1))?)?;
         u.mul(&mixed)
     }
@@ -75,9 +73,9 @@ impl SpatialGatingUnit {
         let v = self
             .norm
             .forward_t(&z.narrow(D::Minus1, self.ffn, self.ffn)?, train)?;
-        let v = v.broadcast_mul(&mask.reshape((n, s, 1))?)?;
         let row = self.spatial_weight.narrow(0, at, 1)?; // (1, S)
-        let mixed = row.broadcast_left(n)?.matmul(&v)?.squeeze(1)?; // (N, D_ffn)
+        let weights = row.broadcast_mul(mask)?.reshape((n, 1, s))?; // mask folded in
+        let mixed = weights.matmul(&v.contiguous()?)?.squeeze(1)?; // (N, D_ffn)
         let mixed = mixed.broadcast_add(&self.spatial_bias.narrow(0, at, 1)?)?;
         u.mul(&mixed)
     }
