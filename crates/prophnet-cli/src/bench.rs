@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use clap::Args;
 use prophnet_data::dataset::SplitDataset;
@@ -246,7 +246,6 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     }
     let step = median(&mut times);
     let value = serde_json::json!({"stage": "train", "batch_size": args.batch_size, "median_step_ms": step * 1e3, "samples_per_s": args.batch_size as f64 / step, "threads": threads, "device": device_name(device), "preset": args.preset});
-    let _ = DType::F32;
     if args.json {
         println!("{value}")
     } else {

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use prophnet_data::{AgentSample, Batch, FeatureConfig};
+use prophnet_data::{AgentSample, FeatureConfig};
 use prophnet_model::baselines::{constant_velocity, lane_following};
 use prophnet_model::checkpoint::{config_from_json, load_model, model_from_bytes};
 use prophnet_model::{AgentPrediction, ProphNet};
@@ -104,14 +104,9 @@ impl Forecaster {
         device: &Device,
     ) -> Result<Vec<AgentPrediction>> {
         match self {
-            Forecaster::ProphNet { model, .. } => {
-                let mut out = Vec::with_capacity(samples.len());
-                for chunk in samples.chunks(batch_size.max(1)) {
-                    let batch = Batch::collate(chunk, &model.config.features, device)?;
-                    out.extend(model.predict(&batch)?);
-                }
-                Ok(out)
-            }
+            Forecaster::ProphNet { model, .. } => Ok(prophnet_train::predictions_for_samples(
+                model, samples, batch_size, device,
+            )?),
             Forecaster::ConstantVelocity { features } => Ok(samples
                 .iter()
                 .map(|s| constant_velocity(s, features.future_steps))

@@ -71,10 +71,8 @@ impl SampleCache {
     /// Writes an entry atomically.
     pub fn store(&self, entry: &Path, samples: &[AgentSample]) -> Result<()> {
         std::fs::create_dir_all(&self.folder).map_err(|e| DataError::io(&self.folder, e))?;
-        let bytes = encode_samples(samples, self.fingerprint);
-        let temp = entry.with_extension(format!("tmp{}", std::process::id()));
-        std::fs::write(&temp, bytes).map_err(|e| DataError::io(&temp, e))?;
-        std::fs::rename(&temp, entry).map_err(|e| DataError::io(entry, e))
+        crate::atomic::write_atomic(entry, &encode_samples(samples, self.fingerprint))
+            .map_err(|e| DataError::io(entry, e))
     }
 
     /// Total size of the cache folder in bytes.

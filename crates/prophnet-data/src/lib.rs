@@ -6,6 +6,7 @@
 //! Everything that touches parquet (polars) sits behind the default `parquet`
 //! feature; no polars type appears in this crate's public API.
 
+pub mod atomic;
 pub mod batch;
 pub mod cache;
 pub mod config;

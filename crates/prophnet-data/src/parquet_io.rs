@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use polars::prelude::*;
 
+use crate::atomic::temp_path;
 use crate::error::{DataError, Result};
 use crate::map::ArgoverseMap;
 use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
@@ -404,13 +405,4 @@ pub fn write_scenario_parquet(scenario: &Scenario, path: &Path) -> Result<()> {
         return Err(to_error(e));
     }
     std::fs::rename(&temp, path).map_err(|e| DataError::io(path, e))
-}
-
-/// `dir/name` → `dir/.name.tmp` (same folder, so rename is atomic).
-pub fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp"))
 }

@@ -21,9 +21,10 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
+use crate::atomic::write_atomic;
 use crate::error::{DataError, Result};
 use crate::map::{ArgoverseMap, DrivableArea, LaneSegment, MapPoint, PedestrianCrossing};
-use crate::parquet_io::{temp_path, write_scenario_parquet};
+use crate::parquet_io::write_scenario_parquet;
 use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
 
 const LANE_WIDTH: f64 = 3.6;
@@ -906,9 +907,8 @@ pub fn write_scene(scene: &SynthScene, split: &Path) -> Result<PathBuf> {
         &folder.join(format!("scenario_{id}.parquet")),
     )?;
     let map_path = folder.join(format!("log_map_archive_{id}.json"));
-    let temp = temp_path(&map_path);
-    std::fs::write(&temp, scene.map.to_json_string()).map_err(|e| DataError::io(&temp, e))?;
-    std::fs::rename(&temp, &map_path).map_err(|e| DataError::io(&map_path, e))?;
+    write_atomic(&map_path, scene.map.to_json_string().as_bytes())
+        .map_err(|e| DataError::io(&map_path, e))?;
     Ok(folder)
 }
 
@@ -927,24 +927,16 @@ pub fn write_split(
         .stack_size(64 << 20)
         .build()
         .map_err(|e| DataError::Other(e.to_string()))?;
-    pool.install(|| write_all(split, count, seed, config, progress))
-}
-
-fn write_all(
-    split: &Path,
-    count: usize,
-    seed: u64,
-    config: &SynthConfig,
-    progress: &(dyn Fn() + Sync),
-) -> Result<Vec<PathBuf>> {
-    use rayon::prelude::*;
-    (0..count)
-        .into_par_iter()
-        .map(|i| {
-            let scene = generate_scene(seed.wrapping_add(i as u64), config);
-            let folder = write_scene(&scene, split)?;
-            progress();
-            Ok(folder)
-        })
-        .collect()
+    pool.install(|| {
+        use rayon::prelude::*;
+        (0..count)
+            .into_par_iter()
+            .map(|i| {
+                let scene = generate_scene(seed.wrapping_add(i as u64), config);
+                let folder = write_scene(&scene, split)?;
+                progress();
+                Ok(folder)
+            })
+            .collect()
+    })
 }

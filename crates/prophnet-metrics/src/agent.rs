@@ -27,6 +27,16 @@ pub(crate) fn l2(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 
+/// Mean L2 error over the steps of `ground_truth`.
+pub(crate) fn ade(trajectory: &[[f64; 2]], ground_truth: &[[f64; 2]]) -> f64 {
+    trajectory
+        .iter()
+        .zip(ground_truth)
+        .map(|(p, g)| l2(*p, *g))
+        .sum::<f64>()
+        / ground_truth.len() as f64
+}
+
 /// Checks one agent's forecast: counts, lengths, NaN, probabilities in [0, 1].
 pub fn validate_forecast(
     trajectories: &[Vec<[f64; 2]>],
@@ -114,30 +124,18 @@ pub fn agent_metrics(
     validate_forecast(trajectories, probabilities, ground_truth.len(), context)?;
     let (kept, kept_probabilities) = top_k(probabilities, k, context)?;
     let last = ground_truth.len() - 1;
-    let mut best: Option<(usize, f64)> = None;
+    let mut best: Option<(usize, f64, f64)> = None;
     let mut min_ade_best = f64::INFINITY;
     for (slot, &i) in kept.iter().enumerate() {
         let trajectory = &trajectories[i];
         let fde = l2(trajectory[last], ground_truth[last]);
-        let ade = trajectory
-            .iter()
-            .zip(ground_truth)
-            .map(|(p, g)| l2(*p, *g))
-            .sum::<f64>()
-            / ground_truth.len() as f64;
+        let ade = ade(trajectory, ground_truth);
         min_ade_best = min_ade_best.min(ade);
-        if best.is_none_or(|(_, f)| fde < f) {
-            best = Some((slot, fde));
+        if best.is_none_or(|(_, f, _)| fde < f) {
+            best = Some((slot, fde, ade));
         }
     }
-    let (slot, min_fde) = best.expect("at least one kept trajectory");
-    let chosen = &trajectories[kept[slot]];
-    let min_ade = chosen
-        .iter()
-        .zip(ground_truth)
-        .map(|(p, g)| l2(*p, *g))
-        .sum::<f64>()
-        / ground_truth.len() as f64;
+    let (slot, min_fde, min_ade) = best.expect("at least one kept trajectory");
     let probability = kept_probabilities[slot];
     Ok(AgentMetrics {
         min_ade,

@@ -47,7 +47,7 @@ pub fn joint_metrics(
             let t = &worlds[w];
             let f = l2(t[gt.len() - 1], gt[gt.len() - 1]);
             fde += f;
-            ade += t.iter().zip(gt).map(|(p, g)| l2(*p, *g)).sum::<f64>() / gt.len() as f64;
+            ade += crate::agent::ade(t, gt);
             misses += f64::from(u8::from(f > MISS_THRESHOLD_M));
         }
         let mean_fde = fde / n;

@@ -1,7 +1,7 @@
 //! Multi-head attention with a key-padding mask, and the pre-norm transformer
 //! layers built on it (self-attention over AcSR, cross-attention for proposals).
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Dropout, VarBuilder};
 
 use crate::activation::FastGelu;
@@ -163,6 +163,3 @@ impl AttentionLayer {
         first + self.dropout.forward(&h, train)?
     }
 }
-
-/// Index of the last dimension, re-exported for callers building masks.
-pub const LAST: D = D::Minus1;

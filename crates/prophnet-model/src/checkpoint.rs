@@ -36,9 +36,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
 
 /// Writes `bytes` to `path` through a temporary file in the same folder.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let temp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&temp, bytes).map_err(io(&temp))?;
-    std::fs::rename(&temp, path).map_err(io(path))
+    prophnet_data::atomic::write_atomic(path, bytes).map_err(io(path))
 }
 
 /// Every tensor to save: the variables plus the hydra subsets.
@@ -76,7 +74,7 @@ pub fn save_model(
         path: weights.clone(),
         message: e.to_string(),
     })?;
-    let temp = weights.with_extension(format!("tmp{}", std::process::id()));
+    let temp = prophnet_data::atomic::temp_path(&weights);
     candle_core::safetensors::save(&tensors, &temp).map_err(|e| CheckpointError::Weights {
         path: temp.clone(),
         message: e.to_string(),

@@ -178,16 +178,7 @@ mod tests {
                 .squeeze(1)
                 .unwrap();
             let at = encoder.forward_at(&x, &mask, 9, train).unwrap();
-            let diff = (full - at)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = crate::compare::max_abs_diff(&full, &at).unwrap();
             assert!(diff < 1e-5, "{diff}");
         }
     }

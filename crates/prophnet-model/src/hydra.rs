@@ -14,8 +14,8 @@ use rand::SeedableRng;
 
 use crate::config::ModelConfig;
 
-/// N subsets of M distinct indices out of K, sorted, from `seed`. With N·M ≥ K the
-/// first subsets together cover every index when possible.
+/// N subsets of M distinct indices out of K, each sorted, drawn independently from
+/// `seed`.
 pub fn draw_subsets(k: usize, m: usize, n: usize, seed: u64) -> Vec<Vec<u32>> {
     let mut rng = StdRng::seed_from_u64(seed);
     (0..n)

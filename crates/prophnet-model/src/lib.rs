@@ -18,6 +18,7 @@ pub mod anchors;
 pub mod attention;
 pub mod baselines;
 pub mod checkpoint;
+pub mod compare;
 pub mod config;
 pub mod dense;
 pub mod device;

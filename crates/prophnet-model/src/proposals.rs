@@ -47,7 +47,7 @@ impl ProposalGenerator {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let (k, d) = (cfg.num_proposals, cfg.d_model);
         let init = match cfg.query_init {
-            // Overwritten with orthonormal rows by `ProphNet::initialize`.
+            // Overwritten with orthonormal rows by `ProphNet::new_trainable`.
             QueryInit::Orthogonal => Init::Const(0.0),
             QueryInit::Random => Init::Randn {
                 mean: 0.0,

@@ -306,15 +306,6 @@ fn fast_eval_path_matches_the_training_path() {
     let batch = Batch::collate(&samples(&config, 2), &config.features, &Device::Cpu).unwrap();
     let fast = model.forward_t(&batch, false).unwrap();
     let slow = model.forward_t(&batch, true).unwrap();
-    let diff = (fast.means - slow.means)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = prophnet_model::compare::max_abs_diff(&fast.means, &slow.means).unwrap();
     assert!(diff < 1e-3, "eval and train paths differ by {diff}");
 }

@@ -132,16 +132,7 @@ fn train_checkpoint_resume() {
         candle_core::safetensors::load_buffer(&b, &Device::Cpu).unwrap(),
     );
     for (name, x) in &ta {
-        let diff = (x - &tb[name])
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap_or(0.0);
+        let diff = prophnet_model::compare::max_abs_diff(x, &tb[name]).unwrap();
         assert!(diff < 1e-4, "{name} differs by {diff} after resume");
     }
 }
