@@ -48,6 +48,9 @@ pub struct BenchArgs {
     batch_size: usize,
     #[arg(long)]
     json: bool,
+    /// Skip timing the reference (unfused) path in the same run.
+    #[arg(long)]
+    no_reference: bool,
 }
 
 /// Random samples at the given shapes with realistic masks: some history steps
@@ -161,23 +164,74 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     }
 }
 
-fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: usize) -> Result<()> {
-    let varmap = VarMap::new();
-    let model = ProphNet::new_trainable(cfg, &varmap, device)?;
-    let samples = random_samples(cfg, args.agents, args.neighbors, args.polylines, 7);
-    let batch = Batch::collate(&samples, &cfg.features, device)?;
+/// Per-stage medians (ms) and the min total of `runs` timed forward passes after
+/// three warm-ups.
+struct Timing {
+    stages_ms: serde_json::Value,
+    median_ms: f64,
+    min_ms: f64,
+    runs: usize,
+}
+
+fn time_model(model: &ProphNet, batch: &Batch, runs: usize) -> Result<Timing> {
     for _ in 0..3 {
-        model.predict_timed(&batch)?;
+        model.predict_timed(batch)?;
     }
-    let mut runs: Vec<StageTimes> = Vec::with_capacity(args.runs);
-    for _ in 0..args.runs.max(1) {
-        runs.push(model.predict_timed(&batch)?.1);
+    let mut times: Vec<StageTimes> = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) {
+        times.push(model.predict_timed(batch)?.1);
     }
     let stage = |f: fn(&StageTimes) -> f64| -> f64 {
-        median(&mut runs.iter().map(f).collect::<Vec<_>>()) * 1e3
+        median(&mut times.iter().map(f).collect::<Vec<_>>()) * 1e3
     };
-    let median_ms = stage(|s| s.total);
-    let min_ms = runs.iter().map(|s| s.total).fold(f64::INFINITY, f64::min) * 1e3;
+    Ok(Timing {
+        stages_ms: serde_json::json!({"encoders": stage(|s| s.encoders), "proposals": stage(|s| s.proposals), "anchors_acsr_attention": stage(|s| s.anchors), "aip_heads": stage(|s| s.heads), "nms_decode": stage(|s| s.decode)}),
+        median_ms: stage(|s| s.total),
+        min_ms: times.iter().map(|s| s.total).fold(f64::INFINITY, f64::min) * 1e3,
+        runs: times.len(),
+    })
+}
+
+/// Largest difference between the fused and the reference path's raw outputs.
+fn reference_difference(model: &mut ProphNet, batch: &Batch) -> Result<f32> {
+    let fused = model.forward_t(batch, false)?;
+    model.set_fused_kernels(false);
+    let reference = model.forward_t(batch, false)?;
+    model.set_fused_kernels(true);
+    let mut worst = 0f32;
+    for (a, b) in [
+        (&fused.means, &reference.means),
+        (&fused.logits, &reference.logits),
+        (&fused.anchor_endpoints, &reference.anchor_endpoints),
+    ] {
+        worst = worst.max(prophnet_model::compare::max_abs_diff(a, b)?);
+    }
+    Ok(worst)
+}
+
+const STAGES: [&str; 5] = [
+    "encoders",
+    "proposals",
+    "anchors_acsr_attention",
+    "aip_heads",
+    "nms_decode",
+];
+
+fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: usize) -> Result<()> {
+    let varmap = VarMap::new();
+    let mut model = ProphNet::new_trainable(cfg, &varmap, device)?;
+    let samples = random_samples(cfg, args.agents, args.neighbors, args.polylines, 7);
+    let batch = Batch::collate(&samples, &cfg.features, device)?;
+    let fused = time_model(&model, &batch, args.runs)?;
+    let reference = if args.no_reference {
+        None
+    } else {
+        let difference = reference_difference(&mut model, &batch)?;
+        model.set_fused_kernels(false);
+        let timing = time_model(&model, &batch, args.runs)?;
+        model.set_fused_kernels(true);
+        Some((timing, difference))
+    };
     let flops = flops_per_agent(
         cfg,
         Shapes {
@@ -185,49 +239,70 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
             polylines: args.polylines,
         },
     ) as f64;
-    let achieved = flops * args.agents as f64 / (median_ms / 1e3) / 1e9;
+    let achieved = flops * args.agents as f64 / (fused.median_ms / 1e3) / 1e9;
     let peak = matmul_gflops(device)?;
     let params = parameter_count(&varmap);
-    let value = serde_json::json!({
-        "median_ms": median_ms, "min_ms": min_ms, "gflops_per_agent": flops / 1e9, "params": params, "threads": threads,
+    let mut value = serde_json::json!({
+        "median_ms": fused.median_ms, "min_ms": fused.min_ms, "gflops_per_agent": flops / 1e9, "params": params, "threads": threads,
         "device": device_name(device), "agents": args.agents, "neighbors": args.neighbors, "polylines": args.polylines, "segments": args.segments,
-        "preset": args.preset, "flop_convention": "multiply-add = 2 FLOPs",
-        "stages_ms": {"encoders": stage(|s| s.encoders), "proposals": stage(|s| s.proposals), "anchors_acsr_attention": stage(|s| s.anchors), "aip_heads": stage(|s| s.heads), "nms_decode": stage(|s| s.decode)},
+        "preset": args.preset, "flop_convention": "multiply-add = 2 FLOPs", "runs": fused.runs,
+        "stages_ms": fused.stages_ms,
         "achieved_gflops_per_s": achieved, "matmul_gflops_per_s": peak, "fraction_of_matmul_rate": achieved / peak,
     });
+    if let Some((timing, difference)) = &reference {
+        value["reference"] = serde_json::json!({
+            "median_ms": timing.median_ms, "min_ms": timing.min_ms, "stages_ms": timing.stages_ms,
+            "speedup": timing.median_ms / fused.median_ms, "max_abs_output_difference": difference,
+        });
+    }
     if args.json {
         println!("{value}");
-    } else {
-        println!(
-            "ProphNet ({}) forward, {} agents × (B={}, L={}×{}), {} on {threads} threads, {} runs",
-            args.preset,
-            args.agents,
-            args.neighbors,
-            args.polylines,
-            args.segments,
-            device_name(device),
-            runs.len()
-        );
-        println!("  stage                     median ms");
-        for key in [
-            "encoders",
-            "proposals",
-            "anchors_acsr_attention",
-            "aip_heads",
-            "nms_decode",
-        ] {
+        return Ok(());
+    }
+    println!(
+        "ProphNet ({}) forward, {} agents × (B={}, L={}×{}), {} on {threads} threads, {} runs",
+        args.preset,
+        args.agents,
+        args.neighbors,
+        args.polylines,
+        args.segments,
+        device_name(device),
+        fused.runs
+    );
+    let ms = |v: &serde_json::Value, key: &str| v[key].as_f64().unwrap_or(0.0);
+    match &reference {
+        Some((timing, difference)) => {
+            println!("  stage                     fused ms  reference ms  speed-up");
+            for key in STAGES {
+                let (f, r) = (ms(&fused.stages_ms, key), ms(&timing.stages_ms, key));
+                println!("  {key:<24} {f:>9.2}  {r:>12.2}  {:>7.2}×", r / f.max(1e-9));
+            }
             println!(
-                "  {key:<24}  {:>9.2}",
-                value["stages_ms"][key].as_f64().unwrap_or(0.0)
+                "  total                    {:>9.2}  {:>12.2}  {:>7.2}×   (min {:.2} / {:.2})",
+                fused.median_ms,
+                timing.median_ms,
+                timing.median_ms / fused.median_ms,
+                fused.min_ms,
+                timing.min_ms
+            );
+            println!("  fused vs reference outputs: max |Δ| = {difference:.2e}");
+        }
+        None => {
+            println!("  stage                     median ms");
+            for key in STAGES {
+                println!("  {key:<24}  {:>9.2}", ms(&fused.stages_ms, key));
+            }
+            println!(
+                "  total                     {:>9.2}  (min {:.2})",
+                fused.median_ms, fused.min_ms
             );
         }
-        println!("  total                     {median_ms:>9.2}  (min {min_ms:.2})");
-        println!(
-            "  {:.3} GFLOPs/agent (multiply-add = 2), {params} parameters",
-            flops / 1e9
-        );
-        println!("  achieved {achieved:.1} GFLOP/s vs {peak:.1} GFLOP/s for a 512³ matmul in this run ({:.0} %)", 100.0 * achieved / peak);
     }
+    println!(
+        "  {:.3} GFLOPs/agent (multiply-add = 2, analytic count of the network), {params} parameters",
+        flops / 1e9
+    );
+    println!("  achieved {achieved:.1} GFLOP/s of network FLOPs vs {peak:.1} GFLOP/s for a 512³ matmul in this run ({:.0} %)", 100.0 * achieved / peak);
     Ok(())
 }
 

@@ -1,7 +1,7 @@
 //! GELU (tanh approximation, as candle's `gelu`) computed in parallel on the CPU.
 //! candle's CPU unary ops run on one thread with a scalar `tanh`; on the encoders'
 //! (A·B·T, 2·D_ffn) activations that was a third of the forward time. This op
-//! splits the work over rayon threads and uses a Padé tanh; its backward is the
+//! splits the work over rayon threads and uses a vectorisable rational tanh; its backward is the
 //! analytic derivative. Other devices use candle's own `gelu`.
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
@@ -10,22 +10,37 @@ use rayon::prelude::*;
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 const COEFF: f32 = 0.044_715;
 
-/// tanh: a [7/6] Padé approximant for |x| < 3 (error below 1e-6 there), the
-/// exponential form beyond.
-#[inline]
-fn tanh_pade(x: f32) -> f32 {
-    if x.abs() >= 3.0 {
-        return 1.0 - 2.0 / ((2.0 * x).exp() + 1.0);
-    }
+/// tanh as a [13/6] rational function of the input clamped to ±7.905 (beyond that
+/// tanh is 1 in f32); absolute error below 4e-7. Branch-free, so it vectorises.
+#[inline(always)]
+fn tanh_rational(x: f32) -> f32 {
+    const ALPHA: [f32; 7] = [
+        4.893_524_6e-3,
+        6.372_619_3e-4,
+        1.485_722_4e-5,
+        5.122_297e-8,
+        -8.604_672e-11,
+        2.000_188e-13,
+        -2.760_768_5e-16,
+    ];
+    const BETA: [f32; 4] = [4.893_525e-3, 2.268_434_7e-3, 1.185_347_1e-4, 1.198_258_4e-6];
+    let x = x.clamp(-7.905_311, 7.905_311);
     let x2 = x * x;
-    let p = x * (135_135.0 + x2 * (17_325.0 + x2 * (378.0 + x2)));
-    let q = 135_135.0 + x2 * (62_370.0 + x2 * (3_150.0 + x2 * 28.0));
-    (p / q).clamp(-1.0, 1.0)
+    let mut p = ALPHA[6];
+    for &a in ALPHA[..6].iter().rev() {
+        p = p * x2 + a;
+    }
+    let mut q = BETA[3];
+    for &b in BETA[..3].iter().rev() {
+        q = q * x2 + b;
+    }
+    x * p / q
 }
 
-#[inline]
-fn gelu_scalar(x: f32) -> f32 {
-    0.5 * x * (1.0 + tanh_pade(SQRT_2_OVER_PI * (x + COEFF * x * x * x)))
+/// GELU (tanh form) of one value; inlined into the vectorised kernels.
+#[inline(always)]
+pub(crate) fn gelu_scalar(x: f32) -> f32 {
+    0.5 * x * (1.0 + tanh_rational(SQRT_2_OVER_PI * (x + COEFF * x * x * x)))
 }
 
 struct ParallelGelu;
@@ -48,9 +63,11 @@ impl CustomOp1 for ParallelGelu {
             .par_chunks_mut(1 << 14)
             .zip(input.par_chunks(1 << 14))
             .for_each(|(out, inp)| {
-                for (o, i) in out.iter_mut().zip(inp) {
-                    *o = gelu_scalar(*i);
-                }
+                crate::fused::with_simd(|| {
+                    for (o, i) in out.iter_mut().zip(inp) {
+                        *o = gelu_scalar(*i);
+                    }
+                })
             });
         Ok((CpuStorage::F32(output), layout.shape().clone()))
     }

@@ -25,6 +25,18 @@ pub fn dense_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<De
     })
 }
 
+impl Dense {
+    /// (out, in)
+    pub fn weight(&self) -> &Tensor {
+        self.inner.weight()
+    }
+
+    /// (out)
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.inner.bias()
+    }
+}
+
 impl Module for Dense {
     /// `x`: (…, in) → (…, out).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {

@@ -7,6 +7,7 @@ use candle_nn::{conv1d, Conv1d, Conv1dConfig, VarBuilder};
 use crate::activation::FastGelu;
 use crate::config::{EncoderKind, ModelConfig};
 use crate::dense::{dense, Dense};
+use crate::fused::{first_block_gating, residual_norm, FoldedFirstBlock, Pool, ResidualNorm};
 use crate::gmlp::GmlpBlock;
 use crate::norm::{layer_norm, LayerNorm};
 
@@ -58,6 +59,19 @@ pub struct SequenceEncoder {
     input: Dense,
     blocks: Blocks,
     norm: LayerNorm,
+    /// Use the fused CPU kernels ([`crate::fused`]) in evaluation when they apply.
+    fused: bool,
+}
+
+/// Which positions an encoder returns.
+#[derive(Debug, Clone, Copy)]
+enum Output {
+    /// (N, S, D)
+    All,
+    /// (N, D) at one position.
+    At(usize),
+    /// (N, D), the max over positions.
+    MaxPool,
 }
 
 impl SequenceEncoder {
@@ -109,12 +123,78 @@ impl SequenceEncoder {
             input: dense(input_features, d, vb.pp("input"))?,
             blocks,
             norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
+            fused: true,
         })
+    }
+
+    /// Switches the fused CPU evaluation kernels on or off (on by default; off gives
+    /// the composed reference path).
+    pub fn set_fused(&mut self, fused: bool) {
+        self.fused = fused;
+    }
+
+    /// The single gMLP block when the fused evaluation path applies: evaluation, CPU,
+    /// f32, a one-block gMLP encoder (the paper's depth).
+    fn fused_block(&self, x: &Tensor, train: bool) -> Option<&GmlpBlock> {
+        match &self.blocks {
+            Blocks::Gmlp(blocks)
+                if self.fused
+                    && !train
+                    && blocks.len() == 1
+                    && x.device().is_cpu()
+                    && x.dtype() == candle_core::DType::F32 =>
+            {
+                blocks.first()
+            }
+            _ => None,
+        }
+    }
+
+    /// The fused evaluation path (see [`crate::fused`]).
+    fn forward_fused(
+        &self,
+        block: &GmlpBlock,
+        x: &Tensor,
+        mask: &Tensor,
+        output: Output,
+    ) -> Result<Tensor> {
+        let (n, _s, _f) = x.dims3()?;
+        let folded = FoldedFirstBlock::new(&self.input, block)?;
+        match output {
+            Output::At(at) => {
+                let gated = first_block_gating(&folded, x, mask, Some(at))?;
+                let y = block.channel_out.forward(&gated)?.unsqueeze(1)?;
+                let residual = ResidualNorm::new(&self.input, &self.norm, Pool::None)?;
+                residual_norm(&residual, &y, &x.narrow(1, at, 1)?)?.reshape((n, ()))
+            }
+            Output::All | Output::MaxPool => {
+                let gated = first_block_gating(&folded, x, mask, None)?;
+                let y = block.channel_out.forward(&gated)?;
+                let pool = match output {
+                    Output::MaxPool => Pool::Max,
+                    _ => Pool::None,
+                };
+                let residual = ResidualNorm::new(&self.input, &self.norm, pool)?;
+                residual_norm(&residual, &y, x)
+            }
+        }
+    }
+
+    /// The max over positions of [`SequenceEncoder::forward`]: `x`: (N, S, F_in),
+    /// `mask`: (N, S) → (N, D) (the compact polyline encoding).
+    pub fn forward_max_pool(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
+        if let Some(block) = self.fused_block(x, train) {
+            return self.forward_fused(block, x, mask, Output::MaxPool);
+        }
+        self.forward(x, mask, train)?.max(1)
     }
 
     /// `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D).
     pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (_n, _s, _f) = x.dims3()?;
+        if let Some(block) = self.fused_block(x, train) {
+            return self.forward_fused(block, x, mask, Output::All);
+        }
         let mut h = self.input.forward(x)?;
         match &self.blocks {
             Blocks::Gmlp(blocks) => {
@@ -137,6 +217,9 @@ impl SequenceEncoder {
     /// position only.
     pub fn forward_at(&self, x: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
         let (_n, _s, _f) = x.dims3()?;
+        if let Some(block) = self.fused_block(x, train) {
+            return self.forward_fused(block, x, mask, Output::At(at));
+        }
         match &self.blocks {
             Blocks::Gmlp(blocks) if !blocks.is_empty() => {
                 let mut h = self.input.forward(x)?;
@@ -180,6 +263,51 @@ mod tests {
             let at = encoder.forward_at(&x, &mask, 9, train).unwrap();
             let diff = crate::compare::max_abs_diff(&full, &at).unwrap();
             assert!(diff < 1e-5, "{diff}");
+        }
+    }
+
+    /// The fused CPU kernels against the composed reference path, with random
+    /// (not near-identity) weights and masks that drop steps.
+    #[test]
+    fn fused_kernels_equal_the_reference_path() {
+        let device = Device::Cpu;
+        for (features, sequence, ffn) in [(6, 50, 16), (9, 10, 24)] {
+            let mut cfg = ModelConfig::tiny();
+            cfg.gmlp_ffn = ffn;
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+            let mut encoder = SequenceEncoder::new(&cfg, features, sequence, vb).unwrap();
+            for var in varmap.all_vars() {
+                let random = Tensor::randn(0f32, 0.5, var.dims(), &device).unwrap();
+                var.set(&random).unwrap();
+            }
+            let n = 37;
+            let x = (Tensor::randn(0f32, 1.0, (n, sequence, features), &device).unwrap() * 5.0)
+                .unwrap();
+            let keep = Tensor::rand(0f32, 1.0, (n, sequence), &device).unwrap();
+            let mask = keep.ge(0.3).unwrap().to_dtype(DType::F32).unwrap();
+            let run = |encoder: &SequenceEncoder| {
+                (
+                    encoder.forward(&x, &mask, false).unwrap(),
+                    encoder.forward_at(&x, &mask, sequence - 1, false).unwrap(),
+                    encoder.forward_max_pool(&x, &mask, false).unwrap(),
+                )
+            };
+            let fused = run(&encoder);
+            encoder.set_fused(false);
+            let reference = run(&encoder);
+            for (name, a, b) in [
+                ("all positions", &fused.0, &reference.0),
+                ("one position", &fused.1, &reference.1),
+                ("max pool", &fused.2, &reference.2),
+            ] {
+                assert_eq!(a.dims(), b.dims(), "{name}");
+                let diff = crate::compare::max_abs_diff(a, b).unwrap();
+                assert!(
+                    diff < 1e-4,
+                    "{name}: S = {sequence}: max |fused - reference| = {diff}"
+                );
+            }
         }
     }
 }

@@ -12,11 +12,11 @@ use crate::norm::{layer_norm, LayerNorm};
 /// the S sequence positions (padded positions masked out of the mixing), out = u ⊙ v.
 #[derive(Debug, Clone)]
 pub struct SpatialGatingUnit {
-    norm: LayerNorm,
+    pub(crate) norm: LayerNorm,
     /// (S, S): row s mixes every position into position s.
-    spatial_weight: Tensor,
+    pub(crate) spatial_weight: Tensor,
     /// (S)
-    spatial_bias: Tensor,
+    pub(crate) spatial_bias: Tensor,
     ffn: usize,
 }
 
@@ -84,10 +84,10 @@ impl SpatialGatingUnit {
 /// One pre-norm gMLP block: x + W_out(SGU(GELU(W_in(LayerNorm(x))))).
 #[derive(Debug, Clone)]
 pub struct GmlpBlock {
-    norm: LayerNorm,
-    channel_in: Dense,
-    gating: SpatialGatingUnit,
-    channel_out: Dense,
+    pub(crate) norm: LayerNorm,
+    pub(crate) channel_in: Dense,
+    pub(crate) gating: SpatialGatingUnit,
+    pub(crate) channel_out: Dense,
 }
 
 impl GmlpBlock {

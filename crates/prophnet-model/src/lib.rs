@@ -24,6 +24,7 @@ pub mod dense;
 pub mod device;
 pub mod encoder;
 pub mod flops;
+pub mod fused;
 pub mod gmlp;
 pub mod hydra;
 pub mod loss;

@@ -207,6 +207,19 @@ impl ProphNet {
         Ok(model)
     }
 
+    /// Switches the fused CPU evaluation kernels ([`crate::fused`]) on (the
+    /// default) or off. Off runs the composed candle ops, the reference the fused
+    /// path is tested against; training always uses the composed ops.
+    pub fn set_fused_kernels(&mut self, fused: bool) {
+        for encoder in [
+            &mut self.history_encoder,
+            &mut self.relation_encoder,
+            &mut self.road_encoder,
+        ] {
+            encoder.set_fused(fused);
+        }
+    }
+
     /// The hydra subsets (N × M indices into the K AiP rows).
     pub fn hydra_subsets(&self) -> &[Vec<u32>] {
         &self.hydra.subsets
@@ -249,10 +262,10 @@ impl ProphNet {
         // G_road over all polylines as one batch; compact = max-pool over segments.
         let polylines = batch.polylines.reshape((a * l, p, f))?;
         let segment_mask = Tensor::ones((a * l, p), DType::F32, polylines.device())?;
-        let road = self
+        let road_compact = self
             .road_encoder
-            .forward(&polylines, &segment_mask, train)?;
-        let road_compact = road.max(1)?.reshape((a, l, d))?;
+            .forward_max_pool(&polylines, &segment_mask, train)?
+            .reshape((a, l, d))?;
         let road_compact = (((road_compact
             + self
                 .polyline_kind_embedding

@@ -11,9 +11,9 @@ use candle_nn::{Init, VarBuilder};
 /// LayerNorm over the last dimension, with weight and bias (keys `weight`, `bias`).
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
-    weight: Tensor,
-    bias: Tensor,
-    eps: f64,
+    pub(crate) weight: Tensor,
+    pub(crate) bias: Tensor,
+    pub(crate) eps: f64,
 }
 
 /// Same signature as `candle_nn::layer_norm`.

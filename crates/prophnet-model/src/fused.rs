@@ -1,0 +1,520 @@
+//! Fused CPU inference kernels for the sequence encoders (evaluation only; training
+//! and other devices use the composed candle ops, which are also the reference the
+//! tests compare these kernels against).
+//!
+//! The first gMLP block of an encoder sees `h = A·x + c`, the input projection of a
+//! narrow input (F_in = 6 for agents, 9 for polyline segments). Its pre-norm
+//! LayerNorm and channel projection `W_in` fold with that projection exactly:
+//!
+//! ```text
+//! h' = A'·x + c'            (A', c': A, c with their channel means removed)
+//! σ  = sqrt(|h'|² / D + ε),  |h'|² = xᵀ(A'ᵀA')x + 2(A'ᵀc')·x + |c'|²
+//! W_in·LN(h) + b_in = (M·x + m) / σ + k,
+//!      M = W_in·diag(γ)·A',  m = W_in·(γ ⊙ c'),  k = W_in·β + b_in
+//! ```
+//!
+//! so the (rows × D) · (D × 2·D_ffn) product becomes a (rows × F_in) one and `h`
+//! itself is never materialised. [`first_block_gating`] evaluates that projection,
+//! GELU, the gating LayerNorm, the masked spatial mixing and the gate for each
+//! sequence in one pass with the sequence's working set in cache, computing `u`
+//! only at the output positions and `v` only at valid steps (masked steps are
+//! multiplied by zero in the mixing). [`residual_norm`] adds the block's residual
+//! (`A·x + c`, recomputed) to the output projection and applies the encoder's final
+//! LayerNorm, optionally max-pooling over the sequence (the polyline encoding).
+//! All loops run in parallel over sequences (rayon) and are compiled for the CPU's
+//! widest SIMD through `pulp`'s runtime dispatch.
+
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::activation::gelu_scalar;
+use crate::dense::Dense;
+use crate::gmlp::GmlpBlock;
+use crate::norm::LayerNorm;
+
+/// Runs `work` compiled with the best SIMD instruction set this CPU supports.
+pub(crate) fn with_simd<R>(work: impl FnOnce() -> R) -> R {
+    struct Work<F>(F);
+    impl<R, F: FnOnce() -> R> pulp::WithSimd for Work<F> {
+        type Output = R;
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _simd: S) -> R {
+            (self.0)()
+        }
+    }
+    pulp::Arch::new().dispatch(Work(work))
+}
+
+fn f32_values(tensor: &Tensor) -> Result<Vec<f32>> {
+    tensor.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+}
+
+/// The contiguous f32 slice of a custom op's argument.
+fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(values) = storage else {
+        candle_core::bail!("{what}: fused kernels support f32 only")
+    };
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle_core::bail!("{what}: fused kernels need a contiguous input")
+    };
+    Ok(&values[start..end])
+}
+
+/// In-place LayerNorm of one row (two passes: mean, then variance of the centred row).
+#[inline(always)]
+fn normalize_row(row: &mut [f32], weight: &[f32], bias: &[f32], eps: f32) {
+    let n = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / n;
+    let mut variance = 0f32;
+    for value in row.iter_mut() {
+        *value -= mean;
+        variance += *value * *value;
+    }
+    let inv_std = 1.0 / (variance / n + eps).sqrt();
+    for ((value, w), b) in row.iter_mut().zip(weight).zip(bias) {
+        *value = *value * inv_std * w + b;
+    }
+}
+
+/// The input projection and LayerNorm folded into the first block's channel
+/// projection (see the module docs), plus the block's gating parameters.
+#[derive(Debug, Clone)]
+pub struct FoldedFirstBlock {
+    input_features: usize,
+    sequence: usize,
+    ffn: usize,
+    d_model: usize,
+    /// A'ᵀA' (F_in × F_in), A'ᵀc' (F_in), |c'|², in f64.
+    gram: Vec<f64>,
+    gram_linear: Vec<f64>,
+    gram_constant: f64,
+    norm_eps: f64,
+    /// Mᵀ: (F_in × 2·D_ffn), row i = input feature i's contribution.
+    projection_t: Vec<f32>,
+    /// m and k (2·D_ffn each).
+    projection_scaled_bias: Vec<f32>,
+    projection_offset: Vec<f32>,
+    gate_norm_weight: Vec<f32>,
+    gate_norm_bias: Vec<f32>,
+    gate_norm_eps: f32,
+    /// (S × S) and (S).
+    spatial_weight: Vec<f32>,
+    spatial_bias: Vec<f32>,
+}
+
+impl FoldedFirstBlock {
+    /// Folds `input` (F_in → D) into `block`'s pre-norm and channel projection.
+    pub fn new(input: &Dense, block: &GmlpBlock) -> Result<Self> {
+        let (d_model, input_features) = input.weight().dims2()?;
+        let a = f32_values(input.weight())?;
+        let c = match input.bias() {
+            Some(bias) => f32_values(bias)?,
+            None => vec![0.0; d_model],
+        };
+        let (width, d_in) = block.channel_in.weight().dims2()?;
+        if d_in != d_model {
+            candle_core::bail!("first gMLP block expects width {d_in}, input gives {d_model}");
+        }
+        let ffn = width / 2;
+        let w_in = f32_values(block.channel_in.weight())?;
+        let b_in = match block.channel_in.bias() {
+            Some(bias) => f32_values(bias)?,
+            None => vec![0.0; width],
+        };
+        let gamma = f32_values(&block.norm.weight)?;
+        let beta = f32_values(&block.norm.bias)?;
+
+        // Centre A's columns and c over the D channels.
+        let mut a_centered = vec![0f64; d_model * input_features];
+        for i in 0..input_features {
+            let mean = (0..d_model)
+                .map(|d| f64::from(a[d * input_features + i]))
+                .sum::<f64>()
+                / d_model as f64;
+            for d in 0..d_model {
+                a_centered[d * input_features + i] = f64::from(a[d * input_features + i]) - mean;
+            }
+        }
+        let c_mean = c.iter().map(|&v| f64::from(v)).sum::<f64>() / d_model as f64;
+        let c_centered: Vec<f64> = c.iter().map(|&v| f64::from(v) - c_mean).collect();
+
+        let mut gram = vec![0f64; input_features * input_features];
+        let mut gram_linear = vec![0f64; input_features];
+        for d in 0..d_model {
+            let row = &a_centered[d * input_features..(d + 1) * input_features];
+            for i in 0..input_features {
+                gram_linear[i] += row[i] * c_centered[d];
+                for j in 0..input_features {
+                    gram[i * input_features + j] += row[i] * row[j];
+                }
+            }
+        }
+        let gram_constant = c_centered.iter().map(|v| v * v).sum::<f64>();
+
+        let mut projection_t = vec![0f32; input_features * width];
+        let mut projection_scaled_bias = vec![0f32; width];
+        let mut projection_offset = vec![0f32; width];
+        for o in 0..width {
+            let w_row = &w_in[o * d_model..(o + 1) * d_model];
+            let mut m = 0f64;
+            let mut k = f64::from(b_in[o]);
+            let mut per_feature = vec![0f64; input_features];
+            for d in 0..d_model {
+                let wg = f64::from(w_row[d]) * f64::from(gamma[d]);
+                m += wg * c_centered[d];
+                k += f64::from(w_row[d]) * f64::from(beta[d]);
+                for (i, acc) in per_feature.iter_mut().enumerate() {
+                    *acc += wg * a_centered[d * input_features + i];
+                }
+            }
+            for (i, value) in per_feature.iter().enumerate() {
+                projection_t[i * width + o] = *value as f32;
+            }
+            projection_scaled_bias[o] = m as f32;
+            projection_offset[o] = k as f32;
+        }
+        let gating = &block.gating;
+        let (sequence, _) = gating.spatial_weight.dims2()?;
+        Ok(Self {
+            input_features,
+            sequence,
+            ffn,
+            d_model,
+            gram,
+            gram_linear,
+            gram_constant,
+            norm_eps: block.norm.eps,
+            projection_t,
+            projection_scaled_bias,
+            projection_offset,
+            gate_norm_weight: f32_values(&gating.norm.weight)?,
+            gate_norm_bias: f32_values(&gating.norm.bias)?,
+            gate_norm_eps: gating.norm.eps as f32,
+            spatial_weight: f32_values(&gating.spatial_weight)?,
+            spatial_bias: f32_values(&gating.spatial_bias)?,
+        })
+    }
+
+    /// 1/σ of the block's pre-norm for one input row.
+    #[inline(always)]
+    fn inverse_sigma(&self, x: &[f32]) -> f32 {
+        let f = self.input_features;
+        let mut q = self.gram_constant;
+        for (i, &xi) in x.iter().enumerate() {
+            let mut row = 2.0 * self.gram_linear[i];
+            for (g, &xj) in self.gram[i * f..(i + 1) * f].iter().zip(x) {
+                row += g * f64::from(xj);
+            }
+            q += f64::from(xi) * row;
+        }
+        (1.0 / (q.max(0.0) / self.d_model as f64 + self.norm_eps).sqrt()) as f32
+    }
+
+    /// GELU((M·x + m)/σ + k) for the output channels `range` (u: 0..F, v: F..2F).
+    #[inline(always)]
+    fn project(&self, x: &[f32], inv_sigma: f32, start: usize, out: &mut [f32]) {
+        let width = 2 * self.ffn;
+        out.copy_from_slice(&self.projection_scaled_bias[start..start + out.len()]);
+        for (i, &xi) in x.iter().enumerate() {
+            let column = &self.projection_t[i * width + start..i * width + start + out.len()];
+            for (o, m) in out.iter_mut().zip(column) {
+                *o += m * xi;
+            }
+        }
+        let offset = &self.projection_offset[start..start + out.len()];
+        for (o, k) in out.iter_mut().zip(offset) {
+            *o = gelu_scalar(*o * inv_sigma + k);
+        }
+    }
+
+    /// The gated output of one sequence for the positions `outputs`.
+    #[inline(always)]
+    fn sequence(
+        &self,
+        x: &[f32],
+        mask: &[f32],
+        outputs: std::ops::Range<usize>,
+        scratch: &mut Scratch,
+        out: &mut [f32],
+    ) {
+        let (f_in, s_len, ffn) = (self.input_features, self.sequence, self.ffn);
+        let Scratch {
+            normed,
+            u,
+            inv_sigma,
+        } = scratch;
+        for s in 0..s_len {
+            let xs = &x[s * f_in..(s + 1) * f_in];
+            inv_sigma[s] = self.inverse_sigma(xs);
+            if mask[s] != 0.0 {
+                let row = &mut normed[s * ffn..(s + 1) * ffn];
+                self.project(xs, inv_sigma[s], ffn, row);
+                normalize_row(
+                    row,
+                    &self.gate_norm_weight,
+                    &self.gate_norm_bias,
+                    self.gate_norm_eps,
+                );
+            }
+        }
+        for (slot, s_out) in outputs.enumerate() {
+            let acc = &mut out[slot * ffn..(slot + 1) * ffn];
+            acc.fill(self.spatial_bias[s_out]);
+            let weights = &self.spatial_weight[s_out * s_len..(s_out + 1) * s_len];
+            for s in 0..s_len {
+                if mask[s] == 0.0 {
+                    continue;
+                }
+                let w = weights[s] * mask[s];
+                for (a, v) in acc.iter_mut().zip(&normed[s * ffn..(s + 1) * ffn]) {
+                    *a += w * v;
+                }
+            }
+            let xs = &x[s_out * f_in..(s_out + 1) * f_in];
+            self.project(xs, inv_sigma[s_out], 0, u);
+            for (a, g) in acc.iter_mut().zip(u.iter()) {
+                *a *= g;
+            }
+        }
+    }
+}
+
+/// Per-task buffers of [`FoldedFirstBlock::sequence`].
+struct Scratch {
+    /// (S × D_ffn): LN(v) at the valid steps.
+    normed: Vec<f32>,
+    /// (D_ffn): u at the current output position.
+    u: Vec<f32>,
+    /// (S)
+    inv_sigma: Vec<f32>,
+}
+
+struct FirstBlockGating<'a> {
+    folded: &'a FoldedFirstBlock,
+    at: Option<usize>,
+}
+
+impl CustomOp2 for FirstBlockGating<'_> {
+    fn name(&self) -> &'static str {
+        "fused-first-gmlp-gating"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x_storage: &CpuStorage,
+        x_layout: &Layout,
+        mask_storage: &CpuStorage,
+        mask_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let folded = self.folded;
+        let x = contiguous_f32(x_storage, x_layout, "gMLP input")?;
+        let mask = contiguous_f32(mask_storage, mask_layout, "gMLP mask")?;
+        let (n, s_len, f_in) = x_layout.shape().dims3()?;
+        if s_len != folded.sequence || f_in != folded.input_features || mask.len() != n * s_len {
+            candle_core::bail!(
+                "fused gMLP: input ({n}, {s_len}, {f_in}) / mask {} do not match S = {}, F_in = {}",
+                mask.len(),
+                folded.sequence,
+                folded.input_features
+            );
+        }
+        let outputs = match self.at {
+            Some(at) if at < s_len => at..at + 1,
+            Some(at) => candle_core::bail!("position {at} outside the sequence of {s_len}"),
+            None => 0..s_len,
+        };
+        let ffn = folded.ffn;
+        let out_len = outputs.len() * ffn;
+        let mut output = vec![0f32; n * out_len];
+        const CHUNK: usize = 16;
+        output
+            .par_chunks_mut(CHUNK * out_len)
+            .enumerate()
+            .for_each(|(chunk, out_chunk)| {
+                with_simd(|| {
+                    let mut scratch = Scratch {
+                        normed: vec![0f32; s_len * ffn],
+                        u: vec![0f32; ffn],
+                        inv_sigma: vec![0f32; s_len],
+                    };
+                    for (i, out) in out_chunk.chunks_mut(out_len).enumerate() {
+                        let seq = chunk * CHUNK + i;
+                        folded.sequence(
+                            &x[seq * s_len * f_in..(seq + 1) * s_len * f_in],
+                            &mask[seq * s_len..(seq + 1) * s_len],
+                            outputs.clone(),
+                            &mut scratch,
+                            out,
+                        );
+                    }
+                })
+            });
+        let shape = match self.at {
+            Some(_) => Shape::from((n, ffn)),
+            None => Shape::from((n, s_len, ffn)),
+        };
+        Ok((CpuStorage::F32(output), shape))
+    }
+}
+
+/// The first gMLP block's gated output SGU(GELU(W_in·LN(A·x + c))) from the raw
+/// input. `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D_ffn), or (N, D_ffn) for the
+/// one position `at`.
+pub fn first_block_gating(
+    folded: &FoldedFirstBlock,
+    x: &Tensor,
+    mask: &Tensor,
+    at: Option<usize>,
+) -> Result<Tensor> {
+    let (_n, _s, _f) = x.dims3()?;
+    let x = x.to_dtype(DType::F32)?.contiguous()?;
+    let mask = mask.to_dtype(DType::F32)?.contiguous()?;
+    x.apply_op2_no_bwd(&mask, &FirstBlockGating { folded, at })
+}
+
+/// How [`residual_norm`] reduces the sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pool {
+    /// Keep every position: (N, S, D).
+    None,
+    /// Max over the positions: (N, D).
+    Max,
+}
+
+/// The encoder's output after a single gMLP block: LN_final(A·x + c + y).
+#[derive(Debug, Clone)]
+pub struct ResidualNorm {
+    input_features: usize,
+    d_model: usize,
+    /// Aᵀ (F_in × D) and c (D).
+    input_t: Vec<f32>,
+    input_bias: Vec<f32>,
+    norm_weight: Vec<f32>,
+    norm_bias: Vec<f32>,
+    norm_eps: f32,
+    pool: Pool,
+}
+
+impl ResidualNorm {
+    pub fn new(input: &Dense, norm: &LayerNorm, pool: Pool) -> Result<Self> {
+        let (d_model, input_features) = input.weight().dims2()?;
+        let a = f32_values(input.weight())?;
+        let mut input_t = vec![0f32; input_features * d_model];
+        for d in 0..d_model {
+            for i in 0..input_features {
+                input_t[i * d_model + d] = a[d * input_features + i];
+            }
+        }
+        Ok(Self {
+            input_features,
+            d_model,
+            input_t,
+            input_bias: match input.bias() {
+                Some(bias) => f32_values(bias)?,
+                None => vec![0.0; d_model],
+            },
+            norm_weight: f32_values(&norm.weight)?,
+            norm_bias: f32_values(&norm.bias)?,
+            norm_eps: norm.eps as f32,
+            pool,
+        })
+    }
+
+    /// One position: row = LN(y + A·x + c).
+    #[inline(always)]
+    fn row(&self, y: &[f32], x: &[f32], row: &mut [f32]) {
+        let d = self.d_model;
+        for ((r, yv), c) in row.iter_mut().zip(y).zip(&self.input_bias) {
+            *r = yv + c;
+        }
+        for (i, &xi) in x.iter().enumerate() {
+            for (r, a) in row.iter_mut().zip(&self.input_t[i * d..(i + 1) * d]) {
+                *r += a * xi;
+            }
+        }
+        normalize_row(row, &self.norm_weight, &self.norm_bias, self.norm_eps);
+    }
+}
+
+struct ResidualNormOp<'a>(&'a ResidualNorm);
+
+impl CustomOp2 for ResidualNormOp<'_> {
+    fn name(&self) -> &'static str {
+        "fused-residual-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        y_storage: &CpuStorage,
+        y_layout: &Layout,
+        x_storage: &CpuStorage,
+        x_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.0;
+        let y = contiguous_f32(y_storage, y_layout, "gMLP output")?;
+        let x = contiguous_f32(x_storage, x_layout, "gMLP input")?;
+        let (n, s_len, d) = y_layout.shape().dims3()?;
+        let f_in = op.input_features;
+        if d != op.d_model || x.len() != n * s_len * f_in {
+            candle_core::bail!("fused residual norm: shapes of y ({n}, {s_len}, {d}) and x differ");
+        }
+        let per_sequence = match op.pool {
+            Pool::None => s_len * d,
+            Pool::Max => d,
+        };
+        let mut output = vec![0f32; n * per_sequence];
+        const CHUNK: usize = 16;
+        output
+            .par_chunks_mut(CHUNK * per_sequence)
+            .enumerate()
+            .for_each(|(chunk, out_chunk)| {
+                with_simd(|| {
+                    let mut row = vec![0f32; d];
+                    for (i, out) in out_chunk.chunks_mut(per_sequence).enumerate() {
+                        let seq = chunk * CHUNK + i;
+                        let ys = &y[seq * s_len * d..(seq + 1) * s_len * d];
+                        let xs = &x[seq * s_len * f_in..(seq + 1) * s_len * f_in];
+                        match op.pool {
+                            Pool::None => {
+                                for s in 0..s_len {
+                                    op.row(
+                                        &ys[s * d..(s + 1) * d],
+                                        &xs[s * f_in..(s + 1) * f_in],
+                                        &mut out[s * d..(s + 1) * d],
+                                    );
+                                }
+                            }
+                            Pool::Max => {
+                                out.fill(f32::NEG_INFINITY);
+                                for s in 0..s_len {
+                                    op.row(
+                                        &ys[s * d..(s + 1) * d],
+                                        &xs[s * f_in..(s + 1) * f_in],
+                                        &mut row,
+                                    );
+                                    for (o, r) in out.iter_mut().zip(&row) {
+                                        *o = o.max(*r);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                })
+            });
+        let shape = match op.pool {
+            Pool::None => Shape::from((n, s_len, d)),
+            Pool::Max => Shape::from((n, d)),
+        };
+        Ok((CpuStorage::F32(output), shape))
+    }
+}
+
+/// LN_final(A·x + c + y), the output of a one-block encoder. `y`: (N, S, D) (the
+/// block's output projection), `x`: (N, S, F_in) → (N, S, D), or (N, D) with
+/// [`Pool::Max`].
+pub fn residual_norm(op: &ResidualNorm, y: &Tensor, x: &Tensor) -> Result<Tensor> {
+    let (_n, _s, _d) = y.dims3()?;
+    let y = y.contiguous()?;
+    let x = x.to_dtype(DType::F32)?.contiguous()?;
+    y.apply_op2_no_bwd(&x, &ResidualNormOp(op))
+}
