@@ -7,10 +7,12 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use prophnet_model::attention::{key_padding_bias, AttentionLayer};
+use prophnet_model::attention::AttentionLayer;
 use prophnet_model::dense::dense;
+use prophnet_model::encoder::SequenceEncoder;
 use prophnet_model::gmlp::GmlpBlock;
 use prophnet_model::norm::layer_norm;
+use prophnet_model::ModelConfig;
 
 fn time(name: &str, runs: usize, mut f: impl FnMut() -> candle_core::Result<Tensor>) {
     f().expect("warm-up");
@@ -60,14 +62,42 @@ fn main() -> candle_core::Result<()> {
     });
     let tokens = 1 + 32 + 128;
     let scene = Tensor::randn(0f32, 1.0, (64, tokens, d), &device)?;
-    let bias = key_padding_bias(&Tensor::ones((64, tokens), DType::F32, &device)?)?;
-    let layer = AttentionLayer::new(d, 4, 512, 0.0, false, vb.pp("attention"))?;
+    let scene_mask = Tensor::ones((64, tokens), DType::F32, &device)?;
+    let mut layer = AttentionLayer::new(d, 4, 512, 0.0, false, vb.pp("attention"))?;
     println!("AcSR shapes: (64, {tokens}, {d})");
-    time("self-attention layer (eval)", runs, || {
-        layer.forward(&scene, None, Some(&bias), false)
+    time("self-attention layer (eval, fused core)", runs, || {
+        layer.forward(&scene, None, Some(&scene_mask), false)
+    });
+    layer.set_fused(false);
+    time("self-attention layer (eval, reference)", runs, || {
+        layer.forward(&scene, None, Some(&scene_mask), false)
     });
     time("self-attention layer (train path)", runs, || {
-        layer.forward(&scene, None, Some(&bias), true)
+        layer.forward(&scene, None, Some(&scene_mask), true)
     });
+
+    // Whole encoders at the SPEC shapes, fused kernels against the reference path.
+    let cfg = ModelConfig::paper();
+    let neighbours = Tensor::randn(0f32, 10.0, (64 * 32, 50, 6), &device)?;
+    let neighbour_mask = Tensor::ones((64 * 32, 50), DType::F32, &device)?;
+    let polylines = Tensor::randn(0f32, 10.0, (64 * 128, 10, 9), &device)?;
+    let segment_mask = Tensor::ones((64 * 128, 10), DType::F32, &device)?;
+    let mut relation = SequenceEncoder::new(&cfg, 6, 50, vb.pp("relation"))?;
+    let mut road = SequenceEncoder::new(&cfg, 9, 10, vb.pp("road"))?;
+    for fused in [true, false] {
+        relation.set_fused(fused);
+        road.set_fused(fused);
+        let path = if fused { "fused" } else { "reference" };
+        time(
+            &format!("G_rela forward_at t0 (2048 × 50, {path})"),
+            runs,
+            || relation.forward_at(&neighbours, &neighbour_mask, 49, false),
+        );
+        time(
+            &format!("G_road max-pooled (8192 × 10, {path})"),
+            runs,
+            || road.forward_max_pool(&polylines, &segment_mask, false),
+        );
+    }
     Ok(())
 }

@@ -63,11 +63,14 @@ impl CustomOp1 for ParallelGelu {
             .par_chunks_mut(1 << 14)
             .zip(input.par_chunks(1 << 14))
             .for_each(|(out, inp)| {
-                crate::fused::with_simd(|| {
-                    for (o, i) in out.iter_mut().zip(inp) {
-                        *o = gelu_scalar(*i);
-                    }
-                })
+                crate::fused::with_simd(
+                    #[inline(always)]
+                    || {
+                        for (o, i) in out.iter_mut().zip(inp) {
+                            *o = gelu_scalar(*i);
+                        }
+                    },
+                )
             });
         Ok((CpuStorage::F32(output), layout.shape().clone()))
     }

@@ -8,7 +8,7 @@ use crate::activation::FastGelu;
 use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 
-use crate::attention::{key_padding_bias, AttentionLayer};
+use crate::attention::AttentionLayer;
 use crate::config::{AnchorKind, ModelConfig};
 
 #[derive(Debug, Clone)]
@@ -70,6 +70,13 @@ impl AnchorLearner {
         })
     }
 
+    /// Switches the fused CPU attention core on (default) or off (reference path).
+    pub fn set_fused(&mut self, fused: bool) {
+        for layer in &mut self.layers {
+            layer.set_fused(fused);
+        }
+    }
+
     /// `scene`: AcSR S (A, 1 + B + L, D), `scene_mask`: (A, 1 + B + L).
     pub fn forward(
         &self,
@@ -78,7 +85,6 @@ impl AnchorLearner {
         train: bool,
     ) -> Result<AnchorOutput> {
         let (a, _s, d) = scene.dims3()?;
-        let bias = key_padding_bias(scene_mask)?;
         let mut x = scene.clone();
         // Only R_1 is read after the last layer: it runs for the target token alone
         // (same result as the full layer at token 0, a third of the work).
@@ -86,9 +92,9 @@ impl AnchorLearner {
             candle_core::bail!("anchor learning needs at least one self-attention layer")
         };
         for layer in rest {
-            x = layer.forward(&x, None, Some(&bias), train)?;
+            x = layer.forward(&x, None, Some(scene_mask), train)?;
         }
-        let first = last.forward_first(&x, Some(&bias), train)?;
+        let first = last.forward_first(&x, Some(scene_mask), train)?;
         let target_token = self.norm.forward_t(&first.squeeze(1)?, train)?;
         let hidden = self.anchor_hidden.forward(&target_token)?.fast_gelu()?;
         let embeddings = self.anchor_out.forward(&hidden)?.reshape((a, self.k, d))?;

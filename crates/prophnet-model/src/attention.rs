@@ -1,11 +1,12 @@
 //! Multi-head attention with a key-padding mask, and the pre-norm transformer
 //! layers built on it (self-attention over AcSR, cross-attention for proposals).
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Dropout, VarBuilder};
 
 use crate::activation::FastGelu;
 use crate::dense::{dense, Dense};
+use crate::fused_attention::attention_core;
 use crate::norm::{layer_norm, softmax_last, LayerNorm};
 
 /// Multi-head scaled dot-product attention.
@@ -17,6 +18,8 @@ pub struct MultiHeadAttention {
     output: Dense,
     heads: usize,
     head_dim: usize,
+    /// Use the fused CPU attention core ([`crate::fused_attention`]) in evaluation.
+    fused: bool,
 }
 
 /// Additive attention bias from a key mask: (N, S_k) of 1/0 → (N, 1, 1, S_k) of 0/−1e9.
@@ -34,6 +37,7 @@ impl MultiHeadAttention {
             output: dense(d_model, d_model, vb.pp("output"))?,
             heads,
             head_dim: d_model / heads,
+            fused: true,
         })
     }
 
@@ -44,23 +48,33 @@ impl MultiHeadAttention {
             .contiguous()
     }
 
-    /// `queries`: (N, S_q, D), `keys`: (N, S_k, D), `bias`: (N, 1, 1, S_k) from
-    /// [`key_padding_bias`] → (N, S_q, D).
+    /// `queries`: (N, S_q, D), `keys`: (N, S_k, D), `key_mask`: (N, S_k) of 1 for
+    /// valid keys → (N, S_q, D).
     pub fn forward(
         &self,
         queries: &Tensor,
         keys: &Tensor,
-        bias: Option<&Tensor>,
+        key_mask: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
         let (n, s_q, d) = queries.dims3()?;
         let (_n, _s_k, _d) = keys.dims3()?;
+        if self.fused && !train && queries.device().is_cpu() && queries.dtype() == DType::F32 {
+            let context = attention_core(
+                &self.query.forward(queries)?,
+                &self.key.forward(keys)?,
+                &self.value.forward(keys)?,
+                key_mask,
+                self.heads,
+            )?;
+            return self.output.forward(&context);
+        }
         let q = (self.split_heads(&self.query.forward(queries)?)? / (self.head_dim as f64).sqrt())?;
         let k = self.split_heads(&self.key.forward(keys)?)?;
         let v = self.split_heads(&self.value.forward(keys)?)?;
         let mut scores = q.matmul(&k.t()?)?;
-        if let Some(bias) = bias {
-            scores = scores.broadcast_add(bias)?;
+        if let Some(mask) = key_mask {
+            scores = scores.broadcast_add(&key_padding_bias(mask)?)?;
         }
         let weights = softmax_last(&scores, train)?;
         let context = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, s_q, d))?;
@@ -125,13 +139,18 @@ impl AttentionLayer {
         })
     }
 
-    /// `x`: (N, S_q, D); `context`: (N, S_k, D) for cross-attention; `bias`: key
-    /// padding bias of the keys → (N, S_q, D).
+    /// Switches the fused CPU attention core on (default) or off (reference path).
+    pub fn set_fused(&mut self, fused: bool) {
+        self.attention.fused = fused;
+    }
+
+    /// `x`: (N, S_q, D); `context`: (N, S_k, D) for cross-attention; `key_mask`:
+    /// (N, S_k) of 1 for valid keys → (N, S_q, D).
     pub fn forward(
         &self,
         x: &Tensor,
         context: Option<&Tensor>,
-        bias: Option<&Tensor>,
+        key_mask: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
         let (_n, _s, _d) = x.dims3()?;
@@ -139,10 +158,10 @@ impl AttentionLayer {
         let attended = match (context, &self.context_norm) {
             (Some(context), Some(norm)) => {
                 self.attention
-                    .forward(&q, &norm.forward_t(context, train)?, bias, train)?
+                    .forward(&q, &norm.forward_t(context, train)?, key_mask, train)?
             }
-            (Some(context), None) => self.attention.forward(&q, context, bias, train)?,
-            (None, _) => self.attention.forward(&q, &q, bias, train)?,
+            (Some(context), None) => self.attention.forward(&q, context, key_mask, train)?,
+            (None, _) => self.attention.forward(&q, &q, key_mask, train)?,
         };
         let x = (x + self.dropout.forward(&attended, train)?)?;
         let h = self.ffn.forward(&self.ffn_norm.forward_t(&x, train)?)?;
@@ -153,13 +172,83 @@ impl AttentionLayer {
 impl AttentionLayer {
     /// A self-attention layer's output for the first token only: `x`: (N, S, D) →
     /// (N, 1, D), equal to `forward(x, None, ..)` at token 0.
-    pub fn forward_first(&self, x: &Tensor, bias: Option<&Tensor>, train: bool) -> Result<Tensor> {
+    pub fn forward_first(
+        &self,
+        x: &Tensor,
+        key_mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
         let (_n, _s, _d) = x.dims3()?;
         let normed = self.query_norm.forward_t(x, train)?;
         let query = normed.narrow(1, 0, 1)?;
-        let attended = self.attention.forward(&query, &normed, bias, train)?;
+        let attended = self.attention.forward(&query, &normed, key_mask, train)?;
         let first = (x.narrow(1, 0, 1)? + self.dropout.forward(&attended, train)?)?;
         let h = self.ffn.forward(&self.ffn_norm.forward_t(&first, train)?)?;
         first + self.dropout.forward(&h, train)?
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor};
+    use candle_nn::{VarBuilder, VarMap};
+
+    use super::AttentionLayer;
+
+    /// The fused attention core against the composed reference, with random
+    /// weights and padded keys (one agent with a single valid key).
+    #[test]
+    fn fused_attention_equals_the_reference_path() {
+        let device = Device::Cpu;
+        let (n, s_q, s_k, d) = (5, 7, 11, 32);
+        for cross in [false, true] {
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+            let mut layer = AttentionLayer::new(d, 4, 64, 0.1, cross, vb).unwrap();
+            for var in varmap.all_vars() {
+                var.set(&Tensor::randn(0f32, 0.5, var.dims(), &device).unwrap())
+                    .unwrap();
+            }
+            let s_keys = if cross { s_k } else { s_q };
+            let x = Tensor::randn(0f32, 1.0, (n, s_q, d), &device).unwrap();
+            let context = Tensor::randn(0f32, 1.0, (n, s_keys, d), &device).unwrap();
+            let mut mask = Tensor::rand(0f32, 1.0, (n, s_keys), &device)
+                .unwrap()
+                .ge(0.4)
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap()
+                .to_vec2::<f32>()
+                .unwrap();
+            // Every agent keeps key 0 (the target token / the t0 step always is
+            // valid); a fully padded row would only compare the reference's −1e9
+            // rounding.
+            for row in mask.iter_mut() {
+                row[0] = 1.0;
+            }
+            mask[2][1..].fill(0.0);
+            let mask = Tensor::new(mask, &device).unwrap();
+            let run = |layer: &AttentionLayer| {
+                let full = layer
+                    .forward(&x, cross.then_some(&context), Some(&mask), false)
+                    .unwrap();
+                let first = if cross {
+                    full.narrow(1, 0, 1).unwrap()
+                } else {
+                    layer.forward_first(&x, Some(&mask), false).unwrap()
+                };
+                (full, first)
+            };
+            let fused = run(&layer);
+            layer.set_fused(false);
+            let reference = run(&layer);
+            for (name, a, b) in [
+                ("all queries", &fused.0, &reference.0),
+                ("first token", &fused.1, &reference.1),
+            ] {
+                let diff = crate::compare::max_abs_diff(a, b).unwrap();
+                assert!(diff < 1e-4, "cross = {cross}, {name}: max |Δ| = {diff}");
+            }
+        }
     }
 }

@@ -50,7 +50,11 @@ fn f32_values(tensor: &Tensor) -> Result<Vec<f32>> {
 }
 
 /// The contiguous f32 slice of a custom op's argument.
-fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
+pub(crate) fn contiguous_f32<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    what: &str,
+) -> Result<&'a [f32]> {
     let CpuStorage::F32(values) = storage else {
         candle_core::bail!("{what}: fused kernels support f32 only")
     };
@@ -331,23 +335,26 @@ impl CustomOp2 for FirstBlockGating<'_> {
             .par_chunks_mut(CHUNK * out_len)
             .enumerate()
             .for_each(|(chunk, out_chunk)| {
-                with_simd(|| {
-                    let mut scratch = Scratch {
-                        normed: vec![0f32; s_len * ffn],
-                        u: vec![0f32; ffn],
-                        inv_sigma: vec![0f32; s_len],
-                    };
-                    for (i, out) in out_chunk.chunks_mut(out_len).enumerate() {
-                        let seq = chunk * CHUNK + i;
-                        folded.sequence(
-                            &x[seq * s_len * f_in..(seq + 1) * s_len * f_in],
-                            &mask[seq * s_len..(seq + 1) * s_len],
-                            outputs.clone(),
-                            &mut scratch,
-                            out,
-                        );
-                    }
-                })
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        let mut scratch = Scratch {
+                            normed: vec![0f32; s_len * ffn],
+                            u: vec![0f32; ffn],
+                            inv_sigma: vec![0f32; s_len],
+                        };
+                        for (i, out) in out_chunk.chunks_mut(out_len).enumerate() {
+                            let seq = chunk * CHUNK + i;
+                            folded.sequence(
+                                &x[seq * s_len * f_in..(seq + 1) * s_len * f_in],
+                                &mask[seq * s_len..(seq + 1) * s_len],
+                                outputs.clone(),
+                                &mut scratch,
+                                out,
+                            );
+                        }
+                    },
+                )
             });
         let shape = match self.at {
             Some(_) => Shape::from((n, ffn)),
@@ -468,38 +475,41 @@ impl CustomOp2 for ResidualNormOp<'_> {
             .par_chunks_mut(CHUNK * per_sequence)
             .enumerate()
             .for_each(|(chunk, out_chunk)| {
-                with_simd(|| {
-                    let mut row = vec![0f32; d];
-                    for (i, out) in out_chunk.chunks_mut(per_sequence).enumerate() {
-                        let seq = chunk * CHUNK + i;
-                        let ys = &y[seq * s_len * d..(seq + 1) * s_len * d];
-                        let xs = &x[seq * s_len * f_in..(seq + 1) * s_len * f_in];
-                        match op.pool {
-                            Pool::None => {
-                                for s in 0..s_len {
-                                    op.row(
-                                        &ys[s * d..(s + 1) * d],
-                                        &xs[s * f_in..(s + 1) * f_in],
-                                        &mut out[s * d..(s + 1) * d],
-                                    );
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        let mut row = vec![0f32; d];
+                        for (i, out) in out_chunk.chunks_mut(per_sequence).enumerate() {
+                            let seq = chunk * CHUNK + i;
+                            let ys = &y[seq * s_len * d..(seq + 1) * s_len * d];
+                            let xs = &x[seq * s_len * f_in..(seq + 1) * s_len * f_in];
+                            match op.pool {
+                                Pool::None => {
+                                    for s in 0..s_len {
+                                        op.row(
+                                            &ys[s * d..(s + 1) * d],
+                                            &xs[s * f_in..(s + 1) * f_in],
+                                            &mut out[s * d..(s + 1) * d],
+                                        );
+                                    }
                                 }
-                            }
-                            Pool::Max => {
-                                out.fill(f32::NEG_INFINITY);
-                                for s in 0..s_len {
-                                    op.row(
-                                        &ys[s * d..(s + 1) * d],
-                                        &xs[s * f_in..(s + 1) * f_in],
-                                        &mut row,
-                                    );
-                                    for (o, r) in out.iter_mut().zip(&row) {
-                                        *o = o.max(*r);
+                                Pool::Max => {
+                                    out.fill(f32::NEG_INFINITY);
+                                    for s in 0..s_len {
+                                        op.row(
+                                            &ys[s * d..(s + 1) * d],
+                                            &xs[s * f_in..(s + 1) * f_in],
+                                            &mut row,
+                                        );
+                                        for (o, r) in out.iter_mut().zip(&row) {
+                                            *o = o.max(*r);
+                                        }
                                     }
                                 }
                             }
                         }
-                    }
-                })
+                    },
+                )
             });
         let shape = match op.pool {
             Pool::None => Shape::from((n, s_len, d)),

@@ -25,6 +25,7 @@ pub mod device;
 pub mod encoder;
 pub mod flops;
 pub mod fused;
+pub mod fused_attention;
 pub mod gmlp;
 pub mod hydra;
 pub mod loss;

@@ -207,7 +207,8 @@ impl ProphNet {
         Ok(model)
     }
 
-    /// Switches the fused CPU evaluation kernels ([`crate::fused`]) on (the
+    /// Switches the fused CPU evaluation kernels ([`crate::fused`],
+    /// [`crate::fused_attention`]) on (the
     /// default) or off. Off runs the composed candle ops, the reference the fused
     /// path is tested against; training always uses the composed ops.
     pub fn set_fused_kernels(&mut self, fused: bool) {
@@ -218,6 +219,9 @@ impl ProphNet {
         ] {
             encoder.set_fused(fused);
         }
+        self.proposals.set_fused(fused);
+        self.anchors.set_fused(fused);
+        self.fusion.set_fused(fused);
     }
 
     /// The hydra subsets (N × M indices into the K AiP rows).

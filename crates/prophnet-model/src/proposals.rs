@@ -8,7 +8,7 @@ use rand::Rng;
 use rand::SeedableRng;
 use rand_distr::StandardNormal;
 
-use crate::attention::{key_padding_bias, AttentionLayer};
+use crate::attention::AttentionLayer;
 use crate::config::{ModelConfig, QueryInit};
 
 /// K × D matrix with orthonormal rows (Gram–Schmidt on Gaussian rows); for K > D
@@ -70,6 +70,13 @@ impl ProposalGenerator {
         Ok(Self { queries, layers })
     }
 
+    /// Switches the fused CPU attention core on (default) or off (reference path).
+    pub fn set_fused(&mut self, fused: bool) {
+        for layer in &mut self.layers {
+            layer.set_fused(fused);
+        }
+    }
+
     /// `history_encoding`: F_hist (A, T, D), `history_mask`: (A, T) → E_prop (A, K, D).
     pub fn forward(
         &self,
@@ -79,14 +86,13 @@ impl ProposalGenerator {
     ) -> Result<Tensor> {
         let (a, _t, d) = history_encoding.dims3()?;
         let (k, _) = self.queries.dims2()?;
-        let bias = key_padding_bias(history_mask)?;
         let mut x = self
             .queries
             .unsqueeze(0)?
             .broadcast_as((a, k, d))?
             .contiguous()?;
         for layer in &self.layers {
-            x = layer.forward(&x, Some(history_encoding), Some(&bias), train)?;
+            x = layer.forward(&x, Some(history_encoding), Some(history_mask), train)?;
         }
         Ok(x)
     }

@@ -1,0 +1,266 @@
+//! Fused multi-head attention core for CPU inference: per agent, for every head,
+//! scores = q·kᵀ/√d over the valid keys, softmax, and the weighted sum of values,
+//! read straight from the (N, S, D) projections (no head split or merge copies, no
+//! (N, H, S_q, S_k) score tensor, padded keys skipped). Evaluation only; the
+//! composed candle ops in [`crate::attention`] are the reference it is tested
+//! against and the path used for training.
+
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::fused::{contiguous_f32, with_simd};
+
+/// e^x for x ≤ 0 (about 2^−126 below −87.3) with about 2e-7 relative error: x = n·ln 2 + r
+/// (Cody–Waite split of ln 2, |r| ≤ ln 2 / 2), e^r by its degree-7 Taylor
+/// polynomial, 2^n through the exponent bits. Branch-free, so it vectorises.
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const C: [f32; 8] = [
+        1.0,
+        1.0,
+        0.5,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+        1.0 / 5040.0,
+    ];
+    let x = x.clamp(-87.3, 0.0);
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = C[7];
+    for &c in C[..7].iter().rev() {
+        p = p * r + c;
+    }
+    // 2^n from the exponent bits: 2^23 + (n + 127) holds the biased exponent as the
+    // low mantissa bits (no float → int conversion, which would not vectorise).
+    let biased = (n + 127.0 + 8_388_608.0).to_bits() << 23;
+    f32::from_bits(biased) * p
+}
+
+/// Σ values, accumulated in 16 lanes (vectorises; the order differs from a
+/// sequential sum only by rounding).
+#[inline(always)]
+fn lane_sum(values: &[f32]) -> f32 {
+    let mut lanes = [0f32; 16];
+    let mut chunks = values.chunks_exact(16);
+    for chunk in &mut chunks {
+        for (lane, v) in lanes.iter_mut().zip(chunk) {
+            *lane += v;
+        }
+    }
+    lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
+}
+
+struct AttentionCore {
+    heads: usize,
+    /// (N × S_k) of 1/0, or None when every key is valid.
+    key_mask: Option<Vec<f32>>,
+}
+
+/// Scratch of one agent's attention.
+struct Scratch {
+    /// Valid key indices.
+    keys: Vec<usize>,
+    /// (head_dim × valid keys): this head's keys, transposed.
+    keys_t: Vec<f32>,
+    /// (valid keys): scores, then weights.
+    weights: Vec<f32>,
+    /// (head_dim)
+    context: Vec<f32>,
+}
+
+impl AttentionCore {
+    /// One agent: `q`: (S_q × D), `k`, `v`: (S_k × D) → `out`: (S_q × D).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn agent(
+        &self,
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        mask: Option<&[f32]>,
+        d: usize,
+        scratch: &mut Scratch,
+        out: &mut [f32],
+    ) {
+        let head_dim = d / self.heads;
+        let scale = 1.0 / (head_dim as f32).sqrt();
+        let s_k = k.len() / d;
+        let Scratch {
+            keys,
+            keys_t,
+            weights,
+            context,
+        } = scratch;
+        keys.clear();
+        match mask {
+            Some(mask) => keys.extend((0..s_k).filter(|&j| mask[j] != 0.0)),
+            None => keys.extend(0..s_k),
+        }
+        // No valid key: the reference's −1e9 bias on every key gives uniform weights.
+        if keys.is_empty() {
+            keys.extend(0..s_k);
+        }
+        let valid = keys.len();
+        keys_t.resize(head_dim * valid, 0.0);
+        weights.resize(valid, 0.0);
+        for head in 0..self.heads {
+            let offset = head * head_dim;
+            for (slot, &j) in keys.iter().enumerate() {
+                for (c, &value) in k[j * d + offset..j * d + offset + head_dim]
+                    .iter()
+                    .enumerate()
+                {
+                    keys_t[c * valid + slot] = value;
+                }
+            }
+            for (q_row, out_row) in q.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+                weights.fill(0.0);
+                for (c, &qc) in q_row[offset..offset + head_dim].iter().enumerate() {
+                    let qc = qc * scale;
+                    for (w, kc) in weights.iter_mut().zip(&keys_t[c * valid..(c + 1) * valid]) {
+                        *w = qc.mul_add(*kc, *w);
+                    }
+                }
+                let max = weights.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                // Exponentials and their sum in separate loops: the first vectorises,
+                // the sum keeps 16 lanes so that it does too.
+                for w in weights.iter_mut() {
+                    *w = exp_nonpositive(*w - max);
+                }
+                let sum = lane_sum(weights);
+                context.fill(0.0);
+                for (&w, &j) in weights.iter().zip(keys.iter()) {
+                    for (acc, value) in context
+                        .iter_mut()
+                        .zip(&v[j * d + offset..j * d + offset + head_dim])
+                    {
+                        *acc = w.mul_add(*value, *acc);
+                    }
+                }
+                let inv_sum = 1.0 / sum;
+                for (o, acc) in out_row[offset..offset + head_dim]
+                    .iter_mut()
+                    .zip(context.iter())
+                {
+                    *o = acc * inv_sum;
+                }
+            }
+        }
+    }
+}
+
+impl CustomOp3 for AttentionCore {
+    fn name(&self) -> &'static str {
+        "fused-attention-core"
+    }
+
+    fn cpu_fwd(
+        &self,
+        q_storage: &CpuStorage,
+        q_layout: &Layout,
+        k_storage: &CpuStorage,
+        k_layout: &Layout,
+        v_storage: &CpuStorage,
+        v_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let q = contiguous_f32(q_storage, q_layout, "attention queries")?;
+        let k = contiguous_f32(k_storage, k_layout, "attention keys")?;
+        let v = contiguous_f32(v_storage, v_layout, "attention values")?;
+        let (n, s_q, d) = q_layout.shape().dims3()?;
+        let (n_k, s_k, d_k) = k_layout.shape().dims3()?;
+        if n_k != n || d_k != d || v_layout.shape().dims() != k_layout.shape().dims() {
+            candle_core::bail!(
+                "fused attention: queries {:?}, keys {:?}, values {:?} do not match",
+                q_layout.shape(),
+                k_layout.shape(),
+                v_layout.shape()
+            );
+        }
+        if d % self.heads != 0 {
+            candle_core::bail!(
+                "fused attention: width {d} is not a multiple of {} heads",
+                self.heads
+            );
+        }
+        if let Some(mask) = &self.key_mask {
+            if mask.len() != n * s_k {
+                candle_core::bail!(
+                    "fused attention: key mask of {} for ({n}, {s_k}) keys",
+                    mask.len()
+                );
+            }
+        }
+        let mut output = vec![0f32; n * s_q * d];
+        output
+            .par_chunks_mut(s_q * d)
+            .enumerate()
+            .for_each(|(agent, out)| {
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        let mut scratch = Scratch {
+                            keys: Vec::with_capacity(s_k),
+                            keys_t: Vec::new(),
+                            weights: Vec::new(),
+                            context: vec![0f32; d / self.heads],
+                        };
+                        self.agent(
+                            &q[agent * s_q * d..(agent + 1) * s_q * d],
+                            &k[agent * s_k * d..(agent + 1) * s_k * d],
+                            &v[agent * s_k * d..(agent + 1) * s_k * d],
+                            self.key_mask
+                                .as_deref()
+                                .map(|mask| &mask[agent * s_k..(agent + 1) * s_k]),
+                            d,
+                            &mut scratch,
+                            out,
+                        );
+                    },
+                )
+            });
+        Ok((CpuStorage::F32(output), Shape::from((n, s_q, d))))
+    }
+}
+
+/// softmax(q·kᵀ/√(D/H) over valid keys)·v per head, heads merged: `q`: (N, S_q, D),
+/// `k`, `v`: (N, S_k, D), `key_mask`: (N, S_k) of 1/0 → (N, S_q, D).
+pub fn attention_core(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    key_mask: Option<&Tensor>,
+    heads: usize,
+) -> Result<Tensor> {
+    let (_n, _s_q, _d) = q.dims3()?;
+    let key_mask = match key_mask {
+        Some(mask) => Some(mask.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?),
+        None => None,
+    };
+    q.contiguous()?.apply_op3_no_bwd(
+        &k.contiguous()?,
+        &v.contiguous()?,
+        &AttentionCore { heads, key_mask },
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::exp_nonpositive;
+
+    #[test]
+    fn exp_matches_std_on_the_softmax_range() {
+        let mut worst = 0f32;
+        for i in 0..=87_000 {
+            let x = -(i as f32) * 1e-3;
+            let exact = x.exp();
+            let error = (exp_nonpositive(x) - exact).abs() / exact.max(f32::MIN_POSITIVE);
+            worst = worst.max(error);
+        }
+        assert!(worst < 5e-7, "relative error {worst}");
+        assert!(exp_nonpositive(-1e9) < 2e-38);
+    }
+}
