@@ -14,6 +14,7 @@ use prophnet_data::features::{AgentSample, SampleMeta};
 use prophnet_data::{Batch, ObjectCategory, ObjectType, TargetSelection};
 use prophnet_model::device::{device_from_name, device_name};
 use prophnet_model::flops::{flops_per_agent, parameter_count, Shapes};
+use prophnet_model::fused::with_reference_path;
 use prophnet_model::{ModelConfig, ProphNet, StageTimes};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -48,7 +49,8 @@ pub struct BenchArgs {
     batch_size: usize,
     #[arg(long)]
     json: bool,
-    /// Skip timing the reference (unfused) path in the same run.
+    /// Skip timing the reference path (candle's composed ops and matmul, no fast
+    /// kernels) in the same run.
     #[arg(long)]
     no_reference: bool,
 }
@@ -192,12 +194,10 @@ fn time_model(model: &ProphNet, batch: &Batch, runs: usize) -> Result<Timing> {
     })
 }
 
-/// Largest difference between the fused and the reference path's raw outputs.
-fn reference_difference(model: &mut ProphNet, batch: &Batch) -> Result<f32> {
+/// Largest difference between the fast and the reference path's raw outputs.
+fn reference_difference(model: &ProphNet, batch: &Batch) -> Result<f32> {
     let fused = model.forward_t(batch, false)?;
-    model.set_fused_kernels(false);
-    let reference = model.forward_t(batch, false)?;
-    model.set_fused_kernels(true);
+    let reference = with_reference_path(|| model.forward_t(batch, false))?;
     let mut worst = 0f32;
     for (a, b) in [
         (&fused.means, &reference.means),
@@ -219,17 +219,15 @@ const STAGES: [&str; 5] = [
 
 fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: usize) -> Result<()> {
     let varmap = VarMap::new();
-    let mut model = ProphNet::new_trainable(cfg, &varmap, device)?;
+    let model = ProphNet::new_trainable(cfg, &varmap, device)?;
     let samples = random_samples(cfg, args.agents, args.neighbors, args.polylines, 7);
     let batch = Batch::collate(&samples, &cfg.features, device)?;
     let fused = time_model(&model, &batch, args.runs)?;
     let reference = if args.no_reference {
         None
     } else {
-        let difference = reference_difference(&mut model, &batch)?;
-        model.set_fused_kernels(false);
-        let timing = time_model(&model, &batch, args.runs)?;
-        model.set_fused_kernels(true);
+        let difference = reference_difference(&model, &batch)?;
+        let timing = with_reference_path(|| time_model(&model, &batch, args.runs))?;
         Some((timing, difference))
     };
     let flops = flops_per_agent(
@@ -272,7 +270,7 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     let ms = |v: &serde_json::Value, key: &str| v[key].as_f64().unwrap_or(0.0);
     match &reference {
         Some((timing, difference)) => {
-            println!("  stage                     fused ms  reference ms  speed-up");
+            println!("  stage                      fast ms  reference ms  speed-up");
             for key in STAGES {
                 let (f, r) = (ms(&fused.stages_ms, key), ms(&timing.stages_ms, key));
                 println!("  {key:<24} {f:>9.2}  {r:>12.2}  {:>7.2}×", r / f.max(1e-9));
@@ -285,7 +283,7 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
                 fused.min_ms,
                 timing.min_ms
             );
-            println!("  fused vs reference outputs: max |Δ| = {difference:.2e}");
+            println!("  fast vs reference outputs: max |Δ| = {difference:.2e} (reference: candle's composed ops and matmul)");
         }
         None => {
             println!("  stage                     median ms");

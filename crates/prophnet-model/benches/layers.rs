@@ -10,6 +10,7 @@ use candle_nn::{VarBuilder, VarMap};
 use prophnet_model::attention::AttentionLayer;
 use prophnet_model::dense::dense;
 use prophnet_model::encoder::SequenceEncoder;
+use prophnet_model::fused::with_reference_path;
 use prophnet_model::gmlp::GmlpBlock;
 use prophnet_model::norm::layer_norm;
 use prophnet_model::ModelConfig;
@@ -63,14 +64,15 @@ fn main() -> candle_core::Result<()> {
     let tokens = 1 + 32 + 128;
     let scene = Tensor::randn(0f32, 1.0, (64, tokens, d), &device)?;
     let scene_mask = Tensor::ones((64, tokens), DType::F32, &device)?;
-    let mut layer = AttentionLayer::new(d, 4, 512, 0.0, false, vb.pp("attention"))?;
+    let layer = AttentionLayer::new(d, 4, 512, 0.0, false, vb.pp("attention"))?;
     println!("AcSR shapes: (64, {tokens}, {d})");
-    time("self-attention layer (eval, fused core)", runs, || {
+    time("self-attention layer (eval, fast kernels)", runs, || {
         layer.forward(&scene, None, Some(&scene_mask), false)
     });
-    layer.set_fused(false);
-    time("self-attention layer (eval, reference)", runs, || {
-        layer.forward(&scene, None, Some(&scene_mask), false)
+    with_reference_path(|| {
+        time("self-attention layer (eval, reference)", runs, || {
+            layer.forward(&scene, None, Some(&scene_mask), false)
+        })
     });
     time("self-attention layer (train path)", runs, || {
         layer.forward(&scene, None, Some(&scene_mask), true)
@@ -82,12 +84,9 @@ fn main() -> candle_core::Result<()> {
     let neighbour_mask = Tensor::ones((64 * 32, 50), DType::F32, &device)?;
     let polylines = Tensor::randn(0f32, 10.0, (64 * 128, 10, 9), &device)?;
     let segment_mask = Tensor::ones((64 * 128, 10), DType::F32, &device)?;
-    let mut relation = SequenceEncoder::new(&cfg, 6, 50, vb.pp("relation"))?;
-    let mut road = SequenceEncoder::new(&cfg, 9, 10, vb.pp("road"))?;
-    for fused in [true, false] {
-        relation.set_fused(fused);
-        road.set_fused(fused);
-        let path = if fused { "fused" } else { "reference" };
+    let relation = SequenceEncoder::new(&cfg, 6, 50, vb.pp("relation"))?;
+    let road = SequenceEncoder::new(&cfg, 9, 10, vb.pp("road"))?;
+    let encoders = |path: &str| {
         time(
             &format!("G_rela forward_at t0 (2048 × 50, {path})"),
             runs,
@@ -98,6 +97,8 @@ fn main() -> candle_core::Result<()> {
             runs,
             || road.forward_max_pool(&polylines, &segment_mask, false),
         );
-    }
+    };
+    encoders("fast kernels");
+    with_reference_path(|| encoders("reference"));
     Ok(())
 }

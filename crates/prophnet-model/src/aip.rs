@@ -28,13 +28,6 @@ impl AipFusion {
         Ok(Self { attention })
     }
 
-    /// Switches the fused CPU attention core of the attention fusion on or off.
-    pub fn set_fused(&mut self, fused: bool) {
-        if let Some(layer) = &mut self.attention {
-            layer.set_fused(fused);
-        }
-    }
-
     /// `proposals`, `anchors`: (A, K, D) → E_AiP (A, K, D).
     pub fn forward(&self, proposals: &Tensor, anchors: &Tensor, train: bool) -> Result<Tensor> {
         let (_a, _k, _d) = proposals.dims3()?;

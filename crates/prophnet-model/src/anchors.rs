@@ -70,13 +70,6 @@ impl AnchorLearner {
         })
     }
 
-    /// Switches the fused CPU attention core on (default) or off (reference path).
-    pub fn set_fused(&mut self, fused: bool) {
-        for layer in &mut self.layers {
-            layer.set_fused(fused);
-        }
-    }
-
     /// `scene`: AcSR S (A, 1 + B + L, D), `scene_mask`: (A, 1 + B + L).
     pub fn forward(
         &self,

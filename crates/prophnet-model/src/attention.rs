@@ -18,8 +18,6 @@ pub struct MultiHeadAttention {
     output: Dense,
     heads: usize,
     head_dim: usize,
-    /// Use the fused CPU attention core ([`crate::fused_attention`]) in evaluation.
-    fused: bool,
 }
 
 /// Additive attention bias from a key mask: (N, S_k) of 1/0 → (N, 1, 1, S_k) of 0/−1e9.
@@ -37,7 +35,6 @@ impl MultiHeadAttention {
             output: dense(d_model, d_model, vb.pp("output"))?,
             heads,
             head_dim: d_model / heads,
-            fused: true,
         })
     }
 
@@ -59,7 +56,11 @@ impl MultiHeadAttention {
     ) -> Result<Tensor> {
         let (n, s_q, d) = queries.dims3()?;
         let (_n, _s_k, _d) = keys.dims3()?;
-        if self.fused && !train && queries.device().is_cpu() && queries.dtype() == DType::F32 {
+        if !train
+            && crate::fused::fast_kernels_enabled()
+            && queries.device().is_cpu()
+            && queries.dtype() == DType::F32
+        {
             let context = attention_core(
                 &self.query.forward(queries)?,
                 &self.key.forward(keys)?,
@@ -139,11 +140,6 @@ impl AttentionLayer {
         })
     }
 
-    /// Switches the fused CPU attention core on (default) or off (reference path).
-    pub fn set_fused(&mut self, fused: bool) {
-        self.attention.fused = fused;
-    }
-
     /// `x`: (N, S_q, D); `context`: (N, S_k, D) for cross-attention; `key_mask`:
     /// (N, S_k) of 1 for valid keys → (N, S_q, D).
     pub fn forward(
@@ -204,7 +200,7 @@ mod tests {
         for cross in [false, true] {
             let varmap = VarMap::new();
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
-            let mut layer = AttentionLayer::new(d, 4, 64, 0.1, cross, vb).unwrap();
+            let layer = AttentionLayer::new(d, 4, 64, 0.1, cross, vb).unwrap();
             for var in varmap.all_vars() {
                 var.set(&Tensor::randn(0f32, 0.5, var.dims(), &device).unwrap())
                     .unwrap();
@@ -240,8 +236,7 @@ mod tests {
                 (full, first)
             };
             let fused = run(&layer);
-            layer.set_fused(false);
-            let reference = run(&layer);
+            let reference = crate::fused::with_reference_path(|| run(&layer));
             for (name, a, b) in [
                 ("all queries", &fused.0, &reference.0),
                 ("first token", &fused.1, &reference.1),

@@ -59,8 +59,6 @@ pub struct SequenceEncoder {
     input: Dense,
     blocks: Blocks,
     norm: LayerNorm,
-    /// Use the fused CPU kernels ([`crate::fused`]) in evaluation when they apply.
-    fused: bool,
 }
 
 /// Which positions an encoder returns.
@@ -123,22 +121,15 @@ impl SequenceEncoder {
             input: dense(input_features, d, vb.pp("input"))?,
             blocks,
             norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
-            fused: true,
         })
     }
 
-    /// Switches the fused CPU evaluation kernels on or off (on by default; off gives
-    /// the composed reference path).
-    pub fn set_fused(&mut self, fused: bool) {
-        self.fused = fused;
-    }
-
     /// The single gMLP block when the fused evaluation path applies: evaluation, CPU,
-    /// f32, a one-block gMLP encoder (the paper's depth).
+    /// f32, a one-block gMLP encoder (the paper's depth), fast kernels enabled.
     fn fused_block(&self, x: &Tensor, train: bool) -> Option<&GmlpBlock> {
         match &self.blocks {
             Blocks::Gmlp(blocks)
-                if self.fused
+                if crate::fused::fast_kernels_enabled()
                     && !train
                     && blocks.len() == 1
                     && x.device().is_cpu()
@@ -276,7 +267,7 @@ mod tests {
             cfg.gmlp_ffn = ffn;
             let varmap = VarMap::new();
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
-            let mut encoder = SequenceEncoder::new(&cfg, features, sequence, vb).unwrap();
+            let encoder = SequenceEncoder::new(&cfg, features, sequence, vb).unwrap();
             for var in varmap.all_vars() {
                 let random = Tensor::randn(0f32, 0.5, var.dims(), &device).unwrap();
                 var.set(&random).unwrap();
@@ -294,8 +285,7 @@ mod tests {
                 )
             };
             let fused = run(&encoder);
-            encoder.set_fused(false);
-            let reference = run(&encoder);
+            let reference = crate::fused::with_reference_path(|| run(&encoder));
             for (name, a, b) in [
                 ("all positions", &fused.0, &reference.0),
                 ("one position", &fused.1, &reference.1),

@@ -32,6 +32,30 @@ use crate::dense::Dense;
 use crate::gmlp::GmlpBlock;
 use crate::norm::LayerNorm;
 
+thread_local! {
+    static REFERENCE_PATH: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `work` on this thread with the fast CPU kernels ([`crate::fused`],
+/// [`crate::fused_attention`], [`crate::matmul`]) switched off: every layer then
+/// runs candle's composed ops and matmul, the reference the kernels are tested and
+/// benchmarked against. Like `torch.no_grad()`, the switch is scoped and per thread.
+pub fn with_reference_path<R>(work: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            REFERENCE_PATH.with(|flag| flag.set(self.0));
+        }
+    }
+    let _restore = Restore(REFERENCE_PATH.with(|flag| flag.replace(true)));
+    work()
+}
+
+/// Whether the fast CPU kernels may run on this thread (see [`with_reference_path`]).
+pub fn fast_kernels_enabled() -> bool {
+    !REFERENCE_PATH.with(|flag| flag.get())
+}
+
 /// Runs `work` compiled with the best SIMD instruction set this CPU supports.
 pub(crate) fn with_simd<R>(work: impl FnOnce() -> R) -> R {
     struct Work<F>(F);

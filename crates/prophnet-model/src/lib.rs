@@ -29,6 +29,7 @@ pub mod fused_attention;
 pub mod gmlp;
 pub mod hydra;
 pub mod loss;
+pub mod matmul;
 pub mod model;
 pub mod nms;
 pub mod norm;

@@ -207,23 +207,6 @@ impl ProphNet {
         Ok(model)
     }
 
-    /// Switches the fused CPU evaluation kernels ([`crate::fused`],
-    /// [`crate::fused_attention`]) on (the
-    /// default) or off. Off runs the composed candle ops, the reference the fused
-    /// path is tested against; training always uses the composed ops.
-    pub fn set_fused_kernels(&mut self, fused: bool) {
-        for encoder in [
-            &mut self.history_encoder,
-            &mut self.relation_encoder,
-            &mut self.road_encoder,
-        ] {
-            encoder.set_fused(fused);
-        }
-        self.proposals.set_fused(fused);
-        self.anchors.set_fused(fused);
-        self.fusion.set_fused(fused);
-    }
-
     /// The hydra subsets (N × M indices into the K AiP rows).
     pub fn hydra_subsets(&self) -> &[Vec<u32>] {
         &self.hydra.subsets

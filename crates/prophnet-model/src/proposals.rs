@@ -70,13 +70,6 @@ impl ProposalGenerator {
         Ok(Self { queries, layers })
     }
 
-    /// Switches the fused CPU attention core on (default) or off (reference path).
-    pub fn set_fused(&mut self, fused: bool) {
-        for layer in &mut self.layers {
-            layer.set_fused(fused);
-        }
-    }
-
     /// `history_encoding`: F_hist (A, T, D), `history_mask`: (A, T) → E_prop (A, K, D).
     pub fn forward(
         &self,
