@@ -13,7 +13,7 @@ use prophnet_data::dataset::SplitDataset;
 use prophnet_data::features::{AgentSample, SampleMeta};
 use prophnet_data::{Batch, ObjectCategory, ObjectType, TargetSelection};
 use prophnet_model::device::{device_from_name, device_name};
-use prophnet_model::flops::{flops_per_agent, parameter_count, Shapes};
+use prophnet_model::flops::{executed_macs_per_agent, flops_per_agent, parameter_count, Shapes};
 use prophnet_model::fused::with_reference_path;
 use prophnet_model::{ModelConfig, ProphNet, StageTimes};
 use rand::rngs::StdRng;
@@ -119,20 +119,28 @@ fn median(values: &mut [f64]) -> f64 {
     values[values.len() / 2]
 }
 
-/// Achieved GFLOP/s of a square f32 matmul on `device` (n = 512), same run.
-fn matmul_gflops(device: &Device) -> Result<f64> {
+/// Achieved GFLOP/s of a square f32 matrix product (n = 512) on `device`, same
+/// run: candle's matmul, and the linear-layer kernel the model uses
+/// ([`prophnet_model::matmul::linear`]; on CPUs without FMA and on other devices
+/// that is candle's matmul again).
+fn matmul_gflops(device: &Device) -> Result<(f64, f64)> {
     let n = 512;
     let a = Tensor::randn(0f32, 1.0, (n, n), device)?;
     let b = Tensor::randn(0f32, 1.0, (n, n), device)?;
-    let _ = a.matmul(&b)?;
-    let mut times = Vec::new();
-    for _ in 0..10 {
-        let start = Instant::now();
-        let c = a.matmul(&b)?;
-        c.device().synchronize()?;
-        times.push(start.elapsed().as_secs_f64());
-    }
-    Ok(2.0 * (n * n * n) as f64 / median(&mut times) / 1e9)
+    let rate = |f: &dyn Fn() -> candle_core::Result<Tensor>| -> Result<f64> {
+        f()?;
+        let mut times = Vec::new();
+        for _ in 0..10 {
+            let start = Instant::now();
+            let c = f()?;
+            c.device().synchronize()?;
+            times.push(start.elapsed().as_secs_f64());
+        }
+        Ok(2.0 * (n * n * n) as f64 / median(&mut times) / 1e9)
+    };
+    let candle = rate(&|| a.matmul(&b))?;
+    let kernel = rate(&|| prophnet_model::matmul::linear(&a, &b, None))?;
+    Ok((candle, kernel))
 }
 
 pub fn bench(args: BenchArgs) -> Result<()> {
@@ -237,15 +245,27 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
             polylines: args.polylines,
         },
     ) as f64;
+    let executed = executed_macs_per_agent(
+        cfg,
+        Shapes {
+            neighbors: args.neighbors,
+            polylines: args.polylines,
+        },
+    )
+    .map(|macs| 2.0 * macs as f64);
     let achieved = flops * args.agents as f64 / (fused.median_ms / 1e3) / 1e9;
-    let peak = matmul_gflops(device)?;
+    let executed_rate = executed.map(|e| e * args.agents as f64 / (fused.median_ms / 1e3) / 1e9);
+    let (candle_rate, kernel_rate) = matmul_gflops(device)?;
     let params = parameter_count(&varmap);
     let mut value = serde_json::json!({
         "median_ms": fused.median_ms, "min_ms": fused.min_ms, "gflops_per_agent": flops / 1e9, "params": params, "threads": threads,
         "device": device_name(device), "agents": args.agents, "neighbors": args.neighbors, "polylines": args.polylines, "segments": args.segments,
         "preset": args.preset, "flop_convention": "multiply-add = 2 FLOPs", "runs": fused.runs,
         "stages_ms": fused.stages_ms,
-        "achieved_gflops_per_s": achieved, "matmul_gflops_per_s": peak, "fraction_of_matmul_rate": achieved / peak,
+        "executed_gflops_per_agent": executed.map(|e| e / 1e9),
+        "achieved_gflops_per_s": achieved, "achieved_executed_gflops_per_s": executed_rate,
+        "matmul_gflops_per_s": kernel_rate, "candle_matmul_gflops_per_s": candle_rate,
+        "fraction_of_matmul_rate": executed_rate.unwrap_or(achieved) / kernel_rate,
     });
     if let Some((timing, difference)) = &reference {
         value["reference"] = serde_json::json!({
@@ -300,7 +320,17 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         "  {:.3} GFLOPs/agent (multiply-add = 2, analytic count of the network), {params} parameters",
         flops / 1e9
     );
-    println!("  achieved {achieved:.1} GFLOP/s of network FLOPs vs {peak:.1} GFLOP/s for a 512³ matmul in this run ({:.0} %)", 100.0 * achieved / peak);
+    println!("  network FLOPs / median time: {achieved:.1} GFLOP/s");
+    if let (Some(executed), Some(rate)) = (executed, executed_rate) {
+        println!(
+            "  executed by the fast path: {:.3} GFLOPs/agent (folded encoders, t0-only relations, target-only last AcSR layer) = {rate:.1} GFLOP/s",
+            executed / 1e9
+        );
+    }
+    println!(
+        "  512³ matmul in this run: {kernel_rate:.1} GFLOP/s (the model's linear kernel), {candle_rate:.1} GFLOP/s (candle); executed rate = {:.0} % of the kernel's",
+        100.0 * executed_rate.unwrap_or(achieved) / kernel_rate
+    );
     Ok(())
 }
 

@@ -68,6 +68,37 @@ pub fn macs_per_agent(cfg: &ModelConfig, shapes: Shapes) -> u64 {
     macs
 }
 
+/// Multiply-adds of a one-block gMLP encoder on the fast CPU path
+/// ([`crate::fused`]): the folded projection for `v` at every step and for `u` at
+/// the `outputs` positions, the mixing, output projection and residual there.
+fn folded_encoder_macs(cfg: &ModelConfig, sequence: usize, outputs: usize, input: usize) -> u64 {
+    let (s, o, i) = (sequence as u64, outputs as u64, input as u64);
+    let (d, f) = (cfg.d_model as u64, cfg.gmlp_ffn as u64);
+    s * (i * f + i * i) + o * (i * f + s * f + f * d + i * d)
+}
+
+/// Multiply-adds per target agent that the fast CPU inference path actually
+/// executes (all steps valid): gMLP encoders with the input projection folded in
+/// ([`crate::fused`]), relation encodings at t0 only, the last AcSR layer for the
+/// target token only. `None` where that path does not apply (encoders other than
+/// one-block gMLP).
+pub fn executed_macs_per_agent(cfg: &ModelConfig, shapes: Shapes) -> Option<u64> {
+    if cfg.encoder != EncoderKind::Gmlp || cfg.gmlp_depth != 1 || cfg.self_attention_layers == 0 {
+        return None;
+    }
+    let t = cfg.features.history_steps;
+    let p = cfg.features.segments_per_polyline;
+    let tokens = 1 + shapes.neighbors + shapes.polylines;
+    let analytic_encoders = encoder_macs(cfg, t, 6)
+        + shapes.neighbors as u64 * encoder_macs(cfg, t, 6)
+        + shapes.polylines as u64 * encoder_macs(cfg, p, cfg.features.segment_features());
+    let executed_encoders = folded_encoder_macs(cfg, t, t, 6)
+        + shapes.neighbors as u64 * folded_encoder_macs(cfg, t, 1, 6)
+        + shapes.polylines as u64 * folded_encoder_macs(cfg, p, p, cfg.features.segment_features());
+    let last_layer_saving = attention_macs(cfg, tokens, tokens) - attention_macs(cfg, 1, tokens);
+    Some(macs_per_agent(cfg, shapes) - analytic_encoders + executed_encoders - last_layer_saving)
+}
+
 /// FLOPs per target agent (multiply-add = 2 FLOPs).
 pub fn flops_per_agent(cfg: &ModelConfig, shapes: Shapes) -> u64 {
     2 * macs_per_agent(cfg, shapes)

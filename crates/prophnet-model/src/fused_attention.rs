@@ -9,6 +9,7 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::fused::{contiguous_f32, with_simd};
+use crate::matmul::{gemm_rows, PackedB};
 
 /// e^x for x ≤ 0 (about 2^−126 below −87.3) with about 2e-7 relative error: x = n·ln 2 + r
 /// (Cody–Waite split of ln 2, |r| ≤ ln 2 / 2), e^r by its degree-7 Taylor
@@ -60,22 +61,29 @@ struct AttentionCore {
     key_mask: Option<Vec<f32>>,
 }
 
+/// Row `row` of an (S × D) matrix, restricted to one head's columns.
+#[inline(always)]
+fn head_slice(x: &[f32], row: usize, d: usize, offset: usize, head_dim: usize) -> &[f32] {
+    &x[row * d + offset..row * d + offset + head_dim]
+}
+
 /// Scratch of one agent's attention.
+#[derive(Default)]
 struct Scratch {
     /// Valid key indices.
     keys: Vec<usize>,
-    /// (head_dim × valid keys): this head's keys, transposed.
-    keys_t: Vec<f32>,
-    /// (valid keys): scores, then weights.
+    /// This head's keys as the right operand of q·kᵀ, and its values for p·v.
+    keys_packed: PackedB,
+    values_packed: PackedB,
+    /// (S_q × valid keys): scores, then softmax weights.
     weights: Vec<f32>,
-    /// (head_dim)
-    context: Vec<f32>,
+    a_pack: Vec<f32>,
 }
 
 impl AttentionCore {
-    /// One agent: `q`: (S_q × D), `k`, `v`: (S_k × D) → `out`: (S_q × D).
+    /// One agent: `q`: (S_q × D), `k`, `v`: (S_k × D) → `out`: (S_q × D). Both
+    /// products run on the tiled GEMM core of [`crate::matmul`].
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     fn agent(
         &self,
         q: &[f32],
@@ -88,12 +96,13 @@ impl AttentionCore {
     ) {
         let head_dim = d / self.heads;
         let scale = 1.0 / (head_dim as f32).sqrt();
-        let s_k = k.len() / d;
+        let (s_q, s_k) = (q.len() / d, k.len() / d);
         let Scratch {
             keys,
-            keys_t,
+            keys_packed,
+            values_packed,
             weights,
-            context,
+            a_pack,
         } = scratch;
         keys.clear();
         match mask {
@@ -105,50 +114,49 @@ impl AttentionCore {
             keys.extend(0..s_k);
         }
         let valid = keys.len();
-        keys_t.resize(head_dim * valid, 0.0);
-        weights.resize(valid, 0.0);
+        weights.resize(s_q * valid, 0.0);
         for head in 0..self.heads {
             let offset = head * head_dim;
-            for (slot, &j) in keys.iter().enumerate() {
-                for (c, &value) in k[j * d + offset..j * d + offset + head_dim]
-                    .iter()
-                    .enumerate()
-                {
-                    keys_t[c * valid + slot] = value;
+            keys_packed.pack_transposed(
+                keys.iter().map(|&j| head_slice(k, j, d, offset, head_dim)),
+                head_dim,
+            );
+            gemm_rows(
+                |i| head_slice(q, i, d, offset, head_dim),
+                s_q,
+                keys_packed,
+                None,
+                weights,
+                valid,
+                0,
+                a_pack,
+            );
+            for row in weights.chunks_exact_mut(valid) {
+                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                // Exponentials and their sum in separate loops so that both vectorise.
+                for w in row.iter_mut() {
+                    *w = exp_nonpositive((*w - max) * scale);
+                }
+                let inv_sum = 1.0 / lane_sum(row);
+                for w in row.iter_mut() {
+                    *w *= inv_sum;
                 }
             }
-            for (q_row, out_row) in q.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
-                weights.fill(0.0);
-                for (c, &qc) in q_row[offset..offset + head_dim].iter().enumerate() {
-                    let qc = qc * scale;
-                    for (w, kc) in weights.iter_mut().zip(&keys_t[c * valid..(c + 1) * valid]) {
-                        *w = qc.mul_add(*kc, *w);
-                    }
-                }
-                let max = weights.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                // Exponentials and their sum in separate loops: the first vectorises,
-                // the sum keeps 16 lanes so that it does too.
-                for w in weights.iter_mut() {
-                    *w = exp_nonpositive(*w - max);
-                }
-                let sum = lane_sum(weights);
-                context.fill(0.0);
-                for (&w, &j) in weights.iter().zip(keys.iter()) {
-                    for (acc, value) in context
-                        .iter_mut()
-                        .zip(&v[j * d + offset..j * d + offset + head_dim])
-                    {
-                        *acc = w.mul_add(*value, *acc);
-                    }
-                }
-                let inv_sum = 1.0 / sum;
-                for (o, acc) in out_row[offset..offset + head_dim]
-                    .iter_mut()
-                    .zip(context.iter())
-                {
-                    *o = acc * inv_sum;
-                }
-            }
+            values_packed.pack_rows(
+                keys.iter().map(|&j| head_slice(v, j, d, offset, head_dim)),
+                head_dim,
+            );
+            let weights_view: &[f32] = weights;
+            gemm_rows(
+                |i| &weights_view[i * valid..(i + 1) * valid],
+                s_q,
+                values_packed,
+                None,
+                out,
+                d,
+                offset,
+                a_pack,
+            );
         }
     }
 }
@@ -202,12 +210,7 @@ impl CustomOp3 for AttentionCore {
                 with_simd(
                     #[inline(always)]
                     || {
-                        let mut scratch = Scratch {
-                            keys: Vec::with_capacity(s_k),
-                            keys_t: Vec::new(),
-                            weights: Vec::new(),
-                            context: vec![0f32; d / self.heads],
-                        };
+                        let mut scratch = Scratch::default();
                         self.agent(
                             &q[agent * s_q * d..(agent + 1) * s_q * d],
                             &k[agent * s_k * d..(agent + 1) * s_k * d],

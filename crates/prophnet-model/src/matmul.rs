@@ -1,7 +1,8 @@
 //! The linear layer's matrix product `x·Wᵀ + b` on the CPU: a register-blocked
 //! GEMM (12 × 32 output tiles held in 24 vector registers, weights packed once per
 //! call into 32-column panels, rows packed per 72-row block) compiled for the CPU's
-//! widest SIMD through `pulp` and parallel over row blocks with rayon. At the
+//! widest SIMD through `pulp` and parallel over row blocks with rayon. The
+//! single-threaded core ([`gemm_rows`]) also serves the attention kernel. At the
 //! network's shapes (≈10⁴–10⁵ rows, K and N of 256–768) it runs 2–3× faster than
 //! candle's CPU matmul on the development machine (see docs/benchmarks.md).
 //!
@@ -53,24 +54,112 @@ fn tile(a_pack: &[f32], b_panel: &[f32]) -> [[f32; NR]; MR] {
     acc
 }
 
-/// W (N × K, row-major) as ⌈N/NR⌉ panels of (K × NR), zero-padded.
-fn pack_weight(weight: &[f32], n: usize, k: usize) -> Vec<f32> {
-    let panels = n.div_ceil(NR);
-    let mut packed = vec![0f32; panels * k * NR];
-    for (o, row) in weight.chunks_exact(k).enumerate() {
-        let panel = &mut packed[(o / NR) * k * NR..(o / NR + 1) * k * NR];
-        for (kk, &value) in row.iter().enumerate() {
-            panel[kk * NR + o % NR] = value;
-        }
-    }
-    packed
+/// The right-hand operand B (K × N) of a product, packed as ⌈N/NR⌉ panels of
+/// (K × NR), zero-padded. The buffer is reused across repacks.
+#[derive(Debug, Default)]
+pub(crate) struct PackedB {
+    data: Vec<f32>,
+    depth: usize,
+    cols: usize,
 }
 
-/// out (rows × N) = x (rows × K) · Wᵀ + bias.
+impl PackedB {
+    fn reset(&mut self, depth: usize, cols: usize) {
+        self.depth = depth;
+        self.cols = cols;
+        self.data.clear();
+        self.data.resize(cols.div_ceil(NR) * depth * NR, 0.0);
+    }
+
+    /// B = Wᵀ from the rows of W (N rows of K values): row `j` of W is column `j`.
+    #[inline(always)]
+    pub(crate) fn pack_transposed<'a>(
+        &mut self,
+        rows: impl ExactSizeIterator<Item = &'a [f32]>,
+        depth: usize,
+    ) {
+        self.reset(depth, rows.len());
+        for (j, row) in rows.enumerate() {
+            let panel = &mut self.data[(j / NR) * depth * NR..(j / NR + 1) * depth * NR];
+            for (kk, &value) in row[..depth].iter().enumerate() {
+                panel[kk * NR + j % NR] = value;
+            }
+        }
+    }
+
+    /// B from its own rows (K rows of N values).
+    #[inline(always)]
+    pub(crate) fn pack_rows<'a>(
+        &mut self,
+        rows: impl ExactSizeIterator<Item = &'a [f32]>,
+        cols: usize,
+    ) {
+        self.reset(rows.len(), cols);
+        let depth = self.depth;
+        for (kk, row) in rows.enumerate() {
+            for (p, chunk) in row[..cols].chunks(NR).enumerate() {
+                let start = p * depth * NR + kk * NR;
+                self.data[start..start + chunk.len()].copy_from_slice(chunk);
+            }
+        }
+    }
+}
+
+/// One thread: out[r·out_stride + out_offset + c] = Σ_k A[r][k]·B[k][c] + bias[c]
+/// for r < `rows`, with row r of A given by `a_row(r)` (at least K values).
+/// `a_pack` is scratch.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_rows<'a>(
+    a_row: impl Fn(usize) -> &'a [f32],
+    rows: usize,
+    b: &PackedB,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    out_stride: usize,
+    out_offset: usize,
+    a_pack: &mut Vec<f32>,
+) {
+    let (k, n) = (b.depth, b.cols);
+    let micro_blocks = rows.div_ceil(MR);
+    // A as [micro block][k][i], zero-padded.
+    a_pack.clear();
+    a_pack.resize(micro_blocks * k * MR, 0.0);
+    for r in 0..rows {
+        let (micro, i) = (r / MR, r % MR);
+        let target = &mut a_pack[micro * k * MR..(micro + 1) * k * MR];
+        for (kk, &value) in a_row(r)[..k].iter().enumerate() {
+            target[kk * MR + i] = value;
+        }
+    }
+    for p in 0..n.div_ceil(NR) {
+        let panel = &b.data[p * k * NR..(p + 1) * k * NR];
+        let col0 = p * NR;
+        let cols = (col0 + NR).min(n) - col0;
+        for micro in 0..micro_blocks {
+            let acc = tile(&a_pack[micro * k * MR..(micro + 1) * k * MR], panel);
+            let valid_rows = (rows - micro * MR).min(MR);
+            for (i, acc_row) in acc.iter().take(valid_rows).enumerate() {
+                let start = (micro * MR + i) * out_stride + out_offset + col0;
+                let target = &mut out[start..start + cols];
+                match bias {
+                    Some(bias) => {
+                        for ((t, a), b) in target.iter_mut().zip(acc_row).zip(&bias[col0..]) {
+                            *t = a + b;
+                        }
+                    }
+                    None => target.copy_from_slice(&acc_row[..cols]),
+                }
+            }
+        }
+    }
+}
+
+/// out (rows × N) = x (rows × K) · Wᵀ + bias, parallel over row blocks.
 fn linear_forward(x: &[f32], k: usize, weight: &[f32], bias: Option<&[f32]>, out: &mut [f32]) {
     let n = weight.len() / k;
-    let packed = pack_weight(weight, n, k);
-    let panels = n.div_ceil(NR);
+    let mut packed = PackedB::default();
+    packed.pack_transposed(weight.chunks_exact(k), k);
     out.par_chunks_mut(ROW_BLOCK * n)
         .enumerate()
         .for_each(|(block, out_block)| {
@@ -78,41 +167,17 @@ fn linear_forward(x: &[f32], k: usize, weight: &[f32], bias: Option<&[f32]>, out
                 #[inline(always)]
                 || {
                     let first_row = block * ROW_BLOCK;
-                    let rows = out_block.len() / n;
-                    let micro_blocks = rows.div_ceil(MR);
-                    // Rows of this block as [micro block][k][i], zero-padded.
-                    let mut a_pack = vec![0f32; micro_blocks * k * MR];
-                    for r in 0..rows {
-                        let (micro, i) = (r / MR, r % MR);
-                        let source = &x[(first_row + r) * k..(first_row + r + 1) * k];
-                        let target = &mut a_pack[micro * k * MR..(micro + 1) * k * MR];
-                        for (kk, &value) in source.iter().enumerate() {
-                            target[kk * MR + i] = value;
-                        }
-                    }
-                    for p in 0..panels {
-                        let panel = &packed[p * k * NR..(p + 1) * k * NR];
-                        let col0 = p * NR;
-                        let cols = (col0 + NR).min(n) - col0;
-                        for micro in 0..micro_blocks {
-                            let acc = tile(&a_pack[micro * k * MR..(micro + 1) * k * MR], panel);
-                            let valid_rows = (rows - micro * MR).min(MR);
-                            for (i, acc_row) in acc.iter().take(valid_rows).enumerate() {
-                                let start = (micro * MR + i) * n + col0;
-                                let target = &mut out_block[start..start + cols];
-                                match bias {
-                                    Some(bias) => {
-                                        for ((t, a), b) in
-                                            target.iter_mut().zip(acc_row).zip(&bias[col0..])
-                                        {
-                                            *t = a + b;
-                                        }
-                                    }
-                                    None => target.copy_from_slice(&acc_row[..cols]),
-                                }
-                            }
-                        }
-                    }
+                    let mut a_pack = Vec::new();
+                    gemm_rows(
+                        |r| &x[(first_row + r) * k..(first_row + r + 1) * k],
+                        out_block.len() / n,
+                        &packed,
+                        bias,
+                        out_block,
+                        n,
+                        0,
+                        &mut a_pack,
+                    );
                 },
             )
         });
