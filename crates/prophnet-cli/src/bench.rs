@@ -14,7 +14,7 @@ use prophnet_data::features::{AgentSample, SampleMeta};
 use prophnet_data::{Batch, ObjectCategory, ObjectType, TargetSelection};
 use prophnet_model::device::{device_from_name, device_name};
 use prophnet_model::flops::{executed_macs_per_agent, flops_per_agent, parameter_count, Shapes};
-use prophnet_model::fused::with_reference_path;
+use prophnet_model::fused::{with_kernels, with_reference_path, Kernels};
 use prophnet_model::{ModelConfig, ProphNet, StageTimes};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -53,6 +53,9 @@ pub struct BenchArgs {
     /// kernels) in the same run.
     #[arg(long)]
     no_reference: bool,
+    /// Also time each fast-kernel family added one at a time (same run).
+    #[arg(long)]
+    ablation: bool,
 }
 
 /// Random samples at the given shapes with realistic masks: some history steps
@@ -238,6 +241,37 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         let timing = with_reference_path(|| time_model(&model, &batch, args.runs))?;
         Some((timing, difference))
     };
+    // Cumulative kernel sets, each timed in this run: the reference, then one fast
+    // kernel family added at a time.
+    let ablation: Vec<(&str, Timing)> = if args.ablation {
+        let steps = [
+            ("reference (candle ops + matmul)", Kernels::NONE),
+            (
+                "+ tiled GEMM for linear layers",
+                Kernels {
+                    matmul: true,
+                    ..Kernels::NONE
+                },
+            ),
+            (
+                "+ fused gMLP encoders",
+                Kernels {
+                    matmul: true,
+                    encoders: true,
+                    attention: false,
+                },
+            ),
+            ("+ fused attention core (all)", Kernels::ALL),
+        ];
+        steps
+            .into_iter()
+            .map(|(name, kernels)| {
+                with_kernels(kernels, || time_model(&model, &batch, args.runs)).map(|t| (name, t))
+            })
+            .collect::<Result<_>>()?
+    } else {
+        Vec::new()
+    };
     let flops = flops_per_agent(
         cfg,
         Shapes {
@@ -272,6 +306,12 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
             "median_ms": timing.median_ms, "min_ms": timing.min_ms, "stages_ms": timing.stages_ms,
             "speedup": timing.median_ms / fused.median_ms, "max_abs_output_difference": difference,
         });
+    }
+    if !ablation.is_empty() {
+        value["ablation"] = ablation
+            .iter()
+            .map(|(name, t)| serde_json::json!({"kernels": name, "median_ms": t.median_ms, "min_ms": t.min_ms, "stages_ms": t.stages_ms}))
+            .collect();
     }
     if args.json {
         println!("{value}");
@@ -313,6 +353,19 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
             println!(
                 "  total                     {:>9.2}  (min {:.2})",
                 fused.median_ms, fused.min_ms
+            );
+        }
+    }
+    if !ablation.is_empty() {
+        println!("  kernels (cumulative, same run)       encoders  proposals  attention  heads+NMS   total ms");
+        for (name, t) in &ablation {
+            println!(
+                "  {name:<34} {:>9.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1}",
+                ms(&t.stages_ms, "encoders"),
+                ms(&t.stages_ms, "proposals"),
+                ms(&t.stages_ms, "anchors_acsr_attention"),
+                ms(&t.stages_ms, "aip_heads") + ms(&t.stages_ms, "nms_decode"),
+                t.median_ms
             );
         }
     }

@@ -57,7 +57,7 @@ impl MultiHeadAttention {
         let (n, s_q, d) = queries.dims3()?;
         let (_n, _s_k, _d) = keys.dims3()?;
         if !train
-            && crate::fused::fast_kernels_enabled()
+            && crate::fused::enabled_kernels().attention
             && queries.device().is_cpu()
             && queries.dtype() == DType::F32
         {

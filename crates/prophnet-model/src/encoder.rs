@@ -129,7 +129,7 @@ impl SequenceEncoder {
     fn fused_block(&self, x: &Tensor, train: bool) -> Option<&GmlpBlock> {
         match &self.blocks {
             Blocks::Gmlp(blocks)
-                if crate::fused::fast_kernels_enabled()
+                if crate::fused::enabled_kernels().encoders
                     && !train
                     && blocks.len() == 1
                     && x.device().is_cpu()

@@ -32,28 +32,59 @@ use crate::dense::Dense;
 use crate::gmlp::GmlpBlock;
 use crate::norm::LayerNorm;
 
-thread_local! {
-    static REFERENCE_PATH: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+/// Which fast CPU kernels may run. All on by default; [`with_kernels`] changes the
+/// set for a scope on one thread (like `torch.no_grad()`), which the tests and
+/// `prophnet-cli bench` use to compare against the reference path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Kernels {
+    /// The tiled GEMM for linear layers ([`crate::matmul`]); off: candle's matmul.
+    pub matmul: bool,
+    /// The fused one-block gMLP encoders (this module); off: composed candle ops.
+    pub encoders: bool,
+    /// The fused attention core ([`crate::fused_attention`]); off: composed ops.
+    pub attention: bool,
 }
 
-/// Runs `work` on this thread with the fast CPU kernels ([`crate::fused`],
-/// [`crate::fused_attention`], [`crate::matmul`]) switched off: every layer then
-/// runs candle's composed ops and matmul, the reference the kernels are tested and
-/// benchmarked against. Like `torch.no_grad()`, the switch is scoped and per thread.
-pub fn with_reference_path<R>(work: impl FnOnce() -> R) -> R {
-    struct Restore(bool);
+impl Kernels {
+    pub const ALL: Self = Self {
+        matmul: true,
+        encoders: true,
+        attention: true,
+    };
+    /// The reference path: candle's composed ops and matmul only.
+    pub const NONE: Self = Self {
+        matmul: false,
+        encoders: false,
+        attention: false,
+    };
+}
+
+thread_local! {
+    static KERNELS: std::cell::Cell<Kernels> = const { std::cell::Cell::new(Kernels::ALL) };
+}
+
+/// Runs `work` on this thread with only the fast kernels in `kernels` enabled.
+pub fn with_kernels<R>(kernels: Kernels, work: impl FnOnce() -> R) -> R {
+    struct Restore(Kernels);
     impl Drop for Restore {
         fn drop(&mut self) {
-            REFERENCE_PATH.with(|flag| flag.set(self.0));
+            KERNELS.with(|set| set.set(self.0));
         }
     }
-    let _restore = Restore(REFERENCE_PATH.with(|flag| flag.replace(true)));
+    let _restore = Restore(KERNELS.with(|set| set.replace(kernels)));
     work()
 }
 
-/// Whether the fast CPU kernels may run on this thread (see [`with_reference_path`]).
-pub fn fast_kernels_enabled() -> bool {
-    !REFERENCE_PATH.with(|flag| flag.get())
+/// Runs `work` on this thread on the reference path ([`Kernels::NONE`]): every
+/// layer runs candle's composed ops and matmul, which the fast kernels are tested
+/// and benchmarked against.
+pub fn with_reference_path<R>(work: impl FnOnce() -> R) -> R {
+    with_kernels(Kernels::NONE, work)
+}
+
+/// The fast kernels enabled on this thread.
+pub fn enabled_kernels() -> Kernels {
+    KERNELS.with(|set| set.get())
 }
 
 /// Runs `work` compiled with the best SIMD instruction set this CPU supports.

@@ -283,7 +283,7 @@ impl CustomOp3 for LinearOp {
 /// `x`: (rows, K), `weight`: (N, K), `bias`: (N) → (rows, N) = x·Wᵀ + b.
 pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let (_rows, _k) = x.dims2()?;
-    let fast = crate::fused::fast_kernels_enabled()
+    let fast = crate::fused::enabled_kernels().matmul
         && x.device().is_cpu()
         && x.dtype() == DType::F32
         && weight.dtype() == DType::F32
