@@ -242,7 +242,8 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         Some((timing, difference))
     };
     // Cumulative kernel sets, each timed in this run: the reference, then one fast
-    // kernel family added at a time.
+    // kernel family added at a time; last, everything but the folded encoders (the
+    // network computed op for op as written, only faster).
     let ablation: Vec<(&str, Timing)> = if args.ablation {
         let steps = [
             ("reference (candle ops + matmul)", Kernels::NONE),
@@ -262,6 +263,13 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
                 },
             ),
             ("+ fused attention core (all)", Kernels::ALL),
+            (
+                "all but the folded encoders",
+                Kernels {
+                    encoders: false,
+                    ..Kernels::ALL
+                },
+            ),
         ];
         steps
             .into_iter()
@@ -393,25 +401,46 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     let mut optimizer = prophnet_train::optimizer::Adam::new(&varmap, 0.9, 0.999, 1e-8)?;
     let samples = random_samples(cfg, args.batch_size, args.neighbors, args.polylines, 11);
     let batch = Batch::collate(&samples, &cfg.features, device)?;
-    prophnet_train::train_step(&model, &mut optimizer, &batch, 1e-4, 5.0)?;
-    let mut times = Vec::new();
-    for _ in 0..args.runs.clamp(1, 10) {
-        let start = Instant::now();
+    let mut step_ms = || -> Result<f64> {
         prophnet_train::train_step(&model, &mut optimizer, &batch, 1e-4, 5.0)?;
-        times.push(start.elapsed().as_secs_f64());
-    }
-    let step = median(&mut times);
-    let value = serde_json::json!({"stage": "train", "batch_size": args.batch_size, "median_step_ms": step * 1e3, "samples_per_s": args.batch_size as f64 / step, "threads": threads, "device": device_name(device), "preset": args.preset});
+        let mut times = Vec::new();
+        for _ in 0..args.runs.clamp(1, 10) {
+            let start = Instant::now();
+            prophnet_train::train_step(&model, &mut optimizer, &batch, 1e-4, 5.0)?;
+            times.push(start.elapsed().as_secs_f64());
+        }
+        Ok(median(&mut times) * 1e3)
+    };
+    let fast = step_ms()?;
+    // Training runs the composed ops either way; only the linear layers' forward
+    // product differs (tiled GEMM vs candle's matmul).
+    let reference = if args.no_reference {
+        None
+    } else {
+        Some(with_reference_path(&mut step_ms)?)
+    };
+    let per_s = |ms: f64| args.batch_size as f64 / (ms / 1e3);
+    let value = serde_json::json!({"stage": "train", "batch_size": args.batch_size, "median_step_ms": fast, "samples_per_s": per_s(fast),
+        "reference_median_step_ms": reference, "reference_samples_per_s": reference.map(per_s),
+        "threads": threads, "device": device_name(device), "preset": args.preset, "neighbors": args.neighbors, "polylines": args.polylines});
     if args.json {
         println!("{value}")
     } else {
         println!(
-            "training step ({}, batch {}): {:.1} ms median = {:.1} samples/s on {threads} threads",
+            "training step ({}, batch {}, B={}, L={}): {fast:.1} ms median = {:.1} samples/s on {threads} threads",
             args.preset,
             args.batch_size,
-            step * 1e3,
-            args.batch_size as f64 / step
+            args.neighbors,
+            args.polylines,
+            per_s(fast)
         );
+        if let Some(reference) = reference {
+            println!(
+                "  reference (candle matmul): {reference:.1} ms = {:.1} samples/s ({:.2}× faster now)",
+                per_s(reference),
+                reference / fast
+            );
+        }
     }
     Ok(())
 }
