@@ -122,12 +122,12 @@ fn median(values: &mut [f64]) -> f64 {
     values[values.len() / 2]
 }
 
-/// Achieved GFLOP/s of a square f32 matrix product (n = 512) on `device`, same
+/// Achieved GFLOP/s of a square f32 matrix product (n = 1024) on `device`, same
 /// run: candle's matmul, and the linear-layer kernel the model uses
 /// ([`prophnet_model::matmul::linear`]; on CPUs without FMA and on other devices
 /// that is candle's matmul again).
 fn matmul_gflops(device: &Device) -> Result<(f64, f64)> {
-    let n = 512;
+    let n = 1024;
     let a = Tensor::randn(0f32, 1.0, (n, n), device)?;
     let b = Tensor::randn(0f32, 1.0, (n, n), device)?;
     let rate = |f: &dyn Fn() -> candle_core::Result<Tensor>| -> Result<f64> {
@@ -389,7 +389,7 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         );
     }
     println!(
-        "  512³ matmul in this run: {kernel_rate:.1} GFLOP/s (the model's linear kernel), {candle_rate:.1} GFLOP/s (candle); executed rate = {:.0} % of the kernel's",
+        "  1024³ matmul in this run: {kernel_rate:.1} GFLOP/s (the model's linear kernel), {candle_rate:.1} GFLOP/s (candle); executed rate = {:.0} % of the kernel's",
         100.0 * executed_rate.unwrap_or(achieved) / kernel_rate
     );
     Ok(())

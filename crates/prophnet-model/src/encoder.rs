@@ -7,7 +7,7 @@ use candle_nn::{conv1d, Conv1d, Conv1dConfig, VarBuilder};
 use crate::activation::FastGelu;
 use crate::config::{EncoderKind, ModelConfig};
 use crate::dense::{dense, Dense};
-use crate::fused::{first_block_gating, residual_norm, FoldedFirstBlock, Pool, ResidualNorm};
+use crate::fused::{EncoderOutput, FusedEncoder};
 use crate::gmlp::GmlpBlock;
 use crate::norm::{layer_norm, LayerNorm};
 
@@ -59,17 +59,6 @@ pub struct SequenceEncoder {
     input: Dense,
     blocks: Blocks,
     norm: LayerNorm,
-}
-
-/// Which positions an encoder returns.
-#[derive(Debug, Clone, Copy)]
-enum Output {
-    /// (N, S, D)
-    All,
-    /// (N, D) at one position.
-    At(usize),
-    /// (N, D), the max over positions.
-    MaxPool,
 }
 
 impl SequenceEncoder {
@@ -147,35 +136,16 @@ impl SequenceEncoder {
         block: &GmlpBlock,
         x: &Tensor,
         mask: &Tensor,
-        output: Output,
+        output: EncoderOutput,
     ) -> Result<Tensor> {
-        let (n, _s, _f) = x.dims3()?;
-        let folded = FoldedFirstBlock::new(&self.input, block)?;
-        match output {
-            Output::At(at) => {
-                let gated = first_block_gating(&folded, x, mask, Some(at))?;
-                let y = block.channel_out.forward(&gated)?.unsqueeze(1)?;
-                let residual = ResidualNorm::new(&self.input, &self.norm, Pool::None)?;
-                residual_norm(&residual, &y, &x.narrow(1, at, 1)?)?.reshape((n, ()))
-            }
-            Output::All | Output::MaxPool => {
-                let gated = first_block_gating(&folded, x, mask, None)?;
-                let y = block.channel_out.forward(&gated)?;
-                let pool = match output {
-                    Output::MaxPool => Pool::Max,
-                    _ => Pool::None,
-                };
-                let residual = ResidualNorm::new(&self.input, &self.norm, pool)?;
-                residual_norm(&residual, &y, x)
-            }
-        }
+        FusedEncoder::new(&self.input, block, &self.norm)?.forward(x, mask, output)
     }
 
     /// The max over positions of [`SequenceEncoder::forward`]: `x`: (N, S, F_in),
     /// `mask`: (N, S) → (N, D) (the compact polyline encoding).
     pub fn forward_max_pool(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         if let Some(block) = self.fused_block(x, train) {
-            return self.forward_fused(block, x, mask, Output::MaxPool);
+            return self.forward_fused(block, x, mask, EncoderOutput::MaxPool);
         }
         self.forward(x, mask, train)?.max(1)
     }
@@ -184,7 +154,7 @@ impl SequenceEncoder {
     pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (_n, _s, _f) = x.dims3()?;
         if let Some(block) = self.fused_block(x, train) {
-            return self.forward_fused(block, x, mask, Output::All);
+            return self.forward_fused(block, x, mask, EncoderOutput::All);
         }
         let mut h = self.input.forward(x)?;
         match &self.blocks {
@@ -209,7 +179,7 @@ impl SequenceEncoder {
     pub fn forward_at(&self, x: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
         let (_n, _s, _f) = x.dims3()?;
         if let Some(block) = self.fused_block(x, train) {
-            return self.forward_fused(block, x, mask, Output::At(at));
+            return self.forward_fused(block, x, mask, EncoderOutput::At(at));
         }
         match &self.blocks {
             Blocks::Gmlp(blocks) if !blocks.is_empty() => {

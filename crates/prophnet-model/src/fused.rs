@@ -14,15 +14,14 @@
 //! ```
 //!
 //! so the (rows × D) · (D × 2·D_ffn) product becomes a (rows × F_in) one and `h`
-//! itself is never materialised. [`first_block_gating`] evaluates that projection,
-//! GELU, the gating LayerNorm, the masked spatial mixing and the gate for each
-//! sequence in one pass with the sequence's working set in cache, computing `u`
-//! only at the output positions and `v` only at valid steps (masked steps are
-//! multiplied by zero in the mixing). [`residual_norm`] adds the block's residual
-//! (`A·x + c`, recomputed) to the output projection and applies the encoder's final
-//! LayerNorm, optionally max-pooling over the sequence (the polyline encoding).
-//! All loops run in parallel over sequences (rayon) and are compiled for the CPU's
-//! widest SIMD through `pulp`'s runtime dispatch.
+//! itself is never materialised. [`FusedEncoder`] runs a whole one-block encoder per
+//! chunk of sequences: that projection, GELU, the gating LayerNorm, the masked
+//! spatial mixing and the gate (`u` only at the output positions, `v` only at valid
+//! steps — masked steps are multiplied by zero in the mixing), the output projection
+//! on the tiled GEMM, then the residual (`A·x + c`, recomputed) and the encoder's
+//! final LayerNorm, optionally max-pooled over the sequence (the polyline encoding).
+//! Intermediates stay in per-task buffers; tasks run in parallel (rayon) and are
+//! compiled for the CPU's widest SIMD through `pulp`'s runtime dispatch.
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -30,6 +29,7 @@ use rayon::prelude::*;
 use crate::activation::gelu_scalar;
 use crate::dense::Dense;
 use crate::gmlp::GmlpBlock;
+use crate::matmul::{gemm_rows, PackedB};
 use crate::norm::LayerNorm;
 
 /// Which fast CPU kernels may run. All on by default; [`with_kernels`] changes the
@@ -119,19 +119,32 @@ pub(crate) fn contiguous_f32<'a>(
     Ok(&values[start..end])
 }
 
-/// In-place LayerNorm of one row (two passes: mean, then variance of the centred row).
+/// Σ f(v) over `values`, accumulated in 16 lanes so that it vectorises (the order
+/// differs from a sequential sum only by rounding).
+#[inline(always)]
+pub(crate) fn lane_sum_by(values: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut lanes = [0f32; 16];
+    let mut chunks = values.chunks_exact(16);
+    for chunk in &mut chunks {
+        for (lane, &v) in lanes.iter_mut().zip(chunk) {
+            *lane += f(v);
+        }
+    }
+    lanes.iter().sum::<f32>() + chunks.remainder().iter().map(|&v| f(v)).sum::<f32>()
+}
+
+/// In-place LayerNorm of one row (mean, then variance of the centred row).
 #[inline(always)]
 fn normalize_row(row: &mut [f32], weight: &[f32], bias: &[f32], eps: f32) {
     let n = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / n;
-    let mut variance = 0f32;
+    let mean = lane_sum_by(row, |v| v) / n;
     for value in row.iter_mut() {
         *value -= mean;
-        variance += *value * *value;
     }
-    let inv_std = 1.0 / (variance / n + eps).sqrt();
+    let variance = lane_sum_by(row, |v| v * v) / n;
+    let inv_std = 1.0 / (variance + eps).sqrt();
     for ((value, w), b) in row.iter_mut().zip(weight).zip(bias) {
-        *value = *value * inv_std * w + b;
+        *value = (*value * inv_std).mul_add(*w, *b);
     }
 }
 
@@ -277,7 +290,7 @@ impl FoldedFirstBlock {
         for (i, &xi) in x.iter().enumerate() {
             let column = &self.projection_t[i * width + start..i * width + start + out.len()];
             for (o, m) in out.iter_mut().zip(column) {
-                *o += m * xi;
+                *o = m.mul_add(xi, *o);
             }
         }
         let offset = &self.projection_offset[start..start + out.len()];
@@ -326,7 +339,7 @@ impl FoldedFirstBlock {
                 }
                 let w = weights[s] * mask[s];
                 for (a, v) in acc.iter_mut().zip(&normed[s * ffn..(s + 1) * ffn]) {
-                    *a += w * v;
+                    *a = w.mul_add(*v, *a);
                 }
             }
             let xs = &x[s_out * f_in..(s_out + 1) * f_in];
@@ -348,105 +361,9 @@ struct Scratch {
     inv_sigma: Vec<f32>,
 }
 
-struct FirstBlockGating<'a> {
-    folded: &'a FoldedFirstBlock,
-    at: Option<usize>,
-}
-
-impl CustomOp2 for FirstBlockGating<'_> {
-    fn name(&self) -> &'static str {
-        "fused-first-gmlp-gating"
-    }
-
-    fn cpu_fwd(
-        &self,
-        x_storage: &CpuStorage,
-        x_layout: &Layout,
-        mask_storage: &CpuStorage,
-        mask_layout: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let folded = self.folded;
-        let x = contiguous_f32(x_storage, x_layout, "gMLP input")?;
-        let mask = contiguous_f32(mask_storage, mask_layout, "gMLP mask")?;
-        let (n, s_len, f_in) = x_layout.shape().dims3()?;
-        if s_len != folded.sequence || f_in != folded.input_features || mask.len() != n * s_len {
-            candle_core::bail!(
-                "fused gMLP: input ({n}, {s_len}, {f_in}) / mask {} do not match S = {}, F_in = {}",
-                mask.len(),
-                folded.sequence,
-                folded.input_features
-            );
-        }
-        let outputs = match self.at {
-            Some(at) if at < s_len => at..at + 1,
-            Some(at) => candle_core::bail!("position {at} outside the sequence of {s_len}"),
-            None => 0..s_len,
-        };
-        let ffn = folded.ffn;
-        let out_len = outputs.len() * ffn;
-        let mut output = vec![0f32; n * out_len];
-        const CHUNK: usize = 16;
-        output
-            .par_chunks_mut(CHUNK * out_len)
-            .enumerate()
-            .for_each(|(chunk, out_chunk)| {
-                with_simd(
-                    #[inline(always)]
-                    || {
-                        let mut scratch = Scratch {
-                            normed: vec![0f32; s_len * ffn],
-                            u: vec![0f32; ffn],
-                            inv_sigma: vec![0f32; s_len],
-                        };
-                        for (i, out) in out_chunk.chunks_mut(out_len).enumerate() {
-                            let seq = chunk * CHUNK + i;
-                            folded.sequence(
-                                &x[seq * s_len * f_in..(seq + 1) * s_len * f_in],
-                                &mask[seq * s_len..(seq + 1) * s_len],
-                                outputs.clone(),
-                                &mut scratch,
-                                out,
-                            );
-                        }
-                    },
-                )
-            });
-        let shape = match self.at {
-            Some(_) => Shape::from((n, ffn)),
-            None => Shape::from((n, s_len, ffn)),
-        };
-        Ok((CpuStorage::F32(output), shape))
-    }
-}
-
-/// The first gMLP block's gated output SGU(GELU(W_in·LN(A·x + c))) from the raw
-/// input. `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D_ffn), or (N, D_ffn) for the
-/// one position `at`.
-pub fn first_block_gating(
-    folded: &FoldedFirstBlock,
-    x: &Tensor,
-    mask: &Tensor,
-    at: Option<usize>,
-) -> Result<Tensor> {
-    let (_n, _s, _f) = x.dims3()?;
-    let x = x.to_dtype(DType::F32)?.contiguous()?;
-    let mask = mask.to_dtype(DType::F32)?.contiguous()?;
-    x.apply_op2_no_bwd(&mask, &FirstBlockGating { folded, at })
-}
-
-/// How [`residual_norm`] reduces the sequence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Pool {
-    /// Keep every position: (N, S, D).
-    None,
-    /// Max over the positions: (N, D).
-    Max,
-}
-
 /// The encoder's output after a single gMLP block: LN_final(A·x + c + y).
 #[derive(Debug, Clone)]
-pub struct ResidualNorm {
-    input_features: usize,
+struct ResidualNorm {
     d_model: usize,
     /// Aᵀ (F_in × D) and c (D).
     input_t: Vec<f32>,
@@ -454,11 +371,10 @@ pub struct ResidualNorm {
     norm_weight: Vec<f32>,
     norm_bias: Vec<f32>,
     norm_eps: f32,
-    pool: Pool,
 }
 
 impl ResidualNorm {
-    pub fn new(input: &Dense, norm: &LayerNorm, pool: Pool) -> Result<Self> {
+    fn new(input: &Dense, norm: &LayerNorm) -> Result<Self> {
         let (d_model, input_features) = input.weight().dims2()?;
         let a = f32_values(input.weight())?;
         let mut input_t = vec![0f32; input_features * d_model];
@@ -468,7 +384,6 @@ impl ResidualNorm {
             }
         }
         Ok(Self {
-            input_features,
             d_model,
             input_t,
             input_bias: match input.bias() {
@@ -478,7 +393,6 @@ impl ResidualNorm {
             norm_weight: f32_values(&norm.weight)?,
             norm_bias: f32_values(&norm.bias)?,
             norm_eps: norm.eps as f32,
-            pool,
         })
     }
 
@@ -491,71 +405,180 @@ impl ResidualNorm {
         }
         for (i, &xi) in x.iter().enumerate() {
             for (r, a) in row.iter_mut().zip(&self.input_t[i * d..(i + 1) * d]) {
-                *r += a * xi;
+                *r = a.mul_add(xi, *r);
             }
         }
         normalize_row(row, &self.norm_weight, &self.norm_bias, self.norm_eps);
     }
 }
 
-struct ResidualNormOp<'a>(&'a ResidualNorm);
+/// Which positions a fused encoder returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EncoderOutput {
+    /// (N, S, D)
+    All,
+    /// (N, D) at one position.
+    At(usize),
+    /// (N, D), the max over positions.
+    MaxPool,
+}
 
-impl CustomOp2 for ResidualNormOp<'_> {
+/// A whole one-block gMLP encoder, LN_final(h + W_out·SGU(GELU(W_in·LN(h))) + b_out)
+/// with h = A·x + c, evaluated per chunk of sequences: the gated rows, their output
+/// projection (the tiled GEMM) and the residual + final norm (+ max-pool) stay in
+/// per-task buffers, so no (rows × D) intermediate tensor is ever allocated.
+#[derive(Debug)]
+pub struct FusedEncoder {
+    folded: FoldedFirstBlock,
+    /// W_out packed for [`gemm_rows`], and b_out.
+    output_weight: PackedB,
+    output_bias: Vec<f32>,
+    residual: ResidualNorm,
+}
+
+impl FusedEncoder {
+    /// From the encoder's input projection, its single gMLP block and its final norm.
+    pub fn new(input: &Dense, block: &GmlpBlock, norm: &LayerNorm) -> Result<Self> {
+        let folded = FoldedFirstBlock::new(input, block)?;
+        let (d_model, ffn) = block.channel_out.weight().dims2()?;
+        if ffn != folded.ffn || d_model != folded.d_model {
+            candle_core::bail!(
+                "gMLP output projection ({d_model}, {ffn}) does not match the block"
+            );
+        }
+        let weight = f32_values(block.channel_out.weight())?;
+        let mut output_weight = PackedB::default();
+        output_weight.pack_transposed(weight.chunks_exact(ffn), ffn);
+        Ok(Self {
+            folded,
+            output_weight,
+            output_bias: match block.channel_out.bias() {
+                Some(bias) => f32_values(bias)?,
+                None => vec![0.0; d_model],
+            },
+            residual: ResidualNorm::new(input, norm)?,
+        })
+    }
+
+    /// `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D) or (N, D) (see [`EncoderOutput`]).
+    pub fn forward(&self, x: &Tensor, mask: &Tensor, output: EncoderOutput) -> Result<Tensor> {
+        let (_n, _s, _f) = x.dims3()?;
+        let x = x.to_dtype(DType::F32)?.contiguous()?;
+        let mask = mask.to_dtype(DType::F32)?.contiguous()?;
+        x.apply_op2_no_bwd(
+            &mask,
+            &FusedEncoderOp {
+                encoder: self,
+                output,
+            },
+        )
+    }
+}
+
+struct FusedEncoderOp<'a> {
+    encoder: &'a FusedEncoder,
+    output: EncoderOutput,
+}
+
+impl CustomOp2 for FusedEncoderOp<'_> {
     fn name(&self) -> &'static str {
-        "fused-residual-norm"
+        "fused-gmlp-encoder"
     }
 
     fn cpu_fwd(
         &self,
-        y_storage: &CpuStorage,
-        y_layout: &Layout,
         x_storage: &CpuStorage,
         x_layout: &Layout,
+        mask_storage: &CpuStorage,
+        mask_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let op = self.0;
-        let y = contiguous_f32(y_storage, y_layout, "gMLP output")?;
+        let FusedEncoder {
+            folded,
+            output_weight,
+            output_bias,
+            residual,
+        } = self.encoder;
         let x = contiguous_f32(x_storage, x_layout, "gMLP input")?;
-        let (n, s_len, d) = y_layout.shape().dims3()?;
-        let f_in = op.input_features;
-        if d != op.d_model || x.len() != n * s_len * f_in {
-            candle_core::bail!("fused residual norm: shapes of y ({n}, {s_len}, {d}) and x differ");
+        let mask = contiguous_f32(mask_storage, mask_layout, "gMLP mask")?;
+        let (n, s_len, f_in) = x_layout.shape().dims3()?;
+        if s_len != folded.sequence || f_in != folded.input_features || mask.len() != n * s_len {
+            candle_core::bail!(
+                "fused gMLP: input ({n}, {s_len}, {f_in}) / mask {} do not match S = {}, F_in = {}",
+                mask.len(),
+                folded.sequence,
+                folded.input_features
+            );
         }
-        let per_sequence = match op.pool {
-            Pool::None => s_len * d,
-            Pool::Max => d,
+        let positions = match self.output {
+            EncoderOutput::At(at) if at < s_len => at..at + 1,
+            EncoderOutput::At(at) => {
+                candle_core::bail!("position {at} outside the sequence of {s_len}")
+            }
+            EncoderOutput::All | EncoderOutput::MaxPool => 0..s_len,
         };
-        let mut output = vec![0f32; n * per_sequence];
-        const CHUNK: usize = 16;
+        let (ffn, d) = (folded.ffn, folded.d_model);
+        let per_sequence_out = match self.output {
+            EncoderOutput::All => s_len * d,
+            EncoderOutput::At(_) | EncoderOutput::MaxPool => d,
+        };
+        // About 96 rows per task: enough for the GEMM tiles, small enough for L2.
+        let chunk = (96 / positions.len()).max(1);
+        let mut output = vec![0f32; n * per_sequence_out];
         output
-            .par_chunks_mut(CHUNK * per_sequence)
+            .par_chunks_mut(chunk * per_sequence_out)
             .enumerate()
-            .for_each(|(chunk, out_chunk)| {
+            .for_each(|(task, out_chunk)| {
                 with_simd(
                     #[inline(always)]
                     || {
+                        let sequences = out_chunk.len() / per_sequence_out;
+                        let rows = sequences * positions.len();
+                        let mut scratch = Scratch {
+                            normed: vec![0f32; s_len * ffn],
+                            u: vec![0f32; ffn],
+                            inv_sigma: vec![0f32; s_len],
+                        };
+                        let mut gated = vec![0f32; rows * ffn];
+                        for (i, gated_rows) in gated.chunks_mut(positions.len() * ffn).enumerate() {
+                            let seq = task * chunk + i;
+                            folded.sequence(
+                                &x[seq * s_len * f_in..(seq + 1) * s_len * f_in],
+                                &mask[seq * s_len..(seq + 1) * s_len],
+                                positions.clone(),
+                                &mut scratch,
+                                gated_rows,
+                            );
+                        }
+                        let mut projected = vec![0f32; rows * d];
+                        let mut a_pack = Vec::new();
+                        gemm_rows(
+                            |r| &gated[r * ffn..(r + 1) * ffn],
+                            rows,
+                            output_weight,
+                            Some(output_bias),
+                            &mut projected,
+                            d,
+                            0,
+                            &mut a_pack,
+                        );
                         let mut row = vec![0f32; d];
-                        for (i, out) in out_chunk.chunks_mut(per_sequence).enumerate() {
-                            let seq = chunk * CHUNK + i;
-                            let ys = &y[seq * s_len * d..(seq + 1) * s_len * d];
-                            let xs = &x[seq * s_len * f_in..(seq + 1) * s_len * f_in];
-                            match op.pool {
-                                Pool::None => {
-                                    for s in 0..s_len {
-                                        op.row(
-                                            &ys[s * d..(s + 1) * d],
-                                            &xs[s * f_in..(s + 1) * f_in],
-                                            &mut out[s * d..(s + 1) * d],
-                                        );
+                        for (i, out) in out_chunk.chunks_mut(per_sequence_out).enumerate() {
+                            let seq = task * chunk + i;
+                            let x_seq = &x[seq * s_len * f_in..(seq + 1) * s_len * f_in];
+                            if self.output == EncoderOutput::MaxPool {
+                                out.fill(f32::NEG_INFINITY);
+                            }
+                            for (slot, s) in positions.clone().enumerate() {
+                                let r = i * positions.len() + slot;
+                                let y = &projected[r * d..(r + 1) * d];
+                                let x_row = &x_seq[s * f_in..(s + 1) * f_in];
+                                match self.output {
+                                    EncoderOutput::All => {
+                                        residual.row(y, x_row, &mut out[s * d..(s + 1) * d])
                                     }
-                                }
-                                Pool::Max => {
-                                    out.fill(f32::NEG_INFINITY);
-                                    for s in 0..s_len {
-                                        op.row(
-                                            &ys[s * d..(s + 1) * d],
-                                            &xs[s * f_in..(s + 1) * f_in],
-                                            &mut row,
-                                        );
+                                    EncoderOutput::At(_) => residual.row(y, x_row, out),
+                                    EncoderOutput::MaxPool => {
+                                        residual.row(y, x_row, &mut row);
                                         for (o, r) in out.iter_mut().zip(&row) {
                                             *o = o.max(*r);
                                         }
@@ -566,20 +589,10 @@ impl CustomOp2 for ResidualNormOp<'_> {
                     },
                 )
             });
-        let shape = match op.pool {
-            Pool::None => Shape::from((n, s_len, d)),
-            Pool::Max => Shape::from((n, d)),
+        let shape = match self.output {
+            EncoderOutput::All => Shape::from((n, s_len, d)),
+            EncoderOutput::At(_) | EncoderOutput::MaxPool => Shape::from((n, d)),
         };
         Ok((CpuStorage::F32(output), shape))
     }
-}
-
-/// LN_final(A·x + c + y), the output of a one-block encoder. `y`: (N, S, D) (the
-/// block's output projection), `x`: (N, S, F_in) → (N, S, D), or (N, D) with
-/// [`Pool::Max`].
-pub fn residual_norm(op: &ResidualNorm, y: &Tensor, x: &Tensor) -> Result<Tensor> {
-    let (_n, _s, _d) = y.dims3()?;
-    let y = y.contiguous()?;
-    let x = x.to_dtype(DType::F32)?.contiguous()?;
-    y.apply_op2_no_bwd(&x, &ResidualNormOp(op))
 }

@@ -8,7 +8,7 @@
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::fused::{contiguous_f32, with_simd};
+use crate::fused::{contiguous_f32, lane_sum_by, with_simd};
 use crate::matmul::{gemm_rows, PackedB};
 
 /// e^x for x ≤ 0 (about 2^−126 below −87.3) with about 2e-7 relative error: x = n·ln 2 + r
@@ -39,20 +39,6 @@ fn exp_nonpositive(x: f32) -> f32 {
     // low mantissa bits (no float → int conversion, which would not vectorise).
     let biased = (n + 127.0 + 8_388_608.0).to_bits() << 23;
     f32::from_bits(biased) * p
-}
-
-/// Σ values, accumulated in 16 lanes (vectorises; the order differs from a
-/// sequential sum only by rounding).
-#[inline(always)]
-fn lane_sum(values: &[f32]) -> f32 {
-    let mut lanes = [0f32; 16];
-    let mut chunks = values.chunks_exact(16);
-    for chunk in &mut chunks {
-        for (lane, v) in lanes.iter_mut().zip(chunk) {
-            *lane += v;
-        }
-    }
-    lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
 }
 
 struct AttentionCore {
@@ -137,7 +123,7 @@ impl AttentionCore {
                 for w in row.iter_mut() {
                     *w = exp_nonpositive((*w - max) * scale);
                 }
-                let inv_sum = 1.0 / lane_sum(row);
+                let inv_sum = 1.0 / lane_sum_by(row, |w| w);
                 for w in row.iter_mut() {
                     *w *= inv_sum;
                 }

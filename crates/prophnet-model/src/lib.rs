@@ -11,6 +11,13 @@
 //! - [`hydra`]: hydra prediction heads with fixed seeded subsets;
 //! - [`nms`]: NMS ensembling down to M trajectories;
 //! - [`loss`]: hard-assigned NLL + mode CE + anchor smooth-L1.
+//!
+//! CPU speed (same outputs, checked against candle's composed ops):
+//! - [`matmul`]: the tiled GEMM behind every linear layer;
+//! - [`fused`]: the one-block gMLP encoders with the input projection folded in,
+//!   and [`fused::with_kernels`] / [`fused::with_reference_path`] to switch the
+//!   fast kernels off for a scope;
+//! - [`fused_attention`]: the attention core (scores, softmax, weighted values).
 
 pub mod activation;
 pub mod aip;
