@@ -49,8 +49,8 @@ pub struct BenchArgs {
     batch_size: usize,
     #[arg(long)]
     json: bool,
-    /// Skip timing the reference path (candle's composed ops and matmul, no fast
-    /// kernels) in the same run.
+    /// Skip timing the reference path (candle's composed ops, no fast kernels) in
+    /// the same run.
     #[arg(long)]
     no_reference: bool,
     /// Also time each fast-kernel family added one at a time (same run).
@@ -122,28 +122,21 @@ fn median(values: &mut [f64]) -> f64 {
     values[values.len() / 2]
 }
 
-/// Achieved GFLOP/s of a square f32 matrix product (n = 1024) on `device`, same
-/// run: candle's matmul, and the linear-layer kernel the model uses
-/// ([`prophnet_model::matmul::linear`]; on CPUs without FMA and on other devices
-/// that is candle's matmul again).
-fn matmul_gflops(device: &Device) -> Result<(f64, f64)> {
+/// Achieved GFLOP/s of candle's f32 matmul (the linear layers' product) for a
+/// square n = 1024 product on `device`, same run.
+fn matmul_gflops(device: &Device) -> Result<f64> {
     let n = 1024;
     let a = Tensor::randn(0f32, 1.0, (n, n), device)?;
     let b = Tensor::randn(0f32, 1.0, (n, n), device)?;
-    let rate = |f: &dyn Fn() -> candle_core::Result<Tensor>| -> Result<f64> {
-        f()?;
-        let mut times = Vec::new();
-        for _ in 0..10 {
-            let start = Instant::now();
-            let c = f()?;
-            c.device().synchronize()?;
-            times.push(start.elapsed().as_secs_f64());
-        }
-        Ok(2.0 * (n * n * n) as f64 / median(&mut times) / 1e9)
-    };
-    let candle = rate(&|| a.matmul(&b))?;
-    let kernel = rate(&|| prophnet_model::matmul::linear(&a, &b, None))?;
-    Ok((candle, kernel))
+    let _ = a.matmul(&b)?;
+    let mut times = Vec::new();
+    for _ in 0..10 {
+        let start = Instant::now();
+        let c = a.matmul(&b)?;
+        c.device().synchronize()?;
+        times.push(start.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (n * n * n) as f64 / median(&mut times) / 1e9)
 }
 
 pub fn bench(args: BenchArgs) -> Result<()> {
@@ -242,34 +235,27 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         Some((timing, difference))
     };
     // Cumulative kernel sets, each timed in this run: the reference, then one fast
-    // kernel family added at a time; last, everything but the folded encoders (the
-    // network computed op for op as written, only faster).
+    // kernel family added at a time. The third row still computes the network op
+    // for op as written; the fourth adds the exact algebraic fold of the encoders'
+    // input projection and pre-norm.
     let ablation: Vec<(&str, Timing)> = if args.ablation {
         let steps = [
-            ("reference (candle ops + matmul)", Kernels::NONE),
+            ("reference (candle ops)", Kernels::NONE),
             (
-                "+ tiled GEMM for linear layers",
+                "+ fused attention core",
                 Kernels {
-                    matmul: true,
+                    attention: true,
                     ..Kernels::NONE
                 },
             ),
             (
-                "+ fused gMLP encoders",
+                "+ fused gMLP gating (op for op)",
                 Kernels {
-                    matmul: true,
-                    encoders: true,
-                    attention: false,
-                },
-            ),
-            ("+ fused attention core (all)", Kernels::ALL),
-            (
-                "all but the folded encoders",
-                Kernels {
-                    encoders: false,
+                    fold_input: false,
                     ..Kernels::ALL
                 },
             ),
+            ("+ input projection folded (all)", Kernels::ALL),
         ];
         steps
             .into_iter()
@@ -297,7 +283,7 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     .map(|macs| 2.0 * macs as f64);
     let achieved = flops * args.agents as f64 / (fused.median_ms / 1e3) / 1e9;
     let executed_rate = executed.map(|e| e * args.agents as f64 / (fused.median_ms / 1e3) / 1e9);
-    let (candle_rate, kernel_rate) = matmul_gflops(device)?;
+    let matmul_rate = matmul_gflops(device)?;
     let params = parameter_count(&varmap);
     let mut value = serde_json::json!({
         "median_ms": fused.median_ms, "min_ms": fused.min_ms, "gflops_per_agent": flops / 1e9, "params": params, "threads": threads,
@@ -306,8 +292,8 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         "stages_ms": fused.stages_ms,
         "executed_gflops_per_agent": executed.map(|e| e / 1e9),
         "achieved_gflops_per_s": achieved, "achieved_executed_gflops_per_s": executed_rate,
-        "matmul_gflops_per_s": kernel_rate, "candle_matmul_gflops_per_s": candle_rate,
-        "fraction_of_matmul_rate": executed_rate.unwrap_or(achieved) / kernel_rate,
+        "matmul_gflops_per_s": matmul_rate,
+        "fraction_of_matmul_rate": executed_rate.unwrap_or(achieved) / matmul_rate,
     });
     if let Some((timing, difference)) = &reference {
         value["reference"] = serde_json::json!({
@@ -351,7 +337,7 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
                 fused.min_ms,
                 timing.min_ms
             );
-            println!("  fast vs reference outputs: max |Δ| = {difference:.2e} (reference: candle's composed ops and matmul)");
+            println!("  fast vs reference outputs: max |Δ| = {difference:.2e} (reference: candle's composed ops)");
         }
         None => {
             println!("  stage                     median ms");
@@ -389,8 +375,8 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         );
     }
     println!(
-        "  1024³ matmul in this run: {kernel_rate:.1} GFLOP/s (the model's linear kernel), {candle_rate:.1} GFLOP/s (candle); executed rate = {:.0} % of the kernel's",
-        100.0 * executed_rate.unwrap_or(achieved) / kernel_rate
+        "  1024³ matmul (candle) in this run: {matmul_rate:.1} GFLOP/s; executed rate = {:.0} % of it",
+        100.0 * executed_rate.unwrap_or(achieved) / matmul_rate
     );
     Ok(())
 }
@@ -412,8 +398,8 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         Ok(median(&mut times) * 1e3)
     };
     let fast = step_ms()?;
-    // Training runs the composed ops either way; only the linear layers' forward
-    // product differs (tiled GEMM vs candle's matmul).
+    // Training runs the composed ops either way (the fast kernels are for
+    // inference); timed twice as a check that nothing changed there.
     let reference = if args.no_reference {
         None
     } else {
@@ -436,7 +422,7 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         );
         if let Some(reference) = reference {
             println!(
-                "  reference (candle matmul): {reference:.1} ms = {:.1} samples/s ({:.2}× faster now)",
+                "  reference path: {reference:.1} ms = {:.1} samples/s (ratio {:.2})",
                 per_s(reference),
                 reference / fast
             );

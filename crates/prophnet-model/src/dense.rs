@@ -1,8 +1,7 @@
 //! A linear layer that multiplies all leading dimensions as one matrix product.
 //! candle's `Linear` on a rank-3/4 input broadcasts the weight and runs one small
 //! GEMM per batch row; flattening to (rows, in) gives one large GEMM instead, which
-//! is several times faster for the encoders' (A·B·T, D) activations. The product
-//! itself is [`crate::matmul::linear`].
+//! is several times faster for the encoders' (A·B·T, D) activations.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
@@ -47,11 +46,9 @@ impl Module for Dense {
         let dims = x.dims().to_vec();
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        let out = crate::matmul::linear(
-            &x.reshape((rows, in_dim))?,
-            self.inner.weight(),
-            self.inner.bias(),
-        )?;
+        let out = self
+            .inner
+            .forward(&x.contiguous()?.reshape((rows, in_dim))?)?;
         let mut shape = dims;
         let last = shape.len() - 1;
         shape[last] = out.dim(1)?;

@@ -113,39 +113,60 @@ impl SequenceEncoder {
         })
     }
 
-    /// The single gMLP block when the fused evaluation path applies: evaluation, CPU,
-    /// f32, a one-block gMLP encoder (the paper's depth), fast kernels enabled.
-    fn fused_block(&self, x: &Tensor, train: bool) -> Option<&GmlpBlock> {
+    /// The gMLP blocks when the fused evaluation path applies: evaluation, CPU, f32,
+    /// a gMLP encoder, fused encoder kernels enabled.
+    fn fused_blocks(&self, x: &Tensor, train: bool) -> Option<&[GmlpBlock]> {
         match &self.blocks {
             Blocks::Gmlp(blocks)
                 if crate::fused::enabled_kernels().encoders
                     && !train
-                    && blocks.len() == 1
+                    && !blocks.is_empty()
                     && x.device().is_cpu()
                     && x.dtype() == candle_core::DType::F32 =>
             {
-                blocks.first()
+                Some(blocks)
             }
             _ => None,
         }
     }
 
-    /// The fused evaluation path (see [`crate::fused`]).
+    /// The fused evaluation path (see [`crate::fused`]): a one-block encoder as one
+    /// [`FusedEncoder`] (input projection folded in), otherwise block by block with
+    /// fused gating units.
     fn forward_fused(
         &self,
-        block: &GmlpBlock,
+        blocks: &[GmlpBlock],
         x: &Tensor,
         mask: &Tensor,
         output: EncoderOutput,
     ) -> Result<Tensor> {
-        FusedEncoder::new(&self.input, block, &self.norm)?.forward(x, mask, output)
+        if let [block] = blocks {
+            if crate::fused::enabled_kernels().fold_input {
+                return FusedEncoder::new(&self.input, block, &self.norm)?.forward(x, mask, output);
+            }
+        }
+        let mut h = self.input.forward(x)?;
+        let (last, rest) = blocks.split_last().expect("non-empty");
+        for block in rest {
+            h = block.forward_fused(&h, mask)?;
+        }
+        match output {
+            EncoderOutput::At(at) => self
+                .norm
+                .forward_t(&last.forward_at_fused(&h, mask, at)?, false),
+            EncoderOutput::All => self.norm.forward_t(&last.forward_fused(&h, mask)?, false),
+            EncoderOutput::MaxPool => self
+                .norm
+                .forward_t(&last.forward_fused(&h, mask)?, false)?
+                .max(1),
+        }
     }
 
     /// The max over positions of [`SequenceEncoder::forward`]: `x`: (N, S, F_in),
     /// `mask`: (N, S) → (N, D) (the compact polyline encoding).
     pub fn forward_max_pool(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
-        if let Some(block) = self.fused_block(x, train) {
-            return self.forward_fused(block, x, mask, EncoderOutput::MaxPool);
+        if let Some(blocks) = self.fused_blocks(x, train) {
+            return self.forward_fused(blocks, x, mask, EncoderOutput::MaxPool);
         }
         self.forward(x, mask, train)?.max(1)
     }
@@ -153,8 +174,8 @@ impl SequenceEncoder {
     /// `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D).
     pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (_n, _s, _f) = x.dims3()?;
-        if let Some(block) = self.fused_block(x, train) {
-            return self.forward_fused(block, x, mask, EncoderOutput::All);
+        if let Some(blocks) = self.fused_blocks(x, train) {
+            return self.forward_fused(blocks, x, mask, EncoderOutput::All);
         }
         let mut h = self.input.forward(x)?;
         match &self.blocks {
@@ -178,8 +199,8 @@ impl SequenceEncoder {
     /// position only.
     pub fn forward_at(&self, x: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
         let (_n, _s, _f) = x.dims3()?;
-        if let Some(block) = self.fused_block(x, train) {
-            return self.forward_fused(block, x, mask, EncoderOutput::At(at));
+        if let Some(blocks) = self.fused_blocks(x, train) {
+            return self.forward_fused(blocks, x, mask, EncoderOutput::At(at));
         }
         match &self.blocks {
             Blocks::Gmlp(blocks) if !blocks.is_empty() => {
@@ -227,14 +248,17 @@ mod tests {
         }
     }
 
-    /// The fused CPU kernels against the composed reference path, with random
-    /// (not near-identity) weights and masks that drop steps.
+    /// The fused CPU kernels (folded one-block encoders, and block-by-block fused
+    /// gating for one and two blocks) against the composed reference path, with
+    /// random (not near-identity) weights and masks that drop steps.
     #[test]
     fn fused_kernels_equal_the_reference_path() {
+        use crate::fused::{with_kernels, with_reference_path, Kernels};
         let device = Device::Cpu;
-        for (features, sequence, ffn) in [(6, 50, 16), (9, 10, 24)] {
+        for (features, sequence, ffn, depth) in [(6, 50, 16, 1), (9, 10, 24, 1), (6, 12, 16, 2)] {
             let mut cfg = ModelConfig::tiny();
             cfg.gmlp_ffn = ffn;
+            cfg.gmlp_depth = depth;
             let varmap = VarMap::new();
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
             let encoder = SequenceEncoder::new(&cfg, features, sequence, vb).unwrap();
@@ -247,26 +271,32 @@ mod tests {
                 .unwrap();
             let keep = Tensor::rand(0f32, 1.0, (n, sequence), &device).unwrap();
             let mask = keep.ge(0.3).unwrap().to_dtype(DType::F32).unwrap();
-            let run = |encoder: &SequenceEncoder| {
+            let run = || {
                 (
                     encoder.forward(&x, &mask, false).unwrap(),
                     encoder.forward_at(&x, &mask, sequence - 1, false).unwrap(),
                     encoder.forward_max_pool(&x, &mask, false).unwrap(),
                 )
             };
-            let fused = run(&encoder);
-            let reference = crate::fused::with_reference_path(|| run(&encoder));
-            for (name, a, b) in [
-                ("all positions", &fused.0, &reference.0),
-                ("one position", &fused.1, &reference.1),
-                ("max pool", &fused.2, &reference.2),
-            ] {
-                assert_eq!(a.dims(), b.dims(), "{name}");
-                let diff = crate::compare::max_abs_diff(a, b).unwrap();
-                assert!(
-                    diff < 1e-4,
-                    "{name}: S = {sequence}: max |fused - reference| = {diff}"
-                );
+            let reference = with_reference_path(run);
+            let unfolded = Kernels {
+                fold_input: false,
+                ..Kernels::ALL
+            };
+            for (path, kernels) in [("folded", Kernels::ALL), ("op for op", unfolded)] {
+                let fused = with_kernels(kernels, run);
+                for (name, a, b) in [
+                    ("all positions", &fused.0, &reference.0),
+                    ("one position", &fused.1, &reference.1),
+                    ("max pool", &fused.2, &reference.2),
+                ] {
+                    assert_eq!(a.dims(), b.dims(), "{name}");
+                    let diff = crate::compare::max_abs_diff(a, b).unwrap();
+                    assert!(
+                        diff < 1e-4,
+                        "{path}, depth {depth}, {name}: S = {sequence}: max |fused - reference| = {diff}"
+                    );
+                }
             }
         }
     }

@@ -23,12 +23,12 @@
 //! Intermediates stay in per-task buffers; tasks run in parallel (rayon) and are
 //! compiled for the CPU's widest SIMD through `pulp`'s runtime dispatch.
 
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::activation::gelu_scalar;
 use crate::dense::Dense;
-use crate::gmlp::GmlpBlock;
+use crate::gmlp::{GmlpBlock, SpatialGatingUnit};
 use crate::matmul::{gemm_rows, PackedB};
 use crate::norm::LayerNorm;
 
@@ -37,24 +37,26 @@ use crate::norm::LayerNorm;
 /// `prophnet-cli bench` use to compare against the reference path.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Kernels {
-    /// The tiled GEMM for linear layers ([`crate::matmul`]); off: candle's matmul.
-    pub matmul: bool,
-    /// The fused one-block gMLP encoders (this module); off: composed candle ops.
+    /// Fused gMLP blocks (this module): GELU, gating norm, masked mixing and gate
+    /// in one pass per sequence; off: composed candle ops.
     pub encoders: bool,
+    /// With `encoders`: one-block encoders as a single [`FusedEncoder`] with the
+    /// input projection folded into the block; off: block by block, op for op.
+    pub fold_input: bool,
     /// The fused attention core ([`crate::fused_attention`]); off: composed ops.
     pub attention: bool,
 }
 
 impl Kernels {
     pub const ALL: Self = Self {
-        matmul: true,
         encoders: true,
+        fold_input: true,
         attention: true,
     };
     /// The reference path: candle's composed ops and matmul only.
     pub const NONE: Self = Self {
-        matmul: false,
         encoders: false,
+        fold_input: false,
         attention: false,
     };
 }
@@ -76,14 +78,19 @@ pub fn with_kernels<R>(kernels: Kernels, work: impl FnOnce() -> R) -> R {
 }
 
 /// Runs `work` on this thread on the reference path ([`Kernels::NONE`]): every
-/// layer runs candle's composed ops and matmul, which the fast kernels are tested
+/// layer runs candle's composed ops, which the fast kernels are tested
 /// and benchmarked against.
 pub fn with_reference_path<R>(work: impl FnOnce() -> R) -> R {
     with_kernels(Kernels::NONE, work)
 }
 
-/// The fast kernels enabled on this thread.
+/// The fast kernels enabled on this thread: none on CPUs without FMA, where the
+/// kernels' `mul_add` would be a library call.
 pub fn enabled_kernels() -> Kernels {
+    static FMA: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    if !*FMA.get_or_init(crate::matmul::cpu_has_fma) {
+        return Kernels::NONE;
+    }
     KERNELS.with(|set| set.get())
 }
 
@@ -148,6 +155,78 @@ fn normalize_row(row: &mut [f32], weight: &[f32], bias: &[f32], eps: f32) {
     }
 }
 
+/// A spatial gating unit's parameters as plain values.
+#[derive(Debug, Clone)]
+struct GatingParams {
+    sequence: usize,
+    ffn: usize,
+    norm_weight: Vec<f32>,
+    norm_bias: Vec<f32>,
+    norm_eps: f32,
+    /// (S × S) and (S).
+    spatial_weight: Vec<f32>,
+    spatial_bias: Vec<f32>,
+}
+
+impl GatingParams {
+    fn new(gating: &SpatialGatingUnit) -> Result<Self> {
+        let (sequence, _) = gating.spatial_weight.dims2()?;
+        let norm_weight = f32_values(&gating.norm.weight)?;
+        Ok(Self {
+            sequence,
+            ffn: norm_weight.len(),
+            norm_weight,
+            norm_bias: f32_values(&gating.norm.bias)?,
+            norm_eps: gating.norm.eps as f32,
+            spatial_weight: f32_values(&gating.spatial_weight)?,
+            spatial_bias: f32_values(&gating.spatial_bias)?,
+        })
+    }
+
+    /// One sequence's gated rows at the positions `outputs`: `v_row(s, row)` writes
+    /// GELU(v) of step s (called for valid steps only), `u_row(s, row)` GELU(u) of
+    /// an output position; `out` gets u ⊙ (W·(mask ⊙ LN(v)) + b), one row per output.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn gate(
+        &self,
+        mask: &[f32],
+        outputs: std::ops::Range<usize>,
+        normed: &mut [f32],
+        u: &mut [f32],
+        out: &mut [f32],
+        mut v_row: impl FnMut(usize, &mut [f32]),
+        mut u_row: impl FnMut(usize, &mut [f32]),
+    ) {
+        let (s_len, ffn) = (self.sequence, self.ffn);
+        for s in 0..s_len {
+            if mask[s] != 0.0 {
+                let row = &mut normed[s * ffn..(s + 1) * ffn];
+                v_row(s, row);
+                normalize_row(row, &self.norm_weight, &self.norm_bias, self.norm_eps);
+            }
+        }
+        for (slot, s_out) in outputs.enumerate() {
+            let acc = &mut out[slot * ffn..(slot + 1) * ffn];
+            acc.fill(self.spatial_bias[s_out]);
+            let weights = &self.spatial_weight[s_out * s_len..(s_out + 1) * s_len];
+            for s in 0..s_len {
+                if mask[s] == 0.0 {
+                    continue;
+                }
+                let w = weights[s] * mask[s];
+                for (a, v) in acc.iter_mut().zip(&normed[s * ffn..(s + 1) * ffn]) {
+                    *a = w.mul_add(*v, *a);
+                }
+            }
+            u_row(s_out, u);
+            for (a, g) in acc.iter_mut().zip(u.iter()) {
+                *a *= g;
+            }
+        }
+    }
+}
+
 /// The input projection and LayerNorm folded into the first block's channel
 /// projection (see the module docs), plus the block's gating parameters.
 #[derive(Debug, Clone)]
@@ -166,12 +245,7 @@ pub struct FoldedFirstBlock {
     /// m and k (2·D_ffn each).
     projection_scaled_bias: Vec<f32>,
     projection_offset: Vec<f32>,
-    gate_norm_weight: Vec<f32>,
-    gate_norm_bias: Vec<f32>,
-    gate_norm_eps: f32,
-    /// (S × S) and (S).
-    spatial_weight: Vec<f32>,
-    spatial_bias: Vec<f32>,
+    gating: GatingParams,
 }
 
 impl FoldedFirstBlock {
@@ -245,11 +319,10 @@ impl FoldedFirstBlock {
             projection_scaled_bias[o] = m as f32;
             projection_offset[o] = k as f32;
         }
-        let gating = &block.gating;
-        let (sequence, _) = gating.spatial_weight.dims2()?;
+        let gating = GatingParams::new(&block.gating)?;
         Ok(Self {
+            sequence: gating.sequence,
             input_features,
-            sequence,
             ffn,
             d_model,
             gram,
@@ -259,11 +332,7 @@ impl FoldedFirstBlock {
             projection_t,
             projection_scaled_bias,
             projection_offset,
-            gate_norm_weight: f32_values(&gating.norm.weight)?,
-            gate_norm_bias: f32_values(&gating.norm.bias)?,
-            gate_norm_eps: gating.norm.eps as f32,
-            spatial_weight: f32_values(&gating.spatial_weight)?,
-            spatial_bias: f32_values(&gating.spatial_bias)?,
+            gating,
         })
     }
 
@@ -309,45 +378,27 @@ impl FoldedFirstBlock {
         scratch: &mut Scratch,
         out: &mut [f32],
     ) {
-        let (f_in, s_len, ffn) = (self.input_features, self.sequence, self.ffn);
+        let (f_in, ffn) = (self.input_features, self.ffn);
         let Scratch {
             normed,
             u,
             inv_sigma,
         } = scratch;
-        for s in 0..s_len {
-            let xs = &x[s * f_in..(s + 1) * f_in];
+        for (s, xs) in x.chunks_exact(f_in).enumerate() {
             inv_sigma[s] = self.inverse_sigma(xs);
-            if mask[s] != 0.0 {
-                let row = &mut normed[s * ffn..(s + 1) * ffn];
-                self.project(xs, inv_sigma[s], ffn, row);
-                normalize_row(
-                    row,
-                    &self.gate_norm_weight,
-                    &self.gate_norm_bias,
-                    self.gate_norm_eps,
-                );
-            }
         }
-        for (slot, s_out) in outputs.enumerate() {
-            let acc = &mut out[slot * ffn..(slot + 1) * ffn];
-            acc.fill(self.spatial_bias[s_out]);
-            let weights = &self.spatial_weight[s_out * s_len..(s_out + 1) * s_len];
-            for s in 0..s_len {
-                if mask[s] == 0.0 {
-                    continue;
-                }
-                let w = weights[s] * mask[s];
-                for (a, v) in acc.iter_mut().zip(&normed[s * ffn..(s + 1) * ffn]) {
-                    *a = w.mul_add(*v, *a);
-                }
-            }
-            let xs = &x[s_out * f_in..(s_out + 1) * f_in];
-            self.project(xs, inv_sigma[s_out], 0, u);
-            for (a, g) in acc.iter_mut().zip(u.iter()) {
-                *a *= g;
-            }
-        }
+        let inv_sigma: &[f32] = inv_sigma;
+        self.gating.gate(
+            mask,
+            outputs,
+            normed,
+            u,
+            out,
+            #[inline(always)]
+            |s, row| self.project(&x[s * f_in..(s + 1) * f_in], inv_sigma[s], ffn, row),
+            #[inline(always)]
+            |s, row| self.project(&x[s * f_in..(s + 1) * f_in], inv_sigma[s], 0, row),
+        );
     }
 }
 
@@ -359,6 +410,144 @@ struct Scratch {
     u: Vec<f32>,
     /// (S)
     inv_sigma: Vec<f32>,
+}
+
+/// The spatial gating unit from precomputed channel projections: `v_source` is
+/// either z = W_in·LN(h) + b_in (N, S, 2·D_ffn), holding u and v, or v alone
+/// (N, S, D_ffn) with `u_source` = u at the one output position (N, D_ffn).
+struct GatingOp<'a> {
+    params: &'a GatingParams,
+    at: Option<usize>,
+}
+
+impl CustomOp3 for GatingOp<'_> {
+    fn name(&self) -> &'static str {
+        "fused-gmlp-gating"
+    }
+
+    fn cpu_fwd(
+        &self,
+        v_storage: &CpuStorage,
+        v_layout: &Layout,
+        u_storage: &CpuStorage,
+        u_layout: &Layout,
+        mask_storage: &CpuStorage,
+        mask_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let params = self.params;
+        let v = contiguous_f32(v_storage, v_layout, "gating input")?;
+        let u = contiguous_f32(u_storage, u_layout, "gating input")?;
+        let mask = contiguous_f32(mask_storage, mask_layout, "gating mask")?;
+        let (n, s_len, width) = v_layout.shape().dims3()?;
+        let ffn = params.ffn;
+        let combined = width == 2 * ffn;
+        let valid_width = combined || (width == ffn && self.at.is_some() && u.len() == n * ffn);
+        if s_len != params.sequence || mask.len() != n * s_len || !valid_width {
+            candle_core::bail!(
+                "fused gating: input ({n}, {s_len}, {width}) does not match S = {}, D_ffn = {ffn}",
+                params.sequence
+            );
+        }
+        let positions = match self.at {
+            Some(at) if at < s_len => at..at + 1,
+            Some(at) => candle_core::bail!("position {at} outside the sequence of {s_len}"),
+            None => 0..s_len,
+        };
+        let (v_offset, u_stride) = if combined { (ffn, width) } else { (0, ffn) };
+        let per_sequence = positions.len() * ffn;
+        let mut output = vec![0f32; n * per_sequence];
+        const CHUNK: usize = 16;
+        output
+            .par_chunks_mut(CHUNK * per_sequence)
+            .enumerate()
+            .for_each(|(task, out_chunk)| {
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        let mut normed = vec![0f32; s_len * ffn];
+                        let mut u_buffer = vec![0f32; ffn];
+                        for (i, out) in out_chunk.chunks_mut(per_sequence).enumerate() {
+                            let seq = task * CHUNK + i;
+                            let v_seq = &v[seq * s_len * width..(seq + 1) * s_len * width];
+
+                            params.gate(
+                                &mask[seq * s_len..(seq + 1) * s_len],
+                                positions.clone(),
+                                &mut normed,
+                                &mut u_buffer,
+                                out,
+                                #[inline(always)]
+                                |s, row| {
+                                    let start = s * width + v_offset;
+                                    gelu_into(&v_seq[start..start + ffn], row)
+                                },
+                                #[inline(always)]
+                                |s, row| {
+                                    let start = if combined {
+                                        seq * s_len * width + s * u_stride
+                                    } else {
+                                        seq * ffn
+                                    };
+                                    gelu_into(&u[start..start + ffn], row)
+                                },
+                            );
+                        }
+                    },
+                )
+            });
+        let shape = match self.at {
+            Some(_) => Shape::from((n, ffn)),
+            None => Shape::from((n, s_len, ffn)),
+        };
+        Ok((CpuStorage::F32(output), shape))
+    }
+}
+
+/// row = GELU(source), element-wise.
+#[inline(always)]
+fn gelu_into(source: &[f32], row: &mut [f32]) {
+    for (r, z) in row.iter_mut().zip(source) {
+        *r = gelu_scalar(*z);
+    }
+}
+
+/// SGU(GELU(z)) over every position: `z`: (N, S, 2·D_ffn) channel projections,
+/// `mask`: (N, S) → (N, S, D_ffn).
+pub fn gating(unit: &SpatialGatingUnit, z: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let (_n, _s, _w) = z.dims3()?;
+    let params = GatingParams::new(unit)?;
+    let z = z.contiguous()?;
+    let mask = mask.to_dtype(DType::F32)?.contiguous()?;
+    z.apply_op3_no_bwd(
+        &z,
+        &mask,
+        &GatingOp {
+            params: &params,
+            at: None,
+        },
+    )
+}
+
+/// SGU(GELU(·)) at the one position `at`: `u`: (N, D_ffn) the u half of the
+/// channel projection there, `v`: (N, S, D_ffn) the v half everywhere → (N, D_ffn).
+pub fn gating_at(
+    unit: &SpatialGatingUnit,
+    u: &Tensor,
+    v: &Tensor,
+    mask: &Tensor,
+    at: usize,
+) -> Result<Tensor> {
+    let (_n, _s, _f) = v.dims3()?;
+    let params = GatingParams::new(unit)?;
+    let mask = mask.to_dtype(DType::F32)?.contiguous()?;
+    v.contiguous()?.apply_op3_no_bwd(
+        &u.contiguous()?,
+        &mask,
+        &GatingOp {
+            params: &params,
+            at: Some(at),
+        },
+    )
 }
 
 /// The encoder's output after a single gMLP block: LN_final(A·x + c + y).

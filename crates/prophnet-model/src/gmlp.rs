@@ -121,3 +121,42 @@ impl GmlpBlock {
         x.narrow(1, at, 1)?.squeeze(1)? + self.channel_out.forward(&gated)?
     }
 }
+
+impl GmlpBlock {
+    /// [`GmlpBlock::forward`] in evaluation on the CPU with the gating unit as one
+    /// fused pass ([`crate::fused::gating`]); the channel projections are candle's.
+    pub fn forward_fused(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (_n, _s, _d) = x.dims3()?;
+        let z = self.channel_in.forward(&self.norm.forward_t(x, false)?)?;
+        let gated = crate::fused::gating(&self.gating, &z, mask)?;
+        x + self.channel_out.forward(&gated)?
+    }
+
+    /// [`GmlpBlock::forward_at`] in evaluation on the CPU, fused: the v half of the
+    /// channel projection everywhere, the u half at `at` only → (N, D).
+    pub fn forward_at_fused(&self, x: &Tensor, mask: &Tensor, at: usize) -> Result<Tensor> {
+        let (n, s, d) = x.dims3()?;
+        let ffn = self.gating.ffn;
+        let normed = self.norm.forward_t(x, false)?;
+        let weight = self.channel_in.weight();
+        let bias = self.channel_in.bias();
+        let half = |start: usize| -> Result<(Tensor, Option<Tensor>)> {
+            Ok((
+                weight.narrow(0, start, ffn)?,
+                bias.map(|b| b.narrow(0, start, ffn)).transpose()?,
+            ))
+        };
+        let project = |rows: &Tensor, (w, b): (Tensor, Option<Tensor>)| -> Result<Tensor> {
+            let out = rows.matmul(&w.t()?)?;
+            match b {
+                Some(b) => out.broadcast_add(&b),
+                None => Ok(out),
+            }
+        };
+        let v = project(&normed.reshape((n * s, d))?, half(ffn)?)?.reshape((n, s, ffn))?;
+        let at_row = normed.narrow(1, at, 1)?.reshape((n, d))?;
+        let u = project(&at_row, half(0)?)?;
+        let gated = crate::fused::gating_at(&self.gating, &u, &v, mask, at)?;
+        x.narrow(1, at, 1)?.reshape((n, d))? + self.channel_out.forward(&gated)?
+    }
+}

@@ -13,7 +13,7 @@
 //! - [`loss`]: hard-assigned NLL + mode CE + anchor smooth-L1.
 //!
 //! CPU speed (same outputs, checked against candle's composed ops):
-//! - [`matmul`]: the tiled GEMM behind every linear layer;
+//! - [`matmul`]: a tiled single-threaded GEMM core used inside the fused kernels;
 //! - [`fused`]: the one-block gMLP encoders with the input projection folded in,
 //!   and [`fused::with_kernels`] / [`fused::with_reference_path`] to switch the
 //!   fast kernels off for a scope;

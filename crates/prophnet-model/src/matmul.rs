@@ -1,29 +1,19 @@
-//! The linear layer's matrix product `x·Wᵀ + b` on the CPU: a register-blocked
-//! GEMM (12 × 32 output tiles held in 24 vector registers, weights packed once per
-//! call into 32-column panels, rows packed per 72-row block) compiled for the CPU's
-//! widest SIMD through `pulp` and parallel over row blocks with rayon. The
-//! single-threaded core ([`gemm_rows`]) also serves the attention kernel. At the
-//! network's shapes (≈10⁴–10⁵ rows, K and N of 256–768) it runs 2–3× faster than
-//! candle's CPU matmul on the development machine (see docs/benchmarks.md).
-//!
-//! Used for f32 tensors on CPUs with FMA; its backward pass is candle's matmul, so
-//! training goes through it too. Elsewhere, and inside
-//! [`crate::fused::with_reference_path`], [`linear`] is candle's matmul.
-
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
-
-use crate::fused::{contiguous_f32, with_simd};
+//! A register-blocked single-threaded GEMM core for the fused CPU kernels
+//! ([`crate::fused`], [`crate::fused_attention`]): 12 × 32 output tiles held in 24
+//! vector registers, the right operand packed into 32-column panels, rows packed per
+//! call. The kernels call it from inside their rayon tasks on cache-resident
+//! blocks (a chunk of encoder rows, one attention head), where candle's matmul — a
+//! parallel call per product — cannot go. Linear layers use candle's matmul.
+//! Callers run it under [`crate::fused::with_simd`] so that it is compiled for the
+//! CPU's widest SIMD, and only on CPUs with FMA ([`cpu_has_fma`]).
 
 /// Output tile: MR rows × NR columns.
 const MR: usize = 12;
 const NR: usize = 32;
-/// Rows per parallel task (a multiple of MR).
-const ROW_BLOCK: usize = 6 * MR;
 
 /// Whether the CPU has fused multiply-add (without it `mul_add` is a library call
-/// and candle's matmul is the faster choice).
-fn cpu_has_fma() -> bool {
+/// and the fused kernels would be slower than candle's ops).
+pub fn cpu_has_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::is_x86_feature_detected!("fma")
@@ -155,208 +145,66 @@ pub(crate) fn gemm_rows<'a>(
     }
 }
 
-/// out (rows × N) = x (rows × K) · Wᵀ + bias, parallel over row blocks.
-fn linear_forward(x: &[f32], k: usize, weight: &[f32], bias: Option<&[f32]>, out: &mut [f32]) {
-    let n = weight.len() / k;
-    let mut packed = PackedB::default();
-    packed.pack_transposed(weight.chunks_exact(k), k);
-    out.par_chunks_mut(ROW_BLOCK * n)
-        .enumerate()
-        .for_each(|(block, out_block)| {
-            with_simd(
-                #[inline(always)]
-                || {
-                    let first_row = block * ROW_BLOCK;
-                    let mut a_pack = Vec::new();
-                    gemm_rows(
-                        |r| &x[(first_row + r) * k..(first_row + r + 1) * k],
-                        out_block.len() / n,
-                        &packed,
-                        bias,
-                        out_block,
-                        n,
-                        0,
-                        &mut a_pack,
-                    );
-                },
-            )
-        });
-}
-
-struct LinearOp;
-
-impl LinearOp {
-    fn run(
-        &self,
-        x: (&CpuStorage, &Layout),
-        weight: (&CpuStorage, &Layout),
-        bias: Option<(&CpuStorage, &Layout)>,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (rows, k) = x.1.shape().dims2()?;
-        let (n, k_w) = weight.1.shape().dims2()?;
-        if k != k_w {
-            candle_core::bail!("linear: input width {k} but weight ({n}, {k_w})");
-        }
-        let x_values = contiguous_f32(x.0, x.1, "linear input")?;
-        let w_values = contiguous_f32(weight.0, weight.1, "linear weight")?;
-        let b_values = match bias {
-            Some((storage, layout)) => {
-                let values = contiguous_f32(storage, layout, "linear bias")?;
-                if values.len() != n {
-                    candle_core::bail!("linear: bias of {} for {n} outputs", values.len());
-                }
-                Some(values)
-            }
-            None => None,
-        };
-        let mut out = vec![0f32; rows * n];
-        if rows > 0 && n > 0 {
-            linear_forward(x_values, k, w_values, b_values, &mut out);
-        }
-        Ok((CpuStorage::F32(out), Shape::from((rows, n))))
-    }
-}
-
-impl CustomOp2 for LinearOp {
-    fn name(&self) -> &'static str {
-        "linear"
-    }
-
-    fn cpu_fwd(
-        &self,
-        x: &CpuStorage,
-        x_layout: &Layout,
-        weight: &CpuStorage,
-        weight_layout: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.run((x, x_layout), (weight, weight_layout), None)
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        weight: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        Ok((Some(grad.matmul(weight)?), Some(grad.t()?.matmul(x)?)))
-    }
-}
-
-impl CustomOp3 for LinearOp {
-    fn name(&self) -> &'static str {
-        "linear-bias"
-    }
-
-    fn cpu_fwd(
-        &self,
-        x: &CpuStorage,
-        x_layout: &Layout,
-        weight: &CpuStorage,
-        weight_layout: &Layout,
-        bias: &CpuStorage,
-        bias_layout: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.run(
-            (x, x_layout),
-            (weight, weight_layout),
-            Some((bias, bias_layout)),
-        )
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        weight: &Tensor,
-        _bias: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        Ok((
-            Some(grad.matmul(weight)?),
-            Some(grad.t()?.matmul(x)?),
-            Some(grad.sum(0)?),
-        ))
-    }
-}
-
-/// `x`: (rows, K), `weight`: (N, K), `bias`: (N) → (rows, N) = x·Wᵀ + b.
-pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    let (_rows, _k) = x.dims2()?;
-    let fast = crate::fused::enabled_kernels().matmul
-        && x.device().is_cpu()
-        && x.dtype() == DType::F32
-        && weight.dtype() == DType::F32
-        && cpu_has_fma();
-    if !fast {
-        let out = x.matmul(&weight.t()?)?;
-        return match bias {
-            Some(bias) => out.broadcast_add(bias),
-            None => Ok(out),
-        };
-    }
-    let x = x.contiguous()?;
-    let weight = weight.contiguous()?;
-    match bias {
-        Some(bias) => x.apply_op3(&weight, &bias.contiguous()?, LinearOp),
-        None => x.apply_op2(&weight, LinearOp),
-    }
-}
-
 #[cfg(test)]
 mod tests {
-    use candle_core::{Device, Tensor, Var};
+    use candle_core::{Device, Tensor};
 
-    use super::linear;
+    use super::{gemm_rows, PackedB};
+    use crate::fused::with_simd;
 
-    /// Against candle's matmul, with row and column counts that leave partial
-    /// tiles, and the gradients of input, weight and bias.
+    /// Against candle's matmul, with sizes that leave partial tiles, a bias, an
+    /// output stride and offset, and both ways of packing the right operand.
     #[test]
-    fn linear_matches_candle_forward_and_backward() {
+    fn gemm_rows_matches_candle() {
         let device = Device::Cpu;
-        for (rows, k, n) in [(1, 3, 1), (13, 7, 33), (150, 64, 70), (73, 256, 512)] {
-            let x =
-                Var::from_tensor(&Tensor::randn(0f32, 1.0, (rows, k), &device).unwrap()).unwrap();
-            let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (n, k), &device).unwrap()).unwrap();
-            let b = Var::from_tensor(&Tensor::randn(0f32, 1.0, n, &device).unwrap()).unwrap();
-            let ours = linear(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
-            let theirs = x
-                .as_tensor()
-                .matmul(&w.as_tensor().t().unwrap())
+        for (rows, k, n) in [(1, 3, 1), (13, 7, 33), (150, 64, 70), (73, 256, 100)] {
+            let a = Tensor::randn(0f32, 1.0, (rows, k), &device).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (n, k), &device).unwrap();
+            let bias = Tensor::randn(0f32, 1.0, n, &device).unwrap();
+            let expected = a
+                .matmul(&w.t().unwrap())
                 .unwrap()
-                .broadcast_add(b.as_tensor())
+                .broadcast_add(&bias)
+                .unwrap()
+                .to_vec2::<f32>()
                 .unwrap();
-            let diff = crate::compare::max_abs_diff(&ours, &theirs).unwrap();
-            assert!(diff < 1e-3, "({rows}, {k}, {n}): forward |Δ| = {diff}");
-            let no_bias = linear(x.as_tensor(), w.as_tensor(), None).unwrap();
-            let diff = crate::compare::max_abs_diff(
-                &no_bias,
-                &theirs.broadcast_sub(b.as_tensor()).unwrap(),
-            )
-            .unwrap();
-            assert!(
-                diff < 1e-3,
-                "({rows}, {k}, {n}): no-bias forward |Δ| = {diff}"
-            );
-
-            let weights = Tensor::randn(0f32, 1.0, (rows, n), &device).unwrap();
-            let grads_ours = (ours * &weights)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let grads_theirs = (theirs * &weights)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            for (name, var) in [("x", &x), ("weight", &w), ("bias", &b)] {
-                let a = grads_ours.get(var.as_tensor()).expect("gradient");
-                let b = grads_theirs.get(var.as_tensor()).expect("gradient");
-                let diff = crate::compare::max_abs_diff(a, b).unwrap();
-                assert!(diff < 1e-3, "({rows}, {k}, {n}): d{name} |Δ| = {diff}");
+            let a_values = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let w_values = w.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let w_t = w.t().unwrap().contiguous().unwrap();
+            let w_t_values = w_t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let bias_values = bias.to_vec1::<f32>().unwrap();
+            for transposed in [true, false] {
+                let mut packed = PackedB::default();
+                if transposed {
+                    packed.pack_transposed(w_values.chunks_exact(k), k);
+                } else {
+                    packed.pack_rows(w_t_values.chunks_exact(n), n);
+                }
+                let (stride, offset) = (n + 5, 3);
+                let mut out = vec![0f32; rows * stride];
+                let mut a_pack = Vec::new();
+                with_simd(|| {
+                    gemm_rows(
+                        |r| &a_values[r * k..(r + 1) * k],
+                        rows,
+                        &packed,
+                        Some(&bias_values),
+                        &mut out,
+                        stride,
+                        offset,
+                        &mut a_pack,
+                    )
+                });
+                let mut worst = 0f32;
+                for (r, expected_row) in expected.iter().enumerate() {
+                    for (c, e) in expected_row.iter().enumerate() {
+                        worst = worst.max((out[r * stride + offset + c] - e).abs());
+                    }
+                }
+                assert!(
+                    worst < 1e-3,
+                    "({rows}, {k}, {n}), transposed {transposed}: |Δ| {worst}"
+                );
             }
         }
     }
