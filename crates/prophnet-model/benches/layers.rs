@@ -47,10 +47,19 @@ fn main() -> candle_core::Result<()> {
     time("gMLP block forward_at t0 (eval)", runs, || {
         block.forward_at(&x, &mask, s - 1, false)
     });
+    time("gMLP block forward_fused (fused gating)", runs, || {
+        block.forward_fused(&x, &mask)
+    });
+    time("gMLP block forward_at_fused t0", runs, || {
+        block.forward_at_fused(&x, &mask, s - 1)
+    });
     time("channel projection D → 2·D_ffn", runs, || {
         proj.forward(&x)
     });
-    time("GELU on (N, S, 2·D_ffn)", runs, || z.gelu());
+    time("GELU on (N, S, 2·D_ffn), candle", runs, || z.gelu());
+    time("GELU on (N, S, 2·D_ffn), parallel", runs, || {
+        prophnet_model::activation::gelu(&z)
+    });
     time("LayerNorm fused (eval)", runs, || norm.forward_t(&x, false));
     time("LayerNorm composed (train)", runs, || {
         norm.forward_t(&x, true)
