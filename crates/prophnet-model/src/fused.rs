@@ -230,9 +230,8 @@ impl GatingParams {
 /// The input projection and LayerNorm folded into the first block's channel
 /// projection (see the module docs), plus the block's gating parameters.
 #[derive(Debug, Clone)]
-pub struct FoldedFirstBlock {
+pub(crate) struct FoldedFirstBlock {
     input_features: usize,
-    sequence: usize,
     ffn: usize,
     d_model: usize,
     /// A'ᵀA' (F_in × F_in), A'ᵀc' (F_in), |c'|², in f64.
@@ -250,7 +249,7 @@ pub struct FoldedFirstBlock {
 
 impl FoldedFirstBlock {
     /// Folds `input` (F_in → D) into `block`'s pre-norm and channel projection.
-    pub fn new(input: &Dense, block: &GmlpBlock) -> Result<Self> {
+    pub(crate) fn new(input: &Dense, block: &GmlpBlock) -> Result<Self> {
         let (d_model, input_features) = input.weight().dims2()?;
         let a = f32_values(input.weight())?;
         let c = match input.bias() {
@@ -320,8 +319,13 @@ impl FoldedFirstBlock {
             projection_offset[o] = k as f32;
         }
         let gating = GatingParams::new(&block.gating)?;
+        if gating.ffn != ffn {
+            candle_core::bail!(
+                "gMLP gating width {} but channel projection to 2 × {ffn}",
+                gating.ffn
+            );
+        }
         Ok(Self {
-            sequence: gating.sequence,
             input_features,
             ffn,
             d_model,
@@ -690,11 +694,14 @@ impl CustomOp2 for FusedEncoderOp<'_> {
         let x = contiguous_f32(x_storage, x_layout, "gMLP input")?;
         let mask = contiguous_f32(mask_storage, mask_layout, "gMLP mask")?;
         let (n, s_len, f_in) = x_layout.shape().dims3()?;
-        if s_len != folded.sequence || f_in != folded.input_features || mask.len() != n * s_len {
+        if s_len != folded.gating.sequence
+            || f_in != folded.input_features
+            || mask.len() != n * s_len
+        {
             candle_core::bail!(
                 "fused gMLP: input ({n}, {s_len}, {f_in}) / mask {} do not match S = {}, F_in = {}",
                 mask.len(),
-                folded.sequence,
+                folded.gating.sequence,
                 folded.input_features
             );
         }
