@@ -51,13 +51,7 @@ impl CustomOp1 for ParallelGelu {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(values) = storage else {
-            candle_core::bail!("parallel-gelu supports f32 only")
-        };
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("parallel-gelu needs a contiguous input")
-        };
-        let input = &values[start..end];
+        let input = crate::fused::contiguous_f32(storage, layout, "parallel-gelu")?;
         let mut output = vec![0f32; input.len()];
         output
             .par_chunks_mut(1 << 14)

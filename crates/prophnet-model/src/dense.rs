@@ -35,6 +35,19 @@ impl Dense {
     pub fn bias(&self) -> Option<&Tensor> {
         self.inner.bias()
     }
+
+    /// The layer restricted to outputs `start..start + len` (shares the weights).
+    pub fn outputs(&self, start: usize, len: usize) -> Result<Self> {
+        Ok(Self {
+            inner: Linear::new(
+                self.inner.weight().narrow(0, start, len)?,
+                self.inner
+                    .bias()
+                    .map(|b| b.narrow(0, start, len))
+                    .transpose()?,
+            ),
+        })
+    }
 }
 
 impl Module for Dense {

@@ -135,27 +135,14 @@ impl GmlpBlock {
     /// [`GmlpBlock::forward_at`] in evaluation on the CPU, fused: the v half of the
     /// channel projection everywhere, the u half at `at` only → (N, D).
     pub fn forward_at_fused(&self, x: &Tensor, mask: &Tensor, at: usize) -> Result<Tensor> {
-        let (n, s, d) = x.dims3()?;
+        let (n, _s, d) = x.dims3()?;
         let ffn = self.gating.ffn;
         let normed = self.norm.forward_t(x, false)?;
-        let weight = self.channel_in.weight();
-        let bias = self.channel_in.bias();
-        let half = |start: usize| -> Result<(Tensor, Option<Tensor>)> {
-            Ok((
-                weight.narrow(0, start, ffn)?,
-                bias.map(|b| b.narrow(0, start, ffn)).transpose()?,
-            ))
-        };
-        let project = |rows: &Tensor, (w, b): (Tensor, Option<Tensor>)| -> Result<Tensor> {
-            let out = rows.matmul(&w.t()?)?;
-            match b {
-                Some(b) => out.broadcast_add(&b),
-                None => Ok(out),
-            }
-        };
-        let v = project(&normed.reshape((n * s, d))?, half(ffn)?)?.reshape((n, s, ffn))?;
-        let at_row = normed.narrow(1, at, 1)?.reshape((n, d))?;
-        let u = project(&at_row, half(0)?)?;
+        let v = self.channel_in.outputs(ffn, ffn)?.forward(&normed)?;
+        let u = self
+            .channel_in
+            .outputs(0, ffn)?
+            .forward(&normed.narrow(1, at, 1)?.reshape((n, d))?)?;
         let gated = crate::fused::gating_at(&self.gating, &u, &v, mask, at)?;
         x.narrow(1, at, 1)?.reshape((n, d))? + self.channel_out.forward(&gated)?
     }
