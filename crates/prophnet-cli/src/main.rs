@@ -2,6 +2,7 @@
 //! pictures, training and benchmarks for ProphNet-rs.
 
 mod bench;
+mod memory;
 mod models;
 mod predict;
 mod scene;

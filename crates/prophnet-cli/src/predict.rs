@@ -10,10 +10,11 @@ use prophnet_data::{
     load_scenario_parquet, scenario_files, AgentSample, ArgoverseMap, ObjectCategory, Scenario,
     SceneFiles, TargetSelection,
 };
-use prophnet_metrics::columnar::{read_parquet, write_parquet};
+use prophnet_metrics::columnar::{read_parquet, write_parquet, SubmissionWriter};
 use prophnet_metrics::submission::AV2_HORIZON;
 use prophnet_metrics::{
-    joint_metrics, JointAccumulator, MetricsAccumulator, Submission, TrackPrediction,
+    joint_metrics, JointAccumulator, MetricsAccumulator, ScenarioPrediction, Submission,
+    TrackPrediction,
 };
 use prophnet_model::device::device_from_name;
 use prophnet_model::AgentPrediction;
@@ -123,6 +124,29 @@ fn ground_truth(sample: &AgentSample) -> Option<Vec<[f64; 2]>> {
     })
 }
 
+/// Where a submission goes: parquet is written scenario by scenario (bounded
+/// memory on a whole split); JSON is one document, assembled in memory.
+enum SubmissionSink {
+    None,
+    Parquet(Box<SubmissionWriter>),
+    Json(PathBuf, Submission),
+}
+
+impl SubmissionSink {
+    fn add(&mut self, scenario_id: &str, prediction: ScenarioPrediction) -> Result<()> {
+        match self {
+            SubmissionSink::None => {}
+            SubmissionSink::Parquet(writer) => writer.write_scenario(scenario_id, &prediction)?,
+            SubmissionSink::Json(_, submission) => {
+                submission
+                    .scenarios
+                    .insert(scenario_id.to_string(), prediction);
+            }
+        }
+        Ok(())
+    }
+}
+
 pub fn predict(args: PredictArgs) -> Result<()> {
     if let Some(out) = &args.out {
         check_output_path(out)?;
@@ -165,131 +189,123 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     } else {
         TargetSelection::Focal
     };
+    let mut sink = match &args.out {
+        Some(out) if out.extension().is_some_and(|e| e == "json") => {
+            SubmissionSink::Json(out.clone(), Submission::default())
+        }
+        Some(out) => SubmissionSink::Parquet(Box::new(SubmissionWriter::create(
+            out,
+            features.future_steps,
+        )?)),
+        None => SubmissionSink::None,
+    };
     let start = std::time::Instant::now();
+    let mut plot_seconds = 0.0;
     let bar = if many {
-        progress_bar(scenes.len(), "featurize")
+        progress_bar(scenes.len(), "predict")
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let featurized: Vec<SceneSamples> = scenes
-        .par_iter()
-        .map(|files| {
-            let samples = featurize_files(files, &selection, &features)
-                .with_context(|| format!("cannot featurize {}", files.parquet.display()));
-            bar.inc(1);
-            samples.map(|samples| SceneSamples {
-                files: files.clone(),
-                samples,
-            })
-        })
-        .collect::<Result<_>>()?;
-    bar.finish_and_clear();
-    let all_samples: Vec<AgentSample> = featurized
-        .iter()
-        .flat_map(|s| s.samples.iter().cloned())
-        .collect();
-    let predictions = forecaster.predict(&all_samples, args.batch_size, &device)?;
-    let elapsed = start.elapsed().as_secs_f64();
-
-    let mut submission = Submission::default();
+    let print_details = !args.quiet && scenes.len() <= 5;
     let mut accumulator = MetricsAccumulator::new(&[1, 6]);
-    let mut index = 0;
-    for scene in &featurized {
-        for sample in &scene.samples {
-            let prediction = &predictions[index];
-            index += 1;
-            let track = to_map_frame(sample, prediction);
-            let metrics = match ground_truth(sample) {
-                Some(truth) => {
-                    let trajectories: Vec<Vec<[f64; 2]>> =
-                        prediction.trajectories.iter().map(|t| to_f64(t)).collect();
-                    let probabilities: Vec<f64> = prediction
-                        .probabilities
-                        .iter()
-                        .map(|p| f64::from(*p))
-                        .collect();
-                    Some(accumulator.update(
-                        &trajectories,
-                        &probabilities,
-                        &truth,
-                        &sample.meta.scenario_id,
-                    )?)
-                }
-                None => None,
-            };
-            if !args.quiet && (!many || featurized.len() <= 5) {
-                let role = if sample.meta.category == ObjectCategory::Focal {
-                    "focal"
-                } else {
-                    "scored"
-                };
-                println!(
-                    "scenario {}  track {} ({role}, {})",
-                    sample.meta.scenario_id,
-                    sample.meta.track_id,
-                    sample.meta.object_type.as_str()
-                );
-                println!("  mode  probability  endpoint x (m)  endpoint y (m)");
-                for (m, (t, p)) in track
-                    .trajectories
-                    .iter()
-                    .zip(&track.probabilities)
-                    .enumerate()
-                {
-                    let end = t.last().copied().unwrap_or([f64::NAN; 2]);
-                    println!(
-                        "  {:>4}  {:>11.4}  {:>14.2}  {:>14.2}",
-                        m + 1,
-                        p,
-                        end[0],
-                        end[1]
-                    );
-                }
-                println!(
-                    "  probabilities sum to {:.6}",
-                    track.probabilities.iter().sum::<f64>()
-                );
-                if let Some(m) = metrics {
-                    println!("  vs. the future in the file: minADE_6 {:.3} m, minFDE_6 {:.3} m, minADE_1 {:.3} m, minFDE_1 {:.3} m", m[1].min_ade, m[1].min_fde, m[0].min_ade, m[0].min_fde);
-                }
-            }
-            submission.insert(&sample.meta.scenario_id, &sample.meta.track_id, track);
-        }
-    }
-    if args.multi_agent {
-        for scenario in submission.scenarios.values_mut() {
-            joint_worlds(&mut scenario.tracks);
-        }
-    }
-    if let Some(plot) = &args.plot {
+    let (mut agents, mut agents_without_future, mut tracks) = (0usize, 0usize, 0usize);
+    // Scenes go through in chunks (featurized in parallel, then one model pass): memory
+    // holds one chunk, however large the split.
+    let chunk = args.batch_size.max(1) * 4;
+    for part in scenes.chunks(chunk) {
+        let featurized: Vec<SceneSamples> = part
+            .par_iter()
+            .map(|files| {
+                let samples = featurize_files(files, &selection, &features);
+                bar.inc(1);
+                samples.map(|samples| SceneSamples {
+                    files: files.clone(),
+                    samples,
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        let chunk_samples: Vec<AgentSample> = featurized
+            .iter()
+            .flat_map(|s| s.samples.iter().cloned())
+            .collect();
+        let predictions = forecaster.predict(&chunk_samples, args.batch_size, &device)?;
+        let mut next = predictions.iter();
         for scene in &featurized {
-            let scenario = load_scenario_parquet(&scene.files.parquet)?;
-            let map = ArgoverseMap::from_json_file(&scene.files.map)?;
-            let path = if many {
-                plot.join(format!("{}.svg", scenario.scenario_id))
-            } else {
-                plot.clone()
-            };
-            let description = forecaster.describe();
-            let short = description.split(" (").next().unwrap_or(&description);
-            let title = format!("{} — {short}", scenario.scenario_id);
-            draw(
-                &scenario,
-                &map,
-                submission.scenarios.get(&scenario.scenario_id),
-                &path,
-                &title,
-                features.t0(),
-            )?;
+            let mut scenario_prediction = ScenarioPrediction::default();
+            for sample in &scene.samples {
+                let prediction = next
+                    .next()
+                    .context("the model returned too few predictions")?;
+                agents += 1;
+                let track = to_map_frame(sample, prediction);
+                let metrics = match ground_truth(sample) {
+                    Some(truth) => {
+                        let trajectories: Vec<Vec<[f64; 2]>> =
+                            prediction.trajectories.iter().map(|t| to_f64(t)).collect();
+                        let probabilities: Vec<f64> = prediction
+                            .probabilities
+                            .iter()
+                            .map(|p| f64::from(*p))
+                            .collect();
+                        Some(accumulator.update(
+                            &trajectories,
+                            &probabilities,
+                            &truth,
+                            &sample.meta.scenario_id,
+                        )?)
+                    }
+                    None => {
+                        agents_without_future += 1;
+                        None
+                    }
+                };
+                if print_details {
+                    print_track(sample, &track, metrics.as_deref());
+                }
+                scenario_prediction
+                    .tracks
+                    .insert(sample.meta.track_id.clone(), track);
+            }
+            if args.multi_agent {
+                joint_worlds(&mut scenario_prediction.tracks);
+            }
+            if let Some(plot) = &args.plot {
+                let drawing = std::time::Instant::now();
+                let scenario = load_scenario_parquet(&scene.files.parquet)?;
+                let map = ArgoverseMap::from_json_file(&scene.files.map)?;
+                let path = if many {
+                    plot.join(format!("{}.svg", scenario.scenario_id))
+                } else {
+                    plot.clone()
+                };
+                let description = forecaster.describe();
+                let short = description.split(" (").next().unwrap_or(&description);
+                let title = format!("{} — {short}", scenario.scenario_id);
+                draw(&scenario, &map, Some(&scenario_prediction), &path, &title)?;
+                plot_seconds += drawing.elapsed().as_secs_f64();
+            }
+            tracks += scenario_prediction.tracks.len();
+            let scenario_id = scene
+                .samples
+                .first()
+                .map(|s| s.meta.scenario_id.clone())
+                .unwrap_or_default();
+            sink.add(&scenario_id, scenario_prediction)?;
+        }
+    }
+    bar.finish_and_clear();
+    let elapsed = start.elapsed().as_secs_f64() - plot_seconds;
+    match sink {
+        SubmissionSink::None => {}
+        SubmissionSink::Parquet(writer) => {
+            writer.finish()?;
+        }
+        SubmissionSink::Json(path, submission) => {
+            write_submission(&submission, &path, features.future_steps)?;
         }
     }
     if let Some(out) = &args.out {
-        write_submission(&submission, out, features.future_steps)?;
-        eprintln!(
-            "wrote {} ({} tracks)",
-            out.display(),
-            submission.num_tracks()
-        );
+        eprintln!("wrote {} ({tracks} tracks)", out.display());
     }
     if let Some(plot) = &args.plot {
         eprintln!("wrote {}", plot.display());
@@ -300,12 +316,16 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         let m1 = metrics.by_k[&1];
         println!("{} agents with a future: minADE_6 {:.3}, minFDE_6 {:.3}, MR_6 {:.3}, brier-minFDE_6 {:.3}, minADE_1 {:.3}, minFDE_1 {:.3}", metrics.count, m6.min_ade, m6.min_fde, m6.miss_rate, m6.brier_min_fde, m1.min_ade, m1.min_fde);
     }
+    if agents_without_future > 0 {
+        println!(
+            "{agents_without_future} of {agents} agents have no complete future in the data (test split): forecast, not scored"
+        );
+    }
     println!(
-        "{} scenes, {} agents in {:.2}s: {:.1} scenes/s (featurize + model{})",
-        featurized.len(),
-        all_samples.len(),
+        "{} scenes, {agents} agents in {:.2}s: {:.1} scenes/s (featurize + model{})",
+        scenes.len(),
         elapsed,
-        featurized.len() as f64 / elapsed.max(1e-9),
+        scenes.len() as f64 / elapsed.max(1e-9),
         if args.plot.is_some() {
             ", pictures not included"
         } else {
@@ -313,6 +333,49 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         }
     );
     Ok(())
+}
+
+/// The per-track table of a prediction (few scenes only).
+fn print_track(
+    sample: &AgentSample,
+    track: &TrackPrediction,
+    metrics: Option<&[prophnet_metrics::AgentMetrics]>,
+) {
+    let role = if sample.meta.category == ObjectCategory::Focal {
+        "focal"
+    } else {
+        "scored"
+    };
+    println!(
+        "scenario {}  track {} ({role}, {})",
+        sample.meta.scenario_id,
+        sample.meta.track_id,
+        sample.meta.object_type.as_str()
+    );
+    println!("  mode  probability  endpoint x (m)  endpoint y (m)");
+    for (m, (t, p)) in track
+        .trajectories
+        .iter()
+        .zip(&track.probabilities)
+        .enumerate()
+    {
+        let end = t.last().copied().unwrap_or([f64::NAN; 2]);
+        println!(
+            "  {:>4}  {:>11.4}  {:>14.2}  {:>14.2}",
+            m + 1,
+            p,
+            end[0],
+            end[1]
+        );
+    }
+    println!(
+        "  probabilities sum to {:.6}",
+        track.probabilities.iter().sum::<f64>()
+    );
+    match metrics {
+        Some(m) => println!("  vs. the future in the file: minADE_6 {:.3} m, minFDE_6 {:.3} m, minADE_1 {:.3} m, minFDE_1 {:.3} m", m[1].min_ade, m[1].min_fde, m[0].min_ade, m[0].min_fde),
+        None => println!("  no complete future in the file (test split): not scored"),
+    }
 }
 
 fn write_submission(submission: &Submission, out: &Path, horizon: usize) -> Result<()> {
@@ -371,8 +434,8 @@ fn draw(
     prediction: Option<&prophnet_metrics::ScenarioPrediction>,
     path: &Path,
     title: &str,
-    t0: usize,
 ) -> Result<()> {
+    let t0 = scenario.current_step().unwrap_or(49);
     let targets: Vec<PlotTarget<'_>> = prediction
         .map(|p| {
             p.tracks
@@ -407,43 +470,137 @@ pub struct EvaluateArgs {
     allow_missing: bool,
 }
 
-fn future_of(scenario: &Scenario, track_id: &str, path: &Path) -> Result<Vec<[f64; 2]>> {
+/// The ground truth of a track: its positions at the `horizon` steps after the
+/// scenario's t0; `None` when the file lacks any of them (a test-split scene).
+fn future_of(
+    scenario: &Scenario,
+    track_id: &str,
+    horizon: usize,
+    path: &Path,
+) -> Result<Option<Vec<[f64; 2]>>> {
     let track = scenario.track(track_id).with_context(|| {
         format!(
             "{}: track {track_id} is not in the scenario",
             path.display()
         )
     })?;
-    (50..110)
-        .map(|t| track.state_at(t).map(|s| s.position).with_context(|| format!("{}: track {track_id} has no ground truth at timestep {t} (a test-split scene cannot be evaluated)", path.display())))
-        .collect()
+    let t0 = scenario
+        .current_step()
+        .with_context(|| format!("{}: no row is observed", path.display()))?;
+    let capacity = scenario.future_capacity(t0);
+    if capacity < horizon {
+        bail!(
+            "{}: the submission predicts {horizon} steps but the scenario spans {capacity} after t0 = {t0}",
+            path.display()
+        );
+    }
+    Ok((t0 + 1..=t0 + horizon)
+        .map(|t| track.state_at(t).map(|s| s.position))
+        .collect())
 }
 
 pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     let submission = read_submission(&args.submission)?;
+    let horizon = submission
+        .scenarios
+        .values()
+        .flat_map(|s| s.tracks.values())
+        .find_map(|t| t.trajectories.first().map(Vec::len))
+        .unwrap_or(AV2_HORIZON);
     let scenes = scenario_files(&args.data)
         .with_context(|| format!("cannot read scenes from {}", args.data.display()))?;
-    let scenarios: Vec<(Scenario, PathBuf)> = scenes
-        .par_iter()
-        .map(|f| {
-            load_scenario_parquet(&f.parquet)
-                .map(|s| (s, f.parquet.clone()))
-                .map_err(anyhow::Error::from)
-        })
-        .collect::<Result<_>>()?;
-    let known: std::collections::BTreeSet<&str> = scenarios
-        .iter()
-        .map(|(s, _)| s.scenario_id.as_str())
-        .collect();
+    let mut known: std::collections::BTreeSet<String> = std::collections::BTreeSet::new();
+    let mut missing: Vec<String> = Vec::new();
+    let mut without_truth: Vec<String> = Vec::new();
+    let mut single = MetricsAccumulator::new(&[1, 6]);
+    let mut joint6 = JointAccumulator::default();
+    let mut joint1 = JointAccumulator::default();
+    // Scenes are read a chunk at a time (in parallel): memory does not grow with the split.
+    for part in scenes.chunks(256) {
+        let scenarios: Vec<(Scenario, PathBuf)> = part
+            .par_iter()
+            .map(|f| load_scenario_parquet(&f.parquet).map(|s| (s, f.parquet.clone())))
+            .collect::<Result<_, _>>()?;
+        for (scenario, path) in &scenarios {
+            known.insert(scenario.scenario_id.clone());
+            let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else {
+                missing.push(scenario.scenario_id.clone());
+                continue;
+            };
+            let path = path.as_path();
+            if args.multi_agent {
+                let ids: Vec<&str> = scenario
+                    .tracks
+                    .iter()
+                    .filter(|t| {
+                        matches!(t.category, ObjectCategory::Scored | ObjectCategory::Focal)
+                    })
+                    .map(|t| t.track_id.as_str())
+                    .collect();
+                let mut agents = Vec::new();
+                let mut truths = Vec::new();
+                let mut probabilities = None;
+                let mut complete = true;
+                for id in ids {
+                    let track = prediction.tracks.get(id).with_context(|| {
+                        format!(
+                            "{}: scenario {} track {id} has no prediction",
+                            args.submission.display(),
+                            scenario.scenario_id
+                        )
+                    })?;
+                    match future_of(scenario, id, horizon, path)? {
+                        Some(truth) => truths.push(truth),
+                        None => complete = false,
+                    }
+                    agents.push(track.trajectories.clone());
+                    probabilities = Some(track.probabilities.clone());
+                }
+                if !complete {
+                    without_truth.push(scenario.scenario_id.clone());
+                    continue;
+                }
+                let probabilities = probabilities.unwrap_or_default();
+                joint6.update(joint_metrics(
+                    &agents,
+                    &probabilities,
+                    &truths,
+                    6,
+                    &scenario.scenario_id,
+                )?);
+                joint1.update(joint_metrics(
+                    &agents,
+                    &probabilities,
+                    &truths,
+                    1,
+                    &scenario.scenario_id,
+                )?);
+            } else {
+                let focal = &scenario.focal_track_id;
+                let track = prediction.tracks.get(focal).with_context(|| {
+                    format!(
+                        "{}: scenario {} has no prediction for its focal track {focal}",
+                        args.submission.display(),
+                        scenario.scenario_id
+                    )
+                })?;
+                let Some(truth) = future_of(scenario, focal, horizon, path)? else {
+                    without_truth.push(scenario.scenario_id.clone());
+                    continue;
+                };
+                single.update(
+                    &track.trajectories,
+                    &track.probabilities,
+                    &truth,
+                    &scenario.scenario_id,
+                )?;
+            }
+        }
+    }
     let extra: Vec<&String> = submission
         .scenarios
         .keys()
         .filter(|k| !known.contains(k.as_str()))
-        .collect();
-    let missing: Vec<&str> = known
-        .iter()
-        .copied()
-        .filter(|k| !submission.scenarios.contains_key(*k))
         .collect();
     if !args.allow_missing && (!extra.is_empty() || !missing.is_empty()) {
         bail!(
@@ -456,73 +613,30 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
             extra.first().map(|m| format!(" (e.g. {m})")).unwrap_or_default()
         );
     }
-    let mut single = MetricsAccumulator::new(&[1, 6]);
-    let mut joint6 = JointAccumulator::default();
-    let mut joint1 = JointAccumulator::default();
-    for (scenario, path) in &scenarios {
-        let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else {
-            continue;
-        };
-        if args.multi_agent {
-            let ids: Vec<&str> = scenario
-                .tracks
-                .iter()
-                .filter(|t| matches!(t.category, ObjectCategory::Scored | ObjectCategory::Focal))
-                .map(|t| t.track_id.as_str())
-                .collect();
-            let mut agents = Vec::new();
-            let mut truths = Vec::new();
-            let mut probabilities = None;
-            for id in ids {
-                let track = prediction.tracks.get(id).with_context(|| {
-                    format!(
-                        "{}: scenario {} track {id} has no prediction",
-                        args.submission.display(),
-                        scenario.scenario_id
-                    )
-                })?;
-                agents.push(track.trajectories.clone());
-                truths.push(future_of(scenario, id, path)?);
-                probabilities = Some(track.probabilities.clone());
-            }
-            let probabilities = probabilities.unwrap_or_default();
-            joint6.update(joint_metrics(
-                &agents,
-                &probabilities,
-                &truths,
-                6,
-                &scenario.scenario_id,
-            )?);
-            joint1.update(joint_metrics(
-                &agents,
-                &probabilities,
-                &truths,
-                1,
-                &scenario.scenario_id,
-            )?);
-        } else {
-            let focal = &scenario.focal_track_id;
-            let track = prediction.tracks.get(focal).with_context(|| {
-                format!(
-                    "{}: scenario {} has no prediction for its focal track {focal}",
-                    args.submission.display(),
-                    scenario.scenario_id
-                )
-            })?;
-            let truth = future_of(scenario, focal, path)?;
-            single.update(
-                &track.trajectories,
-                &track.probabilities,
-                &truth,
-                &scenario.scenario_id,
-            )?;
-        }
+    let scored = known.len() - missing.len() - without_truth.len();
+    if scored == 0 {
+        bail!(
+            "no scenario of {} can be scored: {} of {} scene(s) have no ground truth for the {horizon} steps after t0 (test split){}",
+            args.data.display(),
+            without_truth.len(),
+            known.len(),
+            without_truth.first().map(|m| format!(", e.g. {m}")).unwrap_or_default()
+        );
+    }
+    if !without_truth.is_empty() {
+        eprintln!(
+            "{} of {} scene(s) have no ground truth (test split, e.g. {}): not scored; scoring the other {scored}",
+            without_truth.len(),
+            known.len(),
+            without_truth[0]
+        );
     }
     if args.multi_agent {
         let (m6, count) = joint6.compute();
         let (m1, _) = joint1.compute();
         let value = json!({"avgMinADE_6": m6.avg_min_ade, "avgMinFDE_6": m6.avg_min_fde, "actorMR_6": m6.actor_miss_rate, "avgBrierMinFDE_6": m6.avg_brier_min_fde,
-            "avgMinADE_1": m1.avg_min_ade, "avgMinFDE_1": m1.avg_min_fde, "actorMR_1": m1.actor_miss_rate, "avgBrierMinFDE_1": m1.avg_brier_min_fde, "count": count});
+            "avgMinADE_1": m1.avg_min_ade, "avgMinFDE_1": m1.avg_min_fde, "actorMR_1": m1.actor_miss_rate, "avgBrierMinFDE_1": m1.avg_brier_min_fde, "count": count,
+            "scenes_without_ground_truth": without_truth.len()});
         if args.json {
             println!("{value}");
         } else {
@@ -537,9 +651,6 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         return Ok(());
     }
     let metrics = single.compute();
-    if metrics.count == 0 {
-        bail!("no scenario of {} was scored", args.data.display());
-    }
     if args.json {
         let flat = metrics.to_flat();
         let mut value = serde_json::Map::new();
@@ -550,6 +661,10 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
                 value.insert(k.clone(), json!(v));
             }
         }
+        value.insert(
+            "scenes_without_ground_truth".into(),
+            json!(without_truth.len()),
+        );
         println!("{}", serde_json::Value::Object(value));
     } else {
         println!("single-agent ({} focal tracks)\n  k  minADE    minFDE    MR       brier-minFDE  minADE(best-ADE)", metrics.count);
@@ -593,7 +708,6 @@ pub fn plot(args: PlotArgs) -> Result<()> {
             Some(prediction),
             &path,
             &format!("{} — {}", scenario.scenario_id, args.submission.display()),
-            49,
         )?;
         drawn += 1;
     }

@@ -129,7 +129,8 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         return Ok(());
     }
     let counts = scenario.object_type_counts();
-    let has_future = scenario.has_future(49);
+    let t0 = scenario.current_step();
+    let has_future = t0.is_some_and(|t0| scenario.has_future(t0));
     if args.json {
         println!(
             "{}",
@@ -137,12 +138,20 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
                 "scenario_id": scenario.scenario_id, "city": scenario.city, "focal_track_id": scenario.focal_track_id,
                 "num_tracks": scenario.tracks.len(), "num_lane_segments": map.lane_segments.len(),
                 "num_crosswalks": map.pedestrian_crossings.len(), "num_drivable_areas": map.drivable_areas.len(),
-                "object_types": counts, "num_timestamps": scenario.num_timestamps, "has_future": has_future,
+                "object_types": counts, "num_timestamps": scenario.num_timestamps, "has_future": has_future, "current_step": t0,
                 "scored_tracks": scenario.tracks.iter().filter(|t| t.category == prophnet_data::ObjectCategory::Scored).count(),
             })
         );
     } else {
-        println!("scenario {} ({})", scenario.scenario_id, scenario.city);
+        println!(
+            "scenario {} ({})",
+            scenario.scenario_id,
+            scenario.city.as_deref().unwrap_or("city not in the file")
+        );
+        println!(
+            "  current step t0 {}",
+            t0.map_or("none (no observed row)".to_string(), |t| t.to_string())
+        );
         println!("  focal track     {}", scenario.focal_track_id);
         println!("  tracks          {}", scenario.tracks.len());
         for (kind, n) in &counts {

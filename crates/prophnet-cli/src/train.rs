@@ -126,19 +126,21 @@ pub fn train(args: TrainArgs) -> Result<()> {
         .unwrap_or_else(|| args.data.join(".prophnet-cache"));
     let device = device_from_name(&args.device)?;
     let selection = TargetSelection::for_training(&model_config.features);
-    let train_set = SplitDataset::open(
+    let mut train_set = SplitDataset::open(
         &train_dir,
         model_config.features.clone(),
         selection,
         Some(&cache),
-    )?;
-    // Warm the cache in parallel with a progress bar (later epochs only read it).
+    )
+    .with_context(|| format!("cannot index {}", train_dir.display()))?;
+    // Featurize what the cache lacks into its shards (resumes an interrupted build);
+    // epochs then read the shards.
     let bar = progress_bar(train_set.len(), "featurize train");
-    let (_, stats) = train_set.load_all(&|_| bar.inc(1))?;
+    let stats = train_set.build_cache(&|done| bar.set_position(done as u64))?;
     bar.finish_and_clear();
     println!(
-        "train: {} scenes, {} samples ({} from cache) in {:.1}s",
-        stats.scenes, stats.samples, stats.cache_hits, stats.seconds
+        "train: {} scenes, {} samples ({} with a future; {} scenes from the cache) in {:.1}s",
+        stats.scenes, stats.samples, stats.samples_with_future, stats.cache_hits, stats.seconds
     );
     let val = if val_dir.is_dir() {
         let mut val_set = SplitDataset::open(
@@ -146,29 +148,30 @@ pub fn train(args: TrainArgs) -> Result<()> {
             model_config.features.clone(),
             TargetSelection::Focal,
             Some(&cache),
-        )?;
+        )
+        .with_context(|| format!("cannot index {}", val_dir.display()))?;
         if let Some(limit) = args.val_scenes {
-            val_set.scenes.truncate(limit);
+            val_set.truncate(limit);
         }
         let bar = progress_bar(val_set.len(), "featurize val");
-        let (samples, stats) = val_set.load_all(&|_| bar.inc(1))?;
+        let stats = val_set.build_cache(&|done| bar.set_position(done as u64))?;
         bar.finish_and_clear();
         println!(
             "val: {} scenes, {} focal samples in {:.1}s",
             stats.scenes, stats.samples, stats.seconds
         );
-        samples
+        Some(Arc::new(val_set))
     } else {
         println!(
             "val: no val/ split under {}; validation skipped",
             args.data.display()
         );
-        Vec::new()
+        None
     };
     let data = TrainData {
         train: Arc::new(train_set),
         val,
-        train_samples: Some(stats.samples),
+        train_samples: Some(stats.samples_with_future),
     };
     let summary = run_training(
         &data,

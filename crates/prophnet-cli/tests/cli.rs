@@ -1,20 +1,26 @@
-//! The command line as a user runs it: on the real fixture and synthetic scenes,
-//! and with bad input (clear error, non-zero exit, no partial output).
+//! The command line as a user runs it: on synthetic scenes the project generates,
+//! on the real AV2 scenes (read in place from `PROPHNET_REAL_DATA`), and with bad
+//! input (clear error, non-zero exit, no partial output).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+
+use prophnet_data::real_data::real_av2_scenes_or_skip;
+use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_prophnet-cli"))
 }
 
-fn fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../fixtures/av2/0a1e6f0a-1817-4a98-b02e-db8c9327d151")
+/// A synthetic scene folder `<dir>/<id>/` (seed 11) and its id.
+fn fixture(dir: &Path) -> (PathBuf, String) {
+    let scene = generate_scene(11, &SynthConfig::default());
+    let id = scene.scenario.scenario_id.clone();
+    (write_scene(&scene, dir).unwrap(), id)
 }
 
-fn parquet() -> PathBuf {
-    fixture().join("scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet")
+fn parquet_of(folder: &Path, id: &str) -> PathBuf {
+    folder.join(format!("scenario_{id}.parquet"))
 }
 
 fn run(args: &[&str]) -> Output {
@@ -51,7 +57,14 @@ fn json_line(text: &str) -> serde_json::Value {
 
 #[test]
 fn inspect_the_real_fixture() {
-    let v = json_line(&ok(&["inspect", fixture().to_str().unwrap(), "--json"]));
+    let Some(scenes) = real_av2_scenes_or_skip("inspect_the_real_fixture") else {
+        return;
+    };
+    let austin = scenes
+        .iter()
+        .find(|p| p.ends_with("0a1e6f0a-1817-4a98-b02e-db8c9327d151"))
+        .unwrap();
+    let v = json_line(&ok(&["inspect", austin.to_str().unwrap(), "--json"]));
     assert_eq!(v["scenario_id"], "0a1e6f0a-1817-4a98-b02e-db8c9327d151");
     assert_eq!(v["city"], "austin");
     assert_eq!(v["focal_track_id"], "138951");
@@ -59,9 +72,13 @@ fn inspect_the_real_fixture() {
     assert_eq!(v["num_lane_segments"], 71);
     assert_eq!(v["num_crosswalks"], 6);
     assert_eq!(v["object_types"]["vehicle"], 32);
+    assert_eq!(v["current_step"], 49);
     let f = json_line(&ok(&[
         "inspect",
-        parquet().to_str().unwrap(),
+        austin
+            .join("scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet")
+            .to_str()
+            .unwrap(),
         "--features",
         "--json",
     ]));
@@ -70,14 +87,129 @@ fn inspect_the_real_fixture() {
     assert_eq!(f["track_id"], "138951");
 }
 
+/// Constant velocity in the map frame, computed here from the scenario file: the
+/// t0 position moved by the t0 velocity, 0.1 s a step. Returns (minADE, minFDE).
+fn constant_velocity_errors(scene: &Path) -> Option<(f64, f64)> {
+    let (scenario, _) = prophnet_data::load_scene(scene).unwrap();
+    let focal = scenario.focal_track().unwrap();
+    let now = focal.state_at(49).unwrap();
+    let mut errors = Vec::new();
+    for step in 1..=60 {
+        let truth = focal.state_at(49 + step)?.position;
+        let dt = 0.1 * step as f64;
+        let guess = [
+            now.position[0] + now.velocity[0] * dt,
+            now.position[1] + now.velocity[1] * dt,
+        ];
+        errors.push(((guess[0] - truth[0]).powi(2) + (guess[1] - truth[1]).powi(2)).sqrt());
+    }
+    Some((errors.iter().sum::<f64>() / 60.0, errors[59]))
+}
+
+#[test]
+fn real_scenes_predict_and_evaluate() {
+    let Some(scenes) = real_av2_scenes_or_skip("real_scenes_predict_and_evaluate") else {
+        return;
+    };
+    let root = scenes[0].parent().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    // Every real scene through the default model (the test-split one included).
+    let sub = dir.path().join("model.parquet");
+    let out = ok(&[
+        "predict",
+        root.to_str().unwrap(),
+        "--out",
+        sub.to_str().unwrap(),
+    ]);
+    assert!(
+        out.contains("1 of 7 agents have no complete future"),
+        "{out}"
+    );
+    let submission = prophnet_metrics::columnar::read_parquet(&sub, 60).unwrap();
+    assert_eq!(submission.scenarios.len(), 7);
+    assert!(submission
+        .scenarios
+        .contains_key("0a0af725-fbc3-41de-b969-3be718f694e2"));
+    // Constant velocity, scored by `evaluate`, against the same numbers computed here.
+    let cv = dir.path().join("cv.parquet");
+    ok(&[
+        "predict",
+        root.to_str().unwrap(),
+        "--model",
+        "constant-velocity",
+        "--out",
+        cv.to_str().unwrap(),
+        "--quiet",
+    ]);
+    let run = run(&[
+        "evaluate",
+        "--data",
+        root.to_str().unwrap(),
+        "--submission",
+        cv.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(run.status.success());
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        stderr.contains("1 of 7 scene(s) have no ground truth"),
+        "{stderr}"
+    );
+    let v = json_line(&String::from_utf8_lossy(&run.stdout));
+    assert_eq!(v["count"], 6);
+    assert_eq!(v["scenes_without_ground_truth"], 1);
+    let errors: Vec<(f64, f64)> = scenes
+        .iter()
+        .filter_map(|s| constant_velocity_errors(s))
+        .collect();
+    assert_eq!(errors.len(), 6);
+    let ade = errors.iter().map(|e| e.0).sum::<f64>() / 6.0;
+    let fde = errors.iter().map(|e| e.1).sum::<f64>() / 6.0;
+    let mr = errors.iter().filter(|e| e.1 > 2.0).count() as f64 / 6.0;
+    for k in ["1", "6"] {
+        let got = |name: &str| v[format!("{name}_{k}")].as_f64().unwrap();
+        assert!(
+            (got("minADE") - ade).abs() < 2e-3,
+            "minADE_{k} {} vs {ade}",
+            got("minADE")
+        );
+        assert!(
+            (got("minFDE") - fde).abs() < 2e-3,
+            "minFDE_{k} {} vs {fde}",
+            got("minFDE")
+        );
+        assert!(
+            (got("MR") - mr).abs() < 1e-9,
+            "MR_{k} {} vs {mr}",
+            got("MR")
+        );
+    }
+    // The test-split scene alone cannot be scored: a clear error.
+    let test_scene = scenes
+        .iter()
+        .find(|p| p.ends_with("0a0af725-fbc3-41de-b969-3be718f694e2"))
+        .unwrap();
+    let err = fails(&[
+        "evaluate",
+        "--data",
+        test_scene.to_str().unwrap(),
+        "--submission",
+        cv.to_str().unwrap(),
+        "--allow-missing",
+    ]);
+    assert!(err.contains("no ground truth"), "{err}");
+}
+
 #[test]
 fn predict_evaluate_and_plot_with_baselines() {
     let dir = tempfile::tempdir().unwrap();
+    let (scene, id) = fixture(&dir.path().join("data"));
+    let parquet = parquet_of(&scene, &id);
     let sub = dir.path().join("sub.parquet");
     let svg = dir.path().join("scene.svg");
     let out = ok(&[
         "predict",
-        parquet().to_str().unwrap(),
+        parquet.to_str().unwrap(),
         "--model",
         "constant-velocity",
         "--out",
@@ -85,15 +217,17 @@ fn predict_evaluate_and_plot_with_baselines() {
         "--plot",
         svg.to_str().unwrap(),
     ]);
+    let (scenario, _) = prophnet_data::load_scene(&scene).unwrap();
     assert!(
-        out.contains("track 138951") && out.contains("probabilities sum to 1.000000"),
+        out.contains(&format!("track {}", scenario.focal_track_id))
+            && out.contains("probabilities sum to 1.000000"),
         "{out}"
     );
     assert!(std::fs::read_to_string(&svg).unwrap().starts_with("<svg"));
     let v = json_line(&ok(&[
         "evaluate",
         "--data",
-        fixture().parent().unwrap().to_str().unwrap(),
+        scene.parent().unwrap().to_str().unwrap(),
         "--submission",
         sub.to_str().unwrap(),
         "--json",
@@ -119,7 +253,7 @@ fn predict_evaluate_and_plot_with_baselines() {
     let json = dir.path().join("sub.json");
     ok(&[
         "predict",
-        fixture().to_str().unwrap(),
+        scene.to_str().unwrap(),
         "--model",
         "lane-following",
         "--out",
@@ -128,7 +262,7 @@ fn predict_evaluate_and_plot_with_baselines() {
     let v = json_line(&ok(&[
         "evaluate",
         "--data",
-        fixture().to_str().unwrap(),
+        scene.to_str().unwrap(),
         "--submission",
         json.to_str().unwrap(),
         "--json",
@@ -138,15 +272,13 @@ fn predict_evaluate_and_plot_with_baselines() {
     ok(&[
         "plot",
         "--data",
-        fixture().to_str().unwrap(),
+        scene.to_str().unwrap(),
         "--submission",
         sub.to_str().unwrap(),
         "--out",
         pictures.to_str().unwrap(),
     ]);
-    assert!(pictures
-        .join("0a1e6f0a-1817-4a98-b02e-db8c9327d151.svg")
-        .is_file());
+    assert!(pictures.join(format!("{id}.svg")).is_file());
 }
 
 #[test]
@@ -214,6 +346,8 @@ fn synthetic_split_in_batch_mode() {
 #[test]
 fn bad_input_is_a_clear_error_without_partial_files() {
     let dir = tempfile::tempdir().unwrap();
+    let (source, id) = fixture(&dir.path().join("data"));
+    let parquet = || parquet_of(&source, &id);
     // Missing map.
     let scene = dir.path().join("scene");
     std::fs::create_dir_all(&scene).unwrap();
@@ -227,7 +361,10 @@ fn bad_input_is_a_clear_error_without_partial_files() {
         "--out",
         out_file.to_str().unwrap(),
     ]);
-    assert!(err.contains("no map file"), "{err}");
+    assert!(
+        err.contains("scenario_x.parquet") && err.contains("log_map_archive_x.json"),
+        "{err}"
+    );
     assert!(!out_file.exists());
     // Output in a missing folder.
     let err = fails(&[
@@ -272,7 +409,7 @@ fn bad_input_is_a_clear_error_without_partial_files() {
     let bytes = std::fs::read(parquet()).unwrap();
     std::fs::write(scene.join("scenario_x.parquet"), &bytes[..1000]).unwrap();
     std::fs::copy(
-        fixture().join("log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json"),
+        source.join(format!("log_map_archive_{id}.json")),
         scene.join("log_map_archive_x.json"),
     )
     .unwrap();

@@ -12,13 +12,32 @@ pub fn temp_path(path: &Path) -> PathBuf {
     path.with_file_name(format!(".{name}.tmp{}", std::process::id()))
 }
 
-/// Writes `bytes` to `path` through [`temp_path`]; the temporary file is removed
-/// when writing fails.
+/// Writes `bytes` to `path` through [`temp_path`], synced to disk before the rename
+/// (a crash right after leaves the old or the new file, never an empty one); the
+/// temporary file is removed when writing fails.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
     let temp = temp_path(path);
-    let result = std::fs::write(&temp, bytes).and_then(|()| std::fs::rename(&temp, path));
+    let result = std::fs::File::create(&temp)
+        .and_then(|mut file| {
+            file.write_all(bytes)?;
+            file.sync_all()
+        })
+        .and_then(|()| std::fs::rename(&temp, path));
     if result.is_err() {
         let _ = std::fs::remove_file(&temp);
+    } else {
+        sync_parent(path);
     }
     result
+}
+
+/// Syncs the folder of `path` so that a rename into it survives a crash (best effort:
+/// not every platform can open a folder).
+pub fn sync_parent(path: &Path) {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        if let Ok(folder) = std::fs::File::open(parent) {
+            let _ = folder.sync_all();
+        }
+    }
 }

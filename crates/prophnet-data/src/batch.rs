@@ -78,10 +78,12 @@ impl Batch {
             .unwrap_or(0)
             .max(1);
         for s in samples {
+            s.check_consistent().map_err(DataError::Other)?;
             let consistent = s.history.len() == t * AGENT_FEATURES
                 && s.history_mask.len() == t
                 && s.future.len() == h * 2
                 && s.polylines.len() == s.num_polylines() * p * f
+                && s.future_mask.len() == h
                 && s.neighbors.len() == s.num_neighbors() * t * AGENT_FEATURES;
             if !consistent {
                 return Err(DataError::Other(format!(

@@ -1,91 +1,416 @@
-//! A compact on-disk cache of featurized samples: one small binary file per
-//! scenario, keyed by the scenario file (path, size, modification time) and the
-//! feature config's fingerprint, so that later epochs and runs skip parsing.
+//! The on-disk sample cache: featurized samples of a split in a few large shard
+//! files, so that later epochs and runs read them sequentially instead of parsing
+//! parquet and JSON again, in memory that does not grow with the split.
 //!
-//! Only real neighbours and polylines are stored (no padding), masks as bytes.
-//! Files are written to a temporary name and renamed: a crash never leaves a
-//! half-written entry, and a corrupt entry is reported, not trusted.
+//! A cache folder holds `shard-NNNNN.pns` files. Each shard is written to a
+//! temporary name, synced and renamed, so a crash leaves only complete shards: an
+//! interrupted build resumes from them. A shard is
+//! `header | entry … | table | tail`:
+//! - header: magic `PNS1`, the cache key (u64);
+//! - entry: one scene's samples (count, then per sample its meta as JSON and its
+//!   arrays as little-endian f32 / u8), only real neighbours and polylines;
+//! - table: per entry its scene key, offset, length, sample count, count of samples
+//!   with a future, and an FNV-1a checksum of its bytes;
+//! - tail: entry count, table offset, table checksum, magic `PNSE`.
+//!
+//! Opening reads only the tables. Entries are looked up by scene key (a hash of the
+//! scenario parquet's and the map's paths, sizes and modification times), so a
+//! changed file is never read stale; the cache key covers the feature config, the
+//! target selection and [`crate::features::FEATURIZER_VERSION`]. An entry that fails
+//! its checksum or does not decode is reported as [`DataError::Cache`]; the dataset
+//! then featurizes the scene again with a warning.
 
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use crate::config::fnv1a;
 use crate::error::{DataError, Result};
 use crate::features::{AgentSample, SampleMeta};
 
-const MAGIC: &[u8; 4] = b"PNC1";
+const SHARD_MAGIC: &[u8; 4] = b"PNS1";
+const TAIL_MAGIC: &[u8; 4] = b"PNSE";
+const HEADER_BYTES: u64 = 12;
+const TAIL_BYTES: u64 = 4 + 8 + 8 + 4;
+const TABLE_ROW_BYTES: u64 = 8 + 8 + 8 + 4 + 4 + 8;
+/// A table can't claim more entries than this (guards against a corrupt tail).
+const MAX_ENTRIES_PER_SHARD: u64 = 1 << 24;
 
-/// A cache folder for one feature config.
-#[derive(Debug, Clone)]
-pub struct SampleCache {
-    folder: PathBuf,
-    fingerprint: u64,
+/// Where one scene's samples are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EntryLocation {
+    /// Index into [`ShardCache::shard_paths`].
+    pub shard: usize,
+    pub offset: u64,
+    pub length: u64,
+    /// Samples of the scene.
+    pub samples: u32,
+    /// Samples with at least one future step (what training uses).
+    pub samples_with_future: u32,
+    pub checksum: u64,
 }
 
-impl SampleCache {
-    /// `root/<config fingerprint>/`; created on first write.
-    pub fn new(root: &Path, config_fingerprint: u64) -> Self {
-        Self {
-            folder: root.join(format!("{config_fingerprint:016x}")),
-            fingerprint: config_fingerprint,
+/// The shards of one cache folder, indexed by scene key.
+#[derive(Debug, Clone)]
+pub struct ShardCache {
+    folder: PathBuf,
+    key: u64,
+    shards: Vec<PathBuf>,
+    entries: HashMap<u64, EntryLocation>,
+    /// Shards that could not be read (reported once, then ignored).
+    pub unreadable: Vec<(PathBuf, String)>,
+}
+
+impl ShardCache {
+    /// Opens (or prepares) the cache folder `folder` for `key`: reads every shard's
+    /// table, removes temporary files an interrupted build left, and reports shards
+    /// that fail their checks in [`ShardCache::unreadable`] (their scenes are then
+    /// featurized again).
+    pub fn open(folder: &Path, key: u64) -> Result<Self> {
+        let mut cache = Self {
+            folder: folder.to_path_buf(),
+            key,
+            shards: Vec::new(),
+            entries: HashMap::new(),
+            unreadable: Vec::new(),
+        };
+        let listing = match std::fs::read_dir(folder) {
+            Ok(listing) => listing,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(cache),
+            Err(e) => return Err(DataError::io(folder, e)),
+        };
+        let mut shards = Vec::new();
+        for entry in listing.filter_map(|e| e.ok()) {
+            let path = entry.path();
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with(".shard-") && name.contains(".tmp") {
+                let _ = std::fs::remove_file(&path);
+            } else if name.starts_with("shard-") && name.ends_with(".pns") {
+                shards.push(path);
+            }
         }
+        shards.sort();
+        for path in shards {
+            match read_table(&path, key) {
+                Ok(rows) => {
+                    let shard = cache.shards.len();
+                    cache.shards.push(path);
+                    for (scene_key, mut location) in rows {
+                        location.shard = shard;
+                        // Later shards win: they hold the newest featurization.
+                        cache.entries.insert(scene_key, location);
+                    }
+                }
+                Err(message) => cache.unreadable.push((path, message)),
+            }
+        }
+        Ok(cache)
     }
 
     pub fn folder(&self) -> &Path {
         &self.folder
     }
 
-    /// The cache file of a scenario parquet (depends on its path, size and mtime).
-    pub fn entry_path(&self, scenario_parquet: &Path, selection_tag: &str) -> PathBuf {
-        let (size, modified) = std::fs::metadata(scenario_parquet)
-            .map(|m| {
-                let modified = m
-                    .modified()
-                    .ok()
-                    .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-                    .map_or(0, |d| d.as_nanos());
-                (m.len(), modified)
-            })
-            .unwrap_or((0, 0));
-        let key = format!(
-            "{}|{size}|{modified}|{selection_tag}",
-            scenario_parquet.display()
-        );
-        self.folder
-            .join(format!("{:016x}.bin", fnv1a(key.as_bytes())))
+    pub fn shard_paths(&self) -> &[PathBuf] {
+        &self.shards
     }
 
-    /// Reads an entry; `Ok(None)` when absent.
-    pub fn load(&self, entry: &Path) -> Result<Option<Vec<AgentSample>>> {
-        match std::fs::read(entry) {
-            Ok(bytes) => decode_samples(&bytes, self.fingerprint)
-                .map(Some)
-                .map_err(|message| DataError::Cache {
-                    path: entry.to_path_buf(),
-                    message,
-                }),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(DataError::io(entry, e)),
+    /// The entry of a scene, if cached.
+    pub fn get(&self, scene_key: u64) -> Option<EntryLocation> {
+        self.entries.get(&scene_key).copied()
+    }
+
+    /// Number of cached scenes (entries, including ones no scene of the split uses now).
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Reads and decodes one entry; a checksum or decoding failure is an error
+    /// naming the shard.
+    pub fn read(&self, location: &EntryLocation) -> Result<Vec<AgentSample>> {
+        let path = self
+            .shards
+            .get(location.shard)
+            .ok_or_else(|| DataError::Cache {
+                path: self.folder.clone(),
+                message: format!("no shard {}", location.shard),
+            })?;
+        let corrupt = |message: String| DataError::Cache {
+            path: path.clone(),
+            message,
+        };
+        let mut file = File::open(path).map_err(|e| DataError::io(path, e))?;
+        file.seek(SeekFrom::Start(location.offset))
+            .map_err(|e| DataError::io(path, e))?;
+        let length =
+            usize::try_from(location.length).map_err(|_| corrupt("entry too large".into()))?;
+        let mut bytes = Vec::new();
+        bytes
+            .try_reserve_exact(length)
+            .map_err(|_| corrupt(format!("entry of {length} bytes does not fit in memory")))?;
+        file.take(location.length)
+            .read_to_end(&mut bytes)
+            .map_err(|e| DataError::io(path, e))?;
+        if bytes.len() != length {
+            return Err(corrupt(format!(
+                "entry at byte {} is truncated ({} of {length} bytes)",
+                location.offset,
+                bytes.len()
+            )));
+        }
+        if fnv1a(&bytes) != location.checksum {
+            return Err(corrupt(format!(
+                "entry at byte {} fails its checksum",
+                location.offset
+            )));
+        }
+        let samples = decode_entry(&bytes).map_err(corrupt)?;
+        if samples.len() != location.samples as usize {
+            return Err(corrupt(format!(
+                "entry at byte {} holds {} samples, its table says {}",
+                location.offset,
+                samples.len(),
+                location.samples
+            )));
+        }
+        Ok(samples)
+    }
+
+    /// A writer that appends new shards to this folder.
+    pub fn writer(&self, max_shard_bytes: u64) -> Result<ShardWriter> {
+        std::fs::create_dir_all(&self.folder).map_err(|e| DataError::io(&self.folder, e))?;
+        let next = self
+            .shards
+            .iter()
+            .chain(self.unreadable.iter().map(|(p, _)| p))
+            .filter_map(|p| {
+                p.file_name()?
+                    .to_str()?
+                    .strip_prefix("shard-")?
+                    .strip_suffix(".pns")?
+                    .parse::<usize>()
+                    .ok()
+            })
+            .max()
+            .map_or(0, |n| n + 1);
+        Ok(ShardWriter {
+            folder: self.folder.clone(),
+            key: self.key,
+            next_index: next,
+            max_shard_bytes: max_shard_bytes.max(1),
+            open: None,
+        })
+    }
+
+    /// Registers a finished shard (from [`ShardWriter::finish_shard`]).
+    pub fn add_shard(&mut self, finished: FinishedShard) {
+        let shard = self.shards.len();
+        self.shards.push(finished.path);
+        for (scene_key, mut location) in finished.rows {
+            location.shard = shard;
+            self.entries.insert(scene_key, location);
         }
     }
 
-    /// Writes an entry atomically.
-    pub fn store(&self, entry: &Path, samples: &[AgentSample]) -> Result<()> {
-        std::fs::create_dir_all(&self.folder).map_err(|e| DataError::io(&self.folder, e))?;
-        crate::atomic::write_atomic(entry, &encode_samples(samples, self.fingerprint))
-            .map_err(|e| DataError::io(entry, e))
+    /// Total bytes of the shard files.
+    pub fn size_bytes(&self) -> u64 {
+        self.shards
+            .iter()
+            .filter_map(|p| std::fs::metadata(p).ok())
+            .map(|m| m.len())
+            .sum()
+    }
+}
+
+/// A shard written to completion: its path and table.
+#[derive(Debug)]
+pub struct FinishedShard {
+    pub path: PathBuf,
+    pub rows: Vec<(u64, EntryLocation)>,
+}
+
+struct OpenShard {
+    temp: PathBuf,
+    path: PathBuf,
+    out: BufWriter<File>,
+    at: u64,
+    rows: Vec<(u64, EntryLocation)>,
+}
+
+/// Appends entries to shard files of at most `max_shard_bytes` (a shard is closed
+/// after the entry that crosses it).
+pub struct ShardWriter {
+    folder: PathBuf,
+    key: u64,
+    next_index: usize,
+    max_shard_bytes: u64,
+    open: Option<OpenShard>,
+}
+
+impl ShardWriter {
+    /// Adds one scene's samples; returns the shard that this entry completed, if any.
+    pub fn append(
+        &mut self,
+        scene_key: u64,
+        samples: &[AgentSample],
+    ) -> Result<Option<FinishedShard>> {
+        if self.open.is_none() {
+            let name = format!("shard-{:05}.pns", self.next_index);
+            self.next_index += 1;
+            let path = self.folder.join(&name);
+            let temp = self
+                .folder
+                .join(format!(".{name}.tmp{}", std::process::id()));
+            let file = File::create(&temp).map_err(|e| DataError::io(&temp, e))?;
+            let mut out = BufWriter::with_capacity(1 << 20, file);
+            let mut header = Vec::with_capacity(HEADER_BYTES as usize);
+            header.extend_from_slice(SHARD_MAGIC);
+            header.extend_from_slice(&self.key.to_le_bytes());
+            out.write_all(&header)
+                .map_err(|e| DataError::io(&temp, e))?;
+            self.open = Some(OpenShard {
+                temp,
+                path,
+                out,
+                at: HEADER_BYTES,
+                rows: Vec::new(),
+            });
+        }
+        let shard = self.open.as_mut().expect("a shard is open");
+        let bytes = encode_entry(samples);
+        shard
+            .out
+            .write_all(&bytes)
+            .map_err(|e| DataError::io(&shard.temp, e))?;
+        let with_future = samples.iter().filter(|s| s.has_future()).count();
+        shard.rows.push((
+            scene_key,
+            EntryLocation {
+                shard: 0,
+                offset: shard.at,
+                length: bytes.len() as u64,
+                samples: samples.len() as u32,
+                samples_with_future: with_future as u32,
+                checksum: fnv1a(&bytes),
+            },
+        ));
+        shard.at += bytes.len() as u64;
+        if shard.at >= self.max_shard_bytes {
+            return self.finish_shard();
+        }
+        Ok(None)
     }
 
-    /// Total size of the cache folder in bytes.
-    pub fn size_bytes(&self) -> u64 {
-        std::fs::read_dir(&self.folder)
-            .map(|entries| {
-                entries
-                    .filter_map(|e| e.ok()?.metadata().ok())
-                    .map(|m| m.len())
-                    .sum()
-            })
-            .unwrap_or(0)
+    /// Writes the open shard's table, syncs it to disk and renames it into place.
+    pub fn finish_shard(&mut self) -> Result<Option<FinishedShard>> {
+        let Some(mut shard) = self.open.take() else {
+            return Ok(None);
+        };
+        let mut table = Vec::with_capacity(shard.rows.len() * TABLE_ROW_BYTES as usize);
+        for (scene_key, location) in &shard.rows {
+            table.extend_from_slice(&scene_key.to_le_bytes());
+            table.extend_from_slice(&location.offset.to_le_bytes());
+            table.extend_from_slice(&location.length.to_le_bytes());
+            table.extend_from_slice(&location.samples.to_le_bytes());
+            table.extend_from_slice(&location.samples_with_future.to_le_bytes());
+            table.extend_from_slice(&location.checksum.to_le_bytes());
+        }
+        let mut tail = Vec::with_capacity(TAIL_BYTES as usize);
+        tail.extend_from_slice(&(shard.rows.len() as u32).to_le_bytes());
+        tail.extend_from_slice(&shard.at.to_le_bytes());
+        tail.extend_from_slice(&fnv1a(&table).to_le_bytes());
+        tail.extend_from_slice(TAIL_MAGIC);
+        let temp = shard.temp.clone();
+        let written = (|| -> std::io::Result<()> {
+            shard.out.write_all(&table)?;
+            shard.out.write_all(&tail)?;
+            let file = shard.out.into_inner().map_err(|e| e.into_error())?;
+            file.sync_all()
+        })();
+        if let Err(e) = written {
+            let _ = std::fs::remove_file(&temp);
+            return Err(DataError::io(&temp, e));
+        }
+        std::fs::rename(&temp, &shard.path).map_err(|e| DataError::io(&shard.path, e))?;
+        crate::atomic::sync_parent(&shard.path);
+        Ok(Some(FinishedShard {
+            path: shard.path,
+            rows: shard.rows,
+        }))
     }
+}
+
+impl Drop for ShardWriter {
+    fn drop(&mut self) {
+        // An unfinished shard is not a shard: remove its temporary file.
+        if let Some(shard) = self.open.take() {
+            drop(shard.out);
+            let _ = std::fs::remove_file(&shard.temp);
+        }
+    }
+}
+
+fn read_table(path: &Path, key: u64) -> std::result::Result<Vec<(u64, EntryLocation)>, String> {
+    let mut file = File::open(path).map_err(|e| e.to_string())?;
+    let size = file.metadata().map_err(|e| e.to_string())?.len();
+    if size < HEADER_BYTES + TAIL_BYTES {
+        return Err("too short to be a shard".into());
+    }
+    let mut header = [0u8; HEADER_BYTES as usize];
+    file.read_exact(&mut header).map_err(|e| e.to_string())?;
+    if &header[..4] != SHARD_MAGIC {
+        return Err("not a ProphNet cache shard".into());
+    }
+    if u64::from_le_bytes(header[4..12].try_into().expect("8 bytes")) != key {
+        return Err("made with another feature config or featurizer version".into());
+    }
+    let mut tail = [0u8; TAIL_BYTES as usize];
+    file.seek(SeekFrom::Start(size - TAIL_BYTES))
+        .map_err(|e| e.to_string())?;
+    file.read_exact(&mut tail).map_err(|e| e.to_string())?;
+    if &tail[20..24] != TAIL_MAGIC {
+        return Err("no table at the end (an incomplete shard)".into());
+    }
+    let count = u64::from(u32::from_le_bytes(tail[0..4].try_into().expect("4 bytes")));
+    let table_offset = u64::from_le_bytes(tail[4..12].try_into().expect("8 bytes"));
+    let checksum = u64::from_le_bytes(tail[12..20].try_into().expect("8 bytes"));
+    if count > MAX_ENTRIES_PER_SHARD
+        || table_offset < HEADER_BYTES
+        || table_offset + count * TABLE_ROW_BYTES + TAIL_BYTES != size
+    {
+        return Err("its table does not match the file size".into());
+    }
+    let mut table = vec![0u8; (count * TABLE_ROW_BYTES) as usize];
+    file.seek(SeekFrom::Start(table_offset))
+        .map_err(|e| e.to_string())?;
+    file.read_exact(&mut table).map_err(|e| e.to_string())?;
+    if fnv1a(&table) != checksum {
+        return Err("its table fails its checksum".into());
+    }
+    let mut rows = Vec::with_capacity(count as usize);
+    for row in table.chunks_exact(TABLE_ROW_BYTES as usize) {
+        let u64_at = |i: usize| u64::from_le_bytes(row[i..i + 8].try_into().expect("8 bytes"));
+        let u32_at = |i: usize| u32::from_le_bytes(row[i..i + 4].try_into().expect("4 bytes"));
+        let location = EntryLocation {
+            shard: 0,
+            offset: u64_at(8),
+            length: u64_at(16),
+            samples: u32_at(24),
+            samples_with_future: u32_at(28),
+            checksum: u64_at(32),
+        };
+        let end = location.offset.checked_add(location.length);
+        if location.offset < HEADER_BYTES || end.is_none_or(|e| e > table_offset) {
+            return Err("an entry lies outside the shard".into());
+        }
+        rows.push((u64_at(0), location));
+    }
+    Ok(rows)
 }
 
 fn put_u32(out: &mut Vec<u8>, value: usize) {
@@ -104,11 +429,9 @@ fn put_bytes(out: &mut Vec<u8>, values: &[u8]) {
     out.extend_from_slice(values);
 }
 
-/// Serializes samples (meta as JSON, arrays as little-endian f32 / u8).
-pub fn encode_samples(samples: &[AgentSample], fingerprint: u64) -> Vec<u8> {
+/// Serializes one scene's samples (meta as JSON, arrays as little-endian f32 / u8).
+pub fn encode_entry(samples: &[AgentSample]) -> Vec<u8> {
     let mut out = Vec::new();
-    out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&fingerprint.to_le_bytes());
     put_u32(&mut out, samples.len());
     for s in samples {
         let meta = serde_json::to_vec(&s.meta).expect("meta serializes");
@@ -160,26 +483,16 @@ impl Reader<'_> {
     }
 }
 
-/// Inverse of [`encode_samples`]; checks the magic and the config fingerprint.
-pub fn decode_samples(
-    bytes: &[u8],
-    fingerprint: u64,
-) -> std::result::Result<Vec<AgentSample>, String> {
+/// Inverse of [`encode_entry`]. Checks the lengths of every array against each other
+/// (a sample that decodes is one that batching accepts).
+pub fn decode_entry(bytes: &[u8]) -> std::result::Result<Vec<AgentSample>, String> {
     let mut r = Reader { bytes, at: 0 };
-    if r.take(4)? != MAGIC {
-        return Err("not a ProphNet cache entry".into());
-    }
-    let stored = r.take(8)?;
-    let stored = u64::from_le_bytes(stored.try_into().map_err(|_| "bad header")?);
-    if stored != fingerprint {
-        return Err("made with another feature config".into());
-    }
     let count = r.u32()?;
     let mut samples = Vec::with_capacity(count.min(1024));
     for _ in 0..count {
         let meta: SampleMeta =
             serde_json::from_slice(&r.bytes()?).map_err(|e| format!("bad sample meta: {e}"))?;
-        samples.push(AgentSample {
+        let sample = AgentSample {
             meta,
             history: r.f32s()?,
             history_mask: r.bytes()?,
@@ -194,7 +507,9 @@ pub fn decode_samples(
             polyline_points: r.f32s()?,
             future: r.f32s()?,
             future_mask: r.bytes()?,
-        });
+        };
+        sample.check_consistent()?;
+        samples.push(sample);
     }
     if r.at != bytes.len() {
         return Err("trailing bytes after the last sample".into());

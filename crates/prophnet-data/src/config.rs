@@ -18,9 +18,10 @@ pub const NUM_OBJECT_TYPES: usize = 10;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct FeatureConfig {
-    /// History length T (timesteps 0..T-1; t0 = T-1).
+    /// History length T: the last T timesteps up to the scenario's current step t0
+    /// (its last observed timestep, 49 in AV2), i.e. t0−T+1..=t0.
     pub history_steps: usize,
-    /// Prediction horizon H (timesteps T..T+H-1).
+    /// Prediction horizon H (timesteps t0+1..=t0+H).
     pub future_steps: usize,
     /// Maximum number of neighbours B_max.
     pub max_neighbors: usize,
@@ -55,10 +56,6 @@ impl Default for FeatureConfig {
 }
 
 impl FeatureConfig {
-    /// Index of the current step t0 in the scenario's timesteps.
-    pub fn t0(&self) -> usize {
-        self.history_steps - 1
-    }
     /// Width of a segment feature vector (7, or 9 with sin/cos of α).
     pub fn segment_features(&self) -> usize {
         if self.segment_sincos {

@@ -1,39 +1,112 @@
-//! A dataset over an AV2 split folder (thousands of scenario folders): an index of
-//! scene files, parallel featurization with rayon, and the on-disk sample cache.
+//! A dataset over an AV2 split folder (up to the full dataset's ≈200,000 scenes): an
+//! index of scene files, parallel featurization with rayon streamed into the sharded
+//! sample cache, and reads of single scenes. Nothing here holds the samples of the
+//! whole split: memory stays flat as the split grows.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 
-use crate::cache::SampleCache;
-use crate::config::FeatureConfig;
-use crate::error::Result;
-use crate::features::{featurize_scenario, AgentSample, TargetSelection};
+use crate::cache::ShardCache;
+use crate::config::{fnv1a, FeatureConfig};
+use crate::error::{DataError, Result};
+use crate::features::{featurize_scenario, AgentSample, TargetSelection, FEATURIZER_VERSION};
 use crate::map::ArgoverseMap;
 use crate::parquet_io::{load_scenario_parquet, scenario_files, SceneFiles};
+
+/// Scenes featurized together (in parallel) while building the cache: bounds the
+/// samples held in memory at once.
+pub const BUILD_CHUNK_SCENES: usize = 256;
+/// Shards are closed once they pass this size.
+pub const SHARD_BYTES: u64 = 256 << 20;
 
 /// An indexed split folder.
 #[derive(Debug, Clone)]
 pub struct SplitDataset {
     pub root: PathBuf,
-    pub scenes: Vec<SceneFiles>,
+    scenes: Vec<SceneFiles>,
+    /// Per scene: a hash of its parquet's and map's paths, sizes and mtimes.
+    scene_keys: Vec<u64>,
     pub config: FeatureConfig,
     pub selection: TargetSelection,
-    cache: Option<SampleCache>,
+    cache: Option<ShardCache>,
 }
 
-/// What a load did, for throughput reports.
+/// What a cache build did, for throughput reports.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct LoadStats {
     pub scenes: usize,
+    /// Samples of the split (all targets) and those with a future (trainable).
     pub samples: usize,
+    pub samples_with_future: usize,
+    /// Scenes found in the cache (not featurized again).
     pub cache_hits: usize,
     pub seconds: f64,
 }
 
+fn file_stamp(root: &Path, path: &Path) -> String {
+    let (size, modified) = std::fs::metadata(path)
+        .map(|m| {
+            let modified = m
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map_or(0, |d| d.as_nanos());
+            (m.len(), modified)
+        })
+        .unwrap_or((0, 0));
+    let relative = path.strip_prefix(root).unwrap_or(path);
+    format!("{}|{size}|{modified}", relative.display())
+}
+
+/// The cache key of a scene: both of its files (path below the split root, size,
+/// modification time), so a changed map invalidates it too.
+pub fn scene_key(split_root: &Path, files: &SceneFiles) -> u64 {
+    fnv1a(
+        format!(
+            "{}#{}",
+            file_stamp(split_root, &files.parquet),
+            file_stamp(split_root, &files.map)
+        )
+        .as_bytes(),
+    )
+}
+
+/// The cache folder of a split under `cache_root`: keyed by the feature config, the
+/// target selection, the featurizer version and the split folder itself.
+pub fn cache_folder(
+    cache_root: &Path,
+    split_root: &Path,
+    config: &FeatureConfig,
+    selection: &TargetSelection,
+) -> (PathBuf, u64) {
+    let key = fnv1a(
+        format!(
+            "{}|{selection:?}|v{FEATURIZER_VERSION}",
+            serde_json::to_string(config).unwrap_or_default()
+        )
+        .as_bytes(),
+    );
+    let canonical = split_root
+        .canonicalize()
+        .unwrap_or_else(|_| split_root.to_path_buf());
+    let name = canonical
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "split".into());
+    let root_hash = fnv1a(canonical.to_string_lossy().as_bytes()) as u32;
+    (
+        cache_root
+            .join(format!("{key:016x}"))
+            .join(format!("{name}-{root_hash:08x}")),
+        key,
+    )
+}
+
 impl SplitDataset {
-    /// Indexes `root` (a split folder, a scenario folder or a parquet file).
+    /// Indexes `root` (a split folder, a scenario folder or a parquet file) and, with
+    /// a `cache_root`, opens the split's cache there (reading only its shard tables).
     pub fn open(
         root: &Path,
         config: FeatureConfig,
@@ -41,16 +114,25 @@ impl SplitDataset {
         cache_root: Option<&Path>,
     ) -> Result<Self> {
         let scenes = scenario_files(root)?;
-        let tag = format!("{selection:?}");
-        let cache = cache_root.map(|r| {
-            SampleCache::new(
-                r,
-                config.fingerprint() ^ crate::config::fnv1a(tag.as_bytes()),
-            )
-        });
+        let scene_keys = scenes.iter().map(|files| scene_key(root, files)).collect();
+        let cache = match cache_root {
+            Some(cache_root) => {
+                let (folder, key) = cache_folder(cache_root, root, &config, &selection);
+                let cache = ShardCache::open(&folder, key)?;
+                for (path, message) in &cache.unreadable {
+                    eprintln!(
+                        "warning: cache shard {} is unreadable ({message}); its scenes will be featurized again",
+                        path.display()
+                    );
+                }
+                Some(cache)
+            }
+            None => None,
+        };
         Ok(Self {
             root: root.to_path_buf(),
             scenes,
+            scene_keys,
             config,
             selection,
             cache,
@@ -65,22 +147,57 @@ impl SplitDataset {
         self.scenes.is_empty()
     }
 
-    pub fn cache(&self) -> Option<&SampleCache> {
+    pub fn scenes(&self) -> &[SceneFiles] {
+        &self.scenes
+    }
+
+    /// Keeps the first `count` scenes (e.g. a validation subset).
+    pub fn truncate(&mut self, count: usize) {
+        self.scenes.truncate(count);
+        self.scene_keys.truncate(count);
+    }
+
+    pub fn cache(&self) -> Option<&ShardCache> {
         self.cache.as_ref()
     }
 
-    /// Featurizes (or reads from the cache) one scene.
+    /// Scenes of the split that the cache holds.
+    pub fn cached_scenes(&self) -> usize {
+        self.cache.as_ref().map_or(0, |cache| {
+            self.scene_keys
+                .iter()
+                .filter(|k| cache.get(**k).is_some())
+                .count()
+        })
+    }
+
+    /// Sample counts from the cache (all, with a future) when every scene is cached.
+    pub fn cached_sample_counts(&self) -> Option<(usize, usize)> {
+        let cache = self.cache.as_ref()?;
+        let mut counts = (0, 0);
+        for key in &self.scene_keys {
+            let entry = cache.get(*key)?;
+            counts.0 += entry.samples as usize;
+            counts.1 += entry.samples_with_future as usize;
+        }
+        Some(counts)
+    }
+
+    /// The samples of one scene: from the cache when it holds them (a corrupt entry is
+    /// reported and the scene featurized again), else featurized now. The flag says
+    /// whether they came from the cache.
     pub fn load_scene(&self, index: usize) -> Result<(Vec<AgentSample>, bool)> {
         let files = &self.scenes[index];
-        let tag = format!("{:?}", self.selection);
         if let Some(cache) = &self.cache {
-            let entry = cache.entry_path(&files.parquet, &tag);
-            if let Some(samples) = cache.load(&entry)? {
-                return Ok((samples, true));
+            if let Some(entry) = cache.get(self.scene_keys[index]) {
+                match cache.read(&entry) {
+                    Ok(samples) => return Ok((samples, true)),
+                    Err(e) => eprintln!(
+                        "warning: {e}; featurizing {} again",
+                        files.parquet.display()
+                    ),
+                }
             }
-            let samples = featurize_files(files, &self.selection, &self.config)?;
-            cache.store(&entry, &samples)?;
-            return Ok((samples, false));
         }
         Ok((
             featurize_files(files, &self.selection, &self.config)?,
@@ -88,38 +205,87 @@ impl SplitDataset {
         ))
     }
 
-    /// Loads every scene in parallel; `progress` is called with the number of scenes
-    /// done so far (from worker threads). Samples keep the scene order.
-    pub fn load_all(
-        &self,
-        progress: &(dyn Fn(usize) + Sync),
-    ) -> Result<(Vec<AgentSample>, LoadStats)> {
+    /// Featurizes every scene the cache lacks, in parallel chunks of
+    /// [`BUILD_CHUNK_SCENES`], and appends them to new shards as it goes: memory holds
+    /// one chunk, and an interrupted build keeps every finished shard (the next call
+    /// resumes from there). `progress` gets the number of scenes done so far. Without
+    /// a cache this only counts the scenes.
+    pub fn build_cache(&mut self, progress: &(dyn Fn(usize) + Sync)) -> Result<LoadStats> {
         let start = std::time::Instant::now();
-        let done = AtomicUsize::new(0);
-        let hits = AtomicUsize::new(0);
-        let per_scene: Vec<Vec<AgentSample>> = (0..self.scenes.len())
-            .into_par_iter()
-            .map(|i| {
-                let (samples, hit) = self.load_scene(i)?;
-                if hit {
-                    hits.fetch_add(1, Ordering::Relaxed);
-                }
-                progress(done.fetch_add(1, Ordering::Relaxed) + 1);
-                Ok(samples)
-            })
-            .collect::<Result<_>>()?;
-        let samples: Vec<AgentSample> = per_scene.into_iter().flatten().collect();
-        let stats = LoadStats {
-            scenes: self.scenes.len(),
-            samples: samples.len(),
-            cache_hits: hits.load(Ordering::Relaxed),
-            seconds: start.elapsed().as_secs_f64(),
+        let Some(cache) = self.cache.as_mut() else {
+            return Ok(LoadStats {
+                scenes: self.scenes.len(),
+                seconds: start.elapsed().as_secs_f64(),
+                ..LoadStats::default()
+            });
         };
-        Ok((samples, stats))
+        let missing: Vec<usize> = (0..self.scenes.len())
+            .filter(|&i| cache.get(self.scene_keys[i]).is_none())
+            .collect();
+        let hits = self.scenes.len() - missing.len();
+        progress(hits);
+        let done = AtomicUsize::new(hits);
+        let mut writer = cache.writer(SHARD_BYTES)?;
+        for chunk in missing.chunks(BUILD_CHUNK_SCENES) {
+            let featurized: Vec<Vec<AgentSample>> = chunk
+                .par_iter()
+                .map(|&i| {
+                    let samples = featurize_files(&self.scenes[i], &self.selection, &self.config);
+                    progress(done.fetch_add(1, Ordering::Relaxed) + 1);
+                    samples
+                })
+                .collect::<Result<_>>()?;
+            for (&i, samples) in chunk.iter().zip(&featurized) {
+                if let Some(finished) = writer.append(self.scene_keys[i], samples)? {
+                    cache.add_shard(finished);
+                }
+            }
+        }
+        if let Some(finished) = writer.finish_shard()? {
+            cache.add_shard(finished);
+        }
+        let (samples, samples_with_future) = self.cached_sample_counts().unwrap_or((0, 0));
+        Ok(LoadStats {
+            scenes: self.scenes.len(),
+            samples,
+            samples_with_future,
+            cache_hits: hits,
+            seconds: start.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Visits the samples of every scene in order, `chunk` scenes at a time (read in
+    /// parallel); memory holds one chunk. Stops at the first error of `visit`.
+    pub fn for_each_chunk<E: From<DataError>>(
+        &self,
+        chunk: usize,
+        visit: &mut dyn FnMut(&[usize], Vec<Vec<AgentSample>>) -> std::result::Result<(), E>,
+    ) -> std::result::Result<(), E> {
+        let indices: Vec<usize> = (0..self.scenes.len()).collect();
+        for part in indices.chunks(chunk.max(1)) {
+            let loaded: Vec<Vec<AgentSample>> = part
+                .par_iter()
+                .map(|&i| self.load_scene(i).map(|(samples, _)| samples))
+                .collect::<Result<_>>()?;
+            visit(part, loaded)?;
+        }
+        Ok(())
+    }
+
+    /// Every sample of the split in scene order, held in memory at once: for small
+    /// splits only (tests, a handful of scenes); large splits go through
+    /// [`SplitDataset::build_cache`] and [`SplitDataset::for_each_chunk`].
+    pub fn load_all(&self) -> Result<Vec<AgentSample>> {
+        let mut all = Vec::new();
+        self.for_each_chunk::<DataError>(BUILD_CHUNK_SCENES, &mut |_, loaded| {
+            all.extend(loaded.into_iter().flatten());
+            Ok(())
+        })?;
+        Ok(all)
     }
 }
 
-/// Loads and featurizes one scene's files.
+/// Loads and featurizes one scene's files; errors name the scenario file once.
 pub fn featurize_files(
     files: &SceneFiles,
     selection: &TargetSelection,
@@ -128,7 +294,7 @@ pub fn featurize_files(
     let scenario = load_scenario_parquet(&files.parquet)?;
     let map = ArgoverseMap::from_json_file(&files.map)?;
     featurize_scenario(&scenario, &map, selection, config).map_err(|e| match e {
-        crate::DataError::Other(message) => crate::DataError::InvalidScenario {
+        DataError::Other(message) => DataError::InvalidScenario {
             path: files.parquet.clone(),
             message,
         },

@@ -23,8 +23,8 @@ pub enum DataError {
     MapJson { path: PathBuf, message: String },
     #[error("{path}: {message}")]
     InvalidScenario { path: PathBuf, message: String },
-    #[error("{path}: no map file `log_map_archive_*.json` beside the scenario")]
-    MissingMap { path: PathBuf },
+    #[error("{path}: its map {map} does not exist (a scene's map is the `log_map_archive_<id>.json` of its own id)")]
+    MissingMap { path: PathBuf, map: PathBuf },
     #[error("{path}: no scenario parquet (`scenario_*.parquet`) found")]
     NoScenario { path: PathBuf },
     #[error("{path}: cache file is invalid: {message}")]

@@ -11,6 +11,10 @@ use crate::geometry::{
 use crate::map::{lane_type_index, mark_type_index, ArgoverseMap, MapPoint};
 use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track};
 
+/// Version of the featurization code: part of every cache key, so that samples
+/// cached by older code are never read. Bump it whenever featurization changes.
+pub const FEATURIZER_VERSION: u32 = 2;
+
 /// Polyline kinds (embedding indices).
 pub const KIND_CENTERLINE: u8 = 0;
 pub const KIND_LEFT_BOUNDARY: u8 = 1;
@@ -97,6 +101,42 @@ impl AgentSample {
     }
     pub fn num_polylines(&self) -> usize {
         self.polyline_kinds.len()
+    }
+    /// Checks that the arrays agree with each other (T from the history mask, n
+    /// neighbours, l polylines, H from the future mask); batching checks them against
+    /// the feature config on top.
+    pub fn check_consistent(&self) -> std::result::Result<(), String> {
+        let t = self.history_mask.len();
+        let n = self.num_neighbors();
+        let l = self.num_polylines();
+        let checks = [
+            (self.history.len() == t * AGENT_FEATURES, "history"),
+            (self.neighbors.len() == n * t * AGENT_FEATURES, "neighbors"),
+            (self.neighbor_mask.len() == n * t, "neighbor_mask"),
+            (
+                self.polyline_lane_types.len() == l
+                    && self.polyline_marks.len() == l
+                    && self.polyline_intersections.len() == l,
+                "polyline attributes",
+            ),
+            (
+                if l == 0 {
+                    self.polylines.is_empty() && self.polyline_points.is_empty()
+                } else {
+                    self.polylines.len().is_multiple_of(l)
+                        && self.polyline_points.len().is_multiple_of(l)
+                },
+                "polylines",
+            ),
+            (self.future.len() == self.future_mask.len() * 2, "future"),
+        ];
+        match checks.iter().find(|(ok, _)| !ok) {
+            Some((_, what)) => Err(format!(
+                "sample {}/{}: `{what}` has the wrong length",
+                self.meta.scenario_id, self.meta.track_id
+            )),
+            None => Ok(()),
+        }
     }
     /// Whether the sample carries any ground-truth future.
     pub fn has_future(&self) -> bool {
@@ -245,14 +285,42 @@ fn agent_states(
     }
 }
 
-/// Featurizes one target track of a scenario.
+/// The current step t0 of a scenario (its last observed timestep: 49 in AV2), checked
+/// against the config: the data must hold T history steps up to t0 and span H steps
+/// after it (the test split spans them without holding them).
+pub fn current_step(scenario: &Scenario, config: &FeatureConfig) -> Result<usize> {
+    let id = &scenario.scenario_id;
+    let t0 = scenario.current_step().ok_or_else(|| {
+        DataError::Other(format!(
+            "scenario {id}: no row is observed, so it has no current step"
+        ))
+    })?;
+    let t = config.history_steps;
+    if t0 + 1 < t {
+        return Err(DataError::Other(format!(
+            "scenario {id}: the model needs T = {t} history steps but the data has {} (timesteps 0..={t0}, t0 = {t0})",
+            t0 + 1
+        )));
+    }
+    let capacity = scenario.future_capacity(t0);
+    if capacity < config.future_steps {
+        return Err(DataError::Other(format!(
+            "scenario {id}: the model predicts H = {} steps but the data spans {capacity} steps after t0 = {t0}",
+            config.future_steps
+        )));
+    }
+    Ok(t0)
+}
+
+/// Featurizes one target track of a scenario: the history is the last T steps up to
+/// the scenario's t0, the future the H steps after it.
 pub fn featurize_target(
     scenario: &Scenario,
     map: &ArgoverseMap,
     target: &Track,
     config: &FeatureConfig,
 ) -> Result<AgentSample> {
-    let t0 = config.t0();
+    let t0 = current_step(scenario, config)?;
     let current = target.state_at(t0).ok_or_else(|| {
         DataError::Other(format!(
             "scenario {}: target track {} is not observed at t0 (timestep {t0})",
@@ -261,10 +329,17 @@ pub fn featurize_target(
     })?;
     let frame = AgentFrame::new(current.position, current.heading);
     let steps = config.history_steps;
+    let history_steps = t0 + 1 - steps..t0 + 1;
 
     let mut history = Vec::with_capacity(steps * AGENT_FEATURES);
     let mut history_mask = Vec::with_capacity(steps);
-    agent_states(target, &frame, 0..steps, &mut history, &mut history_mask);
+    agent_states(
+        target,
+        &frame,
+        history_steps.clone(),
+        &mut history,
+        &mut history_mask,
+    );
 
     // Neighbours: observed at t0, within R_agent, nearest first.
     let mut candidates: Vec<(f64, &Track)> = scenario
@@ -287,7 +362,13 @@ pub fn featurize_target(
     let mut neighbor_mask = Vec::with_capacity(candidates.len() * steps);
     let mut neighbor_types = Vec::with_capacity(candidates.len());
     for (_, track) in &candidates {
-        agent_states(track, &frame, 0..steps, &mut neighbors, &mut neighbor_mask);
+        agent_states(
+            track,
+            &frame,
+            history_steps.clone(),
+            &mut neighbors,
+            &mut neighbor_mask,
+        );
         neighbor_types.push(track.object_type.index() as u8);
     }
 
@@ -333,7 +414,7 @@ pub fn featurize_target(
     agent_states(
         target,
         &frame,
-        steps..steps + config.future_steps,
+        t0 + 1..t0 + 1 + config.future_steps,
         &mut future_states,
         &mut future_mask,
     );
@@ -375,7 +456,7 @@ pub fn featurize_scenario(
     selection: &TargetSelection,
     config: &FeatureConfig,
 ) -> Result<Vec<AgentSample>> {
-    let t0 = config.t0();
+    let t0 = current_step(scenario, config)?;
     let find = |id: &str| {
         scenario.track(id).ok_or_else(|| {
             DataError::Other(format!(

@@ -14,6 +14,7 @@ pub mod error;
 pub mod features;
 pub mod geometry;
 pub mod map;
+pub mod real_data;
 pub mod scenario;
 
 #[cfg(feature = "parquet")]

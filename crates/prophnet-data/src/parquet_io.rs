@@ -5,7 +5,13 @@ use std::collections::HashMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
+use arrow::array::{ArrayRef, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow::datatypes::{DataType as ArrowType, Field, Schema};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
 use polars::prelude::*;
+use std::sync::Arc;
 
 use crate::atomic::temp_path;
 use crate::error::{DataError, Result};
@@ -19,42 +25,66 @@ pub struct SceneFiles {
     pub map: PathBuf,
 }
 
+/// `scenario_<id>.parquet` → `<id>`.
+fn scenario_id_of(parquet: &Path) -> Option<&str> {
+    parquet
+        .file_name()?
+        .to_str()?
+        .strip_prefix("scenario_")?
+        .strip_suffix(".parquet")
+        .filter(|id| !id.is_empty())
+}
+
 impl SceneFiles {
-    /// Accepts a scenario folder or the scenario parquet path; the map is the
-    /// `log_map_archive_*.json` in the same folder.
+    /// The files of the scenario stored as `parquet`: its map is the
+    /// `log_map_archive_<id>.json` of the same id in the same folder, and no other.
+    pub fn for_parquet(parquet: &Path) -> Result<Self> {
+        let id = scenario_id_of(parquet).ok_or_else(|| {
+            DataError::invalid(
+                parquet,
+                "a scenario file is named `scenario_<id>.parquet` (its map is `log_map_archive_<id>.json`)",
+            )
+        })?;
+        let map = parquet.with_file_name(format!("log_map_archive_{id}.json"));
+        if !map.is_file() {
+            return Err(DataError::MissingMap {
+                path: parquet.to_path_buf(),
+                map,
+            });
+        }
+        Ok(Self {
+            parquet: parquet.to_path_buf(),
+            map,
+        })
+    }
+
+    /// Accepts a scenario folder (holding exactly one `scenario_<id>.parquet`) or a
+    /// scenario parquet path; the map is the one with the scenario's own id.
     pub fn locate(path: &Path) -> Result<Self> {
         let metadata = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?;
-        let (folder, parquet) = if metadata.is_dir() {
-            let parquet =
-                find_in(path, "scenario_", ".parquet")?.ok_or_else(|| DataError::NoScenario {
-                    path: path.to_path_buf(),
-                })?;
-            (path.to_path_buf(), parquet)
-        } else {
-            let folder = path.parent().map(Path::to_path_buf).unwrap_or_default();
-            (folder, path.to_path_buf())
-        };
-        // Prefer the map named after the scenario id, else any map in the folder.
-        let stem = parquet
-            .file_name()
-            .and_then(|n| n.to_str())
-            .and_then(|n| n.strip_prefix("scenario_"))
-            .and_then(|n| n.strip_suffix(".parquet"))
-            .map(str::to_owned);
-        let named = stem.map(|id| folder.join(format!("log_map_archive_{id}.json")));
-        let map = match named {
-            Some(candidate) if candidate.is_file() => candidate,
-            _ => find_in(&folder, "log_map_archive_", ".json")?.ok_or_else(|| {
-                DataError::MissingMap {
-                    path: parquet.clone(),
-                }
-            })?,
-        };
-        Ok(Self { parquet, map })
+        if !metadata.is_dir() {
+            return Self::for_parquet(path);
+        }
+        let parquets = scenario_parquets_in(path)?;
+        match parquets.as_slice() {
+            [] => Err(DataError::NoScenario {
+                path: path.to_path_buf(),
+            }),
+            [one] => Self::for_parquet(one),
+            several => Err(DataError::invalid(
+                path,
+                format!(
+                    "the folder holds {} scenario files (e.g. {}); pass one of them, or read the folder as a split",
+                    several.len(),
+                    several[0].display()
+                ),
+            )),
+        }
     }
 }
 
-fn find_in(folder: &Path, prefix: &str, suffix: &str) -> Result<Option<PathBuf>> {
+/// The `scenario_*.parquet` files directly in `folder`, sorted.
+fn scenario_parquets_in(folder: &Path) -> Result<Vec<PathBuf>> {
     let folder_for_read = if folder.as_os_str().is_empty() {
         Path::new(".")
     } else {
@@ -63,23 +93,29 @@ fn find_in(folder: &Path, prefix: &str, suffix: &str) -> Result<Option<PathBuf>>
     let mut found: Vec<PathBuf> = std::fs::read_dir(folder_for_read)
         .map_err(|e| DataError::io(folder, e))?
         .filter_map(|entry| entry.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with(prefix) && n.ends_with(suffix))
-        })
+        .filter(|p| p.is_file() && scenario_id_of(p).is_some())
         .collect();
     found.sort();
-    Ok(found.into_iter().next())
+    Ok(found)
 }
 
-/// All scenario folders under a split folder (sorted), i.e. every sub-folder that
-/// holds a `scenario_*.parquet`. A path that is itself a scenario (folder or
-/// parquet) gives just that scenario.
+/// Every scene under `root`, sorted by path:
+/// - a scenario parquet: that scene;
+/// - a folder that directly holds `scenario_<id>.parquet` files: each of them is a
+///   scene (several in one folder are several scenes, never one);
+/// - a split folder (the AV2 layout `<split>/<id>/scenario_<id>.parquet`): the
+///   scenes of its sub-folders; sub-folders without a scenario file are passed over.
+///
+/// Each scene's map is `log_map_archive_<id>.json` beside its parquet, found by its
+/// own id; a missing map is an error naming both files.
 pub fn scenario_files(root: &Path) -> Result<Vec<SceneFiles>> {
     let metadata = std::fs::metadata(root).map_err(|e| DataError::io(root, e))?;
-    if metadata.is_file() || find_in(root, "scenario_", ".parquet")?.is_some() {
-        return Ok(vec![SceneFiles::locate(root)?]);
+    if metadata.is_file() {
+        return Ok(vec![SceneFiles::for_parquet(root)?]);
+    }
+    let direct = scenario_parquets_in(root)?;
+    if !direct.is_empty() {
+        return direct.iter().map(|p| SceneFiles::for_parquet(p)).collect();
     }
     let mut folders: Vec<PathBuf> = std::fs::read_dir(root)
         .map_err(|e| DataError::io(root, e))?
@@ -89,8 +125,18 @@ pub fn scenario_files(root: &Path) -> Result<Vec<SceneFiles>> {
     folders.sort();
     let mut scenes = Vec::with_capacity(folders.len());
     for folder in folders {
-        if find_in(&folder, "scenario_", ".parquet")?.is_some() {
-            scenes.push(SceneFiles::locate(&folder)?);
+        // The AV2 layout names the folder after the scenario: one stat, no listing.
+        let named = folder
+            .file_name()
+            .and_then(|n| n.to_str())
+            .map(|id| folder.join(format!("scenario_{id}.parquet")));
+        match named {
+            Some(parquet) if parquet.is_file() => scenes.push(SceneFiles::for_parquet(&parquet)?),
+            _ => {
+                for parquet in scenario_parquets_in(&folder)? {
+                    scenes.push(SceneFiles::for_parquet(&parquet)?);
+                }
+            }
         }
     }
     if scenes.is_empty() {
@@ -109,6 +155,52 @@ pub fn load_scene(path: &Path) -> Result<(Scenario, ArgoverseMap)> {
     Ok((scenario, map))
 }
 
+/// The columns of the dataset's own scenario files, in their order. The reader
+/// requires [`REQUIRED_COLUMNS`] and reads the rest when present; any other column
+/// (the av2-api test file's `map_id`, `slice_id`, ...) is read if known, else ignored.
+pub const AV2_COLUMNS: [&str; 16] = [
+    "observed",
+    "track_id",
+    "object_type",
+    "object_category",
+    "timestep",
+    "position_x",
+    "position_y",
+    "heading",
+    "velocity_x",
+    "velocity_y",
+    "scenario_id",
+    "start_timestamp",
+    "end_timestamp",
+    "num_timestamps",
+    "focal_track_id",
+    "city",
+];
+
+/// The columns the featurizer and the submission need; a file without one of them is
+/// rejected with an error naming the column.
+pub const REQUIRED_COLUMNS: [&str; 12] = [
+    "observed",
+    "track_id",
+    "object_type",
+    "object_category",
+    "timestep",
+    "position_x",
+    "position_y",
+    "heading",
+    "velocity_x",
+    "velocity_y",
+    "scenario_id",
+    "focal_track_id",
+];
+
+/// Optional columns written by other tools (the av2-api unit-test file).
+const EXTRA_COLUMNS: [&str; 2] = ["map_id", "slice_id"];
+
+/// The largest timestep of an AV2 scenario (110 steps at 10 Hz); AV2 files with a
+/// larger one are rejected.
+pub const MAX_TIMESTEP: i64 = 109;
+
 fn column<'a>(df: &'a DataFrame, path: &Path, name: &str) -> Result<&'a Column> {
     df.column(name).map_err(|_| DataError::Column {
         path: path.to_path_buf(),
@@ -125,22 +217,40 @@ fn dtype_error(path: &Path, name: &str, expected: &str, column: &Column) -> Data
     }
 }
 
+/// Float or integer columns (timestamps are float in the dataset, int elsewhere).
 fn f64_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<f64>>> {
     let col = column(df, path, name)?;
-    let cast = match col.dtype() {
-        DataType::Float64 | DataType::Float32 => col
-            .cast(&DataType::Float64)
-            .map_err(|_| dtype_error(path, name, "a float", col))?,
-        _ => return Err(dtype_error(path, name, "a float", col)),
-    };
+    if !(col.dtype().is_float() || col.dtype().is_integer()) {
+        return Err(dtype_error(path, name, "a number", col));
+    }
+    let cast = col
+        .cast(&DataType::Float64)
+        .map_err(|_| dtype_error(path, name, "a number", col))?;
     let values = cast
         .f64()
-        .map_err(|_| dtype_error(path, name, "a float", col))?;
+        .map_err(|_| dtype_error(path, name, "a number", col))?;
     Ok(values.iter().collect())
 }
 
+/// Integer columns; floats are accepted when every value is a whole number.
 fn i64_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<i64>>> {
     let col = column(df, path, name)?;
+    if col.dtype().is_float() {
+        let values = f64_values(df, path, name)?;
+        return values
+            .into_iter()
+            .enumerate()
+            .map(|(row, v)| match v {
+                Some(x) if x.fract() == 0.0 && x.abs() < 9.0e15 => Ok(Some(x as i64)),
+                Some(x) => Err(DataError::Column {
+                    path: path.to_path_buf(),
+                    column: name.to_string(),
+                    message: format!("expected a whole number, found {x} in row {row}"),
+                }),
+                None => Ok(None),
+            })
+            .collect();
+    }
     if !col.dtype().is_integer() {
         return Err(dtype_error(path, name, "an integer", col));
     }
@@ -153,9 +263,24 @@ fn i64_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<i64>
     Ok(values.iter().collect())
 }
 
+/// String columns in any encoding a writer produces (string, large string, string
+/// view, dictionary of strings).
 fn str_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<String>>> {
     let col = column(df, path, name)?;
-    let values = col
+    let cast;
+    let strings = match col.dtype() {
+        DataType::String => col,
+        other if other.is_numeric() || other.is_bool() => {
+            return Err(dtype_error(path, name, "a string", col))
+        }
+        _ => {
+            cast = col
+                .cast(&DataType::String)
+                .map_err(|_| dtype_error(path, name, "a string", col))?;
+            &cast
+        }
+    };
+    let values = strings
         .str()
         .map_err(|_| dtype_error(path, name, "a string", col))?;
     Ok(values.iter().map(|v| v.map(str::to_owned)).collect())
@@ -163,6 +288,11 @@ fn str_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<Stri
 
 fn bool_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<bool>>> {
     let col = column(df, path, name)?;
+    if col.dtype().is_integer() {
+        // Some writers store flags as 0/1 integers.
+        let values = i64_values(df, path, name)?;
+        return Ok(values.into_iter().map(|v| v.map(|x| x != 0)).collect());
+    }
     let values = col
         .bool()
         .map_err(|_| dtype_error(path, name, "a bool", col))?;
@@ -177,7 +307,22 @@ fn required<T>(value: Option<T>, path: &Path, name: &str, row: usize) -> Result<
     })
 }
 
-/// Reads one AV2 scenario parquet file into a typed [`Scenario`].
+/// The first non-null value of an optional column (`None` when the column is absent).
+fn first_present<T: Clone>(
+    df: &DataFrame,
+    name: &str,
+    read: impl Fn() -> Result<Vec<Option<T>>>,
+) -> Result<Option<T>> {
+    if df.column(name).is_err() {
+        return Ok(None);
+    }
+    Ok(read()?.into_iter().flatten().next())
+}
+
+/// Reads one AV2 scenario parquet file into a typed [`Scenario`], as av2's
+/// `load_argoverse_scenario_parquet` does: the columns in [`REQUIRED_COLUMNS`] must
+/// be there; timestamps, `num_timestamps`, `city`, `map_id` and `slice_id` are read
+/// when present; other columns are not read at all.
 pub fn load_scenario_parquet(path: &Path) -> Result<Scenario> {
     let file = File::open(path).map_err(|e| DataError::io(path, e))?;
     let length = file.metadata().map_err(|e| DataError::io(path, e))?.len();
@@ -190,8 +335,16 @@ pub fn load_scenario_parquet(path: &Path) -> Result<Scenario> {
     // polars can panic on some malformed files; a panic here must become an error.
     // Parallelism is per scene (rayon) upstream; polars' own pool nested inside it
     // only adds stack depth, so read each file on the calling thread.
-    let read = std::panic::catch_unwind(move || {
-        ParquetReader::new(file)
+    let read = std::panic::catch_unwind(move || -> PolarsResult<DataFrame> {
+        let mut reader = ParquetReader::new(file);
+        let schema = reader.schema()?;
+        let known: Vec<String> = schema
+            .iter_names()
+            .map(|n| n.to_string())
+            .filter(|n| AV2_COLUMNS.contains(&n.as_str()) || EXTRA_COLUMNS.contains(&n.as_str()))
+            .collect();
+        reader
+            .with_columns(Some(known))
             .read_parallel(ParallelStrategy::None)
             .finish()
     });
@@ -214,6 +367,9 @@ pub fn load_scenario_parquet(path: &Path) -> Result<Scenario> {
 }
 
 fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
+    for name in REQUIRED_COLUMNS {
+        column(df, path, name)?;
+    }
     if df.height() == 0 {
         return Err(DataError::invalid(path, "the scenario has no rows"));
     }
@@ -228,13 +384,7 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
     let velocity_x = f64_values(df, path, "velocity_x")?;
     let velocity_y = f64_values(df, path, "velocity_y")?;
     let scenario_id = str_values(df, path, "scenario_id")?;
-    let start_timestamp = f64_values(df, path, "start_timestamp")?;
-    let end_timestamp = f64_values(df, path, "end_timestamp")?;
-    let num_timestamps = i64_values(df, path, "num_timestamps")?;
     let focal_track_id = str_values(df, path, "focal_track_id")?;
-    let city = str_values(df, path, "city")?;
-    let map_id = i64_values(df, path, "map_id")?;
-    let slice_id = str_values(df, path, "slice_id")?;
 
     let mut order: Vec<String> = Vec::new();
     let mut tracks: HashMap<String, Track> = HashMap::new();
@@ -253,21 +403,23 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
             message: format!("unknown category {code} in row {row}"),
         })?;
         let step = required(timestep[row], path, "timestep", row)?;
-        if !(0..=10_000).contains(&step) {
+        if !(0..=MAX_TIMESTEP).contains(&step) {
             return Err(DataError::Column {
                 path: path.to_path_buf(),
                 column: "timestep".into(),
-                message: format!("timestep {step} out of range in row {row}"),
+                message: format!(
+                    "timestep {step} in row {row} (track {id}) is outside 0..={MAX_TIMESTEP}"
+                ),
             });
         }
-        let values = [
+        let mut values = [0.0f64; 5];
+        for (slot, (name, value)) in values.iter_mut().zip([
             ("position_x", position_x[row]),
             ("position_y", position_y[row]),
             ("heading", heading[row]),
             ("velocity_x", velocity_x[row]),
             ("velocity_y", velocity_y[row]),
-        ];
-        for (name, value) in values {
+        ]) {
             let value = required(value, path, name, row)?;
             if !value.is_finite() {
                 return Err(DataError::Column {
@@ -276,19 +428,14 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
                     message: format!("non-finite value {value} in row {row} (track {id})"),
                 });
             }
+            *slot = value;
         }
         let state = TrackState {
             timestep: step as usize,
             observed: required(observed[row], path, "observed", row)?,
-            position: [
-                position_x[row].unwrap_or(0.0),
-                position_y[row].unwrap_or(0.0),
-            ],
-            heading: heading[row].unwrap_or(0.0),
-            velocity: [
-                velocity_x[row].unwrap_or(0.0),
-                velocity_y[row].unwrap_or(0.0),
-            ],
+            position: [values[0], values[1]],
+            heading: values[2],
+            velocity: [values[3], values[4]],
         };
         let entry = tracks.entry(id.clone()).or_insert_with(|| {
             order.push(id.clone());
@@ -305,35 +452,77 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
     for id in order {
         let mut track = tracks.remove(&id).expect("track present");
         track.states.sort_by_key(|s| s.timestep);
-        if track
+        if let Some(pair) = track
             .states
             .windows(2)
-            .any(|w| w[0].timestep == w[1].timestep)
+            .find(|w| w[0].timestep == w[1].timestep)
         {
             return Err(DataError::invalid(
                 path,
-                format!("track {id} has two rows for the same timestep"),
+                format!("track {id} has two rows for timestep {}", pair[0].timestep),
             ));
         }
         track_list.push(track);
     }
+    let num_timestamps = first_present(df, "num_timestamps", || {
+        i64_values(df, path, "num_timestamps")
+    })?;
+    if let Some(n) = num_timestamps {
+        if !(1..=MAX_TIMESTEP + 1).contains(&n) {
+            return Err(DataError::Column {
+                path: path.to_path_buf(),
+                column: "num_timestamps".into(),
+                message: format!("{n} is outside 1..={}", MAX_TIMESTEP + 1),
+            });
+        }
+    }
+    let map_id = first_present(df, "map_id", || i64_values(df, path, "map_id"))?;
     let scenario = Scenario {
         scenario_id: required(scenario_id[0].clone(), path, "scenario_id", 0)?,
-        city: required(city[0].clone(), path, "city", 0)?,
+        city: first_present(df, "city", || str_values(df, path, "city"))?,
         focal_track_id: required(focal_track_id[0].clone(), path, "focal_track_id", 0)?,
-        map_id: required(map_id[0], path, "map_id", 0)? as u64,
-        slice_id: required(slice_id[0].clone(), path, "slice_id", 0)?,
-        start_timestamp: required(start_timestamp[0], path, "start_timestamp", 0)?,
-        end_timestamp: required(end_timestamp[0], path, "end_timestamp", 0)?,
-        num_timestamps: required(num_timestamps[0], path, "num_timestamps", 0)?.max(0) as usize,
+        map_id: map_id.map(|v| v as u64),
+        slice_id: first_present(df, "slice_id", || str_values(df, path, "slice_id"))?,
+        start_timestamp: first_present(df, "start_timestamp", || {
+            f64_values(df, path, "start_timestamp")
+        })?,
+        end_timestamp: first_present(df, "end_timestamp", || {
+            f64_values(df, path, "end_timestamp")
+        })?,
+        num_timestamps: num_timestamps.map(|n| n as usize),
         tracks: track_list,
     };
     Ok(scenario)
 }
 
-/// Writes a scenario as an AV2 parquet file with the dataset's column names and
-/// dtypes (bool, string, int64, float64, uint64 for `map_id`). The file is written
-/// to a temporary name and renamed, so a failure leaves no partial file.
+/// The arrow schema of the dataset's own scenario files: the 16 columns of
+/// [`AV2_COLUMNS`] with their types (bool, plain utf8 strings, int64, float64).
+pub fn av2_arrow_schema() -> Arc<Schema> {
+    let field = |name: &str, dtype: ArrowType| Field::new(name, dtype, true);
+    Arc::new(Schema::new(vec![
+        field("observed", ArrowType::Boolean),
+        field("track_id", ArrowType::Utf8),
+        field("object_type", ArrowType::Utf8),
+        field("object_category", ArrowType::Int64),
+        field("timestep", ArrowType::Int64),
+        field("position_x", ArrowType::Float64),
+        field("position_y", ArrowType::Float64),
+        field("heading", ArrowType::Float64),
+        field("velocity_x", ArrowType::Float64),
+        field("velocity_y", ArrowType::Float64),
+        field("scenario_id", ArrowType::Utf8),
+        field("start_timestamp", ArrowType::Float64),
+        field("end_timestamp", ArrowType::Float64),
+        field("num_timestamps", ArrowType::Int64),
+        field("focal_track_id", ArrowType::Utf8),
+        field("city", ArrowType::Utf8),
+    ]))
+}
+
+/// Writes a scenario as an AV2 parquet file with exactly the dataset's 16 columns
+/// and arrow types ([`av2_arrow_schema`]; snappy, one row group), so pandas and
+/// pyarrow see the schema of a real file. The file is written to a temporary name,
+/// synced and renamed: a failure leaves no partial file.
 pub fn write_scenario_parquet(scenario: &Scenario, path: &Path) -> Result<()> {
     let rows: usize = scenario.tracks.iter().map(|t| t.states.len()).sum();
     let mut observed = Vec::with_capacity(rows);
@@ -349,7 +538,7 @@ pub fn write_scenario_parquet(scenario: &Scenario, path: &Path) -> Result<()> {
     for track in &scenario.tracks {
         for state in &track.states {
             observed.push(state.observed);
-            track_id.push(track.track_id.clone());
+            track_id.push(track.track_id.as_str());
             object_type.push(track.object_type.as_str());
             object_category.push(track.category.code());
             timestep.push(state.timestep as i64);
@@ -360,49 +549,51 @@ pub fn write_scenario_parquet(scenario: &Scenario, path: &Path) -> Result<()> {
             velocity_y.push(state.velocity[1]);
         }
     }
-    let repeat_str = |value: &str| vec![value.to_string(); rows];
-    let columns = vec![
-        Column::new("observed".into(), observed),
-        Column::new("track_id".into(), track_id),
-        Column::new("object_type".into(), object_type),
-        Column::new("object_category".into(), object_category),
-        Column::new("timestep".into(), timestep),
-        Column::new("position_x".into(), position_x),
-        Column::new("position_y".into(), position_y),
-        Column::new("heading".into(), heading),
-        Column::new("velocity_x".into(), velocity_x),
-        Column::new("velocity_y".into(), velocity_y),
-        Column::new("scenario_id".into(), repeat_str(&scenario.scenario_id)),
-        Column::new(
-            "start_timestamp".into(),
-            vec![scenario.start_timestamp; rows],
-        ),
-        Column::new("end_timestamp".into(), vec![scenario.end_timestamp; rows]),
-        Column::new(
-            "num_timestamps".into(),
-            vec![scenario.num_timestamps as i64; rows],
-        ),
-        Column::new(
-            "focal_track_id".into(),
-            repeat_str(&scenario.focal_track_id),
-        ),
-        Column::new("city".into(), repeat_str(&scenario.city)),
-        Column::new("map_id".into(), vec![scenario.map_id; rows]),
-        Column::new("slice_id".into(), repeat_str(&scenario.slice_id)),
+    let repeat_str = |value: &str| -> ArrayRef { Arc::new(StringArray::from(vec![value; rows])) };
+    let repeat_f64 = |value: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![value; rows])) };
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(BooleanArray::from(observed)),
+        Arc::new(StringArray::from(track_id)),
+        Arc::new(StringArray::from(object_type)),
+        Arc::new(Int64Array::from(object_category)),
+        Arc::new(Int64Array::from(timestep)),
+        Arc::new(Float64Array::from(position_x)),
+        Arc::new(Float64Array::from(position_y)),
+        Arc::new(Float64Array::from(heading)),
+        Arc::new(Float64Array::from(velocity_x)),
+        Arc::new(Float64Array::from(velocity_y)),
+        repeat_str(&scenario.scenario_id),
+        repeat_f64(scenario.start_timestamp.unwrap_or(0.0)),
+        repeat_f64(scenario.end_timestamp.unwrap_or(0.0)),
+        Arc::new(Int64Array::from(vec![
+            scenario.num_timestamps.unwrap_or(MAX_TIMESTEP as usize + 1)
+                as i64;
+            rows
+        ])),
+        repeat_str(&scenario.focal_track_id),
+        repeat_str(scenario.city.as_deref().unwrap_or("")),
     ];
-    let to_error = |e: PolarsError| DataError::Parquet {
+    let to_error = |message: String| DataError::Parquet {
         path: path.to_path_buf(),
-        message: e.to_string(),
+        message,
     };
-    let mut df = DataFrame::new(rows, columns).map_err(to_error)?;
+    let batch =
+        RecordBatch::try_new(av2_arrow_schema(), columns).map_err(|e| to_error(e.to_string()))?;
+    let properties = WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .build();
     let temp = temp_path(path);
-    let file = File::create(&temp).map_err(|e| DataError::io(&temp, e))?;
-    let written = ParquetWriter::new(file)
-        .with_compression(ParquetCompression::Snappy)
-        .finish(&mut df);
-    if let Err(e) = written {
+    let written = (|| -> std::result::Result<(), String> {
+        let file = File::create(&temp).map_err(|e| e.to_string())?;
+        let mut writer = ArrowWriter::try_new(file, batch.schema(), Some(properties))
+            .map_err(|e| e.to_string())?;
+        writer.write(&batch).map_err(|e| e.to_string())?;
+        let file = writer.into_inner().map_err(|e| e.to_string())?;
+        file.sync_all().map_err(|e| e.to_string())
+    })();
+    if let Err(message) = written {
         let _ = std::fs::remove_file(&temp);
-        return Err(to_error(e));
+        return Err(to_error(message));
     }
     std::fs::rename(&temp, path).map_err(|e| DataError::io(path, e))
 }

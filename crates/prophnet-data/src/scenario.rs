@@ -121,17 +121,21 @@ impl Track {
     }
 }
 
-/// A whole AV2 scenario.
+/// A whole AV2 scenario. The optional fields are columns that not every writer
+/// produces (`map_id`, `slice_id` only in the av2-api test file; the others are in
+/// every dataset file).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Scenario {
     pub scenario_id: String,
-    pub city: String,
+    pub city: Option<String>,
     pub focal_track_id: String,
-    pub map_id: u64,
-    pub slice_id: String,
-    pub start_timestamp: f64,
-    pub end_timestamp: f64,
-    pub num_timestamps: usize,
+    pub map_id: Option<u64>,
+    pub slice_id: Option<String>,
+    pub start_timestamp: Option<f64>,
+    pub end_timestamp: Option<f64>,
+    /// Timesteps the scenario spans (110 in AV2, also on the test split, whose files
+    /// hold only the first 50).
+    pub num_timestamps: Option<usize>,
     pub tracks: Vec<Track>,
 }
 
@@ -141,6 +145,29 @@ impl Scenario {
     }
     pub fn focal_track(&self) -> Option<&Track> {
         self.track(&self.focal_track_id)
+    }
+    /// The current step t0: the last timestep with an observed row (49 in AV2, 19 in
+    /// AV1). `None` when no row is observed.
+    pub fn current_step(&self) -> Option<usize> {
+        self.tracks
+            .iter()
+            .flat_map(|t| t.states.iter())
+            .filter(|s| s.observed)
+            .map(|s| s.timestep)
+            .max()
+    }
+    /// Steps after t0 the scenario spans (`num_timestamps − t0 − 1`, else the last
+    /// timestep in the file − t0): 60 in AV2, on the test split too.
+    pub fn future_capacity(&self, current_step: usize) -> usize {
+        let last = self
+            .tracks
+            .iter()
+            .filter_map(|t| t.states.last())
+            .map(|s| s.timestep)
+            .max()
+            .unwrap_or(0);
+        let span = self.num_timestamps.unwrap_or(last + 1).max(last + 1);
+        span.saturating_sub(current_step + 1)
     }
     /// Whether any track has a state after `last_history_step` (false on the test split).
     pub fn has_future(&self, last_history_step: usize) -> bool {

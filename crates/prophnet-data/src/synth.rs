@@ -874,21 +874,24 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
         315_970_000_000_000_000.0 + (rng.random_range(0..1_000_000_000u64) as f64) * 1e3;
     let scenario = Scenario {
         scenario_id,
-        city: [
-            "austin",
-            "miami",
-            "pittsburgh",
-            "dearborn",
-            "washington-dc",
-            "palo-alto",
-        ][rng.random_range(0..6)]
-        .to_string(),
+        city: Some(
+            [
+                "austin",
+                "miami",
+                "pittsburgh",
+                "dearborn",
+                "washington-dc",
+                "palo-alto",
+            ][rng.random_range(0..6)]
+            .to_string(),
+        ),
         focal_track_id: focal_id,
-        map_id: rng.random_range(10_000..99_999),
-        slice_id: uuid_like(&mut rng),
-        start_timestamp,
-        end_timestamp: start_timestamp + 10.9e9,
-        num_timestamps: STEPS,
+        // The dataset's own files carry neither (only the av2-api test file does).
+        map_id: None,
+        slice_id: None,
+        start_timestamp: Some(start_timestamp),
+        end_timestamp: Some(start_timestamp + 10.9e9),
+        num_timestamps: Some(STEPS),
         tracks,
     };
     SynthScene {

@@ -1,6 +1,8 @@
 //! Synthetic scenes round-trip through the loader; bad input gives clear errors.
+//! (The reader's parity with av2 on other encodings, discovery and the cache are in
+//! `reader_and_cache.rs`; the real scenes in `real_av2.rs`.)
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::parquet_io::write_scenario_parquet;
@@ -9,10 +11,14 @@ use prophnet_data::{
     featurize_scenario, load_scene, scenario_files, FeatureConfig, ObjectCategory, TargetSelection,
 };
 
-const FIXTURE: &str = "../../fixtures/av2/0a1e6f0a-1817-4a98-b02e-db8c9327d151";
+/// One synthetic scene folder (the project generates its own test scenes; the real
+/// ones are licensed and read from `PROPHNET_REAL_DATA`).
+fn scene_folder(dir: &Path) -> PathBuf {
+    write_scene(&generate_scene(42, &SynthConfig::default()), dir).unwrap()
+}
 
-fn fixture() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(FIXTURE)
+fn scene_id(folder: &Path) -> String {
+    folder.file_name().unwrap().to_str().unwrap().to_string()
 }
 
 #[test]
@@ -57,48 +63,6 @@ fn synthetic_scenes_round_trip_and_are_deterministic() {
 }
 
 #[test]
-fn synthetic_parquet_has_the_fixture_schema() {
-    // Same columns in the same order as the real file (dtypes are checked by the loader).
-    let dir = tempfile::tempdir().unwrap();
-    let folder = write_scene(&generate_scene(3, &SynthConfig::default()), dir.path()).unwrap();
-    let files = scenario_files(&folder).unwrap();
-    let real =
-        std::fs::read(fixture().join("scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet"))
-            .unwrap();
-    let synthetic = std::fs::read(&files[0].parquet).unwrap();
-    for column in [
-        "observed",
-        "track_id",
-        "object_type",
-        "object_category",
-        "timestep",
-        "position_x",
-        "position_y",
-        "heading",
-        "velocity_x",
-        "velocity_y",
-        "scenario_id",
-        "start_timestamp",
-        "end_timestamp",
-        "num_timestamps",
-        "focal_track_id",
-        "city",
-        "map_id",
-        "slice_id",
-    ] {
-        let needle = column.as_bytes();
-        assert!(
-            real.windows(needle.len()).any(|w| w == needle),
-            "{column} in the fixture"
-        );
-        assert!(
-            synthetic.windows(needle.len()).any(|w| w == needle),
-            "{column} in the synthetic file"
-        );
-    }
-}
-
-#[test]
 fn split_dataset_with_cache() {
     let dir = tempfile::tempdir().unwrap();
     let split = dir.path().join("train");
@@ -112,34 +76,51 @@ fn split_dataset_with_cache() {
     )
     .unwrap();
     assert_eq!(set.len(), 6);
-    let (first, stats) = set.load_all(&|_| {}).unwrap();
-    assert_eq!(stats.cache_hits, 0);
-    let (second, stats) = set.load_all(&|_| {}).unwrap();
+    let uncached = set.load_all().unwrap();
+    let mut set = set;
+    let stats = set.build_cache(&|_| {}).unwrap();
+    assert_eq!((stats.scenes, stats.cache_hits), (6, 0));
+    assert_eq!(stats.samples, uncached.len());
+    let mut again = SplitDataset::open(
+        &split,
+        FeatureConfig::default(),
+        TargetSelection::FocalAndScored,
+        Some(&cache),
+    )
+    .unwrap();
+    let stats = again.build_cache(&|_| {}).unwrap();
     assert_eq!(stats.cache_hits, 6);
-    assert_eq!(first, second);
-    assert!(set.cache().unwrap().size_bytes() > 0);
+    assert!(
+        (0..6).all(|i| again.load_scene(i).unwrap().1),
+        "read from the cache"
+    );
+    assert_eq!(again.load_all().unwrap(), uncached);
+    assert!(again.cache().unwrap().size_bytes() > 0);
+    assert_eq!(
+        again.cache().unwrap().shard_paths().len(),
+        1,
+        "one shard, not a file per scene"
+    );
 }
 
 #[test]
 fn test_split_scene_without_future_loads() {
+    // As the test split ships: timesteps 0..49 only, num_timestamps still 110.
     let dir = tempfile::tempdir().unwrap();
-    let (mut scenario, map) = load_scene(&fixture()).unwrap();
+    let folder = scene_folder(dir.path());
+    let (mut scenario, map) = load_scene(&folder).unwrap();
     for track in &mut scenario.tracks {
         track.states.retain(|s| s.timestep < 50);
     }
-    let folder = dir.path().join(&scenario.scenario_id);
-    std::fs::create_dir_all(&folder).unwrap();
+    scenario.tracks.retain(|t| !t.states.is_empty());
     write_scenario_parquet(
         &scenario,
         &folder.join(format!("scenario_{}.parquet", scenario.scenario_id)),
     )
     .unwrap();
-    std::fs::copy(
-        fixture().join(format!("log_map_archive_{}.json", scenario.scenario_id)),
-        folder.join(format!("log_map_archive_{}.json", scenario.scenario_id)),
-    )
-    .unwrap();
     let (loaded, _) = load_scene(&folder).unwrap();
+    assert_eq!(loaded.num_timestamps, Some(110));
+    assert_eq!(loaded.current_step(), Some(49));
     assert!(!loaded.has_future(49));
     let samples = featurize_scenario(
         &loaded,
@@ -151,31 +132,25 @@ fn test_split_scene_without_future_loads() {
     assert!(!samples[0].has_future());
 }
 
-fn copy_fixture(dir: &Path) -> std::path::PathBuf {
-    let folder = dir.join("scene");
-    std::fs::create_dir_all(&folder).unwrap();
-    for entry in std::fs::read_dir(fixture()).unwrap() {
-        let entry = entry.unwrap();
-        std::fs::copy(entry.path(), folder.join(entry.file_name())).unwrap();
-    }
-    folder
+fn parquet_in(folder: &Path) -> PathBuf {
+    folder.join(format!("scenario_{}.parquet", scene_id(folder)))
 }
 
-fn parquet_in(folder: &Path) -> std::path::PathBuf {
-    folder.join("scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet")
+fn map_in(folder: &Path) -> PathBuf {
+    folder.join(format!("log_map_archive_{}.json", scene_id(folder)))
 }
 
 #[test]
 fn bad_input_errors_name_the_file() {
     let dir = tempfile::tempdir().unwrap();
     // Truncated parquet.
-    let folder = copy_fixture(dir.path());
+    let folder = scene_folder(&dir.path().join("a"));
     let parquet = parquet_in(&folder);
     let bytes = std::fs::read(&parquet).unwrap();
     std::fs::write(&parquet, &bytes[..bytes.len() / 2]).unwrap();
     let err = load_scene(&folder).unwrap_err().to_string();
     assert!(
-        err.contains("scenario_0a1e6f0a") && err.contains("parquet"),
+        err.contains(&format!("scenario_{}", scene_id(&folder))) && err.contains("parquet"),
         "{err}"
     );
     // Empty parquet.
@@ -184,24 +159,24 @@ fn bad_input_errors_name_the_file() {
         .unwrap_err()
         .to_string()
         .contains("empty"));
-    // Missing map.
-    let folder = copy_fixture(&dir.path().join("b"));
-    std::fs::remove_file(folder.join("log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json"))
-        .unwrap();
+    // Missing map: the error names both files.
+    let folder = scene_folder(&dir.path().join("b"));
+    std::fs::remove_file(map_in(&folder)).unwrap();
     let err = load_scene(&folder).unwrap_err().to_string();
-    assert!(err.contains("no map file"), "{err}");
+    assert!(
+        err.contains(parquet_in(&folder).to_str().unwrap())
+            && err.contains(map_in(&folder).to_str().unwrap())
+            && err.contains("does not exist"),
+        "{err}"
+    );
     // Missing file.
     let err = load_scene(&dir.path().join("nothing.parquet"))
         .unwrap_err()
         .to_string();
     assert!(err.contains("nothing.parquet"), "{err}");
     // Broken map JSON.
-    let folder = copy_fixture(&dir.path().join("c"));
-    std::fs::write(
-        folder.join("log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json"),
-        "{\"lane_segments\": 3}",
-    )
-    .unwrap();
+    let folder = scene_folder(&dir.path().join("c"));
+    std::fs::write(map_in(&folder), "{\"lane_segments\": 3}").unwrap();
     let err = load_scene(&folder).unwrap_err().to_string();
     assert!(
         err.contains("log_map_archive") && err.contains("invalid map JSON"),
@@ -219,7 +194,7 @@ fn bad_input_errors_name_the_file() {
 #[test]
 fn bad_values_and_focal_track() {
     let dir = tempfile::tempdir().unwrap();
-    let (scenario, map) = load_scene(&fixture()).unwrap();
+    let (scenario, map) = load_scene(&scene_folder(dir.path())).unwrap();
     // NaN position.
     let mut nan = scenario.clone();
     nan.tracks[0].states[3].position[0] = f64::NAN;
@@ -247,7 +222,13 @@ fn bad_values_and_focal_track() {
     )
     .unwrap_err()
     .to_string();
-    assert!(err.contains("focal track 138951 is absent"), "{err}");
+    assert!(
+        err.contains(&format!(
+            "focal track {} is absent",
+            scenario.focal_track_id
+        )),
+        "{err}"
+    );
     // Focal track unobserved at t0.
     let mut late = scenario;
     let focal = late.focal_track_id.clone();
@@ -272,7 +253,7 @@ fn bad_values_and_focal_track() {
 fn missing_and_mistyped_columns() {
     use polars::prelude::*;
     let dir = tempfile::tempdir().unwrap();
-    let source = fixture().join("scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet");
+    let source = parquet_in(&scene_folder(dir.path()));
     let df = ParquetReader::new(std::fs::File::open(&source).unwrap())
         .finish()
         .unwrap();

@@ -15,7 +15,7 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 
 use crate::error::MetricsError;
-use crate::submission::{Submission, TrackPrediction};
+use crate::submission::{ScenarioPrediction, Submission, TrackPrediction};
 
 pub const COLUMNS: [&str; 5] = [
     "scenario_id",
@@ -188,6 +188,104 @@ fn file_error(path: &Path, message: impl ToString) -> MetricsError {
     }
 }
 
+/// Rows buffered before a row group is written by [`SubmissionWriter`].
+const ROWS_PER_GROUP: usize = 16_384;
+
+/// Writes a parquet submission scenario by scenario, validating each one, in
+/// bounded memory (a row group every [`ROWS_PER_GROUP`] rows). The file appears
+/// under its name only at [`SubmissionWriter::finish`] (temp file, sync, rename);
+/// dropping the writer early removes the temporary file.
+pub struct SubmissionWriter {
+    path: std::path::PathBuf,
+    temp: std::path::PathBuf,
+    horizon: usize,
+    writer: Option<ArrowWriter<File>>,
+    pending: Submission,
+    pending_rows: usize,
+    tracks: usize,
+}
+
+impl SubmissionWriter {
+    pub fn create(path: &Path, horizon: usize) -> Result<Self, MetricsError> {
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let temp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
+        let file = File::create(&temp).map_err(|e| file_error(path, e))?;
+        let writer = ArrowWriter::try_new(file, submission_schema(), None)
+            .map_err(|e| file_error(path, e))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            temp,
+            horizon,
+            writer: Some(writer),
+            pending: Submission::default(),
+            pending_rows: 0,
+            tracks: 0,
+        })
+    }
+
+    /// Validates and adds one scenario's predictions.
+    pub fn write_scenario(
+        &mut self,
+        scenario_id: &str,
+        scenario: &ScenarioPrediction,
+    ) -> Result<(), MetricsError> {
+        scenario
+            .validate(scenario_id, self.horizon)
+            .map_err(|e| file_error(&self.path, e))?;
+        self.pending_rows += scenario
+            .tracks
+            .values()
+            .map(|t| t.trajectories.len())
+            .sum::<usize>();
+        self.tracks += scenario.tracks.len();
+        self.pending
+            .scenarios
+            .insert(scenario_id.to_string(), scenario.clone());
+        if self.pending_rows >= ROWS_PER_GROUP {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Tracks written so far.
+    pub fn num_tracks(&self) -> usize {
+        self.tracks
+    }
+
+    fn flush(&mut self) -> Result<(), MetricsError> {
+        if self.pending.scenarios.is_empty() {
+            return Ok(());
+        }
+        let batch = to_record_batch(&std::mem::take(&mut self.pending))?;
+        self.pending_rows = 0;
+        let writer = self.writer.as_mut().expect("the writer is open");
+        writer
+            .write(&batch)
+            .map_err(|e| file_error(&self.path, e))?;
+        writer.flush().map_err(|e| file_error(&self.path, e))
+    }
+
+    /// Writes what is left, syncs the file and renames it into place.
+    pub fn finish(mut self) -> Result<(), MetricsError> {
+        self.flush()?;
+        let writer = self.writer.take().expect("the writer is open");
+        let file = writer.into_inner().map_err(|e| file_error(&self.path, e))?;
+        file.sync_all().map_err(|e| file_error(&self.path, e))?;
+        std::fs::rename(&self.temp, &self.path).map_err(|e| file_error(&self.path, e))
+    }
+}
+
+impl Drop for SubmissionWriter {
+    fn drop(&mut self) {
+        if self.writer.take().is_some() {
+            let _ = std::fs::remove_file(&self.temp);
+        }
+    }
+}
+
 /// Validates and writes a parquet submission file (temp file + rename: a failure
 /// leaves no partial file).
 pub fn write_parquet(
@@ -198,24 +296,11 @@ pub fn write_parquet(
     submission
         .validate(horizon)
         .map_err(|e| file_error(path, e))?;
-    let batch = to_record_batch(submission)?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let temp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
-    let result = (|| -> Result<(), MetricsError> {
-        let file = File::create(&temp).map_err(|e| file_error(path, e))?;
-        let mut writer =
-            ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| file_error(path, e))?;
-        writer.write(&batch).map_err(|e| file_error(path, e))?;
-        writer.close().map_err(|e| file_error(path, e))?;
-        std::fs::rename(&temp, path).map_err(|e| file_error(path, e))
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&temp);
+    let mut writer = SubmissionWriter::create(path, horizon)?;
+    for (scenario_id, scenario) in &submission.scenarios {
+        writer.write_scenario(scenario_id, scenario)?;
     }
-    result
+    writer.finish()
 }
 
 /// Reads and validates a parquet submission file.

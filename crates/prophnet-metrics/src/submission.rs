@@ -53,32 +53,40 @@ impl Submission {
     /// Checks the official format's rules; `horizon` is 60 for AV2.
     pub fn validate(&self, horizon: usize) -> Result<(), MetricsError> {
         for (scenario_id, scenario) in &self.scenarios {
-            let mut reference: Option<&Vec<f64>> = None;
-            for (track_id, track) in &scenario.tracks {
-                let context = format!("scenario {scenario_id}, track {track_id}");
-                crate::agent::validate_forecast(
-                    &track.trajectories,
-                    &track.probabilities,
-                    horizon,
-                    &context,
-                )?;
-                let sum: f64 = track.probabilities.iter().sum();
-                if (sum - 1.0).abs() > PROBABILITY_SUM_TOLERANCE {
+            scenario.validate(scenario_id, horizon)?;
+        }
+        Ok(())
+    }
+}
+
+impl ScenarioPrediction {
+    /// Checks one scenario against the official format's rules.
+    pub fn validate(&self, scenario_id: &str, horizon: usize) -> Result<(), MetricsError> {
+        let mut reference: Option<&Vec<f64>> = None;
+        for (track_id, track) in &self.tracks {
+            let context = format!("scenario {scenario_id}, track {track_id}");
+            crate::agent::validate_forecast(
+                &track.trajectories,
+                &track.probabilities,
+                horizon,
+                &context,
+            )?;
+            let sum: f64 = track.probabilities.iter().sum();
+            if (sum - 1.0).abs() > PROBABILITY_SUM_TOLERANCE {
+                return Err(MetricsError::invalid(
+                    context,
+                    format!("probabilities sum to {sum}, not 1"),
+                ));
+            }
+            match reference {
+                None => reference = Some(&track.probabilities),
+                Some(r) if r.len() != track.probabilities.len() => {
                     return Err(MetricsError::invalid(
                         context,
-                        format!("probabilities sum to {sum}, not 1"),
+                        "tracks of a scenario have different numbers of trajectories",
                     ));
                 }
-                match reference {
-                    None => reference = Some(&track.probabilities),
-                    Some(r) if r.len() != track.probabilities.len() => {
-                        return Err(MetricsError::invalid(
-                            context,
-                            "tracks of a scenario have different numbers of trajectories",
-                        ));
-                    }
-                    Some(_) => {}
-                }
+                Some(_) => {}
             }
         }
         Ok(())

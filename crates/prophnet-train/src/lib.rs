@@ -15,4 +15,4 @@ pub use config::{LrSchedule, TrainConfig};
 pub use error::TrainError;
 pub use run::{train, RunSummary, TrainData};
 pub use step::{train_step, StepStats};
-pub use validate::{evaluate_samples, predictions_for_samples};
+pub use validate::{evaluate_dataset, evaluate_samples, predictions_for_samples};

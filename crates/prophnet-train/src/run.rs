@@ -20,7 +20,6 @@ use candle_core::Device;
 use candle_nn::VarMap;
 use indicatif::{ProgressBar, ProgressStyle};
 use prophnet_data::dataset::SplitDataset;
-use prophnet_data::AgentSample;
 use prophnet_metrics::DatasetMetrics;
 use prophnet_model::checkpoint::{load_config, load_into_varmap, save_model, write_atomic};
 use prophnet_model::{ModelConfig, ProphNet};
@@ -31,7 +30,7 @@ use crate::error::{io, TrainError};
 use crate::loader::{spawn_epoch, EpochPlan};
 use crate::optimizer::Adam;
 use crate::step::train_step;
-use crate::validate::evaluate_samples;
+use crate::validate::evaluate_dataset;
 
 pub const STATE_FILE: &str = "trainer_state.json";
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
@@ -59,8 +58,9 @@ pub struct TrainerState {
 /// The data of a run.
 pub struct TrainData {
     pub train: Arc<SplitDataset>,
-    /// Focal samples of the validation split (empty = no validation).
-    pub val: Vec<AgentSample>,
+    /// The validation split (focal targets), read scene by scene at each validation;
+    /// `None` = no validation.
+    pub val: Option<Arc<SplitDataset>>,
     /// Training samples per epoch when known (sizes the schedule before the first
     /// epoch has been counted).
     pub train_samples: Option<usize>,
@@ -189,6 +189,7 @@ pub fn train(
             })?;
         optimizer.step = state.global_step;
         truncate_log(&run_dir.join(TRAIN_LOG), state.global_step)?;
+        truncate_log(&run_dir.join(VAL_LOG), state.global_step)?;
     } else if state_path.is_file() {
         return Err(TrainError::Run {
             path: run_dir.to_path_buf(),
@@ -231,10 +232,10 @@ pub fn train(
                     state: &mut TrainerState,
                     varmap: &VarMap|
      -> Result<Option<DatasetMetrics>, TrainError> {
-        if data.val.is_empty() {
+        let Some(val) = data.val.as_deref() else {
             return Ok(None);
-        }
-        let metrics = evaluate_samples(model, &data.val, train_config.batch_size, device)?;
+        };
+        let metrics = evaluate_dataset(model, val, train_config.batch_size, device)?;
         let brier = metrics.by_k.get(&6).map(|m| m.brier_min_fde);
         let mut line = metrics_json(&metrics);
         line["epoch"] = serde_json::json!(state.epoch);

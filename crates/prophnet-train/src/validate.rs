@@ -1,7 +1,9 @@
 //! Validation: predictions for featurized samples and the AV2 metrics on them
-//! (computed in each agent's frame, which leaves every metric unchanged).
+//! (computed in each agent's frame, which leaves every metric unchanged), over
+//! samples in memory or streamed over a split.
 
 use candle_core::Device;
+use prophnet_data::dataset::SplitDataset;
 use prophnet_data::{AgentSample, Batch};
 use prophnet_metrics::{DatasetMetrics, MetricsAccumulator};
 use prophnet_model::{AgentPrediction, ProphNet};
@@ -31,13 +33,44 @@ pub fn evaluate_samples(
     batch_size: usize,
     device: &Device,
 ) -> Result<DatasetMetrics, TrainError> {
+    let mut accumulator = MetricsAccumulator::new(&[1, 6]);
+    accumulate(model, samples, batch_size, device, &mut accumulator)?;
+    Ok(accumulator.compute())
+}
+
+/// The same metrics over a whole split, streamed: scenes are read (from the cache)
+/// a few batches at a time, so memory does not grow with the split.
+pub fn evaluate_dataset(
+    model: &ProphNet,
+    dataset: &SplitDataset,
+    batch_size: usize,
+    device: &Device,
+) -> Result<DatasetMetrics, TrainError> {
+    let mut accumulator = MetricsAccumulator::new(&[1, 6]);
+    let chunk = batch_size.max(1) * 4;
+    dataset.for_each_chunk::<TrainError>(chunk, &mut |_, loaded| {
+        let samples: Vec<AgentSample> = loaded.into_iter().flatten().collect();
+        accumulate(model, &samples, batch_size, device, &mut accumulator)
+    })?;
+    Ok(accumulator.compute())
+}
+
+fn accumulate(
+    model: &ProphNet,
+    samples: &[AgentSample],
+    batch_size: usize,
+    device: &Device,
+    accumulator: &mut MetricsAccumulator,
+) -> Result<(), TrainError> {
     let complete: Vec<AgentSample> = samples
         .iter()
         .filter(|s| s.future_mask.iter().all(|m| *m == 1))
         .cloned()
         .collect();
+    if complete.is_empty() {
+        return Ok(());
+    }
     let predictions = predictions_for_samples(model, &complete, batch_size, device)?;
-    let mut accumulator = MetricsAccumulator::new(&[1, 6]);
     for (sample, prediction) in complete.iter().zip(&predictions) {
         let truth: Vec<[f64; 2]> = sample
             .future
@@ -64,5 +97,5 @@ pub fn evaluate_samples(
         );
         accumulator.update(&trajectories, &probabilities, &truth, &context)?;
     }
-    Ok(accumulator.compute())
+    Ok(())
 }

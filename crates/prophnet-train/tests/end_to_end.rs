@@ -39,14 +39,14 @@ fn setup() -> (tempfile::TempDir, TrainData, ModelConfig, TrainConfig) {
         Some(&cache),
     )
     .unwrap();
-    let val_set = SplitDataset::open(
+    let mut val_set = SplitDataset::open(
         &dir.path().join("val"),
         model.features.clone(),
         TargetSelection::Focal,
         Some(&cache),
     )
     .unwrap();
-    let (val, _) = val_set.load_all(&|_| {}).unwrap();
+    val_set.build_cache(&|_| {}).unwrap();
     let config = TrainConfig {
         epochs: 100,
         batch_size: 8,
@@ -64,7 +64,7 @@ fn setup() -> (tempfile::TempDir, TrainData, ModelConfig, TrainConfig) {
         dir,
         TrainData {
             train: Arc::new(train_set),
-            val,
+            val: Some(Arc::new(val_set)),
             train_samples: None,
         },
         model,
