@@ -168,6 +168,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
         );
         None
     };
+    let caching_peak = crate::memory::peak_rss_bytes();
+    crate::memory::reset_peak_rss();
     let data = TrainData {
         train: Arc::new(train_set),
         val,
@@ -182,9 +184,15 @@ pub fn train(args: TrainArgs) -> Result<()> {
         &device,
         true,
     )?;
+    let training_peak = crate::memory::peak_rss_bytes();
     println!(
         "stopped ({}) at epoch {}, step {}: {:.1} samples/s, {:.0}s of training in total, {} parameters",
         summary.stop_reason, summary.state.epoch, summary.state.global_step, summary.samples_per_second, summary.state.elapsed_seconds, summary.parameters
+    );
+    println!(
+        "peak resident memory: {} while indexing and caching, {} while training",
+        crate::memory::format_bytes(caching_peak),
+        crate::memory::format_bytes(training_peak)
     );
     if let Some(m) = summary.final_val.as_ref().and_then(|m| m.by_k.get(&6)) {
         println!(
@@ -196,6 +204,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         "stop_reason": summary.stop_reason, "epoch": summary.state.epoch, "global_step": summary.state.global_step,
         "samples_per_second": summary.samples_per_second, "training_seconds": summary.state.elapsed_seconds,
         "parameters": summary.parameters, "best_brier_minFDE_6": summary.state.best_brier_min_fde_6,
+        "peak_rss_bytes_caching": caching_peak, "peak_rss_bytes_training": training_peak,
     });
     crate::write_text_atomic(
         &args.out.join("summary.json"),

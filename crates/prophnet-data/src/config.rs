@@ -16,7 +16,7 @@ pub const NUM_OBJECT_TYPES: usize = 10;
 
 /// Settings of agent-centric featurization (SPEC "Agent-centric samples").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct FeatureConfig {
     /// History length T: the last T timesteps up to the scenario's current step t0
     /// (its last observed timestep, 49 in AV2), i.e. t0−T+1..=t0.

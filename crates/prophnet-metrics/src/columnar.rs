@@ -387,6 +387,46 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("NaN"));
+        // A sum off by 5e-4 passed the old 1e-3 tolerance; av2's np.isclose rejects it.
+        let mut s = example();
+        s.scenarios
+            .get_mut("scene-a")
+            .unwrap()
+            .tracks
+            .get_mut("17")
+            .unwrap()
+            .probabilities = vec![0.75, 0.2505];
+        let err = write_parquet(&s, &path, 60).unwrap_err().to_string();
+        assert!(err.contains("np.isclose"), "{err}");
+        // f32 rounding of a renormalised vector is within np.isclose.
+        let mut s = example();
+        s.scenarios
+            .get_mut("scene-a")
+            .unwrap()
+            .tracks
+            .get_mut("17")
+            .unwrap()
+            .probabilities = vec![f64::from(0.75f32 + 1e-7), 0.25];
+        write_parquet(&s, &path, 60).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        // Two tracks of one scenario with different probabilities: rejected on write
+        // and on read (evaluate used to take the last one silently).
+        let mut s = example();
+        let other = TrackPrediction {
+            trajectories: s.scenarios["scene-a"].tracks["17"].trajectories.clone(),
+            probabilities: vec![0.5, 0.5],
+        };
+        s.insert("scene-a", "18", other);
+        let err = write_parquet(&s, &path, 60).unwrap_err().to_string();
+        assert!(err.contains("share one probability"), "{err}");
+        assert!(!path.exists());
+        let batch = to_record_batch(&s).unwrap();
+        let file = File::create(&path).unwrap();
+        let mut writer = ArrowWriter::try_new(file, batch.schema(), None).unwrap();
+        writer.write(&batch).unwrap();
+        writer.close().unwrap();
+        let err = read_parquet(&path, 60).unwrap_err().to_string();
+        assert!(err.contains("share one probability"), "{err}");
         std::fs::write(&path, b"not parquet").unwrap();
         assert!(read_parquet(&path, 60)
             .unwrap_err()

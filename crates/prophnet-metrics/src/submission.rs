@@ -33,8 +33,15 @@ pub struct Submission {
     pub scenarios: BTreeMap<String, ScenarioPrediction>,
 }
 
-/// Tolerance on the per-scenario probability sum.
-pub const PROBABILITY_SUM_TOLERANCE: f64 = 1e-3;
+/// `np.isclose`'s tolerances, which av2 applies to a scenario's probability sum (and
+/// which this crate also applies between the tracks of one scenario).
+pub const ISCLOSE_RTOL: f64 = 1e-5;
+pub const ISCLOSE_ATOL: f64 = 1e-8;
+
+/// `np.isclose(a, b)` with its default tolerances.
+pub fn isclose(a: f64, b: f64) -> bool {
+    (a - b).abs() <= ISCLOSE_ATOL + ISCLOSE_RTOL * b.abs()
+}
 
 impl Submission {
     pub fn insert(&mut self, scenario_id: &str, track_id: &str, prediction: TrackPrediction) {
@@ -62,7 +69,7 @@ impl Submission {
 impl ScenarioPrediction {
     /// Checks one scenario against the official format's rules.
     pub fn validate(&self, scenario_id: &str, horizon: usize) -> Result<(), MetricsError> {
-        let mut reference: Option<&Vec<f64>> = None;
+        let mut reference: Option<(&String, &Vec<f64>)> = None;
         for (track_id, track) in &self.tracks {
             let context = format!("scenario {scenario_id}, track {track_id}");
             crate::agent::validate_forecast(
@@ -72,21 +79,34 @@ impl ScenarioPrediction {
                 &context,
             )?;
             let sum: f64 = track.probabilities.iter().sum();
-            if (sum - 1.0).abs() > PROBABILITY_SUM_TOLERANCE {
+            if !isclose(sum, 1.0) {
                 return Err(MetricsError::invalid(
                     context,
-                    format!("probabilities sum to {sum}, not 1"),
+                    format!("probabilities sum to {sum}, not 1 (np.isclose)"),
                 ));
             }
             match reference {
-                None => reference = Some(&track.probabilities),
-                Some(r) if r.len() != track.probabilities.len() => {
+                None => reference = Some((track_id, &track.probabilities)),
+                Some((_, r)) if r.len() != track.probabilities.len() => {
                     return Err(MetricsError::invalid(
                         context,
                         "tracks of a scenario have different numbers of trajectories",
                     ));
                 }
-                Some(_) => {}
+                Some((first, r)) => {
+                    // One probability vector per scenario (av2's ChallengeSubmission):
+                    // every track repeats it.
+                    if let Some(i) = (0..r.len()).find(|&i| !isclose(track.probabilities[i], r[i]))
+                    {
+                        return Err(MetricsError::invalid(
+                            context,
+                            format!(
+                                "probability {i} is {} but {} for track {first}: the tracks of a scenario share one probability per trajectory",
+                                track.probabilities[i], r[i]
+                            ),
+                        ));
+                    }
+                }
             }
         }
         Ok(())

@@ -20,10 +20,19 @@ pub struct MultiHeadAttention {
     head_dim: usize,
 }
 
-/// Additive attention bias from a key mask: (N, S_k) of 1/0 → (N, 1, 1, S_k) of 0/−1e9.
-pub fn key_padding_bias(key_mask: &Tensor) -> Result<Tensor> {
+/// Masks attention scores (N, H, S_q, S_k) with a key mask (N, S_k): scores of
+/// padded keys (mask < 0.5, the rule of [`crate::fused_attention::key_is_valid`])
+/// become −1e9 exactly, so a row with no real key has equal scores and uniform
+/// weights — the same as the fast path, whatever the scores' size.
+pub fn mask_scores(scores: &Tensor, key_mask: &Tensor) -> Result<Tensor> {
     let (n, s) = key_mask.dims2()?;
-    ((key_mask - 1.0)? * 1e9)?.reshape((n, 1, 1, s))
+    let valid = key_mask
+        .ge(0.5)?
+        .reshape((n, 1, 1, s))?
+        .broadcast_as(scores.shape())?;
+    let padded =
+        Tensor::full(-1e9f32, scores.shape(), scores.device())?.to_dtype(scores.dtype())?;
+    valid.where_cond(scores, &padded)
 }
 
 impl MultiHeadAttention {
@@ -75,7 +84,7 @@ impl MultiHeadAttention {
         let v = self.split_heads(&self.value.forward(keys)?)?;
         let mut scores = q.matmul(&k.t()?)?;
         if let Some(mask) = key_mask {
-            scores = scores.broadcast_add(&key_padding_bias(mask)?)?;
+            scores = mask_scores(&scores, mask)?;
         }
         let weights = softmax_last(&scores, train)?;
         let context = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, s_q, d))?;
@@ -216,13 +225,16 @@ mod tests {
                 .unwrap()
                 .to_vec2::<f32>()
                 .unwrap();
-            // Every agent keeps key 0 (the target token / the t0 step always is
-            // valid); a fully padded row would only compare the reference's −1e9
-            // rounding.
             for row in mask.iter_mut() {
                 row[0] = 1.0;
             }
             mask[2][1..].fill(0.0);
+            // A row with every key padded: uniform weights on both paths (the fast
+            // path used to attend with the real scores).
+            mask[3].fill(0.0);
+            // Masks other than 0/1 mean the same on both paths (≥ 0.5 is real).
+            mask[4][1] = 0.7;
+            mask[4][2] = 0.3;
             let mask = Tensor::new(mask, &device).unwrap();
             let run = |layer: &AttentionLayer| {
                 let full = layer

@@ -78,7 +78,7 @@ pub enum TrajectoryPrior {
 
 /// The whole model configuration, saved as `config.json` beside `model.safetensors`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
     /// Featurization sizes shared with the data crate.
     pub features: FeatureConfig,
@@ -223,6 +223,15 @@ impl ModelConfig {
         }
         if self.num_hydra_heads == 0 {
             return Err("num_hydra_heads must be at least 1".into());
+        }
+        if self.num_hydra_heads * self.num_modes < self.num_proposals {
+            return Err(format!(
+                "num_hydra_heads × num_modes = {} × {} cannot cover the {} proposals: every AiP row must reach a head to be trained (ProphNet-S, one head, needs num_proposals = num_modes)",
+                self.num_hydra_heads, self.num_modes, self.num_proposals
+            ));
+        }
+        if self.self_attention_layers == 0 {
+            return Err("self_attention_layers must be at least 1 (the anchors read the target's token after them)".into());
         }
         if self.features.history_steps == 0 || self.features.future_steps == 0 {
             return Err("history_steps and future_steps must be positive".into());

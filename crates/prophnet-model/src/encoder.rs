@@ -61,6 +61,18 @@ pub struct SequenceEncoder {
     norm: LayerNorm,
 }
 
+/// Max over positions of `h` (N, S, D) where `mask` (N, S) ≥ 0.5; 0 for a sequence
+/// without a valid position.
+pub fn masked_max_pool(h: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let (n, s, d) = h.dims3()?;
+    let valid = mask.ge(0.5)?;
+    let spread = valid.reshape((n, s, 1))?.broadcast_as((n, s, d))?;
+    let lowest = Tensor::full(f32::MIN, (n, s, d), h.device())?.to_dtype(h.dtype())?;
+    let pooled = spread.where_cond(h, &lowest)?.max(1)?;
+    let any = valid.max(1)?.reshape((n, 1))?.broadcast_as((n, d))?;
+    any.where_cond(&pooled, &pooled.zeros_like()?)
+}
+
 impl SequenceEncoder {
     pub fn new(
         cfg: &ModelConfig,
@@ -155,20 +167,21 @@ impl SequenceEncoder {
                 .norm
                 .forward_t(&last.forward_at_fused(&h, mask, at)?, false),
             EncoderOutput::All => self.norm.forward_t(&last.forward_fused(&h, mask)?, false),
-            EncoderOutput::MaxPool => self
-                .norm
-                .forward_t(&last.forward_fused(&h, mask)?, false)?
-                .max(1),
+            EncoderOutput::MaxPool => masked_max_pool(
+                &self.norm.forward_t(&last.forward_fused(&h, mask)?, false)?,
+                mask,
+            ),
         }
     }
 
-    /// The max over positions of [`SequenceEncoder::forward`]: `x`: (N, S, F_in),
-    /// `mask`: (N, S) → (N, D) (the compact polyline encoding).
+    /// The max over the valid positions (mask ≥ 0.5) of [`SequenceEncoder::forward`]:
+    /// `x`: (N, S, F_in), `mask`: (N, S) → (N, D) (the compact polyline encoding); 0
+    /// for a sequence with no valid position.
     pub fn forward_max_pool(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         if let Some(blocks) = self.fused_blocks(x, train) {
             return self.forward_fused(blocks, x, mask, EncoderOutput::MaxPool);
         }
-        self.forward(x, mask, train)?.max(1)
+        masked_max_pool(&self.forward(x, mask, train)?, mask)
     }
 
     /// `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D).
@@ -246,6 +259,69 @@ mod tests {
             let diff = crate::compare::max_abs_diff(&full, &at).unwrap();
             assert!(diff < 1e-5, "{diff}");
         }
+    }
+
+    /// Max-pooling reads only valid positions (padding may hold anything), gives 0
+    /// for a sequence without one, and the fast path lets NaN through (it used
+    /// `f32::max`, which hides NaN).
+    #[test]
+    fn max_pool_reads_only_valid_positions_and_keeps_nan() {
+        use crate::fused::with_reference_path;
+        let device = Device::Cpu;
+        let cfg = ModelConfig::tiny();
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        let encoder = SequenceEncoder::new(&cfg, 9, 10, vb).unwrap();
+        for var in varmap.all_vars() {
+            var.set(&Tensor::randn(0f32, 0.5, var.dims(), &device).unwrap())
+                .unwrap();
+        }
+        let n = 4;
+        let x = Tensor::randn(0f32, 1.0, (n, 10, 9), &device).unwrap();
+        let mut mask = vec![vec![1f32; 10]; n];
+        mask[1][5..].fill(0.0);
+        mask[2].fill(0.0);
+        mask[3][0] = 0.0;
+        let mask_t = Tensor::new(mask.clone(), &device).unwrap();
+        // The same input with garbage at every padded position.
+        let mut noisy = x.to_vec3::<f32>().unwrap();
+        for (row, m) in noisy.iter_mut().zip(&mask) {
+            for (step, valid) in row.iter_mut().zip(m) {
+                if *valid == 0.0 {
+                    step.iter_mut().for_each(|v| *v = 1e3);
+                }
+            }
+        }
+        let noisy = Tensor::new(noisy, &device).unwrap();
+        for fast in [true, false] {
+            let pool = |input: &Tensor| {
+                let run = || encoder.forward_max_pool(input, &mask_t, false).unwrap();
+                if fast {
+                    run()
+                } else {
+                    with_reference_path(run)
+                }
+            };
+            let clean = pool(&x);
+            let diff = crate::compare::max_abs_diff(&clean, &pool(&noisy)).unwrap();
+            assert!(
+                diff < 1e-4,
+                "fast = {fast}: padding changed the pool by {diff}"
+            );
+            let empty = clean.get(2).unwrap().abs().unwrap().sum_all().unwrap();
+            assert_eq!(empty.to_scalar::<f32>().unwrap(), 0.0, "fast = {fast}");
+        }
+        let mut poisoned = x.to_vec3::<f32>().unwrap();
+        poisoned[0][3][2] = f32::NAN;
+        let poisoned = Tensor::new(poisoned, &device).unwrap();
+        let out = encoder
+            .forward_max_pool(&poisoned, &mask_t, false)
+            .unwrap()
+            .get(0)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(out.iter().any(|v| v.is_nan()), "NaN was hidden: {out:?}");
     }
 
     /// The fused CPU kernels (folded one-block encoders, and block-by-block fused

@@ -761,6 +761,8 @@ impl CustomOp2 for FusedEncoderOp<'_> {
                         for (i, out) in out_chunk.chunks_mut(per_sequence_out).enumerate() {
                             let seq = task * chunk + i;
                             let x_seq = &x[seq * s_len * f_in..(seq + 1) * s_len * f_in];
+                            let seq_mask = &mask[seq * s_len..(seq + 1) * s_len];
+                            let mut pooled_any = false;
                             if self.output == EncoderOutput::MaxPool {
                                 out.fill(f32::NEG_INFINITY);
                             }
@@ -773,13 +775,22 @@ impl CustomOp2 for FusedEncoderOp<'_> {
                                         residual.row(y, x_row, &mut out[s * d..(s + 1) * d])
                                     }
                                     EncoderOutput::At(_) => residual.row(y, x_row, out),
-                                    EncoderOutput::MaxPool => {
+                                    // Max over the valid positions only; NaN propagates
+                                    // (f32::max would hide it).
+                                    EncoderOutput::MaxPool if seq_mask[s] >= 0.5 => {
+                                        pooled_any = true;
                                         residual.row(y, x_row, &mut row);
                                         for (o, r) in out.iter_mut().zip(&row) {
-                                            *o = o.max(*r);
+                                            if *r > *o || r.is_nan() {
+                                                *o = *r;
+                                            }
                                         }
                                     }
+                                    EncoderOutput::MaxPool => {}
                                 }
+                            }
+                            if self.output == EncoderOutput::MaxPool && !pooled_any {
+                                out.fill(0.0);
                             }
                         }
                     },

@@ -92,40 +92,46 @@ impl AttentionCore {
         } = scratch;
         keys.clear();
         match mask {
-            Some(mask) => keys.extend((0..s_k).filter(|&j| mask[j] != 0.0)),
+            Some(mask) => keys.extend((0..s_k).filter(|&j| key_is_valid(mask[j]))),
             None => keys.extend(0..s_k),
         }
-        // No valid key: the reference's −1e9 bias on every key gives uniform weights.
-        if keys.is_empty() {
+        // No valid key: uniform weights over every key, as the reference's −1e9 bias
+        // on every key gives.
+        let uniform = keys.is_empty();
+        if uniform {
             keys.extend(0..s_k);
         }
         let valid = keys.len();
         weights.resize(s_q * valid, 0.0);
         for head in 0..self.heads {
             let offset = head * head_dim;
-            keys_packed.pack_transposed(
-                keys.iter().map(|&j| head_slice(k, j, d, offset, head_dim)),
-                head_dim,
-            );
-            gemm_rows(
-                |i| head_slice(q, i, d, offset, head_dim),
-                s_q,
-                keys_packed,
-                None,
-                weights,
-                valid,
-                0,
-                a_pack,
-            );
-            for row in weights.chunks_exact_mut(valid) {
-                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                // Exponentials and their sum in separate loops so that both vectorise.
-                for w in row.iter_mut() {
-                    *w = exp_nonpositive((*w - max) * scale);
-                }
-                let inv_sum = 1.0 / lane_sum_by(row, |w| w);
-                for w in row.iter_mut() {
-                    *w *= inv_sum;
+            if uniform {
+                weights.fill(1.0 / valid as f32);
+            } else {
+                keys_packed.pack_transposed(
+                    keys.iter().map(|&j| head_slice(k, j, d, offset, head_dim)),
+                    head_dim,
+                );
+                gemm_rows(
+                    |i| head_slice(q, i, d, offset, head_dim),
+                    s_q,
+                    keys_packed,
+                    None,
+                    weights,
+                    valid,
+                    0,
+                    a_pack,
+                );
+                for row in weights.chunks_exact_mut(valid) {
+                    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    // Exponentials and their sum in separate loops so that both vectorise.
+                    for w in row.iter_mut() {
+                        *w = exp_nonpositive((*w - max) * scale);
+                    }
+                    let inv_sum = 1.0 / lane_sum_by(row, |w| w);
+                    for w in row.iter_mut() {
+                        *w *= inv_sum;
+                    }
                 }
             }
             values_packed.pack_rows(
@@ -145,6 +151,12 @@ impl AttentionCore {
             );
         }
     }
+}
+
+/// Whether a key-mask value marks a real key: ≥ 0.5, the same rule as the reference
+/// path's [`crate::attention::mask_scores`] (masks are meant to be 0/1).
+pub fn key_is_valid(mask: f32) -> bool {
+    mask >= 0.5
 }
 
 impl CustomOp3 for AttentionCore {

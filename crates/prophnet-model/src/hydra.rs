@@ -9,25 +9,37 @@ use crate::activation::FastGelu;
 use crate::dense::{dense, dense_no_bias, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 use rand::rngs::StdRng;
-use rand::seq::index::sample;
 use rand::SeedableRng;
 
 use crate::config::ModelConfig;
 
-/// N subsets of M distinct indices out of K, each sorted, drawn independently from
-/// `seed`.
+/// N subsets of M distinct indices out of K, each sorted, drawn from `seed` so that
+/// together they cover every one of the K AiP rows (each row reaches a head and is
+/// trained): a random permutation of the K rows is dealt to the heads in turn, and
+/// each head is then filled up to M with random rows it does not hold yet. This
+/// needs N·M ≥ K ([`ModelConfig::validate`] checks it); with N = 1 (ProphNet-S) that
+/// means K = M.
 pub fn draw_subsets(k: usize, m: usize, n: usize, seed: u64) -> Vec<Vec<u32>> {
+    use rand::seq::SliceRandom;
     let mut rng = StdRng::seed_from_u64(seed);
-    (0..n)
-        .map(|_| {
-            let mut subset: Vec<u32> = sample(&mut rng, k, m)
-                .into_iter()
-                .map(|i| i as u32)
-                .collect();
-            subset.sort_unstable();
-            subset
-        })
-        .collect()
+    let mut rows: Vec<usize> = (0..k).collect();
+    rows.shuffle(&mut rng);
+    let mut subsets: Vec<Vec<u32>> = vec![Vec::with_capacity(m); n.max(1)];
+    for (i, row) in rows.into_iter().enumerate() {
+        let head = i % subsets.len();
+        if subsets[head].len() < m {
+            subsets[head].push(row as u32);
+        }
+    }
+    for subset in &mut subsets {
+        let missing = m.saturating_sub(subset.len());
+        let mut others: Vec<u32> = (0..k as u32).filter(|r| !subset.contains(r)).collect();
+        others.shuffle(&mut rng);
+        subset.extend(others.into_iter().take(missing));
+        subset.sort_unstable();
+    }
+    subsets.truncate(n);
+    subsets
 }
 
 /// One head: a shared per-mode MLP to H × (2 + scale params) and a logit.
@@ -120,5 +132,37 @@ impl HydraHeads {
             scales: Tensor::stack(&scales, 1)?,
             logits: Tensor::stack(&logits, 1)?,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::draw_subsets;
+
+    #[test]
+    fn subsets_cover_every_proposal() {
+        // Seed 2023 with independent draws left rows 4 and 11 of 12 without a head.
+        for seed in (0..200).chain([2023]) {
+            let subsets = draw_subsets(12, 6, 3, seed);
+            assert_eq!(subsets, draw_subsets(12, 6, 3, seed), "deterministic");
+            assert_eq!(subsets.len(), 3);
+            for subset in &subsets {
+                assert_eq!(subset.len(), 6);
+                assert!(subset.windows(2).all(|w| w[0] < w[1]), "sorted, distinct");
+                assert!(subset.iter().all(|r| *r < 12));
+            }
+            for row in 0..12u32 {
+                assert!(
+                    subsets.iter().any(|s| s.contains(&row)),
+                    "seed {seed}: row {row} reaches no head in {subsets:?}"
+                );
+            }
+        }
+        // ProphNet-S (N = 1) with K = M uses every row; the tiny preset's 4/2/2 too.
+        assert_eq!(draw_subsets(6, 6, 1, 7), vec![vec![0, 1, 2, 3, 4, 5]]);
+        let tiny = draw_subsets(4, 2, 2, 1);
+        let mut all: Vec<u32> = tiny.concat();
+        all.sort_unstable();
+        assert_eq!(all, vec![0, 1, 2, 3]);
     }
 }

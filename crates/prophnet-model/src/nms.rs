@@ -3,8 +3,10 @@
 
 /// Picks `m` candidates: greedily by descending probability, skipping any whose
 /// endpoint lies within `threshold` metres of an already kept one; when fewer than
-/// `m` survive, the most probable suppressed ones fill up. Returns indices in
-/// descending probability order of selection. Ties keep the earlier index.
+/// `m` survive, the most probable suppressed ones fill up. Returns the chosen
+/// indices most probable first (fill-ups included: the output is always sorted by
+/// descending probability, so mode w of two agents are their w-th most probable).
+/// Ties keep the earlier index.
 pub fn nms_select(
     endpoints: &[[f32; 2]],
     probabilities: &[f32],
@@ -46,6 +48,11 @@ pub fn nms_select(
         }
         kept.push(i);
     }
+    kept.sort_by(|&a, &b| {
+        probabilities[b]
+            .total_cmp(&probabilities[a])
+            .then(a.cmp(&b))
+    });
     kept
 }
 
@@ -76,6 +83,18 @@ mod tests {
         let endpoints = [[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.3, 0.0]];
         let probs = [0.1, 0.4, 0.3, 0.2];
         assert_eq!(nms_select(&endpoints, &probs, 3, 2.0), vec![1, 2, 3]);
+    }
+
+    #[test]
+    fn fill_ups_keep_the_most_probable_first() {
+        // 1 is suppressed by 0, 2 is far: kept [0, 2], filled up with 1. The output
+        // used to read [0.40, 0.10, 0.35].
+        let endpoints = [[0.0, 0.0], [0.5, 0.0], [30.0, 0.0]];
+        let probs = [0.4, 0.35, 0.1];
+        let chosen = nms_select(&endpoints, &probs, 3, 2.0);
+        assert_eq!(chosen, vec![0, 1, 2]);
+        let ordered: Vec<f32> = chosen.iter().map(|&i| probs[i]).collect();
+        assert!(ordered.windows(2).all(|w| w[0] >= w[1]), "{ordered:?}");
     }
 
     #[test]

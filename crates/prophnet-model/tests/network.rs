@@ -189,6 +189,41 @@ fn every_parameter_gets_a_gradient() {
         }
     }
     assert!(missing.is_empty(), "no gradient for {missing:?}");
+    drop(data);
+    // Every proposal query row reaches a head: each row's gradient is non-zero,
+    // at the paper's K = 12, M = 6, N = 3 with the default seed too.
+    for config in [config, {
+        let mut paper = ModelConfig::tiny();
+        paper.num_proposals = 12;
+        paper.num_modes = 6;
+        paper.num_hydra_heads = 3;
+        paper.hydra_seed = ModelConfig::paper().hydra_seed;
+        paper
+    }] {
+        let varmap = VarMap::new();
+        let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+        let batch = Batch::collate(&samples(&config, 3), &config.features, &Device::Cpu).unwrap();
+        let out = model.forward_t(&batch, true).unwrap();
+        let grads = prophnet_loss(&out, &batch, &config)
+            .unwrap()
+            .total
+            .backward()
+            .unwrap();
+        let grad = grads.get(model.proposal_queries()).unwrap();
+        let rows = grad
+            .abs()
+            .unwrap()
+            .sum(1)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(rows.len(), config.num_proposals);
+        assert!(
+            rows.iter().all(|r| *r > 0.0),
+            "query rows without gradient: {rows:?} (subsets {:?})",
+            model.hydra_subsets()
+        );
+    }
 }
 
 #[test]
@@ -243,8 +278,10 @@ fn ablations_build_and_run() {
     let batch = Batch::collate(&samples(&base, 1), &base.features, &Device::Cpu).unwrap();
     let variants = [
         {
+            // ProphNet-S: one head, K = M.
             let mut c = base.clone();
             c.num_hydra_heads = 1;
+            c.num_proposals = c.num_modes;
             c
         },
         {
@@ -308,4 +345,51 @@ fn fast_eval_path_matches_the_training_path() {
     let slow = model.forward_t(&batch, true).unwrap();
     let diff = prophnet_model::compare::max_abs_diff(&fast.means, &slow.means).unwrap();
     assert!(diff < 1e-3, "eval and train paths differ by {diff}");
+}
+
+#[test]
+fn config_typos_and_impossible_sizes_are_errors() {
+    use prophnet_model::checkpoint::config_from_json;
+    let path = std::path::Path::new("config.json");
+    // A misspelt key used to fall back to the paper default silently.
+    let mut value = serde_json::to_value(ModelConfig::small()).unwrap();
+    value["num_modse"] = serde_json::json!(3);
+    let err = config_from_json(&value.to_string(), path)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("num_modse"), "{err}");
+    let mut value = serde_json::to_value(ModelConfig::small()).unwrap();
+    value["features"]["max_neighbours"] = serde_json::json!(3);
+    let err = config_from_json(&value.to_string(), path)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("max_neighbours"), "{err}");
+    // Zero self-attention layers failed later, inside the forward pass.
+    let mut config = ModelConfig::tiny();
+    config.self_attention_layers = 0;
+    assert!(config
+        .validate()
+        .unwrap_err()
+        .contains("self_attention_layers"));
+    // Subsets that cannot cover every proposal.
+    let mut config = ModelConfig::paper();
+    config.num_hydra_heads = 1;
+    assert!(config.validate().unwrap_err().contains("cover"));
+    // The shipped model's config still loads.
+    let shipped = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/model/config.json"),
+    )
+    .unwrap();
+    config_from_json(&shipped, path).unwrap();
+}
+
+#[test]
+fn predictions_are_most_probable_first() {
+    let (config, _varmap, model) = tiny();
+    let batch = Batch::collate(&samples(&config, 3), &config.features, &Device::Cpu).unwrap();
+    for prediction in model.predict(&batch).unwrap() {
+        let p = &prediction.probabilities;
+        assert!(p.windows(2).all(|w| w[0] >= w[1]), "{p:?}");
+        assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
 }

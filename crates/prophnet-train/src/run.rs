@@ -153,7 +153,7 @@ pub fn train(
     std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
     let state_path = run_dir.join(STATE_FILE);
     let varmap = VarMap::new();
-    let model = ProphNet::new_trainable(model_config, &varmap, device)?;
+    let mut model = ProphNet::new_trainable(model_config, &varmap, device)?;
     let mut optimizer = Adam::new(
         &varmap,
         train_config.adam_beta1,
@@ -176,10 +176,10 @@ pub fn train(
         })?;
         let subsets = load_into_varmap(run_dir, model_config, &varmap, device)?;
         if subsets != model.hydra_subsets() {
-            return Err(TrainError::Run {
-                path: run_dir.to_path_buf(),
-                message: "hydra subsets differ from the config's seed".into(),
-            });
+            // A run started by older code keeps the subsets it was trained with (they
+            // are saved with its weights); the model shares the loaded variables.
+            let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
+            model = ProphNet::new(model_config, Some(subsets), vb)?;
         }
         optimizer
             .load(&run_dir.join(OPTIMIZER_FILE), device)

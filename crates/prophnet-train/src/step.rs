@@ -36,8 +36,14 @@ pub fn train_step(
         1.0
     };
     let [total, regression, classification, endpoint] = loss.values()?;
+    // Nothing non-finite reaches the weights: neither the loss nor any gradient.
     if !total.is_finite() {
         candle_core::bail!("the loss became {total}");
+    }
+    if !grad_norm.is_finite() {
+        candle_core::bail!(
+            "the gradient norm became {grad_norm} (loss {total}); the weights were not updated"
+        );
     }
     optimizer.step(&grads, lr, scale)?;
     Ok(StepStats {

@@ -136,3 +136,39 @@ fn train_checkpoint_resume() {
         assert!(diff < 1e-4, "{name} differs by {diff} after resume");
     }
 }
+
+#[test]
+fn non_finite_gradients_never_reach_the_weights() {
+    use candle_nn::VarMap;
+    use prophnet_data::Batch;
+    use prophnet_model::ProphNet;
+    use prophnet_train::optimizer::Adam;
+    let (_dir, data, model_config, _) = setup();
+    let varmap = VarMap::new();
+    let model = ProphNet::new_trainable(&model_config, &varmap, &Device::Cpu).unwrap();
+    // Huge mode-logit weights: the loss stays finite (cross-entropy grows linearly)
+    // but the gradients behind them overflow f32 when squared and summed.
+    for (name, var) in varmap.data().lock().unwrap().iter() {
+        if name.contains("logit") && name.ends_with("weight") {
+            var.set(&(var.as_tensor() * 1e18).unwrap()).unwrap();
+        }
+    }
+    let samples = data.train.load_scene(0).unwrap().0;
+    let batch = Batch::collate(&samples, &model_config.features, &Device::Cpu).unwrap();
+    let before: Vec<Vec<f32>> = varmap
+        .all_vars()
+        .iter()
+        .map(|v| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
+        .collect();
+    let mut optimizer = Adam::new(&varmap, 0.9, 0.999, 1e-8).unwrap();
+    let err = prophnet_train::train_step(&model, &mut optimizer, &batch, 1e-3, 0.0)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("gradient norm"), "{err}");
+    let after: Vec<Vec<f32>> = varmap
+        .all_vars()
+        .iter()
+        .map(|v| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
+        .collect();
+    assert_eq!(before, after, "the weights were updated");
+}
