@@ -182,14 +182,25 @@ mod tests {
 
     #[test]
     fn resample_equal_spacing() {
+        // Length 4, corner at arc length 1: the points sit at arc lengths 0..=4,
+        // each 1 apart along the line (the corner falls on a point here).
         let pts = [[0.0, 0.0], [1.0, 0.0], [1.0, 3.0]];
         let out = resample_polyline(&pts, 4);
         assert_eq!(out.len(), 5);
         for w in out.windows(2) {
-            assert!((distance(w[0], w[1]) - 1.0).abs() < 1e-9 || w[0][0] == 1.0);
+            assert!((distance(w[0], w[1]) - 1.0).abs() < 1e-9, "{out:?}");
         }
-        assert_eq!(out[0], [0.0, 0.0]);
-        assert!((out[4][1] - 3.0).abs() < 1e-12);
+        let expected = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [1.0, 2.0], [1.0, 3.0]];
+        for (a, b) in out.iter().zip(&expected) {
+            assert!(distance(*a, *b) < 1e-12, "{out:?}");
+        }
+        // A corner inside a segment: equal spacing is along the line, not the chord.
+        let pts = [[0.0, 0.0], [1.5, 0.0], [1.5, 2.5]];
+        let out = resample_polyline(&pts, 4);
+        let expected = [[0.0, 0.0], [1.0, 0.0], [1.5, 0.5], [1.5, 1.5], [1.5, 2.5]];
+        for (a, b) in out.iter().zip(&expected) {
+            assert!(distance(*a, *b) < 1e-12, "{out:?}");
+        }
     }
 
     #[test]

@@ -123,8 +123,19 @@ fn padding_never_changes_outputs() {
     // Make padding certain: one agent with few neighbours/polylines and missing steps.
     all[0].history_mask[0] = 0;
     all[0].history_mask[1] = 0;
-    all[0].retain_elements(&[true], &[true, true]);
+    // Keep one neighbour and two polylines (`retain_elements(&[true], &[true, true])`
+    // kept everything: indices past the slices default to kept).
+    let keep_neighbors: Vec<bool> = (0..all[0].num_neighbors()).map(|i| i < 1).collect();
+    let keep_polylines: Vec<bool> = (0..all[0].num_polylines()).map(|i| i < 2).collect();
+    all[0].retain_elements(&keep_neighbors, &keep_polylines);
+    assert_eq!((all[0].num_neighbors(), all[0].num_polylines()), (1, 2));
     let batch = Batch::collate(&all, &config.features, &Device::Cpu).unwrap();
+    let (_, b, _, _) = batch.neighbors.dims4().unwrap();
+    let (_, l, _, _) = batch.polylines.dims4().unwrap();
+    assert!(
+        b > 1 && l > 2,
+        "the batch must pad agent 0 (B = {b}, L = {l})"
+    );
     let reference = outputs(&model, &batch);
     let mut changed = batch.clone();
     changed.history = scramble(
@@ -392,4 +403,77 @@ fn predictions_are_most_probable_first() {
         assert!(p.windows(2).all(|w| w[0] >= w[1]), "{p:?}");
         assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-5);
     }
+}
+
+/// The loss on hand-made outputs: the mode whose endpoint is nearest is positive,
+/// its NLL is the value computed here, the closest anchor is supervised, and a
+/// sample without any future adds nothing.
+#[test]
+fn loss_by_hand() {
+    use prophnet_model::config::OutputDistribution;
+    use prophnet_model::model::ModelOutput;
+    let mut config = ModelConfig::tiny();
+    config.output_distribution = OutputDistribution::Gaussian;
+    let device = Device::Cpu;
+    let (a, n, m, h, k, d) = (2, 1, 2, 3, 2, 4);
+    let mut batch = Batch::collate(&samples(&config, 1)[..2], &config.features, &device).unwrap();
+    // Agent 0: future (1,0) (2,0) (3,0); agent 1: no future at all (garbage values).
+    batch.future = Tensor::new(
+        &[
+            [[1f32, 0.], [2., 0.], [3., 0.]],
+            [[1e3, -1e3], [1e3, 1e3], [-1e3, 1e3]],
+        ],
+        &device,
+    )
+    .unwrap();
+    batch.future_mask = Tensor::new(&[[1f32, 1., 1.], [0., 0., 0.]], &device).unwrap();
+    let exact = [[1f32, 0.], [2., 0.], [3., 0.]];
+    let far = [[0f32, 0.], [0., 0.], [0., 5.]];
+    let output = |modes: [[[f32; 2]; 3]; 2]| ModelOutput {
+        means: Tensor::new(&[modes, modes], &device)
+            .unwrap()
+            .reshape((a, n, m, h, 2))
+            .unwrap(),
+        // σ = 1, ρ = 0 at every step.
+        scales: Tensor::zeros((a, n, m, h, 5), DType::F32, &device).unwrap(),
+        logits: Tensor::zeros((a, n, m), DType::F32, &device).unwrap(),
+        anchor_endpoints: Tensor::new(&[[[3f32, 0.5], [10., 10.]], [[0., 0.], [0., 0.]]], &device)
+            .unwrap(),
+        proposals: Tensor::zeros((a, k, d), DType::F32, &device).unwrap(),
+        anchors: Tensor::zeros((a, k, d), DType::F32, &device).unwrap(),
+    };
+    let expected_nll = (2.0 * std::f32::consts::PI).ln(); // exact mode: z = 0 at each step
+    for modes in [[exact, far], [far, exact]] {
+        let parts = prophnet_loss(&output(modes), &batch, &config).unwrap();
+        let [total, regression, classification, endpoint] = parts.values().unwrap();
+        assert!((regression - expected_nll).abs() < 1e-5, "{regression}");
+        assert!(
+            (classification - 2f32.ln()).abs() < 1e-6,
+            "{classification}"
+        );
+        assert!(
+            (endpoint - 0.125).abs() < 1e-6,
+            "smooth-L1 of (0, 0.5): {endpoint}"
+        );
+        assert!((total - (regression + classification + endpoint)).abs() < 1e-5);
+    }
+    // The logit of the positive mode is what the cross-entropy rewards.
+    let mut out = output([far, exact]);
+    out.logits = Tensor::new(&[[[0f32, 3.]], [[0., 0.]]], &device).unwrap();
+    let [_, _, classification, _] = prophnet_loss(&out, &batch, &config)
+        .unwrap()
+        .values()
+        .unwrap();
+    let expected = -(3f32.exp() / (1.0 + 3f32.exp())).ln();
+    assert!(
+        (classification - expected).abs() < 1e-5,
+        "{classification} vs {expected}"
+    );
+    // No future anywhere: no loss.
+    batch.future_mask = Tensor::zeros((a, h), DType::F32, &device).unwrap();
+    let [total, ..] = prophnet_loss(&output([exact, far]), &batch, &config)
+        .unwrap()
+        .values()
+        .unwrap();
+    assert_eq!(total, 0.0);
 }
