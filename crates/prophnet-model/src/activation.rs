@@ -51,6 +51,7 @@ impl CustomOp1 for ParallelGelu {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        crate::fused::count_fast_kernel_call();
         let input = crate::fused::contiguous_f32(storage, layout, "parallel-gelu")?;
         let mut output = vec![0f32; input.len()];
         output

@@ -204,6 +204,10 @@ mod tests {
     /// weights and padded keys (one agent with a single valid key).
     #[test]
     fn fused_attention_equals_the_reference_path() {
+        if !crate::fused::fast_kernels_available() {
+            eprintln!("SKIPPED fused_attention_equals_the_reference_path: this CPU has no FMA, so the fast kernels never run and there is nothing to compare");
+            return;
+        }
         let device = Device::Cpu;
         let (n, s_q, s_k, d) = (5, 7, 11, 32);
         for cross in [false, true] {
@@ -247,7 +251,12 @@ mod tests {
                 };
                 (full, first)
             };
+            let before = crate::fused::fast_kernel_calls();
             let fused = run(&layer);
+            assert!(
+                crate::fused::fast_kernel_calls() > before,
+                "the fast attention core did not run"
+            );
             let reference = crate::fused::with_reference_path(|| run(&layer));
             for (name, a, b) in [
                 ("all queries", &fused.0, &reference.0),

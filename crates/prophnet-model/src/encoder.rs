@@ -329,7 +329,11 @@ mod tests {
     /// random (not near-identity) weights and masks that drop steps.
     #[test]
     fn fused_kernels_equal_the_reference_path() {
-        use crate::fused::{with_kernels, with_reference_path, Kernels};
+        use crate::fused::{fast_kernel_calls, with_kernels, with_reference_path, Kernels};
+        if !crate::fused::fast_kernels_available() {
+            eprintln!("SKIPPED fused_kernels_equal_the_reference_path: this CPU has no FMA, so the fast kernels never run and there is nothing to compare");
+            return;
+        }
         let device = Device::Cpu;
         for (features, sequence, ffn, depth) in [(6, 50, 16, 1), (9, 10, 24, 1), (6, 12, 16, 2)] {
             let mut cfg = ModelConfig::tiny();
@@ -360,7 +364,9 @@ mod tests {
                 ..Kernels::ALL
             };
             for (path, kernels) in [("folded", Kernels::ALL), ("op for op", unfolded)] {
+                let before = fast_kernel_calls();
                 let fused = with_kernels(kernels, run);
+                assert!(fast_kernel_calls() > before, "{path}: no fast kernel ran");
                 for (name, a, b) in [
                     ("all positions", &fused.0, &reference.0),
                     ("one position", &fused.1, &reference.1),

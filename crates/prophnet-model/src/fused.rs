@@ -94,6 +94,27 @@ pub fn enabled_kernels() -> Kernels {
     KERNELS.with(|set| set.get())
 }
 
+thread_local! {
+    /// Fast CPU kernel launches made from this thread (every fused op's CPU forward
+    /// counts one), so tests can assert that the fast path really ran.
+    static FAST_KERNEL_CALLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// How many fast-kernel launches this thread has made so far.
+pub fn fast_kernel_calls() -> usize {
+    FAST_KERNEL_CALLS.with(std::cell::Cell::get)
+}
+
+pub(crate) fn count_fast_kernel_call() {
+    FAST_KERNEL_CALLS.with(|calls| calls.set(calls.get() + 1));
+}
+
+/// Whether this CPU runs the fast kernels at all (FMA); where it does not, the
+/// kernel-equivalence tests say so and compare nothing.
+pub fn fast_kernels_available() -> bool {
+    crate::matmul::cpu_has_fma()
+}
+
 /// Runs `work` compiled with the best SIMD instruction set this CPU supports.
 pub(crate) fn with_simd<R>(work: impl FnOnce() -> R) -> R {
     struct Work<F>(F);
@@ -438,6 +459,7 @@ impl CustomOp3 for GatingOp<'_> {
         mask_storage: &CpuStorage,
         mask_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
         let params = self.params;
         let v = contiguous_f32(v_storage, v_layout, "gating input")?;
         let u = contiguous_f32(u_storage, u_layout, "gating input")?;
@@ -685,6 +707,7 @@ impl CustomOp2 for FusedEncoderOp<'_> {
         mask_storage: &CpuStorage,
         mask_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
         let FusedEncoder {
             folded,
             output_weight,

@@ -173,6 +173,7 @@ impl CustomOp3 for AttentionCore {
         v_storage: &CpuStorage,
         v_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        crate::fused::count_fast_kernel_call();
         let q = contiguous_f32(q_storage, q_layout, "attention queries")?;
         let k = contiguous_f32(k_storage, k_layout, "attention keys")?;
         let v = contiguous_f32(v_storage, v_layout, "attention values")?;
