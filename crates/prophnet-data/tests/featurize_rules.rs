@@ -206,3 +206,91 @@ fn maps_with_missing_keys_are_errors() {
         .to_string();
     assert!(err.contains("lane_segments"), "{err}");
 }
+
+/// Property: a rigid motion of the whole scene (tracks and map) leaves every sample
+/// unchanged, since samples live in the target's frame (seeded loop over motions).
+#[test]
+fn rigid_motions_of_the_scene_leave_samples_unchanged() {
+    use prophnet_data::synth::{generate_scene, SynthConfig};
+    let scene = generate_scene(17, &SynthConfig::default());
+    let config = FeatureConfig::default();
+    let reference = featurize_scenario(
+        &scene.scenario,
+        &scene.map,
+        &TargetSelection::FocalAndScored,
+        &config,
+    )
+    .unwrap();
+    let width = config.segment_features();
+    for (angle, shift) in [
+        (0.7f64, [1234.5, -987.25]),
+        (-2.9, [-5.0e4, 3.0e3]),
+        (3.1, [0.0, 0.0]),
+    ] {
+        let (sin, cos) = angle.sin_cos();
+        let rotate = |p: [f64; 2]| [cos * p[0] - sin * p[1], sin * p[0] + cos * p[1]];
+        let moved_point = |p: [f64; 2]| {
+            let r = rotate(p);
+            [r[0] + shift[0], r[1] + shift[1]]
+        };
+        let mut scenario = scene.scenario.clone();
+        for track in &mut scenario.tracks {
+            for state in &mut track.states {
+                state.position = moved_point(state.position);
+                state.velocity = rotate(state.velocity);
+                state.heading += angle;
+            }
+        }
+        let mut map = scene.map.clone();
+        let move_points = |points: &mut Vec<MapPoint>| {
+            for p in points.iter_mut() {
+                let [x, y] = moved_point([p.x, p.y]);
+                p.x = x;
+                p.y = y;
+            }
+        };
+        for lane in map.lane_segments.values_mut() {
+            move_points(&mut lane.centerline);
+            move_points(&mut lane.left_lane_boundary);
+            move_points(&mut lane.right_lane_boundary);
+        }
+        for crossing in map.pedestrian_crossings.values_mut() {
+            move_points(&mut crossing.edge1);
+            move_points(&mut crossing.edge2);
+        }
+        let moved =
+            featurize_scenario(&scenario, &map, &TargetSelection::FocalAndScored, &config).unwrap();
+        assert_eq!(moved.len(), reference.len());
+        for (a, b) in moved.iter().zip(&reference) {
+            let close = |x: &[f32], y: &[f32], what: &str| {
+                assert_eq!(x.len(), y.len(), "{what}");
+                for (i, (u, v)) in x.iter().zip(y).enumerate() {
+                    assert!(
+                        (u - v).abs() < 2e-3,
+                        "angle {angle}: {what}[{i}] {u} vs {v}"
+                    );
+                }
+            };
+            close(&a.history, &b.history, "history");
+            close(&a.neighbors, &b.neighbors, "neighbors");
+            close(&a.future, &b.future, "future");
+            close(&a.polyline_points, &b.polyline_points, "polyline points");
+            assert_eq!(a.neighbor_types, b.neighbor_types);
+            assert_eq!(a.polyline_kinds, b.polyline_kinds);
+            assert_eq!(
+                (&a.history_mask, &a.neighbor_mask),
+                (&b.history_mask, &b.neighbor_mask)
+            );
+            for (i, (u, v)) in a.polylines.iter().zip(&b.polylines).enumerate() {
+                // α (index 6 of a segment) is an angle: compare it modulo 2π.
+                let diff = if i % width == 6 {
+                    let d = (u - v).rem_euclid(std::f32::consts::TAU);
+                    d.min(std::f32::consts::TAU - d)
+                } else {
+                    (u - v).abs()
+                };
+                assert!(diff < 2e-3, "angle {angle}: polylines[{i}] {u} vs {v}");
+            }
+        }
+    }
+}

@@ -151,6 +151,58 @@ pub fn agent_metrics(
 mod tests {
     use super::*;
 
+    /// Property: the order in which modes are listed never changes a metric (seeded
+    /// loop; probabilities distinct, so the top-k choice is unambiguous).
+    #[test]
+    fn permuting_modes_leaves_metrics_unchanged() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for case in 0..300 {
+            let (modes, steps) = (6, 10);
+            let trajectories: Vec<Vec<[f64; 2]>> = (0..modes)
+                .map(|_| {
+                    (0..steps)
+                        .map(|_| [next() * 20.0, next() * 20.0 - 10.0])
+                        .collect()
+                })
+                .collect();
+            let raw: Vec<f64> = (0..modes).map(|i| next() + i as f64 * 1e-3).collect();
+            let total: f64 = raw.iter().sum();
+            let probabilities: Vec<f64> = raw.iter().map(|p| p / total).collect();
+            let truth: Vec<[f64; 2]> = (0..steps)
+                .map(|_| [next() * 20.0, next() * 4.0 - 2.0])
+                .collect();
+            let mut order: Vec<usize> = (0..modes).collect();
+            for i in (1..modes).rev() {
+                order.swap(i, (next() * (i + 1) as f64) as usize % (i + 1));
+            }
+            let permuted_t: Vec<Vec<[f64; 2]>> =
+                order.iter().map(|&i| trajectories[i].clone()).collect();
+            let permuted_p: Vec<f64> = order.iter().map(|&i| probabilities[i]).collect();
+            for k in [1, 6] {
+                let a = agent_metrics(&trajectories, &probabilities, &truth, k, "a").unwrap();
+                let b = agent_metrics(&permuted_t, &permuted_p, &truth, k, "b").unwrap();
+                for (name, x, y) in [
+                    ("minADE", a.min_ade, b.min_ade),
+                    ("minFDE", a.min_fde, b.min_fde),
+                    ("brier", a.brier_min_fde, b.brier_min_fde),
+                    ("minADE(best)", a.min_ade_best, b.min_ade_best),
+                ] {
+                    assert!(
+                        (x - y).abs() < 1e-12,
+                        "case {case}, k {k}, {name}: {x} vs {y} ({order:?})"
+                    );
+                }
+                assert_eq!(a.miss, b.miss);
+            }
+        }
+    }
+
     fn straight(end_x: f64, steps: usize) -> Vec<[f64; 2]> {
         (1..=steps)
             .map(|i| [end_x * i as f64 / steps as f64, 0.0])

@@ -431,6 +431,69 @@ fn fast_kernels_match_the_reference_on_the_whole_network() {
     }
 }
 
+/// Property at D = 64 with random weights: padding the batch with more masked
+/// neighbours and polylines (a batch mate that has more of them) never changes an
+/// agent's outputs, on the fast path and on the reference path.
+#[test]
+fn extra_padding_leaves_outputs_unchanged_at_paper_width() {
+    use prophnet_model::fused::with_reference_path;
+    let mut config = ModelConfig::small();
+    config.dropout = 0.0;
+    let varmap = VarMap::new();
+    let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+    for (name, var) in varmap.data().lock().unwrap().iter() {
+        let noise = Tensor::randn(0f32, 0.2, var.dims(), &Device::Cpu).unwrap();
+        let value = if name.contains("norm") && name.ends_with("weight") {
+            (noise + 1.0).unwrap()
+        } else {
+            noise
+        };
+        var.set(&value).unwrap();
+    }
+    let all = samples(&config, 4);
+    let extra = all
+        .iter()
+        .max_by_key(|s| s.num_neighbors() + s.num_polylines())
+        .unwrap()
+        .clone();
+    let mut base: Vec<AgentSample> = all.into_iter().take(3).collect();
+    for (i, s) in base.iter_mut().enumerate() {
+        let keep_n: Vec<bool> = (0..s.num_neighbors()).map(|j| j <= i).collect();
+        let keep_l: Vec<bool> = (0..s.num_polylines()).map(|j| j < 2 + i).collect();
+        s.retain_elements(&keep_n, &keep_l);
+    }
+    let small = Batch::collate(&base, &config.features, &Device::Cpu).unwrap();
+    let mut padded_samples = base.clone();
+    padded_samples.push(extra);
+    let padded = Batch::collate(&padded_samples, &config.features, &Device::Cpu).unwrap();
+    assert!(
+        padded.neighbors.dims4().unwrap().1 > small.neighbors.dims4().unwrap().1
+            && padded.polylines.dims4().unwrap().1 > small.polylines.dims4().unwrap().1,
+        "the batch mate must add padding"
+    );
+    for reference in [false, true] {
+        let run = |batch: &Batch| {
+            let forward = || model.forward_t(batch, false).unwrap();
+            if reference {
+                with_reference_path(forward)
+            } else {
+                forward()
+            }
+        };
+        let (a, b) = (run(&small), run(&padded));
+        for (name, x, y) in [
+            ("means", &a.means, &b.means.narrow(0, 0, 3).unwrap()),
+            ("logits", &a.logits, &b.logits.narrow(0, 0, 3).unwrap()),
+        ] {
+            let diff = prophnet_model::compare::max_abs_diff(x, y).unwrap();
+            assert!(
+                diff < 1e-3,
+                "reference = {reference}, {name}: max |Δ| = {diff}"
+            );
+        }
+    }
+}
+
 #[test]
 fn config_typos_and_impossible_sizes_are_errors() {
     use prophnet_model::checkpoint::config_from_json;
