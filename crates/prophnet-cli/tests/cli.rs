@@ -246,6 +246,18 @@ fn predict_evaluate_and_plot_with_baselines() {
         assert!(v.get(key).is_some(), "{key} missing from {v}");
     }
     assert_eq!(v["count"], 1);
+    // The numbers themselves, computed here from the scene file (a submission in the
+    // agent frame, or shifted steps, would not match).
+    let (ade, fde) = constant_velocity_errors(&scene).unwrap();
+    assert!(
+        (v["minADE_6"].as_f64().unwrap() - ade).abs() < 2e-3,
+        "{v} vs {ade}"
+    );
+    assert!(
+        (v["minFDE_6"].as_f64().unwrap() - fde).abs() < 2e-3,
+        "{v} vs {fde}"
+    );
+    assert_eq!(v["MR_6"].as_f64().unwrap(), f64::from(u8::from(fde > 2.0)));
     // Constant velocity is a single mode: k = 1 and k = 6 agree, brier = minFDE.
     assert_eq!(v["minFDE_1"], v["minFDE_6"]);
     assert_eq!(v["brier_minFDE_6"], v["minFDE_6"]);
@@ -388,20 +400,26 @@ fn bad_input_is_a_clear_error_without_partial_files() {
         bad.to_str().unwrap(),
     ]);
     assert!(err.contains("model.safetensors"), "{err}");
-    // A checkpoint whose horizon does not fit a submission.
-    let mut tiny = serde_json::to_value(prophnet_model_config_tiny()).unwrap();
-    tiny["features"]["future_steps"] = serde_json::json!(12);
-    std::fs::write(bad.join("config.json"), tiny.to_string()).unwrap();
+    // A valid checkpoint whose horizon (H = 12) does not fit an AV2 submission
+    // (60): the error says so (the junk weights above used to fail first).
+    let tiny_dir = dir.path().join("tiny-ckpt");
+    let config = prophnet_model::ModelConfig::tiny();
+    let varmap = candle_nn::VarMap::new();
+    let model =
+        prophnet_model::ProphNet::new_trainable(&config, &varmap, &candle_core::Device::Cpu)
+            .unwrap();
+    prophnet_model::checkpoint::save_model(&tiny_dir, &config, &varmap, model.hydra_subsets())
+        .unwrap();
     let err = fails(&[
         "predict",
         parquet().to_str().unwrap(),
         "--checkpoint",
-        bad.to_str().unwrap(),
+        tiny_dir.to_str().unwrap(),
         "--out",
         out_file.to_str().unwrap(),
     ]);
     assert!(
-        err.contains("model.safetensors") || err.contains("60"),
+        err.contains("predicts 12 steps") && err.contains("needs 60"),
         "{err}"
     );
     assert!(!out_file.exists());
@@ -427,6 +445,102 @@ fn bad_input_is_a_clear_error_without_partial_files() {
     .contains("no scenario parquet"));
 }
 
-fn prophnet_model_config_tiny() -> serde_json::Value {
-    serde_json::json!({"d_model": 16, "attention_heads": 2})
+/// A training run killed with SIGKILL in the middle of an epoch resumes from its
+/// last checkpoint: the checkpoint loads, and the step log has no duplicated or
+/// missing steps.
+#[test]
+fn killed_training_resumes_without_lost_or_repeated_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    ok(&[
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--scenes",
+        "24",
+        "--seed",
+        "9",
+        "--split-val",
+        "2",
+    ]);
+    let train_config = dir.path().join("train.json");
+    std::fs::write(&train_config, r#"{"checkpoint_every": 3, "batch_size": 4}"#).unwrap();
+    let run_dir = dir.path().join("run");
+    let args = |extra: &[&str]| -> Vec<String> {
+        let mut args: Vec<String> = [
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            run_dir.to_str().unwrap(),
+            "--preset",
+            "tiny",
+            "--train-config",
+            train_config.to_str().unwrap(),
+            "--epochs",
+            "1000",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        args.extend(extra.iter().map(|s| s.to_string()));
+        args
+    };
+    let mut child = bin()
+        .args(args(&[]))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let log = run_dir.join("train_log.jsonl");
+    let started = std::time::Instant::now();
+    loop {
+        let steps = std::fs::read_to_string(&log).map_or(0, |t| t.lines().count());
+        if steps >= 20 {
+            break;
+        }
+        assert!(
+            started.elapsed().as_secs() < 120,
+            "training did not get going"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("trainer_state.json")).unwrap())
+            .unwrap();
+    let saved = state["global_step"].as_u64().unwrap();
+    assert!(saved >= 3, "a checkpoint was written before the kill");
+    let target = saved + 10;
+    let resume = args(&["--resume", "--max-steps", &target.to_string()]);
+    ok(&resume.iter().map(String::as_str).collect::<Vec<_>>());
+    let steps: Vec<u64> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    let expected: Vec<u64> = (1..=target).collect();
+    assert_eq!(steps, expected, "steps after the resume");
+    // The resumed checkpoint is a working model folder.
+    let sub = dir.path().join("sub.json");
+    let val = data.join("val");
+    let out = run(&[
+        "predict",
+        val.to_str().unwrap(),
+        "--checkpoint",
+        run_dir.to_str().unwrap(),
+        "--out",
+        sub.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
