@@ -358,6 +358,43 @@ fn fast_eval_path_matches_the_training_path() {
     assert!(diff < 1e-3, "eval and train paths differ by {diff}");
 }
 
+/// Random, not near-identity, weights: N(0, 0.2²), LayerNorm gains 1 + N(0, 0.2²).
+fn randomize(varmap: &VarMap) {
+    for (name, var) in varmap.data().lock().unwrap().iter() {
+        let noise = Tensor::randn(0f32, 0.2, var.dims(), &Device::Cpu).unwrap();
+        let value = if name.contains("norm") && name.ends_with("weight") {
+            (noise + 1.0).unwrap()
+        } else {
+            noise
+        };
+        var.set(&value).unwrap();
+    }
+}
+
+/// Means, logits and anchor endpoints agree to 1e-4 relative to their scale.
+fn assert_outputs_close(
+    label: &str,
+    a: &prophnet_model::model::ModelOutput,
+    b: &prophnet_model::model::ModelOutput,
+) {
+    for (name, x, y) in [
+        ("means", &a.means, &b.means),
+        ("logits", &a.logits, &b.logits),
+        ("anchor endpoints", &a.anchor_endpoints, &b.anchor_endpoints),
+    ] {
+        let scale = y
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            .max(1.0);
+        let diff = prophnet_model::compare::max_abs_diff(x, y).unwrap() / scale;
+        assert!(diff < 1e-4, "{label}, {name}: relative max |Δ| = {diff}");
+    }
+}
+
 /// The whole network at the paper's width class (D = 64, small preset) with random,
 /// not near-identity, weights: the fast CPU kernels against the reference path
 /// (candle's ops), and the eval path against the training path.
@@ -369,44 +406,11 @@ fn fast_kernels_match_the_reference_on_the_whole_network() {
     assert!(config.d_model >= 64);
     let varmap = VarMap::new();
     let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
-    for (name, var) in varmap.data().lock().unwrap().iter() {
-        let noise = Tensor::randn(0f32, 0.2, var.dims(), &Device::Cpu).unwrap();
-        let value = if name.contains("norm") && name.ends_with("weight") {
-            (noise + 1.0).unwrap()
-        } else {
-            noise
-        };
-        var.set(&value).unwrap();
-    }
+    randomize(&varmap);
     let batch = Batch::collate(&samples(&config, 3), &config.features, &Device::Cpu).unwrap();
-    let relative = |a: &Tensor, b: &Tensor| {
-        let scale = b
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-            .max(1.0);
-        prophnet_model::compare::max_abs_diff(a, b).unwrap() / scale
-    };
     let reference = with_reference_path(|| model.forward_t(&batch, false).unwrap());
     let training = model.forward_t(&batch, true).unwrap();
-    for (name, a, b) in [
-        ("means", &training.means, &reference.means),
-        ("logits", &training.logits, &reference.logits),
-        (
-            "anchor endpoints",
-            &training.anchor_endpoints,
-            &reference.anchor_endpoints,
-        ),
-    ] {
-        let diff = relative(a, b);
-        assert!(
-            diff < 1e-4,
-            "train vs eval reference, {name}: relative max |Δ| = {diff}"
-        );
-    }
+    assert_outputs_close("train vs eval reference", &training, &reference);
     if !fast_kernels_available() {
         eprintln!("SKIPPED the fast-kernel half of fast_kernels_match_the_reference_on_the_whole_network: no FMA on this CPU");
         return;
@@ -414,21 +418,7 @@ fn fast_kernels_match_the_reference_on_the_whole_network() {
     let before = fast_kernel_calls();
     let fast = model.forward_t(&batch, false).unwrap();
     assert!(fast_kernel_calls() > before, "no fast kernel ran");
-    for (name, a, b) in [
-        ("means", &fast.means, &reference.means),
-        ("logits", &fast.logits, &reference.logits),
-        (
-            "anchor endpoints",
-            &fast.anchor_endpoints,
-            &reference.anchor_endpoints,
-        ),
-    ] {
-        let diff = relative(a, b);
-        assert!(
-            diff < 1e-4,
-            "fast vs reference, {name}: relative max |Δ| = {diff}"
-        );
-    }
+    assert_outputs_close("fast vs reference", &fast, &reference);
 }
 
 /// Property at D = 64 with random weights: padding the batch with more masked
@@ -441,15 +431,7 @@ fn extra_padding_leaves_outputs_unchanged_at_paper_width() {
     config.dropout = 0.0;
     let varmap = VarMap::new();
     let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
-    for (name, var) in varmap.data().lock().unwrap().iter() {
-        let noise = Tensor::randn(0f32, 0.2, var.dims(), &Device::Cpu).unwrap();
-        let value = if name.contains("norm") && name.ends_with("weight") {
-            (noise + 1.0).unwrap()
-        } else {
-            noise
-        };
-        var.set(&value).unwrap();
-    }
+    randomize(&varmap);
     let all = samples(&config, 4);
     let extra = all
         .iter()
