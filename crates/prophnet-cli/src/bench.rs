@@ -11,6 +11,7 @@ use candle_nn::VarMap;
 use clap::Args;
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::features::{AgentSample, SampleMeta};
+use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::{Batch, ObjectCategory, ObjectType, TargetSelection};
 use prophnet_model::device::{device_from_name, device_name};
 use prophnet_model::flops::{executed_macs_per_agent, flops_per_agent, parameter_count, Shapes};
@@ -200,7 +201,11 @@ fn bench_data(args: &BenchArgs, cfg: &ModelConfig, threads: usize) -> Result<()>
                     selection.clone(),
                     Some(&cache_root),
                 )?;
-                let stats = set.build_cache(&|_| {})?;
+                let mut skips = SkipLog::default();
+                let stats = set.build_cache(&|_| {}, OnBadScene::Skip, &mut skips)?;
+                if !skips.is_empty() {
+                    eprintln!("{}: {}", data.display(), skips.summary());
+                }
                 let bytes = set.cache().map_or(0, |c| c.size_bytes());
                 Ok((stats, bytes))
             })?;

@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use prophnet_data::dataset::featurize_files;
+use prophnet_data::skip::{skip_list_beside, OnBadScene, SkipLog};
 use prophnet_data::{
-    load_scenario_parquet, scenario_files, AgentSample, ArgoverseMap, ObjectCategory, Scenario,
+    discover_scenes, load_scenario_parquet, AgentSample, ArgoverseMap, ObjectCategory, Scenario,
     SceneFiles, TargetSelection,
 };
 use prophnet_metrics::columnar::{read_parquet, write_parquet, SubmissionWriter};
@@ -53,6 +54,10 @@ pub struct PredictArgs {
     /// Print only the summary (batch mode).
     #[arg(long)]
     quiet: bool,
+    /// Fail on the first bad scene (default: skip it with a warning and list it in
+    /// OUT.skipped.jsonl).
+    #[arg(long)]
+    strict: bool,
 }
 
 /// One featurized scene.
@@ -124,6 +129,26 @@ fn ground_truth(sample: &AgentSample) -> Option<Vec<[f64; 2]>> {
     })
 }
 
+/// The scenes of a folder command's input (and whether it is more than one): a
+/// scene without its map is skipped and reported, or fatal in strict mode or when
+/// it is the only one.
+fn discover(
+    input: &Path,
+    on_bad: OnBadScene,
+    skips: &mut SkipLog,
+) -> Result<(Vec<SceneFiles>, bool)> {
+    let found = discover_scenes(input)
+        .with_context(|| format!("cannot read scenes from {}", input.display()))?;
+    let many = found.scenes.len() + found.unpaired.len() > 1;
+    for (parquet, error) in found.unpaired {
+        if !many {
+            return Err(error.into());
+        }
+        skips.record(&parquet, error, on_bad)?;
+    }
+    Ok((found.scenes, many))
+}
+
 /// Where a submission goes: parquet is written scenario by scenario (bounded
 /// memory on a whole split); JSON is one document, assembled in memory.
 enum SubmissionSink {
@@ -155,9 +180,9 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             bail!("{}: --out must end in .parquet or .json", out.display());
         }
     }
-    let scenes = scenario_files(&args.input)
-        .with_context(|| format!("cannot read scenes from {}", args.input.display()))?;
-    let many = scenes.len() > 1;
+    let on_bad = OnBadScene::strict(args.strict);
+    let mut skips = SkipLog::default();
+    let (scenes, many) = discover(&args.input, on_bad, &mut skips)?;
     if let Some(plot) = &args.plot {
         if many {
             std::fs::create_dir_all(plot)
@@ -207,23 +232,33 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         indicatif::ProgressBar::hidden()
     };
     let print_details = !args.quiet && scenes.len() <= 5;
+    let unpaired = skips.len();
     let mut accumulator = MetricsAccumulator::new(&[1, 6]);
     let (mut agents, mut agents_without_future, mut tracks) = (0usize, 0usize, 0usize);
     // Scenes go through in chunks (featurized in parallel, then one model pass): memory
     // holds one chunk, however large the split.
     let chunk = args.batch_size.max(1) * 4;
     for part in scenes.chunks(chunk) {
-        let featurized: Vec<SceneSamples> = part
+        let results: Vec<_> = part
             .par_iter()
             .map(|files| {
                 let samples = featurize_files(files, &selection, &features);
                 bar.inc(1);
-                samples.map(|samples| SceneSamples {
+                samples
+            })
+            .collect();
+        let mut featurized: Vec<SceneSamples> = Vec::with_capacity(part.len());
+        for (files, result) in part.iter().zip(results) {
+            match result {
+                Ok(samples) => featurized.push(SceneSamples {
                     files: files.clone(),
                     samples,
-                })
-            })
-            .collect::<Result<_, _>>()?;
+                }),
+                // A single scene fails on its file; a folder skips and reports.
+                Err(error) if !many => return Err(error.into()),
+                Err(error) => skips.record(&files.parquet, error, on_bad)?,
+            }
+        }
         let chunk_samples: Vec<AgentSample> = featurized
             .iter()
             .flat_map(|s| s.samples.iter().cloned())
@@ -307,6 +342,33 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     if let Some(out) = &args.out {
         eprintln!("wrote {} ({tracks} tracks)", out.display());
     }
+    if !skips.is_empty() {
+        let list = args
+            .out
+            .as_deref()
+            .map(skip_list_beside)
+            .or_else(|| args.plot.as_ref().map(|p| p.join("skipped.jsonl")));
+        match list {
+            Some(list) => {
+                skips
+                    .write(&list)
+                    .with_context(|| format!("cannot write {}", list.display()))?;
+                eprintln!(
+                    "{} of {} scenes: {}; the list is in {}",
+                    skips.len(),
+                    scenes.len() + unpaired,
+                    skips.summary(),
+                    list.display()
+                );
+            }
+            None => eprintln!(
+                "{} of {} scenes: {}",
+                skips.len(),
+                scenes.len() + unpaired,
+                skips.summary()
+            ),
+        }
+    }
     if let Some(plot) = &args.plot {
         eprintln!("wrote {}", plot.display());
     }
@@ -323,7 +385,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     }
     println!(
         "{} scenes, {agents} agents in {:.2}s: {:.1} scenes/s (featurize + model{})",
-        scenes.len(),
+        scenes.len() - (skips.len() - unpaired),
         elapsed,
         scenes.len() as f64 / elapsed.max(1e-9),
         if args.plot.is_some() {
@@ -468,6 +530,10 @@ pub struct EvaluateArgs {
     /// Skip scenarios without predictions (and predictions without scenarios).
     #[arg(long)]
     allow_missing: bool,
+    /// Fail on the first unreadable scene (default: skip it with a warning; its
+    /// prediction then counts as one without a scenario).
+    #[arg(long)]
+    strict: bool,
 }
 
 /// The ground truth of a track: its positions at the `horizon` steps after the
@@ -507,8 +573,10 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         .flat_map(|s| s.tracks.values())
         .find_map(|t| t.trajectories.first().map(Vec::len))
         .unwrap_or(AV2_HORIZON);
-    let scenes = scenario_files(&args.data)
-        .with_context(|| format!("cannot read scenes from {}", args.data.display()))?;
+    let on_bad = OnBadScene::strict(args.strict);
+    let mut skips = SkipLog::default();
+    let (scenes, _) = discover(&args.data, on_bad, &mut skips)?;
+    let unpaired = skips.len();
     let mut known: std::collections::BTreeSet<String> = std::collections::BTreeSet::new();
     let mut missing: Vec<String> = Vec::new();
     let mut without_truth: Vec<String> = Vec::new();
@@ -517,10 +585,18 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     let mut joint1 = JointAccumulator::default();
     // Scenes are read a chunk at a time (in parallel): memory does not grow with the split.
     for part in scenes.chunks(256) {
-        let scenarios: Vec<(Scenario, PathBuf)> = part
+        let loaded: Vec<_> = part
             .par_iter()
-            .map(|f| load_scenario_parquet(&f.parquet).map(|s| (s, f.parquet.clone())))
-            .collect::<Result<_, _>>()?;
+            .map(|f| load_scenario_parquet(&f.parquet))
+            .collect();
+        let mut scenarios: Vec<(Scenario, PathBuf)> = Vec::with_capacity(part.len());
+        for (files, result) in part.iter().zip(loaded) {
+            match result {
+                Ok(scenario) => scenarios.push((scenario, files.parquet.clone())),
+                Err(error) if scenes.len() == 1 => return Err(error.into()),
+                Err(error) => skips.record(&files.parquet, error, on_bad)?,
+            }
+        }
         for (scenario, path) in &scenarios {
             known.insert(scenario.scenario_id.clone());
             let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else {
@@ -597,6 +673,14 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
             }
         }
     }
+    if !skips.is_empty() {
+        eprintln!(
+            "{} of {} scenes unreadable: {}",
+            skips.len(),
+            scenes.len() + unpaired,
+            skips.summary()
+        );
+    }
     let extra: Vec<&String> = submission
         .scenarios
         .keys()
@@ -636,7 +720,7 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         let (m1, _) = joint1.compute();
         let value = json!({"avgMinADE_6": m6.avg_min_ade, "avgMinFDE_6": m6.avg_min_fde, "actorMR_6": m6.actor_miss_rate, "avgBrierMinFDE_6": m6.avg_brier_min_fde,
             "avgMinADE_1": m1.avg_min_ade, "avgMinFDE_1": m1.avg_min_fde, "actorMR_1": m1.actor_miss_rate, "avgBrierMinFDE_1": m1.avg_brier_min_fde, "count": count,
-            "scenes_without_ground_truth": without_truth.len()});
+            "scenes_without_ground_truth": without_truth.len(), "scenes_skipped": skips.len()});
         if args.json {
             println!("{value}");
         } else {
@@ -665,6 +749,7 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
             "scenes_without_ground_truth".into(),
             json!(without_truth.len()),
         );
+        value.insert("scenes_skipped".into(), json!(skips.len()));
         println!("{}", serde_json::Value::Object(value));
     } else {
         println!("single-agent ({} focal tracks)\n  k  minADE    minFDE    MR       brier-minFDE  minADE(best-ADE)", metrics.count);
@@ -687,20 +772,33 @@ pub struct PlotArgs {
     /// Output folder (one SVG per scenario of the submission).
     #[arg(long)]
     out: PathBuf,
+    /// Fail on the first unreadable scene (default: skip it with a warning).
+    #[arg(long)]
+    strict: bool,
 }
 
 pub fn plot(args: PlotArgs) -> Result<()> {
     let submission = read_submission(&args.submission)?;
-    let scenes = scenario_files(&args.data)?;
+    let on_bad = OnBadScene::strict(args.strict);
+    let mut skips = SkipLog::default();
+    let (scenes, _) = discover(&args.data, on_bad, &mut skips)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut drawn = 0;
     for files in &scenes {
-        let scenario = load_scenario_parquet(&files.parquet)?;
+        let loaded = load_scenario_parquet(&files.parquet)
+            .and_then(|s| ArgoverseMap::from_json_file(&files.map).map(|m| (s, m)));
+        let (scenario, map) = match loaded {
+            Ok(loaded) => loaded,
+            Err(error) if scenes.len() == 1 => return Err(error.into()),
+            Err(error) => {
+                skips.record(&files.parquet, error, on_bad)?;
+                continue;
+            }
+        };
         let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else {
             continue;
         };
-        let map = ArgoverseMap::from_json_file(&files.map)?;
         let path = args.out.join(format!("{}.svg", scenario.scenario_id));
         draw(
             &scenario,
@@ -712,5 +810,12 @@ pub fn plot(args: PlotArgs) -> Result<()> {
         drawn += 1;
     }
     println!("drew {drawn} scenarios into {}", args.out.display());
+    if !skips.is_empty() {
+        let list = args.out.join("skipped.jsonl");
+        skips
+            .write(&list)
+            .with_context(|| format!("cannot write {}", list.display()))?;
+        eprintln!("{}; the list is in {}", skips.summary(), list.display());
+    }
     Ok(())
 }

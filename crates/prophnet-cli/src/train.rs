@@ -6,6 +6,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use prophnet_data::dataset::SplitDataset;
+use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::TargetSelection;
 use prophnet_model::checkpoint::load_config;
 use prophnet_model::device::device_from_name;
@@ -59,6 +60,10 @@ pub struct TrainArgs {
     /// Learning-rate schedule: step (the paper's) or cosine.
     #[arg(long)]
     schedule: Option<String>,
+    /// Fail on the first bad scene (default: skip it with a warning, list it in
+    /// RUN/skipped_scenes.jsonl).
+    #[arg(long)]
+    strict: bool,
 }
 
 pub fn train(args: TrainArgs) -> Result<()> {
@@ -136,7 +141,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
     // Featurize what the cache lacks into its shards (resumes an interrupted build);
     // epochs then read the shards.
     let bar = progress_bar(train_set.len(), "featurize train");
-    let stats = train_set.build_cache(&|done| bar.set_position(done as u64))?;
+    let on_bad = OnBadScene::strict(args.strict);
+    let mut skips = SkipLog::default();
+    let stats = train_set.build_cache(&|done| bar.set_position(done as u64), on_bad, &mut skips)?;
     bar.finish_and_clear();
     println!(
         "train: {} scenes, {} samples ({} with a future; {} scenes from the cache) in {:.1}s",
@@ -154,7 +161,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
             val_set.truncate(limit);
         }
         let bar = progress_bar(val_set.len(), "featurize val");
-        let stats = val_set.build_cache(&|done| bar.set_position(done as u64))?;
+        let stats =
+            val_set.build_cache(&|done| bar.set_position(done as u64), on_bad, &mut skips)?;
         bar.finish_and_clear();
         println!(
             "val: {} scenes, {} focal samples in {:.1}s",
@@ -168,6 +176,19 @@ pub fn train(args: TrainArgs) -> Result<()> {
         );
         None
     };
+    if !skips.is_empty() {
+        std::fs::create_dir_all(&args.out)
+            .with_context(|| format!("cannot create {}", args.out.display()))?;
+        let list = args.out.join("skipped_scenes.jsonl");
+        skips
+            .write(&list)
+            .with_context(|| format!("cannot write {}", list.display()))?;
+        println!(
+            "data: {}; the list is in {}",
+            skips.summary(),
+            list.display()
+        );
+    }
     let caching_peak = crate::memory::peak_rss_bytes();
     crate::memory::reset_peak_rss();
     let data = TrainData {

@@ -544,3 +544,133 @@ fn killed_training_resumes_without_lost_or_repeated_steps() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// One bad scene never sinks a folder: it is skipped with a warning, the run ends
+/// with a summary by reason and a list of skipped files; `--strict` makes it fatal.
+/// A NaN in one neighbour's row drops that row, not the scene.
+#[test]
+fn bad_scenes_are_skipped_and_reported() {
+    use prophnet_data::parquet_io::write_scenario_parquet;
+    let dir = tempfile::tempdir().unwrap();
+    let split = dir.path().join("split");
+    let mut folders = Vec::new();
+    for seed in 40..45 {
+        let scene = generate_scene(seed, &SynthConfig::default());
+        folders.push((write_scene(&scene, &split).unwrap(), scene));
+    }
+    let parquet = |i: usize| parquet_of(&folders[i].0, &folders[i].1.scenario.scenario_id);
+    // 1: NaN in a neighbour's row (kept, row dropped); 2: NaN in the focal track;
+    // 3: missing map; 4: truncated parquet.
+    let mut neighbour_nan = folders[1].1.scenario.clone();
+    let focal = neighbour_nan.focal_track_id.clone();
+    let other = neighbour_nan
+        .tracks
+        .iter_mut()
+        .find(|t| t.track_id != focal)
+        .unwrap();
+    other.states[0].velocity[0] = f64::NAN;
+    write_scenario_parquet(&neighbour_nan, &parquet(1)).unwrap();
+    let mut focal_nan = folders[2].1.scenario.clone();
+    let focal = focal_nan.focal_track_id.clone();
+    let track = focal_nan
+        .tracks
+        .iter_mut()
+        .find(|t| t.track_id == focal)
+        .unwrap();
+    track.states[5].position[1] = f64::NAN;
+    write_scenario_parquet(&focal_nan, &parquet(2)).unwrap();
+    let id3 = folders[3].1.scenario.scenario_id.clone();
+    std::fs::remove_file(folders[3].0.join(format!("log_map_archive_{id3}.json"))).unwrap();
+    let bytes = std::fs::read(parquet(4)).unwrap();
+    std::fs::write(parquet(4), &bytes[..bytes.len() / 3]).unwrap();
+
+    let sub = dir.path().join("sub.parquet");
+    let run_predict = |strict: bool| {
+        let mut args = vec![
+            "predict",
+            split.to_str().unwrap(),
+            "--model",
+            "constant-velocity",
+            "--out",
+            sub.to_str().unwrap(),
+            "--quiet",
+        ];
+        if strict {
+            args.push("--strict");
+        }
+        run(&args)
+    };
+    let strict = run_predict(true);
+    assert!(!strict.status.success());
+    assert!(!sub.exists(), "no partial output in strict mode");
+    let out = run_predict(false);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("dropped row") && stderr.contains("non-finite velocity_x"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains(
+            "3 of 5 scenes: 3 skipped (1 bad column value, 1 missing map, 1 unreadable parquet)"
+        ),
+        "{stderr}"
+    );
+    let list = dir.path().join("sub.parquet.skipped.jsonl");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&list)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    assert!(lines
+        .iter()
+        .all(|l| l["file"].is_string() && l["error"].is_string()));
+    let submission = prophnet_metrics::columnar::read_parquet(&sub, 60).unwrap();
+    assert_eq!(submission.scenarios.len(), 2);
+    // evaluate skips what it cannot read, and says so; --strict refuses.
+    let eval = run(&[
+        "evaluate",
+        "--data",
+        split.to_str().unwrap(),
+        "--submission",
+        sub.to_str().unwrap(),
+        "--json",
+    ]);
+    let stderr = String::from_utf8_lossy(&eval.stderr);
+    assert!(eval.status.success(), "{stderr}");
+    assert!(stderr.contains("3 of 5 scenes unreadable"), "{stderr}");
+    assert_eq!(
+        json_line(&String::from_utf8_lossy(&eval.stdout))["count"],
+        2
+    );
+    assert!(!run(&[
+        "evaluate",
+        "--data",
+        split.to_str().unwrap(),
+        "--submission",
+        sub.to_str().unwrap(),
+        "--strict",
+    ])
+    .status
+    .success());
+    // train: the bad scenes are skipped and listed in the run folder.
+    let root = dir.path().join("root");
+    std::fs::create_dir_all(&root).unwrap();
+    std::fs::rename(&split, root.join("train")).unwrap();
+    let run_dir = dir.path().join("run");
+    let out = ok(&[
+        "train",
+        "--data",
+        root.to_str().unwrap(),
+        "--out",
+        run_dir.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--max-steps",
+        "2",
+    ]);
+    assert!(out.contains("3 skipped"), "{out}");
+    let listed = std::fs::read_to_string(run_dir.join("skipped_scenes.jsonl")).unwrap();
+    assert_eq!(listed.lines().count(), 3);
+}

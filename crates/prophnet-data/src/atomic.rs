@@ -32,6 +32,19 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     result
 }
 
+/// Moves a fully written temporary file into place: syncs its bytes to disk, renames
+/// it to `path` and syncs the folder, so that after a crash `path` holds either the
+/// old or the new file, whole.
+pub fn sync_and_rename(temp: &Path, path: &Path) -> std::io::Result<()> {
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(temp)?
+        .sync_all()?;
+    std::fs::rename(temp, path)?;
+    sync_parent(path);
+    Ok(())
+}
+
 /// Syncs the folder of `path` so that a rename into it survives a crash (best effort:
 /// not every platform can open a folder).
 pub fn sync_parent(path: &Path) {

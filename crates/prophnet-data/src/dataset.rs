@@ -13,7 +13,8 @@ use crate::config::{fnv1a, FeatureConfig};
 use crate::error::{DataError, Result};
 use crate::features::{featurize_scenario, AgentSample, TargetSelection, FEATURIZER_VERSION};
 use crate::map::ArgoverseMap;
-use crate::parquet_io::{load_scenario_parquet, scenario_files, SceneFiles};
+use crate::parquet_io::{discover_scenes, load_scenario_parquet, SceneFiles};
+use crate::skip::{OnBadScene, SkipLog};
 
 /// Scenes featurized together (in parallel) while building the cache: bounds the
 /// samples held in memory at once.
@@ -31,6 +32,9 @@ pub struct SplitDataset {
     pub config: FeatureConfig,
     pub selection: TargetSelection,
     cache: Option<ShardCache>,
+    /// Scenario files found without their map: reported by the next
+    /// [`SplitDataset::build_cache`] (skipped, or fatal in strict mode).
+    unpaired: Vec<PathBuf>,
 }
 
 /// What a cache build did, for throughput reports.
@@ -42,6 +46,8 @@ pub struct LoadStats {
     pub samples_with_future: usize,
     /// Scenes found in the cache (not featurized again).
     pub cache_hits: usize,
+    /// Scenes that could not be featurized (dropped from the dataset).
+    pub skipped: usize,
     pub seconds: f64,
 }
 
@@ -113,7 +119,8 @@ impl SplitDataset {
         selection: TargetSelection,
         cache_root: Option<&Path>,
     ) -> Result<Self> {
-        let scenes = scenario_files(root)?;
+        let found = discover_scenes(root)?;
+        let scenes = found.scenes;
         let scene_keys = scenes.iter().map(|files| scene_key(root, files)).collect();
         let cache = match cache_root {
             Some(cache_root) => {
@@ -136,6 +143,7 @@ impl SplitDataset {
             config,
             selection,
             cache,
+            unpaired: found.unpaired.into_iter().map(|(p, _)| p).collect(),
         })
     }
 
@@ -208,48 +216,93 @@ impl SplitDataset {
     /// Featurizes every scene the cache lacks, in parallel chunks of
     /// [`BUILD_CHUNK_SCENES`], and appends them to new shards as it goes: memory holds
     /// one chunk, and an interrupted build keeps every finished shard (the next call
-    /// resumes from there). `progress` gets the number of scenes done so far. Without
-    /// a cache this only counts the scenes.
-    pub fn build_cache(&mut self, progress: &(dyn Fn(usize) + Sync)) -> Result<LoadStats> {
+    /// resumes from there). A scene that cannot be featurized is recorded in `skips`
+    /// and dropped from the dataset (or, with [`OnBadScene::Fail`], ends the build
+    /// with its error). `progress` gets the number of scenes done so far. Without a
+    /// cache every scene is still featurized once, to find the bad ones.
+    pub fn build_cache(
+        &mut self,
+        progress: &(dyn Fn(usize) + Sync),
+        on_bad: OnBadScene,
+        skips: &mut SkipLog,
+    ) -> Result<LoadStats> {
         let start = std::time::Instant::now();
-        let Some(cache) = self.cache.as_mut() else {
-            return Ok(LoadStats {
-                scenes: self.scenes.len(),
-                seconds: start.elapsed().as_secs_f64(),
-                ..LoadStats::default()
-            });
-        };
+        let unpaired = std::mem::take(&mut self.unpaired);
+        let unpaired_count = unpaired.len();
+        for parquet in unpaired {
+            if let Err(error) = SceneFiles::for_parquet(&parquet) {
+                skips.record(&parquet, error, on_bad)?;
+            }
+        }
         let missing: Vec<usize> = (0..self.scenes.len())
-            .filter(|&i| cache.get(self.scene_keys[i]).is_none())
+            .filter(|&i| {
+                self.cache
+                    .as_ref()
+                    .is_none_or(|cache| cache.get(self.scene_keys[i]).is_none())
+            })
             .collect();
         let hits = self.scenes.len() - missing.len();
         progress(hits);
         let done = AtomicUsize::new(hits);
-        let mut writer = cache.writer(SHARD_BYTES)?;
+        let mut writer = match &self.cache {
+            Some(cache) => Some(cache.writer(SHARD_BYTES)?),
+            None => None,
+        };
+        let mut bad = vec![false; self.scenes.len()];
+        let (mut samples, mut samples_with_future) = (0usize, 0usize);
         for chunk in missing.chunks(BUILD_CHUNK_SCENES) {
-            let featurized: Vec<Vec<AgentSample>> = chunk
+            let featurized: Vec<Result<Vec<AgentSample>>> = chunk
                 .par_iter()
                 .map(|&i| {
                     let samples = featurize_files(&self.scenes[i], &self.selection, &self.config);
                     progress(done.fetch_add(1, Ordering::Relaxed) + 1);
                     samples
                 })
-                .collect::<Result<_>>()?;
-            for (&i, samples) in chunk.iter().zip(&featurized) {
-                if let Some(finished) = writer.append(self.scene_keys[i], samples)? {
-                    cache.add_shard(finished);
+                .collect();
+            for (&i, result) in chunk.iter().zip(featurized) {
+                match result {
+                    Ok(scene_samples) => {
+                        samples += scene_samples.len();
+                        samples_with_future +=
+                            scene_samples.iter().filter(|s| s.has_future()).count();
+                        if let (Some(writer), Some(cache)) = (writer.as_mut(), self.cache.as_mut())
+                        {
+                            if let Some(finished) =
+                                writer.append(self.scene_keys[i], &scene_samples)?
+                            {
+                                cache.add_shard(finished);
+                            }
+                        }
+                    }
+                    Err(error) => {
+                        skips.record(&self.scenes[i].parquet, error, on_bad)?;
+                        bad[i] = true;
+                    }
                 }
             }
         }
-        if let Some(finished) = writer.finish_shard()? {
-            cache.add_shard(finished);
+        if let (Some(mut writer), Some(cache)) = (writer, self.cache.as_mut()) {
+            if let Some(finished) = writer.finish_shard()? {
+                cache.add_shard(finished);
+            }
         }
-        let (samples, samples_with_future) = self.cached_sample_counts().unwrap_or((0, 0));
+        let featurize_failures = bad.iter().filter(|b| **b).count();
+        let skipped = featurize_failures + unpaired_count;
+        if featurize_failures > 0 {
+            let mut keep = bad.iter().map(|b| !b);
+            self.scenes.retain(|_| keep.next().unwrap_or(true));
+            let mut keep = bad.iter().map(|b| !b);
+            self.scene_keys.retain(|_| keep.next().unwrap_or(true));
+        }
+        let (samples, samples_with_future) = self
+            .cached_sample_counts()
+            .unwrap_or((samples, samples_with_future));
         Ok(LoadStats {
             scenes: self.scenes.len(),
             samples,
             samples_with_future,
             cache_hits: hits,
+            skipped,
             seconds: start.elapsed().as_secs_f64(),
         })
     }
@@ -292,6 +345,9 @@ pub fn featurize_files(
     config: &FeatureConfig,
 ) -> Result<Vec<AgentSample>> {
     let scenario = load_scenario_parquet(&files.parquet)?;
+    for warning in &scenario.warnings {
+        eprintln!("warning: {}: {warning}", files.parquet.display());
+    }
     let map = ArgoverseMap::from_json_file(&files.map)?;
     featurize_scenario(&scenario, &map, selection, config).map_err(|e| match e {
         DataError::Other(message) => DataError::InvalidScenario {

@@ -36,6 +36,23 @@ pub enum DataError {
 }
 
 impl DataError {
+    /// A short category for summaries of skipped scenes ("unreadable parquet",
+    /// "missing map", ...).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            DataError::Io { .. } => "unreadable file",
+            DataError::Parquet { .. } => "unreadable parquet",
+            DataError::Column { .. } => "bad column value",
+            DataError::MapJson { .. } => "invalid map",
+            DataError::InvalidScenario { .. } => "invalid scenario",
+            DataError::MissingMap { .. } => "missing map",
+            DataError::NoScenario { .. } => "no scenario",
+            DataError::Cache { .. } => "corrupt cache",
+            DataError::Tensor(_) => "batching",
+            DataError::Other(_) => "other",
+        }
+    }
+
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         DataError::Io {
             path: path.into(),

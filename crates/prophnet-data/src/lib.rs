@@ -16,6 +16,7 @@ pub mod geometry;
 pub mod map;
 pub mod real_data;
 pub mod scenario;
+pub mod skip;
 
 #[cfg(feature = "parquet")]
 pub mod dataset;
@@ -32,4 +33,6 @@ pub use map::ArgoverseMap;
 pub use scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
 
 #[cfg(feature = "parquet")]
-pub use parquet_io::{load_scenario_parquet, load_scene, scenario_files, SceneFiles};
+pub use parquet_io::{
+    discover_scenes, load_scenario_parquet, load_scene, scenario_files, Discovery, SceneFiles,
+};

@@ -107,44 +107,68 @@ fn scenario_parquets_in(folder: &Path) -> Result<Vec<PathBuf>> {
 ///   scenes of its sub-folders; sub-folders without a scenario file are passed over.
 ///
 /// Each scene's map is `log_map_archive_<id>.json` beside its parquet, found by its
-/// own id; a missing map is an error naming both files.
+/// own id; a missing map is an error naming both files. (Folder commands that skip
+/// bad scenes use [`discover_scenes`], which reports such scenes instead.)
 pub fn scenario_files(root: &Path) -> Result<Vec<SceneFiles>> {
+    let found = discover_scenes(root)?;
+    match found.unpaired.into_iter().next() {
+        Some((_, error)) => Err(error),
+        None => Ok(found.scenes),
+    }
+}
+
+/// What [`discover_scenes`] found: the scenes with both files, and the scenario
+/// parquets whose map is missing (with the error naming both files).
+#[derive(Debug, Default)]
+pub struct Discovery {
+    pub scenes: Vec<SceneFiles>,
+    pub unpaired: Vec<(PathBuf, DataError)>,
+}
+
+/// The scenes under `root` as [`scenario_files`] finds them, except that a scenario
+/// without its map is reported in [`Discovery::unpaired`] instead of failing the
+/// whole folder. A root with no scenario file at all is still an error.
+pub fn discover_scenes(root: &Path) -> Result<Discovery> {
     let metadata = std::fs::metadata(root).map_err(|e| DataError::io(root, e))?;
     if metadata.is_file() {
-        return Ok(vec![SceneFiles::for_parquet(root)?]);
+        return Ok(Discovery {
+            scenes: vec![SceneFiles::for_parquet(root)?],
+            unpaired: Vec::new(),
+        });
     }
-    let direct = scenario_parquets_in(root)?;
-    if !direct.is_empty() {
-        return direct.iter().map(|p| SceneFiles::for_parquet(p)).collect();
-    }
-    let mut folders: Vec<PathBuf> = std::fs::read_dir(root)
-        .map_err(|e| DataError::io(root, e))?
-        .filter_map(|entry| entry.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir())
-        .collect();
-    folders.sort();
-    let mut scenes = Vec::with_capacity(folders.len());
-    for folder in folders {
-        // The AV2 layout names the folder after the scenario: one stat, no listing.
-        let named = folder
-            .file_name()
-            .and_then(|n| n.to_str())
-            .map(|id| folder.join(format!("scenario_{id}.parquet")));
-        match named {
-            Some(parquet) if parquet.is_file() => scenes.push(SceneFiles::for_parquet(&parquet)?),
-            _ => {
-                for parquet in scenario_parquets_in(&folder)? {
-                    scenes.push(SceneFiles::for_parquet(&parquet)?);
-                }
+    let mut parquets = scenario_parquets_in(root)?;
+    if parquets.is_empty() {
+        let mut folders: Vec<PathBuf> = std::fs::read_dir(root)
+            .map_err(|e| DataError::io(root, e))?
+            .filter_map(|entry| entry.ok().map(|e| e.path()))
+            .filter(|p| p.is_dir())
+            .collect();
+        folders.sort();
+        for folder in folders {
+            // The AV2 layout names the folder after the scenario: one stat, no listing.
+            let named = folder
+                .file_name()
+                .and_then(|n| n.to_str())
+                .map(|id| folder.join(format!("scenario_{id}.parquet")));
+            match named {
+                Some(parquet) if parquet.is_file() => parquets.push(parquet),
+                _ => parquets.extend(scenario_parquets_in(&folder)?),
             }
         }
     }
-    if scenes.is_empty() {
+    if parquets.is_empty() {
         return Err(DataError::NoScenario {
             path: root.to_path_buf(),
         });
     }
-    Ok(scenes)
+    let mut found = Discovery::default();
+    for parquet in parquets {
+        match SceneFiles::for_parquet(&parquet) {
+            Ok(files) => found.scenes.push(files),
+            Err(error) => found.unpaired.push((parquet, error)),
+        }
+    }
+    Ok(found)
 }
 
 /// Loads the scenario and its map from a scenario folder or parquet path.
@@ -196,6 +220,9 @@ pub const REQUIRED_COLUMNS: [&str; 12] = [
 
 /// Optional columns written by other tools (the av2-api unit-test file).
 const EXTRA_COLUMNS: [&str; 2] = ["map_id", "slice_id"];
+
+/// Coordinates beyond this (metres, map frame) are corrupt, not a city.
+pub const MAX_COORDINATE: f64 = 1.0e6;
 
 /// The largest timestep of an AV2 scenario (110 steps at 10 Hz); AV2 files with a
 /// larger one are rejected.
@@ -386,9 +413,11 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
     let scenario_id = str_values(df, path, "scenario_id")?;
     let focal_track_id = str_values(df, path, "focal_track_id")?;
 
+    let focal = required(focal_track_id[0].clone(), path, "focal_track_id", 0)?;
     let mut order: Vec<String> = Vec::new();
     let mut tracks: HashMap<String, Track> = HashMap::new();
-    for row in 0..df.height() {
+    let mut warnings = Vec::new();
+    'rows: for row in 0..df.height() {
         let id = required(track_id[row].clone(), path, "track_id", row)?;
         let type_text = required(object_type[row].clone(), path, "object_type", row)?;
         let kind = ObjectType::parse(&type_text).ok_or_else(|| DataError::Column {
@@ -421,12 +450,33 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
             ("velocity_y", velocity_y[row]),
         ]) {
             let value = required(value, path, name, row)?;
+            let bad = |message: String| DataError::Column {
+                path: path.to_path_buf(),
+                column: name.into(),
+                message,
+            };
             if !value.is_finite() {
-                return Err(DataError::Column {
-                    path: path.to_path_buf(),
-                    column: name.into(),
-                    message: format!("non-finite value {value} in row {row} (track {id})"),
-                });
+                // A neighbour's bad row is dropped (as a gap in its track); the
+                // focal track's is a bad scene.
+                if id == focal {
+                    return Err(bad(format!(
+                        "non-finite value {value} in row {row} (the focal track {id})"
+                    )));
+                }
+                warnings.push(format!(
+                    "dropped row {row} (track {id}, timestep {step}): non-finite {name}"
+                ));
+                continue 'rows;
+            }
+            if name.starts_with("position") && value.abs() > MAX_COORDINATE {
+                return Err(bad(format!(
+                    "{value} in row {row} (track {id}) is beyond ±{MAX_COORDINATE:e} m"
+                )));
+            }
+            if name == "heading" && value.abs() > std::f64::consts::TAU {
+                return Err(bad(format!(
+                    "{value} rad in row {row} (track {id}) is outside ±2π"
+                )));
             }
             *slot = value;
         }
@@ -480,7 +530,7 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
     let scenario = Scenario {
         scenario_id: required(scenario_id[0].clone(), path, "scenario_id", 0)?,
         city: first_present(df, "city", || str_values(df, path, "city"))?,
-        focal_track_id: required(focal_track_id[0].clone(), path, "focal_track_id", 0)?,
+        focal_track_id: focal,
         map_id: map_id.map(|v| v as u64),
         slice_id: first_present(df, "slice_id", || str_values(df, path, "slice_id"))?,
         start_timestamp: first_present(df, "start_timestamp", || {
@@ -491,6 +541,7 @@ fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
         })?,
         num_timestamps: num_timestamps.map(|n| n as usize),
         tracks: track_list,
+        warnings,
     };
     Ok(scenario)
 }

@@ -137,6 +137,10 @@ pub struct Scenario {
     /// hold only the first 50).
     pub num_timestamps: Option<usize>,
     pub tracks: Vec<Track>,
+    /// What the reader repaired (e.g. a neighbour's row with a non-finite value,
+    /// dropped); empty for a clean file. Not part of the data.
+    #[serde(skip)]
+    pub warnings: Vec<String>,
 }
 
 impl Scenario {

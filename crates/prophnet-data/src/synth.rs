@@ -892,6 +892,7 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
         start_timestamp: Some(start_timestamp),
         end_timestamp: Some(start_timestamp + 10.9e9),
         num_timestamps: Some(STEPS),
+        warnings: Vec::new(),
         tracks,
     };
     SynthScene {

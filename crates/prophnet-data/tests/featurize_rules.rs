@@ -66,6 +66,7 @@ fn scene(distances: &[f64]) -> Scenario {
         end_timestamp: None,
         num_timestamps: Some(110),
         tracks,
+        warnings: Vec::new(),
     }
 }
 

@@ -11,6 +11,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 use prophnet_data::dataset::SplitDataset;
+use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::synth::{generate_scene, write_scene, write_split, SynthConfig};
 use prophnet_data::{
     featurize_scenario, load_scenario_parquet, load_scene, scenario_files, FeatureConfig,
@@ -323,7 +324,12 @@ fn cache_build_resumes_and_survives_corruption() {
     let cache = dir.path().join("cache");
     write_split(&split, 3, 200, &SynthConfig::default(), &|| {}).unwrap();
     let mut set = open(&split, &cache);
-    assert_eq!(set.build_cache(&|_| {}).unwrap().cache_hits, 0);
+    assert_eq!(
+        set.build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
+            .unwrap()
+            .cache_hits,
+        0
+    );
     // An interrupted build leaves a temporary shard: ignored and removed.
     let folder = set.cache().unwrap().folder().to_path_buf();
     std::fs::write(folder.join(".shard-00007.pns.tmp999"), b"half a shard").unwrap();
@@ -334,7 +340,9 @@ fn cache_build_resumes_and_survives_corruption() {
     let mut set = open(&split, &cache);
     assert!(!folder.join(".shard-00007.pns.tmp999").exists());
     assert_eq!(set.cached_scenes(), 3);
-    let stats = set.build_cache(&|_| {}).unwrap();
+    let stats = set
+        .build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
+        .unwrap();
     assert_eq!((stats.scenes, stats.cache_hits), (5, 3));
     assert_eq!(set.cache().unwrap().shard_paths().len(), 2);
     let reference = set.load_all().unwrap();
@@ -358,7 +366,9 @@ fn cache_build_resumes_and_survives_corruption() {
     let mut set = open(&split, &cache);
     assert_eq!(set.cache().unwrap().unreadable.len(), 1);
     assert_eq!(set.cached_scenes(), 2);
-    let stats = set.build_cache(&|_| {}).unwrap();
+    let stats = set
+        .build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
+        .unwrap();
     assert_eq!(stats.cache_hits, 2);
     assert_eq!(set.load_all().unwrap(), reference);
 

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::parquet_io::{av2_arrow_schema, AV2_COLUMNS};
 use prophnet_data::real_data::real_av2_scenes_or_skip;
+use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
 use prophnet_data::{
     featurize_scenario, load_scene, scenario_files, FeatureConfig, ObjectCategory, TargetSelection,
@@ -113,7 +114,9 @@ fn real_split_through_the_cache() {
         Some(dir.path()),
     )
     .unwrap();
-    let stats = set.build_cache(&|_| {}).unwrap();
+    let stats = set
+        .build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
+        .unwrap();
     assert_eq!((stats.scenes, stats.samples, stats.cache_hits), (7, 7, 0));
     assert_eq!(
         stats.samples_with_future, 6,

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::parquet_io::write_scenario_parquet;
+use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::synth::{generate_scene, write_scene, write_split, SynthConfig};
 use prophnet_data::{
     featurize_scenario, load_scene, scenario_files, FeatureConfig, ObjectCategory, TargetSelection,
@@ -78,7 +79,9 @@ fn split_dataset_with_cache() {
     assert_eq!(set.len(), 6);
     let uncached = set.load_all().unwrap();
     let mut set = set;
-    let stats = set.build_cache(&|_| {}).unwrap();
+    let stats = set
+        .build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
+        .unwrap();
     assert_eq!((stats.scenes, stats.cache_hits), (6, 0));
     assert_eq!(stats.samples, uncached.len());
     let mut again = SplitDataset::open(
@@ -88,7 +91,9 @@ fn split_dataset_with_cache() {
         Some(&cache),
     )
     .unwrap();
-    let stats = again.build_cache(&|_| {}).unwrap();
+    let stats = again
+        .build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
+        .unwrap();
     assert_eq!(stats.cache_hits, 6);
     assert!(
         (0..6).all(|i| again.load_scene(i).unwrap().1),

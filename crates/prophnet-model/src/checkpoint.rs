@@ -79,7 +79,7 @@ pub fn save_model(
         path: temp.clone(),
         message: e.to_string(),
     })?;
-    std::fs::rename(&temp, &weights).map_err(io(&weights))?;
+    prophnet_data::atomic::sync_and_rename(&temp, &weights).map_err(io(&weights))?;
     let json = serde_json::to_string_pretty(config).expect("config serializes");
     write_atomic(&dir.join(CONFIG_FILE), json.as_bytes())
 }

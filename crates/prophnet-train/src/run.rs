@@ -89,7 +89,8 @@ fn save_checkpoint(
     save_model(run_dir, config, varmap, model.hydra_subsets())?;
     let temp = run_dir.join(format!("{OPTIMIZER_FILE}.tmp"));
     optimizer.save(&temp)?;
-    std::fs::rename(&temp, run_dir.join(OPTIMIZER_FILE)).map_err(io(run_dir))?;
+    prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(OPTIMIZER_FILE))
+        .map_err(io(run_dir))?;
     // The state goes last: it only ever points at files that are complete.
     let json = serde_json::to_string_pretty(state).expect("state serializes");
     write_atomic(&run_dir.join(STATE_FILE), json.as_bytes())?;

@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use prophnet_data::dataset::SplitDataset;
+use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::synth::{write_split, SynthConfig};
 use prophnet_data::TargetSelection;
 use prophnet_model::checkpoint::load_model;
@@ -46,7 +47,9 @@ fn setup() -> (tempfile::TempDir, TrainData, ModelConfig, TrainConfig) {
         Some(&cache),
     )
     .unwrap();
-    val_set.build_cache(&|_| {}).unwrap();
+    val_set
+        .build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
+        .unwrap();
     let config = TrainConfig {
         epochs: 100,
         batch_size: 8,
