@@ -445,9 +445,10 @@ fn bad_input_is_a_clear_error_without_partial_files() {
     .contains("no scenario parquet"));
 }
 
-/// A training run killed with SIGKILL in the middle of an epoch resumes from its
-/// last checkpoint: the checkpoint loads, and the step log has no duplicated or
-/// missing steps.
+/// A training run killed with SIGKILL — in the middle of epochs, and (checkpointing
+/// every step, so most kills land in or near a checkpoint write) during writes —
+/// resumes from its last checkpoint each time: the checkpoint loads, no temporary
+/// file is left, and the step log has no duplicated or missing steps.
 #[test]
 fn killed_training_resumes_without_lost_or_repeated_steps() {
     let dir = tempfile::tempdir().unwrap();
@@ -464,7 +465,7 @@ fn killed_training_resumes_without_lost_or_repeated_steps() {
         "2",
     ]);
     let train_config = dir.path().join("train.json");
-    std::fs::write(&train_config, r#"{"checkpoint_every": 3, "batch_size": 4}"#).unwrap();
+    std::fs::write(&train_config, r#"{"checkpoint_every": 1, "batch_size": 4}"#).unwrap();
     let run_dir = dir.path().join("run");
     let args = |extra: &[&str]| -> Vec<String> {
         let mut args: Vec<String> = [
@@ -486,35 +487,44 @@ fn killed_training_resumes_without_lost_or_repeated_steps() {
         args.extend(extra.iter().map(|s| s.to_string()));
         args
     };
-    let mut child = bin()
-        .args(args(&[]))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
     let log = run_dir.join("train_log.jsonl");
-    let started = std::time::Instant::now();
-    loop {
-        let steps = std::fs::read_to_string(&log).map_or(0, |t| t.lines().count());
-        if steps >= 20 {
-            break;
+    let steps_logged = || std::fs::read_to_string(&log).map_or(0, |t| t.lines().count());
+    for (round, wait_ms) in [0u64, 7, 13, 29, 3].into_iter().enumerate() {
+        let extra: &[&str] = if round == 0 { &[] } else { &["--resume"] };
+        let mut child = bin()
+            .args(args(extra))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let before = steps_logged();
+        let started = std::time::Instant::now();
+        while steps_logged() < before + 8 {
+            assert!(
+                started.elapsed().as_secs() < 120,
+                "training did not get going"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(5));
         }
-        assert!(
-            started.elapsed().as_secs() < 120,
-            "training did not get going"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(20));
+        std::thread::sleep(std::time::Duration::from_millis(wait_ms));
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
     }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
     let state: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("trainer_state.json")).unwrap())
             .unwrap();
     let saved = state["global_step"].as_u64().unwrap();
-    assert!(saved >= 3, "a checkpoint was written before the kill");
+    assert!(saved >= 8, "checkpoints were written before the kills");
     let target = saved + 10;
     let resume = args(&["--resume", "--max-steps", &target.to_string()]);
     ok(&resume.iter().map(String::as_str).collect::<Vec<_>>());
+    let leftovers: Vec<String> = std::fs::read_dir(&run_dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
     let steps: Vec<u64> = std::fs::read_to_string(&log)
         .unwrap()
         .lines()

@@ -10,6 +10,7 @@ pub mod atomic;
 pub mod batch;
 pub mod cache;
 pub mod config;
+pub mod corrupt;
 pub mod error;
 pub mod features;
 pub mod geometry;

@@ -346,6 +346,33 @@ fn first_present<T: Clone>(
     Ok(read()?.into_iter().flatten().next())
 }
 
+thread_local! {
+    /// Set while this thread runs a reader whose panics become errors.
+    static IN_GUARDED_READ: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// `catch_unwind` for third-party readers that panic on malformed files (polars
+/// does, on corrupt pages): the panic becomes an `Err`, and the panic hook stays
+/// quiet for it (no "thread panicked" lines before the clean error). Panics
+/// elsewhere are reported by the previous hook as before.
+pub(crate) fn quiet_catch_unwind<R>(
+    work: impl FnOnce() -> R + std::panic::UnwindSafe,
+) -> std::thread::Result<R> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !IN_GUARDED_READ.with(std::cell::Cell::get) {
+                previous(info);
+            }
+        }));
+    });
+    IN_GUARDED_READ.with(|flag| flag.set(true));
+    let result = std::panic::catch_unwind(work);
+    IN_GUARDED_READ.with(|flag| flag.set(false));
+    result
+}
+
 /// Reads one AV2 scenario parquet file into a typed [`Scenario`], as av2's
 /// `load_argoverse_scenario_parquet` does: the columns in [`REQUIRED_COLUMNS`] must
 /// be there; timestamps, `num_timestamps`, `city`, `map_id` and `slice_id` are read
@@ -362,7 +389,7 @@ pub fn load_scenario_parquet(path: &Path) -> Result<Scenario> {
     // polars can panic on some malformed files; a panic here must become an error.
     // Parallelism is per scene (rayon) upstream; polars' own pool nested inside it
     // only adds stack depth, so read each file on the calling thread.
-    let read = std::panic::catch_unwind(move || -> PolarsResult<DataFrame> {
+    let read = quiet_catch_unwind(move || -> PolarsResult<DataFrame> {
         let mut reader = ParquetReader::new(file);
         let schema = reader.schema()?;
         let known: Vec<String> = schema

@@ -303,8 +303,36 @@ pub fn write_parquet(
     writer.finish()
 }
 
-/// Reads and validates a parquet submission file.
+thread_local! {
+    /// Set while this thread runs the parquet reader, whose panics become errors.
+    static IN_GUARDED_READ: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Reads and validates a parquet submission file. The parquet reader panics on some
+/// corrupt files (found by the corruption tests); such a panic becomes an error
+/// naming the file, with no panic message printed.
 pub fn read_parquet(path: &Path, horizon: usize) -> Result<Submission, MetricsError> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !IN_GUARDED_READ.with(std::cell::Cell::get) {
+                previous(info);
+            }
+        }));
+    });
+    IN_GUARDED_READ.with(|flag| flag.set(true));
+    let read = std::panic::catch_unwind(|| read_parquet_unguarded(path, horizon));
+    IN_GUARDED_READ.with(|flag| flag.set(false));
+    read.unwrap_or_else(|_| {
+        Err(file_error(
+            path,
+            "not a readable parquet file: the reader failed on malformed data",
+        ))
+    })
+}
+
+fn read_parquet_unguarded(path: &Path, horizon: usize) -> Result<Submission, MetricsError> {
     let file = File::open(path).map_err(|e| file_error(path, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| file_error(path, format!("not a readable parquet file: {e}")))?;

@@ -87,7 +87,7 @@ fn save_checkpoint(
     state: &TrainerState,
 ) -> Result<(), TrainError> {
     save_model(run_dir, config, varmap, model.hydra_subsets())?;
-    let temp = run_dir.join(format!("{OPTIMIZER_FILE}.tmp"));
+    let temp = prophnet_data::atomic::temp_path(&run_dir.join(OPTIMIZER_FILE));
     optimizer.save(&temp)?;
     prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(OPTIMIZER_FILE))
         .map_err(io(run_dir))?;
@@ -104,6 +104,20 @@ fn append_line(path: &Path, value: &serde_json::Value) -> Result<(), TrainError>
         .open(path)
         .map_err(io(path))?;
     writeln!(file, "{value}").map_err(io(path))
+}
+
+/// Removes the temporary files (`.name.tmpPID`) a killed process left in `dir`: they
+/// were never renamed into place, so nothing refers to them.
+fn remove_stale_temp_files(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.filter_map(|e| e.ok()) {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') && name.contains(".tmp") {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
 }
 
 /// Drops log lines past `global_step` (steps redone after a resume).
@@ -152,6 +166,8 @@ pub fn train(
         ));
     }
     std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
+    remove_stale_temp_files(run_dir);
+    remove_stale_temp_files(&run_dir.join("best"));
     let state_path = run_dir.join(STATE_FILE);
     let varmap = VarMap::new();
     let mut model = ProphNet::new_trainable(model_config, &varmap, device)?;

@@ -1,0 +1,203 @@
+//! Seeded corruption of every reader's input, for a bounded time: truncations, byte
+//! flips, dropped columns, changed types, huge lengths. Each input must give an
+//! error or a valid result — never a panic. (The `fuzz/` folder has the same readers
+//! as `cargo fuzz` targets for open-ended runs.)
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use arrow::array::RecordBatch;
+use arrow::datatypes::{DataType, Field, Schema};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use prophnet_data::cache::{decode_entry, encode_entry, ShardCache};
+use prophnet_data::corrupt::{corrupt, Rng};
+use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
+use prophnet_data::{
+    featurize_scenario, load_scenario_parquet, ArgoverseMap, FeatureConfig, SceneFiles,
+    TargetSelection,
+};
+
+/// Runs `check` on corrupted copies of `bytes` until `budget` is spent; returns how
+/// many inputs were tried and how many were rejected with an error.
+fn campaign(
+    name: &str,
+    bytes: &[u8],
+    seed: u64,
+    budget: Duration,
+    check: &mut dyn FnMut(&[u8]) -> bool,
+) -> (usize, usize) {
+    let mut rng = Rng(seed);
+    let start = Instant::now();
+    let (mut tried, mut rejected) = (0, 0);
+    while start.elapsed() < budget {
+        let input = corrupt(bytes, &mut rng);
+        let ok = catch_unwind(AssertUnwindSafe(|| check(&input))).unwrap_or_else(|_| {
+            panic!("{name}: the reader panicked on input {tried} (seed {seed})")
+        });
+        tried += 1;
+        rejected += usize::from(!ok);
+    }
+    eprintln!("{name}: {tried} corrupted inputs, {rejected} rejected with an error, no panic");
+    (tried, rejected)
+}
+
+fn budget() -> Duration {
+    let seconds = std::env::var("PROPHNET_CORRUPTION_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3.0);
+    Duration::from_secs_f64(seconds)
+}
+
+#[test]
+fn scenario_parquet_reader_never_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    let folder = write_scene(&generate_scene(77, &SynthConfig::default()), dir.path()).unwrap();
+    let files = SceneFiles::locate(&folder).unwrap();
+    let bytes = std::fs::read(&files.parquet).unwrap();
+    let map = ArgoverseMap::from_json_file(&files.map).unwrap();
+    let path = dir.path().join("scenario_fuzz.parquet");
+    let (tried, _) = campaign("scenario parquet", &bytes, 1, budget(), &mut |input| {
+        std::fs::write(&path, input).unwrap();
+        match load_scenario_parquet(&path) {
+            // Whatever loads must featurize or fail cleanly too.
+            Ok(scenario) => {
+                let _ = featurize_scenario(
+                    &scenario,
+                    &map,
+                    &TargetSelection::Focal,
+                    &FeatureConfig::default(),
+                );
+                true
+            }
+            Err(e) => {
+                assert!(e.to_string().contains("scenario_fuzz.parquet"), "{e}");
+                false
+            }
+        }
+    });
+    assert!(tried > 10);
+}
+
+fn read_batch(path: &Path) -> RecordBatch {
+    let file = std::fs::File::open(path).unwrap();
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<RecordBatch> = reader.map(|b| b.unwrap()).collect();
+    arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap()
+}
+
+#[test]
+fn dropped_columns_and_changed_types_are_errors_or_valid() {
+    let dir = tempfile::tempdir().unwrap();
+    let folder = write_scene(&generate_scene(78, &SynthConfig::default()), dir.path()).unwrap();
+    let batch = read_batch(&SceneFiles::locate(&folder).unwrap().parquet);
+    let targets = [
+        DataType::Utf8,
+        DataType::Int8,
+        DataType::Float32,
+        DataType::Boolean,
+        DataType::Binary,
+        DataType::LargeUtf8,
+    ];
+    let path = dir.path().join("scenario_schema.parquet");
+    let mut outcomes = (0, 0);
+    for column in 0..batch.num_columns() {
+        for change in 0..=targets.len() {
+            let mut fields = Vec::new();
+            let mut columns = Vec::new();
+            for (i, (field, array)) in batch
+                .schema()
+                .fields()
+                .iter()
+                .zip(batch.columns())
+                .enumerate()
+            {
+                if i != column {
+                    fields.push(field.as_ref().clone());
+                    columns.push(array.clone());
+                } else if change < targets.len() {
+                    // A cast that arrow cannot do is a change we skip.
+                    let Ok(cast) = arrow::compute::cast(array, &targets[change]) else {
+                        continue;
+                    };
+                    fields.push(Field::new(field.name(), targets[change].clone(), true));
+                    columns.push(cast);
+                }
+            }
+            let changed = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap();
+            let file = std::fs::File::create(&path).unwrap();
+            let mut writer = ArrowWriter::try_new(file, changed.schema(), None).unwrap();
+            writer.write(&changed).unwrap();
+            writer.close().unwrap();
+            let result = catch_unwind(|| load_scenario_parquet(&path))
+                .unwrap_or_else(|_| panic!("panic on column {column}, change {change}"));
+            match result {
+                Ok(_) => outcomes.0 += 1,
+                Err(e) => {
+                    assert!(e.to_string().contains("scenario_schema.parquet"), "{e}");
+                    outcomes.1 += 1;
+                }
+            }
+        }
+    }
+    eprintln!(
+        "schema changes: {} read (compatible types), {} rejected with an error",
+        outcomes.0, outcomes.1
+    );
+    assert!(outcomes.1 > 0);
+}
+
+#[test]
+fn map_json_reader_never_panics() {
+    let scene = generate_scene(79, &SynthConfig::default());
+    let text = scene.map.to_json_string();
+    let (tried, _) = campaign("map JSON", text.as_bytes(), 2, budget(), &mut |input| {
+        let text = String::from_utf8_lossy(input);
+        ArgoverseMap::from_json_str(&text, Path::new("log_map_archive_fuzz.json")).is_ok()
+    });
+    assert!(tried > 10);
+}
+
+#[test]
+fn cache_entries_and_shards_never_panic() {
+    let scene = generate_scene(80, &SynthConfig::default());
+    let samples = featurize_scenario(
+        &scene.scenario,
+        &scene.map,
+        &TargetSelection::FocalAndScored,
+        &FeatureConfig::default(),
+    )
+    .unwrap();
+    let entry = encode_entry(&samples);
+    let budget = budget();
+    campaign("cache entry", &entry, 3, budget / 2, &mut |input| {
+        decode_entry(input).is_ok()
+    });
+    // A whole shard: written, then corrupted on disk, then opened and read.
+    let dir = tempfile::tempdir().unwrap();
+    let folder = dir.path().join("cache");
+    let cache = ShardCache::open(&folder, 42).unwrap();
+    let mut writer = cache.writer(1 << 30).unwrap();
+    for key in 0..4u64 {
+        writer.append(key, &samples).unwrap();
+    }
+    let shard = writer.finish_shard().unwrap().unwrap();
+    let bytes = std::fs::read(&shard.path).unwrap();
+    campaign("cache shard", &bytes, 4, budget / 2, &mut |input| {
+        std::fs::write(&shard.path, input).unwrap();
+        let cache = ShardCache::open(&folder, 42).unwrap();
+        let mut all_ok = cache.unreadable.is_empty();
+        for key in 0..4u64 {
+            if let Some(location) = cache.get(key) {
+                all_ok &= cache.read(&location).is_ok();
+            }
+        }
+        all_ok
+    });
+}
