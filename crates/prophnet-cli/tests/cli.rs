@@ -510,6 +510,27 @@ fn killed_training_resumes_without_lost_or_repeated_steps() {
         child.kill().unwrap(); // SIGKILL
         child.wait().unwrap();
     }
+    // And once exactly while a checkpoint file is being written: kill as soon as a
+    // temporary file of the run appears.
+    let mut child = bin()
+        .args(args(&["--resume"]))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    let mut caught = None;
+    while caught.is_none() && started.elapsed().as_secs() < 60 {
+        caught = std::fs::read_dir(&run_dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .find(|n| n.contains(".tmp"));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let caught = caught.expect("no checkpoint write was caught in 60 s");
+    eprintln!("killed while writing {caught}");
     let state: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("trainer_state.json")).unwrap())
             .unwrap();
