@@ -11,17 +11,18 @@ pub struct Dense {
     inner: Linear,
 }
 
-/// Same keys as `candle_nn::linear` (`weight`, `bias`).
+/// Same keys as `candle_nn::linear` (`weight`, `bias`); fresh parameters start as
+/// [`crate::init::linear`] says (seeded).
 pub fn dense(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Dense> {
     Ok(Dense {
-        inner: candle_nn::linear(in_dim, out_dim, vb)?,
+        inner: crate::init::linear(in_dim, out_dim, true, vb)?,
     })
 }
 
 /// Without bias.
 pub fn dense_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Dense> {
     Ok(Dense {
-        inner: candle_nn::linear_no_bias(in_dim, out_dim, vb)?,
+        inner: crate::init::linear(in_dim, out_dim, false, vb)?,
     })
 }
 

@@ -2,7 +2,7 @@
 //! unit: the uniform encoder of ProphNet's three input sources.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Init, VarBuilder};
+use candle_nn::VarBuilder;
 
 use crate::activation::FastGelu;
 use crate::dense::{dense, Dense};
@@ -23,12 +23,19 @@ pub struct SpatialGatingUnit {
 impl SpatialGatingUnit {
     pub fn new(sequence: usize, ffn: usize, vb: VarBuilder) -> Result<Self> {
         let eps = 1e-3 / sequence as f64;
-        let spatial_weight = vb.get_with_hints(
+        // Near 0 (the gate starts as ≈ the bias, 1), as the gMLP paper prescribes.
+        let spatial_weight = crate::init::param(
+            &vb,
             (sequence, sequence),
             "spatial_weight",
-            Init::Uniform { lo: -eps, up: eps },
+            crate::init::ParamInit::Uniform { bound: eps },
         )?;
-        let spatial_bias = vb.get_with_hints(sequence, "spatial_bias", Init::Const(1.0))?;
+        let spatial_bias = crate::init::param(
+            &vb,
+            sequence,
+            "spatial_bias",
+            crate::init::ParamInit::Const(1.0),
+        )?;
         Ok(Self {
             norm: layer_norm(ffn, 1e-5, vb.pp("norm"))?,
             spatial_weight,

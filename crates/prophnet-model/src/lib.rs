@@ -35,6 +35,7 @@ pub mod fused;
 pub mod fused_attention;
 pub mod gmlp;
 pub mod hydra;
+pub mod init;
 pub mod loss;
 pub mod matmul;
 pub mod model;

@@ -2,7 +2,7 @@
 //! heads, plus inference (probabilities and NMS down to M trajectories).
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{embedding, Embedding, VarBuilder, VarMap};
+use candle_nn::{Embedding, VarBuilder, VarMap};
 use prophnet_data::config::{
     AGENT_FEATURES, NUM_LANE_TYPES, NUM_MARK_TYPES, NUM_OBJECT_TYPES, NUM_POLYLINE_KINDS,
 };
@@ -10,11 +10,11 @@ use prophnet_data::Batch;
 
 use crate::aip::AipFusion;
 use crate::anchors::AnchorLearner;
-use crate::config::{ModelConfig, QueryInit, TrajectoryPrior};
+use crate::config::{ModelConfig, TrajectoryPrior};
 use crate::encoder::SequenceEncoder;
 use crate::hydra::{draw_subsets, HydraHeads};
 use crate::nms::{nms_select, renormalize};
-use crate::proposals::{orthogonal_rows, ProposalGenerator};
+use crate::proposals::ProposalGenerator;
 
 /// Everything a forward pass produces.
 #[derive(Debug, Clone)]
@@ -40,63 +40,6 @@ pub struct AgentPrediction {
     /// M × H points.
     pub trajectories: Vec<Vec<[f32; 2]>>,
     pub probabilities: Vec<f32>,
-}
-
-/// Seeded initial values of parameter `name` (None: keep the constant init).
-fn seeded_values(
-    name: &str,
-    dims: &[usize],
-    shapes: &std::collections::HashMap<String, Vec<usize>>,
-    config: &ModelConfig,
-) -> Option<Vec<f32>> {
-    use rand::{Rng, SeedableRng};
-    use rand_distr::StandardNormal;
-    let count: usize = dims.iter().product();
-    let seed = config.init_seed ^ prophnet_data::config::fnv1a(name.as_bytes());
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let mut normal = |std: f64| -> Vec<f32> {
-        (0..count)
-            .map(|_| (rng.sample::<f64, _>(StandardNormal) * std) as f32)
-            .collect()
-    };
-    let leaf = name.rsplit('.').next().unwrap_or(name);
-    let is_norm = name.contains("norm.") || name.ends_with("norm");
-    if name == "proposals.queries" {
-        return Some(match config.query_init {
-            QueryInit::Orthogonal => orthogonal_rows(dims[0], dims[1], config.init_seed),
-            QueryInit::Random => normal(1.0 / (dims[1] as f64).sqrt()),
-        });
-    }
-    if is_norm || leaf == "spatial_bias" {
-        return None;
-    }
-    if leaf == "spatial_weight" {
-        let bound = 1e-3 / dims[0] as f64;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        return Some(
-            (0..count)
-                .map(|_| rng.random_range(-bound..=bound) as f32)
-                .collect(),
-        );
-    }
-    if name.contains("embedding") {
-        return Some(normal(1.0));
-    }
-    let fan_in = |shape: &[usize]| shape.iter().skip(1).product::<usize>().max(1) as f64;
-    match leaf {
-        "weight" => Some(normal(1.0 / fan_in(dims).sqrt())),
-        "bias" => {
-            let weight = shapes.get(&format!("{}weight", &name[..name.len() - 4]))?;
-            let bound = 1.0 / fan_in(weight).sqrt();
-            let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-            Some(
-                (0..count)
-                    .map(|_| rng.random_range(-bound..=bound) as f32)
-                    .collect(),
-            )
-        }
-        _ => None,
-    }
 }
 
 /// Seconds spent per stage of one inference.
@@ -136,6 +79,11 @@ impl ProphNet {
         vb: VarBuilder,
     ) -> Result<Self> {
         config.validate().map_err(candle_core::Error::Msg)?;
+        crate::init::with_init_seed(config.init_seed, || Self::build(config, subsets, vb))
+    }
+
+    /// The layers, each initialising its own fresh parameters (seeded).
+    fn build(config: &ModelConfig, subsets: Option<Vec<Vec<u32>>>, vb: VarBuilder) -> Result<Self> {
         let d = config.d_model;
         let f = &config.features;
         let subsets = subsets.unwrap_or_else(|| {
@@ -166,15 +114,27 @@ impl ProphNet {
                 f.segments_per_polyline,
                 vb.pp("road_encoder"),
             )?,
-            object_type_embedding: embedding(NUM_OBJECT_TYPES, d, vb.pp("object_type_embedding"))?,
-            polyline_kind_embedding: embedding(
+            object_type_embedding: crate::init::embedding(
+                NUM_OBJECT_TYPES,
+                d,
+                vb.pp("object_type_embedding"),
+            )?,
+            polyline_kind_embedding: crate::init::embedding(
                 NUM_POLYLINE_KINDS,
                 d,
                 vb.pp("polyline_kind_embedding"),
             )?,
-            lane_type_embedding: embedding(NUM_LANE_TYPES, d, vb.pp("lane_type_embedding"))?,
-            mark_type_embedding: embedding(NUM_MARK_TYPES, d, vb.pp("mark_type_embedding"))?,
-            intersection_embedding: embedding(2, d, vb.pp("intersection_embedding"))?,
+            lane_type_embedding: crate::init::embedding(
+                NUM_LANE_TYPES,
+                d,
+                vb.pp("lane_type_embedding"),
+            )?,
+            mark_type_embedding: crate::init::embedding(
+                NUM_MARK_TYPES,
+                d,
+                vb.pp("mark_type_embedding"),
+            )?,
+            intersection_embedding: crate::init::embedding(2, d, vb.pp("intersection_embedding"))?,
             proposals: ProposalGenerator::new(config, vb.pp("proposals"))?,
             anchors: AnchorLearner::new(config, vb.pp("anchors"))?,
             fusion: AipFusion::new(config, vb.pp("fusion"))?,
@@ -182,29 +142,18 @@ impl ProphNet {
         })
     }
 
-    /// A freshly initialised model whose parameters live in `varmap` (training).
-    /// Every parameter is drawn from a generator seeded by `config.init_seed` and its
-    /// name (candle's CPU generator cannot be seeded), so a seed gives one model:
-    /// linear/conv weights N(0, 1/fan_in), biases U(±1/√fan_in), embeddings N(0, 1),
-    /// gMLP spatial weights U(±1e-3/S), norms 1/0, spatial biases 1, and orthonormal
-    /// (or N(0, 1/D) with `query_init = random`) proposal queries.
+    /// A freshly initialised model whose parameters live in `varmap` (training): the
+    /// same as [`ProphNet::new`] on a var builder over `varmap`. Each layer
+    /// initialises its own parameters ([`crate::init`], seeded by `config.init_seed`
+    /// and the parameter's path): linear weights N(0, 1/fan_in), biases U(±1/√fan_in),
+    /// embeddings N(0, 1), gMLP spatial weights U(±1e-3/S), norms 1/0, spatial biases 1,
+    /// and orthonormal (or N(0, 1/D) with `query_init = random`) proposal queries.
     pub fn new_trainable(config: &ModelConfig, varmap: &VarMap, device: &Device) -> Result<Self> {
-        let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
-        let model = Self::new(config, None, vb)?;
-        let vars = varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
-        let shapes: std::collections::HashMap<String, Vec<usize>> = vars
-            .iter()
-            .map(|(k, v)| (k.clone(), v.dims().to_vec()))
-            .collect();
-        for (name, var) in vars.iter() {
-            if let Some(values) = seeded_values(name, var.dims(), &shapes, config) {
-                var.set(&Tensor::from_vec(values, var.dims(), device)?)?;
-            }
-        }
-        Ok(model)
+        Self::new(
+            config,
+            None,
+            VarBuilder::from_varmap(varmap, DType::F32, device),
+        )
     }
 
     /// The hydra subsets (N × M indices into the K AiP rows).

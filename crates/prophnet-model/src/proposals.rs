@@ -2,7 +2,7 @@
 //! full history encoding F_hist through cross-attention → E_prop (K × D).
 
 use candle_core::{Result, Tensor};
-use candle_nn::{Init, VarBuilder};
+use candle_nn::VarBuilder;
 use rand::rngs::StdRng;
 use rand::Rng;
 use rand::SeedableRng;
@@ -10,6 +10,7 @@ use rand_distr::StandardNormal;
 
 use crate::attention::AttentionLayer;
 use crate::config::{ModelConfig, QueryInit};
+use crate::init::ParamInit;
 
 /// K × D matrix with orthonormal rows (Gram–Schmidt on Gaussian rows); for K > D
 /// the rows are orthonormal in blocks of D.
@@ -47,14 +48,12 @@ impl ProposalGenerator {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let (k, d) = (cfg.num_proposals, cfg.d_model);
         let init = match cfg.query_init {
-            // Overwritten with orthonormal rows by `ProphNet::new_trainable`.
-            QueryInit::Orthogonal => Init::Const(0.0),
-            QueryInit::Random => Init::Randn {
-                mean: 0.0,
-                stdev: 1.0 / (d as f64).sqrt(),
+            QueryInit::Orthogonal => ParamInit::OrthogonalRows,
+            QueryInit::Random => ParamInit::Normal {
+                std: 1.0 / (d as f64).sqrt(),
             },
         };
-        let queries = vb.get_with_hints((k, d), "queries", init)?;
+        let queries = crate::init::param(&vb, (k, d), "queries", init)?;
         let layers = (0..cfg.cross_attention_layers)
             .map(|i| {
                 AttentionLayer::new(

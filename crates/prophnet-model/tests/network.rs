@@ -75,8 +75,11 @@ fn proposal_queries_start_orthonormal() {
     let mut config = ModelConfig::paper();
     config.d_model = 64;
     config.gmlp_ffn = 64;
+    // `ProphNet::new` on a fresh var map (each layer initialises itself; it used to
+    // give K identical all-zero queries) and `new_trainable` give the same model.
     let varmap = VarMap::new();
-    let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let model = ProphNet::new(&config, None, vb).unwrap();
     let q = model.proposal_queries();
     let gram = q.matmul(&q.t().unwrap()).unwrap().to_vec2::<f32>().unwrap();
     for (i, row) in gram.iter().enumerate() {
@@ -85,6 +88,27 @@ fn proposal_queries_start_orthonormal() {
             assert!((v - expected).abs() < 1e-4, "QQᵀ[{i}][{j}] = {v}");
         }
     }
+    let again = VarMap::new();
+    ProphNet::new_trainable(&config, &again, &Device::Cpu).unwrap();
+    let (a, b) = (varmap.data().lock().unwrap(), again.data().lock().unwrap());
+    assert_eq!(a.len(), b.len());
+    for (name, var) in a.iter() {
+        let other = b[name].as_tensor();
+        let diff = prophnet_model::compare::max_abs_diff(var.as_tensor(), other).unwrap();
+        assert_eq!(diff, 0.0, "{name} differs between two models of one seed");
+    }
+    // Another seed, another model.
+    let mut reseeded = config.clone();
+    reseeded.init_seed ^= 1;
+    let third = VarMap::new();
+    ProphNet::new_trainable(&reseeded, &third, &Device::Cpu).unwrap();
+    let name = "hydra.heads.0.hidden.weight";
+    let diff = prophnet_model::compare::max_abs_diff(
+        a[name].as_tensor(),
+        third.data().lock().unwrap()[name].as_tensor(),
+    )
+    .unwrap();
+    assert!(diff > 0.0);
 }
 
 fn outputs(model: &ProphNet, batch: &Batch) -> Vec<f32> {
