@@ -295,3 +295,52 @@ fn missing_and_mistyped_columns() {
         "{err}"
     );
 }
+
+#[test]
+fn inconsistent_samples_are_errors_not_panics() {
+    use prophnet_data::Batch;
+    let scene = generate_scene(8, &SynthConfig::default());
+    let config = FeatureConfig::default();
+    let good = featurize_scenario(
+        &scene.scenario,
+        &scene.map,
+        &TargetSelection::Focal,
+        &config,
+    )
+    .unwrap()
+    .remove(0);
+    let device = candle_core::Device::Cpu;
+    let breakages: [(&str, fn(&mut prophnet_data::AgentSample)); 5] = [
+        ("neighbors", |s| {
+            s.neighbors.pop();
+        }),
+        ("neighbor_mask", |s| {
+            s.neighbor_mask.push(1);
+        }),
+        ("polyline attributes", |s| {
+            s.polyline_marks.pop();
+        }),
+        ("future", |s| {
+            s.future_mask.pop();
+        }),
+        ("history", |s| {
+            s.history.truncate(10);
+        }),
+    ];
+    for (what, breakage) in breakages {
+        let mut bad = good.clone();
+        breakage(&mut bad);
+        let result = std::panic::catch_unwind(|| Batch::collate(&[bad.clone()], &config, &device));
+        let err = result
+            .unwrap_or_else(|_| panic!("{what}: collate panicked"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(&good.meta.scenario_id), "{what}: {err}");
+        // The cache codec refuses it too.
+        let bytes = prophnet_data::cache::encode_entry(&[bad]);
+        assert!(
+            prophnet_data::cache::decode_entry(&bytes).is_err(),
+            "{what}"
+        );
+    }
+}
