@@ -10,8 +10,9 @@ use std::time::{Duration, Instant};
 
 use arrow::array::RecordBatch;
 use arrow::datatypes::{DataType, Field, Schema};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ArrowWriter;
+mod common;
+
+use common::{read_batch, write_batch};
 use prophnet_data::cache::{decode_entry, encode_entry, ShardCache};
 use prophnet_data::corrupt::{corrupt, Rng};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
@@ -82,16 +83,6 @@ fn scenario_parquet_reader_never_panics() {
     assert!(tried > 10);
 }
 
-fn read_batch(path: &Path) -> RecordBatch {
-    let file = std::fs::File::open(path).unwrap();
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .unwrap()
-        .build()
-        .unwrap();
-    let batches: Vec<RecordBatch> = reader.map(|b| b.unwrap()).collect();
-    arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap()
-}
-
 #[test]
 fn dropped_columns_and_changed_types_are_errors_or_valid() {
     let dir = tempfile::tempdir().unwrap();
@@ -131,10 +122,7 @@ fn dropped_columns_and_changed_types_are_errors_or_valid() {
                 }
             }
             let changed = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap();
-            let file = std::fs::File::create(&path).unwrap();
-            let mut writer = ArrowWriter::try_new(file, changed.schema(), None).unwrap();
-            writer.write(&changed).unwrap();
-            writer.close().unwrap();
+            write_batch(&changed, &path);
             let result = catch_unwind(|| load_scenario_parquet(&path))
                 .unwrap_or_else(|_| panic!("panic on column {column}, change {change}"));
             match result {
