@@ -231,12 +231,21 @@ fn train_task(args: Task) -> Result<()> {
         unreachable!()
     };
     let started = std::time::Instant::now();
+    // Build first, with cargo's own progress on screen: a first build compiles
+    // candle, polars and arrow (about 15 minutes on 2 cores) and must not look hung.
+    println!("[1/4] building prophnet-cli (a first build takes about 15 minutes on 2 cores; later ones seconds) ...");
+    let mut build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+    build.args(["build", "-p", "prophnet-cli"]);
+    run(build)?;
     let data = match data {
         Some(d) => d,
         None => {
             let d = root().join("data/synthetic");
             if !d.join("train").is_dir() || !d.join("val").is_dir() {
-                println!("generating the synthetic dataset under {} ...", d.display());
+                println!(
+                    "[2/4] generating the synthetic dataset ({train_scenes} train + {val_scenes} val scenes) under {} ...",
+                    d.display()
+                );
                 let mut c = cli();
                 c.args(["synth", "--out"]).arg(&d).args([
                     "--scenes",
@@ -248,6 +257,7 @@ fn train_task(args: Task) -> Result<()> {
                 ]);
                 run(c)?;
             }
+            println!("[2/4] data: {}", d.display());
             d
         }
     };
@@ -283,7 +293,16 @@ fn train_task(args: Task) -> Result<()> {
     if resume || out.join("trainer_state.json").is_file() {
         c.arg("--resume");
     }
+    println!(
+        "[3/4] training the {} preset for up to {max_seconds:.0} s into {} (featurizes into the sample cache first; progress bar with ETA; stop with Ctrl-C and resume with --resume) ...",
+        config.as_ref().map_or(preset.clone(), |c| c.display().to_string()),
+        out.display()
+    );
     run(c)?;
+    println!(
+        "[4/4] evaluating ProphNet, constant velocity and lane following on {} ...",
+        data.join("val").display()
+    );
     let checkpoint = if out.join("best/model.safetensors").is_file() {
         out.join("best")
     } else {
