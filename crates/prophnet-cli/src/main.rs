@@ -4,6 +4,7 @@
 mod bench;
 mod memory;
 mod models;
+mod picture;
 mod predict;
 mod scene;
 mod svg;

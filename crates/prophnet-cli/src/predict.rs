@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use serde_json::json;
 
 use crate::models::Forecaster;
+use crate::picture::Format;
 use crate::scene::progress_bar;
 use crate::svg::{render_scene, PlotTarget};
 use crate::{check_output_path, write_text_atomic};
@@ -43,9 +44,13 @@ pub struct PredictArgs {
     /// Write the AV2 submission (.parquet) or the same as JSON (.json).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Draw the scene: an .svg file (one scene) or a folder (one SVG per scenario).
+    /// Draw the scene: an .svg or .png file (one scene) or a folder (one picture per
+    /// scenario, in --plot-format).
     #[arg(long)]
     plot: Option<PathBuf>,
+    /// Picture format in a --plot folder.
+    #[arg(long, value_enum, default_value = "svg")]
+    plot_format: Format,
     #[arg(long, default_value_t = 64)]
     batch_size: usize,
     /// cpu | cuda | auto
@@ -189,12 +194,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
                 .with_context(|| format!("cannot create the plot folder {}", plot.display()))?;
         } else {
             check_output_path(plot)?;
-            if plot.extension().and_then(|e| e.to_str()) != Some("svg") {
-                bail!(
-                    "{}: --plot writes SVG; give a path ending in .svg",
-                    plot.display()
-                );
-            }
+            Format::of_path(plot)?;
         }
     }
     let device = device_from_name(&args.device)?;
@@ -308,15 +308,23 @@ pub fn predict(args: PredictArgs) -> Result<()> {
                 let drawing = std::time::Instant::now();
                 let scenario = load_scenario_parquet(&scene.files.parquet)?;
                 let map = ArgoverseMap::from_json_file(&scene.files.map)?;
-                let path = if many {
-                    plot.join(format!("{}.svg", scenario.scenario_id))
+                let (path, format) = if many {
+                    let name = format!("{}.{}", scenario.scenario_id, args.plot_format.extension());
+                    (plot.join(name), args.plot_format)
                 } else {
-                    plot.clone()
+                    (plot.clone(), Format::of_path(plot)?)
                 };
                 let description = forecaster.describe();
                 let short = description.split(" (").next().unwrap_or(&description);
                 let title = format!("{} — {short}", scenario.scenario_id);
-                draw(&scenario, &map, Some(&scenario_prediction), &path, &title)?;
+                draw(
+                    &scenario,
+                    &map,
+                    Some(&scenario_prediction),
+                    &path,
+                    &title,
+                    format,
+                )?;
                 plot_seconds += drawing.elapsed().as_secs_f64();
             }
             tracks += scenario_prediction.tracks.len();
@@ -496,6 +504,7 @@ fn draw(
     prediction: Option<&prophnet_metrics::ScenarioPrediction>,
     path: &Path,
     title: &str,
+    format: Format,
 ) -> Result<()> {
     let t0 = scenario.current_step().unwrap_or(49);
     let targets: Vec<PlotTarget<'_>> = prediction
@@ -511,7 +520,7 @@ fn draw(
         })
         .unwrap_or_default();
     let svg = render_scene(scenario, map, &targets, t0, title);
-    write_text_atomic(path, &svg)
+    crate::picture::write(path, &svg, format)
 }
 
 #[derive(Args)]
@@ -769,9 +778,12 @@ pub struct PlotArgs {
     data: PathBuf,
     #[arg(long)]
     submission: PathBuf,
-    /// Output folder (one SVG per scenario of the submission).
+    /// Output folder (one picture per scenario of the submission).
     #[arg(long)]
     out: PathBuf,
+    /// Picture format: svg or png.
+    #[arg(long, value_enum, default_value = "svg")]
+    format: Format,
     /// Fail on the first unreadable scene (default: skip it with a warning).
     #[arg(long)]
     strict: bool,
@@ -799,13 +811,18 @@ pub fn plot(args: PlotArgs) -> Result<()> {
         let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else {
             continue;
         };
-        let path = args.out.join(format!("{}.svg", scenario.scenario_id));
+        let path = args.out.join(format!(
+            "{}.{}",
+            scenario.scenario_id,
+            args.format.extension()
+        ));
         draw(
             &scenario,
             &map,
             Some(prediction),
             &path,
             &format!("{} — {}", scenario.scenario_id, args.submission.display()),
+            args.format,
         )?;
         drawn += 1;
     }

@@ -291,6 +291,49 @@ fn predict_evaluate_and_plot_with_baselines() {
         pictures.to_str().unwrap(),
     ]);
     assert!(pictures.join(format!("{id}.svg")).is_file());
+    // The same picture as PNG: `plot --format png` and `predict --plot scene.png`.
+    let svg_text = std::fs::read_to_string(pictures.join(format!("{id}.svg"))).unwrap();
+    ok(&[
+        "plot",
+        "--data",
+        scene.to_str().unwrap(),
+        "--submission",
+        sub.to_str().unwrap(),
+        "--out",
+        pictures.to_str().unwrap(),
+        "--format",
+        "png",
+    ]);
+    let png = dir.path().join("scene.png");
+    ok(&[
+        "predict",
+        parquet.to_str().unwrap(),
+        "--model",
+        "constant-velocity",
+        "--plot",
+        png.to_str().unwrap(),
+    ]);
+    for file in [pictures.join(format!("{id}.png")), png] {
+        let bytes = std::fs::read(&file).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{}", file.display());
+        // IHDR: width and height as in the SVG's own size.
+        let width = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
+        let height = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
+        assert!(svg_text.contains(&format!("width=\"{width}\"")), "{width}");
+        assert!(
+            svg_text.contains(&format!("height=\"{height}\"")),
+            "{height}"
+        );
+    }
+    let err = fails(&[
+        "predict",
+        parquet.to_str().unwrap(),
+        "--model",
+        "constant-velocity",
+        "--plot",
+        dir.path().join("scene.gif").to_str().unwrap(),
+    ]);
+    assert!(err.contains(".svg or a .png"), "{err}");
 }
 
 #[test]
