@@ -97,22 +97,22 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
             sender.send(batch.map(|b| (index, b))).is_ok()
         };
         for chunk in order.chunks(plan.chunk.max(1)) {
-            let loaded: Result<Vec<Vec<AgentSample>>, TrainError> = chunk
+            // A scene that fails now (its cache entry corrupt and its file gone or
+            // broken since the cache was built) is skipped with a warning: one file
+            // never ends a long run. The cache build already reported bad scenes.
+            let loaded: Vec<Vec<AgentSample>> = chunk
                 .par_iter()
-                .map(|&i| {
-                    dataset
-                        .load_scene(i)
-                        .map(|(s, _)| s)
-                        .map_err(TrainError::from)
+                .filter_map(|&i| match dataset.load_scene(i) {
+                    Ok((samples, _)) => Some(samples),
+                    Err(error) => {
+                        eprintln!(
+                            "warning: epoch {}: skipped a scene: {error}",
+                            plan.epoch + 1
+                        );
+                        None
+                    }
                 })
                 .collect();
-            let loaded = match loaded {
-                Ok(l) => l,
-                Err(e) => {
-                    let _ = sender.send(Err(e));
-                    return;
-                }
-            };
             for samples in loaded {
                 pending.extend(samples.into_iter().filter(AgentSample::has_future));
                 while pending.len() >= plan.batch_size {

@@ -175,3 +175,32 @@ fn non_finite_gradients_never_reach_the_weights() {
         .collect();
     assert_eq!(before, after, "the weights were updated");
 }
+
+/// A scene that breaks after the run started (here: its parquet deleted, no cache)
+/// is skipped by the epoch loader with a warning; the epoch goes on.
+#[test]
+fn the_loader_skips_a_scene_that_breaks_mid_run() {
+    use prophnet_train::loader::{spawn_epoch, EpochPlan};
+    let dir = tempfile::tempdir().unwrap();
+    let split = dir.path().join("train");
+    write_split(&split, 6, 300, &SynthConfig::default(), &|| {}).unwrap();
+    let model = ModelConfig::tiny();
+    let dataset =
+        SplitDataset::open(&split, model.features.clone(), TargetSelection::Focal, None).unwrap();
+    std::fs::remove_file(&dataset.scenes()[2].parquet).unwrap();
+    let plan = EpochPlan {
+        epoch: 0,
+        batch_size: 2,
+        drop_prob: 0.0,
+        seed: 1,
+        skip_batches: 0,
+        chunk: 3,
+        queue_depth: 2,
+    };
+    let loader = spawn_epoch(Arc::new(dataset), plan);
+    let mut agents = 0;
+    for item in loader.batches.iter() {
+        agents += item.unwrap().1.num_agents();
+    }
+    assert_eq!(agents, 5, "five of the six focal samples");
+}
