@@ -16,18 +16,10 @@ pub fn temp_path(path: &Path) -> PathBuf {
 /// (a crash right after leaves the old or the new file, never an empty one); the
 /// temporary file is removed when writing fails.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    use std::io::Write;
     let temp = temp_path(path);
-    let result = std::fs::File::create(&temp)
-        .and_then(|mut file| {
-            file.write_all(bytes)?;
-            file.sync_all()
-        })
-        .and_then(|()| std::fs::rename(&temp, path));
+    let result = std::fs::write(&temp, bytes).and_then(|()| sync_and_rename(&temp, path));
     if result.is_err() {
         let _ = std::fs::remove_file(&temp);
-    } else {
-        sync_parent(path);
     }
     result
 }

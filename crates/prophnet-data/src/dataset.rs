@@ -89,8 +89,8 @@ pub fn cache_folder(
 ) -> (PathBuf, u64) {
     let key = fnv1a(
         format!(
-            "{}|{selection:?}|v{FEATURIZER_VERSION}",
-            serde_json::to_string(config).unwrap_or_default()
+            "{:016x}|{selection:?}|v{FEATURIZER_VERSION}",
+            config.fingerprint()
         )
         .as_bytes(),
     );

@@ -321,6 +321,17 @@ pub fn featurize_target(
     config: &FeatureConfig,
 ) -> Result<AgentSample> {
     let t0 = current_step(scenario, config)?;
+    featurize_target_at(scenario, map, target, config, t0)
+}
+
+/// [`featurize_target`] at a t0 already checked by [`current_step`].
+fn featurize_target_at(
+    scenario: &Scenario,
+    map: &ArgoverseMap,
+    target: &Track,
+    config: &FeatureConfig,
+    t0: usize,
+) -> Result<AgentSample> {
     let current = target.state_at(t0).ok_or_else(|| {
         DataError::Other(format!(
             "scenario {}: target track {} is not observed at t0 (timestep {t0})",
@@ -466,7 +477,13 @@ pub fn featurize_scenario(
         })
     };
     match selection {
-        TargetSelection::Track(id) => Ok(vec![featurize_target(scenario, map, find(id)?, config)?]),
+        TargetSelection::Track(id) => Ok(vec![featurize_target_at(
+            scenario,
+            map,
+            find(id)?,
+            config,
+            t0,
+        )?]),
         TargetSelection::Focal | TargetSelection::FocalAndScored => {
             let focal = find(&scenario.focal_track_id).map_err(|_| {
                 DataError::Other(format!(
@@ -474,14 +491,14 @@ pub fn featurize_scenario(
                     scenario.scenario_id, scenario.focal_track_id
                 ))
             })?;
-            let mut samples = vec![featurize_target(scenario, map, focal, config)?];
+            let mut samples = vec![featurize_target_at(scenario, map, focal, config, t0)?];
             if *selection == TargetSelection::FocalAndScored {
                 for track in &scenario.tracks {
                     if track.category == ObjectCategory::Scored
                         && track.track_id != focal.track_id
                         && track.state_at(t0).is_some()
                     {
-                        samples.push(featurize_target(scenario, map, track, config)?);
+                        samples.push(featurize_target_at(scenario, map, track, config, t0)?);
                     }
                 }
             }
