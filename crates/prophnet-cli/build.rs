@@ -1,17 +1,25 @@
-//! Embeds the default model (`fixtures/model/`) when it exists; without it the
-//! binary still builds and `predict` asks for `--checkpoint`.
+//! Embeds the default models (`fixtures/model/` for AV2, `fixtures/model-av1/` for
+//! AV1) when they exist; without one the binary still builds and `predict` asks for
+//! `--checkpoint` on that dataset.
 
 use std::path::Path;
 
 fn main() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/model");
-    println!("cargo::rustc-check-cfg=cfg(default_model)");
-    println!("cargo::rerun-if-changed={}", dir.display());
-    println!(
-        "cargo::rerun-if-changed={}",
-        dir.join("model.safetensors").display()
-    );
-    if dir.join("model.safetensors").is_file() && dir.join("config.json").is_file() {
-        println!("cargo::rustc-cfg=default_model");
+    for (folder, cfg) in [
+        ("model", "default_model"),
+        ("model-av1", "default_model_av1"),
+    ] {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../fixtures")
+            .join(folder);
+        println!("cargo::rustc-check-cfg=cfg({cfg})");
+        println!("cargo::rerun-if-changed={}", dir.display());
+        println!(
+            "cargo::rerun-if-changed={}",
+            dir.join("model.safetensors").display()
+        );
+        if dir.join("model.safetensors").is_file() && dir.join("config.json").is_file() {
+            println!("cargo::rustc-cfg={cfg}");
+        }
     }
 }

@@ -1,12 +1,14 @@
 //! Which forecaster `predict`, `evaluate` and `bench` use: a checkpoint folder, the
-//! default model embedded in the binary, or a baseline — all through one path.
+//! default model of the data's dataset embedded in the binary (AV2: `fixtures/model`,
+//! AV1: `fixtures/model-av1`), or a baseline — all through one path.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use prophnet_data::{AgentSample, FeatureConfig};
-use prophnet_model::baselines::{constant_velocity, lane_following};
+use prophnet_data::dataset::SplitDataset;
+use prophnet_data::{AgentSample, Dataset, FeatureConfig, TargetSelection};
+use prophnet_model::baselines::{constant_velocity, lane_following, NearestNeighbors};
 use prophnet_model::checkpoint::{config_from_json, load_model, model_from_bytes};
 use prophnet_model::{AgentPrediction, ProphNet};
 
@@ -14,6 +16,14 @@ use prophnet_model::{AgentPrediction, ProphNet};
 const DEFAULT_CONFIG: &str = include_str!("../../../fixtures/model/config.json");
 #[cfg(default_model)]
 const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../../../fixtures/model/model.safetensors");
+#[cfg(default_model_av1)]
+const DEFAULT_AV1_CONFIG: &str = include_str!("../../../fixtures/model-av1/config.json");
+#[cfg(default_model_av1)]
+const DEFAULT_AV1_WEIGHTS: &[u8] = include_bytes!("../../../fixtures/model-av1/model.safetensors");
+
+/// What the embedded default models were trained on (shown by `predict`).
+pub const DEFAULT_AV2_ORIGIN: &str = "the default AV2 model shipped in fixtures/model (small preset, trained on synthetic AV2-format scenes by `cargo xtask train`)";
+pub const DEFAULT_AV1_ORIGIN: &str = "the default AV1 model shipped in fixtures/model-av1 (av1-small preset, map-free, trained on 2,888 real Argoverse 1 sequences)";
 
 /// A forecaster.
 pub enum Forecaster {
@@ -28,9 +38,14 @@ pub enum Forecaster {
         features: FeatureConfig,
         modes: usize,
     },
+    NearestNeighbor {
+        features: FeatureConfig,
+        index: Box<NearestNeighbors>,
+        source: String,
+    },
 }
 
-/// The default model embedded at build time.
+/// The default AV2 model embedded at build time.
 pub fn default_model(device: &Device) -> Result<ProphNet> {
     #[cfg(default_model)]
     {
@@ -45,30 +60,126 @@ pub fn default_model(device: &Device) -> Result<ProphNet> {
     }
 }
 
-impl Forecaster {
-    /// `kind`: prophnet | constant-velocity | lane-following.
-    pub fn open(kind: &str, checkpoint: Option<&Path>, device: &Device) -> Result<Self> {
-        let prophnet = |checkpoint: Option<&Path>| -> Result<Self> {
-            match checkpoint {
-                Some(dir) => {
-                    let dir = resolve_checkpoint(dir)?;
-                    let model = load_model(&dir, device).with_context(|| format!("cannot load the checkpoint {}", dir.display()))?;
-                    Ok(Forecaster::ProphNet { model: Box::new(model), source: format!("checkpoint {}", dir.display()) })
+/// The default AV1 model embedded at build time.
+pub fn default_av1_model(device: &Device) -> Result<ProphNet> {
+    #[cfg(default_model_av1)]
+    {
+        let origin = Path::new("<embedded fixtures/model-av1>");
+        let config = config_from_json(DEFAULT_AV1_CONFIG, origin)?;
+        Ok(model_from_bytes(
+            &config,
+            DEFAULT_AV1_WEIGHTS,
+            device,
+            origin,
+        )?)
+    }
+    #[cfg(not(default_model_av1))]
+    {
+        let _ = (device, config_from_json, model_from_bytes);
+        bail!("this build has no default AV1 model (fixtures/model-av1/ was missing at build time); pass --checkpoint RUN_DIR")
+    }
+}
+
+/// The default model for `dataset` and where it came from.
+pub fn default_model_for(dataset: Dataset, device: &Device) -> Result<(ProphNet, &'static str)> {
+    match dataset {
+        Dataset::Av2 => Ok((default_model(device)?, DEFAULT_AV2_ORIGIN)),
+        Dataset::Av1 => Ok((default_av1_model(device)?, DEFAULT_AV1_ORIGIN)),
+    }
+}
+
+/// The Argoverse nearest-neighbour index over the focal tracks of a training split
+/// (every sequence whose AGENT is observed at all T + H steps).
+pub fn nearest_neighbor_index(
+    train: &Path,
+    features: &FeatureConfig,
+    modes: usize,
+) -> Result<NearestNeighbors> {
+    let dataset = SplitDataset::open(train, features.clone(), TargetSelection::Focal, None)
+        .with_context(|| format!("cannot index the training split {}", train.display()))?;
+    let bar = crate::scene::progress_bar(dataset.len(), "nearest-neighbour index");
+    let mut index = NearestNeighbors::new(modes);
+    let mut unreadable = 0usize;
+    for i in 0..dataset.len() {
+        match dataset.load_scene(i) {
+            Ok((samples, _)) => {
+                for sample in &samples {
+                    index.add(sample);
                 }
-                None => Ok(Forecaster::ProphNet { model: Box::new(default_model(device)?), source: "the default model shipped in fixtures/model (small preset trained on synthetic scenes by `cargo xtask train`)".into() }),
             }
-        };
+            Err(error) => {
+                unreadable += 1;
+                eprintln!("warning: nearest-neighbour index: {error}; skipped");
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if index.is_empty() {
+        bail!(
+            "{}: no training trajectory observed at all {} + {} steps; the nearest-neighbour baseline has nothing to look up",
+            train.display(),
+            features.history_steps,
+            features.future_steps
+        );
+    }
+    eprintln!(
+        "nearest-neighbour index: {} training trajectories from {} sequences ({unreadable} unreadable)",
+        index.len(),
+        dataset.len()
+    );
+    Ok(index)
+}
+
+impl Forecaster {
+    /// `kind`: prophnet | constant-velocity | lane-following | nearest-neighbor, for
+    /// data of `dataset`. Without a checkpoint ProphNet is the dataset's default
+    /// model; a checkpoint made for another dataset (or another T/H) is refused.
+    /// `train_data` is the training split the nearest-neighbour baseline looks up.
+    pub fn open(
+        kind: &str,
+        checkpoint: Option<&Path>,
+        dataset: Dataset,
+        train_data: Option<&Path>,
+        device: &Device,
+    ) -> Result<Self> {
+        let features = FeatureConfig::for_dataset(dataset);
         match kind {
-            "prophnet" => prophnet(checkpoint),
-            "constant-velocity" => Ok(Forecaster::ConstantVelocity {
-                features: FeatureConfig::default(),
-            }),
-            "lane-following" => Ok(Forecaster::LaneFollowing {
-                features: FeatureConfig::default(),
-                modes: 6,
-            }),
+            "prophnet" => {
+                let (model, source) = match checkpoint {
+                    Some(dir) => {
+                        let dir = resolve_checkpoint(dir)?;
+                        let model = load_model(&dir, device).with_context(|| {
+                            format!("cannot load the checkpoint {}", dir.display())
+                        })?;
+                        (model, format!("checkpoint {}", dir.display()))
+                    }
+                    None => {
+                        let (model, origin) = default_model_for(dataset, device)?;
+                        (model, origin.to_string())
+                    }
+                };
+                check_model_fits(&model, dataset, &source)?;
+                Ok(Forecaster::ProphNet {
+                    model: Box::new(model),
+                    source,
+                })
+            }
+            "constant-velocity" => Ok(Forecaster::ConstantVelocity { features }),
+            "lane-following" => Ok(Forecaster::LaneFollowing { features, modes: 6 }),
+            "nearest-neighbor" | "nearest-neighbour" | "nn" => {
+                let train = train_data.context(
+                    "the nearest-neighbour baseline needs the training split to look up: pass --train-data DIR",
+                )?;
+                let index = nearest_neighbor_index(train, &features, 6)?;
+                Ok(Forecaster::NearestNeighbor {
+                    features,
+                    index: Box::new(index),
+                    source: train.display().to_string(),
+                })
+            }
             other => bail!(
-                "unknown model `{other}` (expected prophnet, constant-velocity or lane-following)"
+                "unknown model `{other}` (expected prophnet, constant-velocity, lane-following or nearest-neighbor)"
             ),
         }
     }
@@ -84,6 +195,10 @@ impl Forecaster {
             ),
             Forecaster::ConstantVelocity { .. } => "constant-velocity baseline".into(),
             Forecaster::LaneFollowing { .. } => "lane-following baseline".into(),
+            Forecaster::NearestNeighbor { index, source, .. } => format!(
+                "nearest-neighbour baseline ({} training trajectories of {source})",
+                index.len()
+            ),
         }
     }
 
@@ -92,7 +207,8 @@ impl Forecaster {
         match self {
             Forecaster::ProphNet { model, .. } => model.config.features.clone(),
             Forecaster::ConstantVelocity { features }
-            | Forecaster::LaneFollowing { features, .. } => features.clone(),
+            | Forecaster::LaneFollowing { features, .. }
+            | Forecaster::NearestNeighbor { features, .. } => features.clone(),
         }
     }
 
@@ -115,8 +231,33 @@ impl Forecaster {
                 .iter()
                 .map(|s| lane_following(s, features.future_steps, *modes))
                 .collect()),
+            Forecaster::NearestNeighbor {
+                features, index, ..
+            } => Ok(samples
+                .iter()
+                .map(|s| index.predict(s, features.future_steps))
+                .collect()),
         }
     }
+}
+
+/// Refuses a model made for another dataset, naming both T/H pairs (a T or H that
+/// the data cannot hold is refused per scene by featurization, with both numbers).
+pub fn check_model_fits(model: &ProphNet, dataset: Dataset, source: &str) -> Result<()> {
+    let features = &model.config.features;
+    let (t, h) = dataset.history_and_horizon();
+    if features.dataset != dataset {
+        bail!(
+            "{source} was made for {} (T = {}, H = {}) but the data is {} (T = {t}, H = {h}); use a model trained on {} data{}",
+            features.dataset.name().to_uppercase(),
+            features.history_steps,
+            features.future_steps,
+            dataset.name().to_uppercase(),
+            dataset.name().to_uppercase(),
+            if dataset == Dataset::Av1 { " (e.g. the default: leave out --checkpoint)" } else { "" }
+        );
+    }
+    Ok(())
 }
 
 /// A run folder may hold its best checkpoint under `best/`; the run folder itself

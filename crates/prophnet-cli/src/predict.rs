@@ -8,11 +8,11 @@ use clap::Args;
 use prophnet_data::dataset::featurize_files;
 use prophnet_data::skip::{skip_list_beside, OnBadScene, SkipLog};
 use prophnet_data::{
-    discover_scenes, load_scenario_parquet, AgentSample, ArgoverseMap, ObjectCategory, Scenario,
-    SceneFiles, TargetSelection,
+    discover_scenes, AgentSample, ArgoverseMap, Dataset, ObjectCategory, Scenario, SceneFiles,
+    TargetSelection,
 };
 use prophnet_metrics::columnar::{read_parquet, write_parquet, SubmissionWriter};
-use prophnet_metrics::submission::AV2_HORIZON;
+use prophnet_metrics::submission::{AV1_HORIZON, AV2_HORIZON};
 use prophnet_metrics::{
     joint_metrics, JointAccumulator, MetricsAccumulator, ScenarioPrediction, Submission,
     TrackPrediction,
@@ -35,9 +35,12 @@ pub struct PredictArgs {
     /// A model folder (config.json + model.safetensors), e.g. a training run folder.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// prophnet | constant-velocity | lane-following
+    /// prophnet | constant-velocity | lane-following | nearest-neighbor
     #[arg(long, default_value = "prophnet")]
     model: String,
+    /// The training split the nearest-neighbour baseline looks up (e.g. AV1 train/).
+    #[arg(long)]
+    train_data: Option<PathBuf>,
     /// Every scored track, not only the focal one.
     #[arg(long)]
     multi_agent: bool,
@@ -198,17 +201,35 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         }
     }
     let device = device_from_name(&args.device)?;
-    let forecaster = Forecaster::open(&args.model, args.checkpoint.as_deref(), &device)?;
+    let dataset = scenes.first().map_or(Dataset::Av2, SceneFiles::dataset);
+    let forecaster = Forecaster::open(
+        &args.model,
+        args.checkpoint.as_deref(),
+        dataset,
+        args.train_data.as_deref(),
+        &device,
+    )?;
     let features = forecaster.features();
+    let (_, benchmark_horizon) = dataset.history_and_horizon();
     if args
         .out
         .as_ref()
         .is_some_and(|o| o.extension().is_some_and(|e| e == "parquet"))
-        && features.future_steps != AV2_HORIZON
+        && features.future_steps != benchmark_horizon
     {
-        bail!("the model predicts {} steps but an AV2 submission needs {AV2_HORIZON}; use a model trained with future_steps = 60", features.future_steps);
+        bail!(
+            "the model predicts {} steps but an {} submission needs {benchmark_horizon}; use a model trained with future_steps = {benchmark_horizon}",
+            features.future_steps,
+            dataset.name().to_uppercase()
+        );
     }
     eprintln!("model: {}", forecaster.describe());
+    eprintln!(
+        "data: {} ({} scene(s)); the model was made for {}",
+        dataset.name().to_uppercase(),
+        scenes.len(),
+        features.dataset.name().to_uppercase()
+    );
     let selection = if args.multi_agent {
         TargetSelection::FocalAndScored
     } else {
@@ -256,7 +277,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
                 }),
                 // A single scene fails on its file; a folder skips and reports.
                 Err(error) if !many => return Err(error.into()),
-                Err(error) => skips.record(&files.parquet, error, on_bad)?,
+                Err(error) => skips.record(&files.scenario, error, on_bad)?,
             }
         }
         let chunk_samples: Vec<AgentSample> = featurized
@@ -306,8 +327,8 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             }
             if let Some(plot) = &args.plot {
                 let drawing = std::time::Instant::now();
-                let scenario = load_scenario_parquet(&scene.files.parquet)?;
-                let map = ArgoverseMap::from_json_file(&scene.files.map)?;
+                let scenario = scene.files.load_scenario()?;
+                let map = scene.files.load_map()?;
                 let (path, format) = if many {
                     let name = format!("{}.{}", scenario.scenario_id, args.plot_format.extension());
                     (plot.join(name), args.plot_format)
@@ -464,7 +485,8 @@ fn write_submission(submission: &Submission, out: &Path, horizon: usize) -> Resu
     }
 }
 
-fn read_submission(path: &Path) -> Result<Submission> {
+/// Reads a submission (JSON or parquet) whose trajectories have `horizon` steps.
+fn read_submission(path: &Path, horizon: usize) -> Result<Submission> {
     if path.extension().is_some_and(|e| e == "json") {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read {}", path.display()))?;
@@ -490,11 +512,11 @@ fn read_submission(path: &Path) -> Result<Submission> {
             }
         }
         submission
-            .validate(AV2_HORIZON)
+            .validate(horizon)
             .with_context(|| format!("{}: invalid submission", path.display()))?;
         Ok(submission)
     } else {
-        Ok(read_parquet(path, AV2_HORIZON)?)
+        Ok(read_parquet(path, horizon)?)
     }
 }
 
@@ -574,17 +596,20 @@ fn future_of(
         .collect())
 }
 
+/// The benchmark horizon of the scenes' dataset (AV2 60, AV1 30).
+fn horizon_of(scenes: &[SceneFiles]) -> usize {
+    match scenes.first().map_or(Dataset::Av2, SceneFiles::dataset) {
+        Dataset::Av2 => AV2_HORIZON,
+        Dataset::Av1 => AV1_HORIZON,
+    }
+}
+
 pub fn evaluate(args: EvaluateArgs) -> Result<()> {
-    let submission = read_submission(&args.submission)?;
-    let horizon = submission
-        .scenarios
-        .values()
-        .flat_map(|s| s.tracks.values())
-        .find_map(|t| t.trajectories.first().map(Vec::len))
-        .unwrap_or(AV2_HORIZON);
     let on_bad = OnBadScene::strict(args.strict);
     let mut skips = SkipLog::default();
     let (scenes, _) = discover(&args.data, on_bad, &mut skips)?;
+    let horizon = horizon_of(&scenes);
+    let submission = read_submission(&args.submission, horizon)?;
     let unpaired = skips.len();
     let mut known: std::collections::BTreeSet<String> = std::collections::BTreeSet::new();
     let mut missing: Vec<String> = Vec::new();
@@ -594,16 +619,13 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     let mut joint1 = JointAccumulator::default();
     // Scenes are read a chunk at a time (in parallel): memory does not grow with the split.
     for part in scenes.chunks(256) {
-        let loaded: Vec<_> = part
-            .par_iter()
-            .map(|f| load_scenario_parquet(&f.parquet))
-            .collect();
+        let loaded: Vec<_> = part.par_iter().map(SceneFiles::load_scenario).collect();
         let mut scenarios: Vec<(Scenario, PathBuf)> = Vec::with_capacity(part.len());
         for (files, result) in part.iter().zip(loaded) {
             match result {
-                Ok(scenario) => scenarios.push((scenario, files.parquet.clone())),
+                Ok(scenario) => scenarios.push((scenario, files.scenario.clone())),
                 Err(error) if scenes.len() == 1 => return Err(error.into()),
-                Err(error) => skips.record(&files.parquet, error, on_bad)?,
+                Err(error) => skips.record(&files.scenario, error, on_bad)?,
             }
         }
         for (scenario, path) in &scenarios {
@@ -761,11 +783,11 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         value.insert("scenes_skipped".into(), json!(skips.len()));
         println!("{}", serde_json::Value::Object(value));
     } else {
-        println!("single-agent ({} focal tracks)\n  k  minADE    minFDE    MR       brier-minFDE  minADE(best-ADE)", metrics.count);
+        println!("single-agent ({} focal tracks)\n  k  minADE    minFDE    MR       brier-minFDE  p-minFDE  minADE(best-ADE)", metrics.count);
         for (k, m) in &metrics.by_k {
             println!(
-                "  {k}  {:>8.4}  {:>8.4}  {:>7.4}  {:>12.4}  {:>16.4}",
-                m.min_ade, m.min_fde, m.miss_rate, m.brier_min_fde, m.min_ade_best
+                "  {k}  {:>8.4}  {:>8.4}  {:>7.4}  {:>12.4}  {:>8.4}  {:>16.4}",
+                m.min_ade, m.min_fde, m.miss_rate, m.brier_min_fde, m.p_min_fde, m.min_ade_best
             );
         }
     }
@@ -790,21 +812,22 @@ pub struct PlotArgs {
 }
 
 pub fn plot(args: PlotArgs) -> Result<()> {
-    let submission = read_submission(&args.submission)?;
     let on_bad = OnBadScene::strict(args.strict);
     let mut skips = SkipLog::default();
     let (scenes, _) = discover(&args.data, on_bad, &mut skips)?;
+    let submission = read_submission(&args.submission, horizon_of(&scenes))?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut drawn = 0;
     for files in &scenes {
-        let loaded = load_scenario_parquet(&files.parquet)
-            .and_then(|s| ArgoverseMap::from_json_file(&files.map).map(|m| (s, m)));
+        let loaded = files
+            .load_scenario()
+            .and_then(|s| files.load_map().map(|m| (s, m)));
         let (scenario, map) = match loaded {
             Ok(loaded) => loaded,
             Err(error) if scenes.len() == 1 => return Err(error.into()),
             Err(error) => {
-                skips.record(&files.parquet, error, on_bad)?;
+                skips.record(&files.scenario, error, on_bad)?;
                 continue;
             }
         };

@@ -5,8 +5,10 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use prophnet_data::synth::{write_split, SynthConfig};
-use prophnet_data::{featurize_scenario, load_scene, FeatureConfig, TargetSelection};
+use prophnet_data::synth::{write_av1_split, write_split, SynthConfig};
+use prophnet_data::{
+    featurize_scenario, load_scene, Dataset, FeatureConfig, SceneFiles, TargetSelection,
+};
 use serde_json::json;
 
 #[derive(Args)]
@@ -22,6 +24,9 @@ pub struct SynthArgs {
     /// Also write this many validation scenes (seeds disjoint from training).
     #[arg(long)]
     split_val: Option<usize>,
+    /// av2 (scenario parquet + map JSON) or av1 (one CSV per sequence, no map).
+    #[arg(long, default_value = "av2")]
+    format: String,
 }
 
 pub fn progress_bar(len: usize, what: &str) -> ProgressBar {
@@ -44,11 +49,20 @@ pub fn synth(args: SynthArgs) -> Result<()> {
         ],
         None => vec![(args.out.clone(), args.scenes, args.seed)],
     };
-    for (folder, count, seed) in splits {
+    let dataset = Dataset::parse(&args.format)
+        .with_context(|| format!("unknown --format `{}` (av2, av1)", args.format))?;
+    for (index, (folder, count, seed)) in splits.into_iter().enumerate() {
         let bar = progress_bar(count, "synth");
         let start = std::time::Instant::now();
-        write_split(&folder, count, seed, &config, &|| bar.inc(1))
-            .with_context(|| format!("cannot write scenes into {}", folder.display()))?;
+        match dataset {
+            Dataset::Av2 => write_split(&folder, count, seed, &config, &|| bar.inc(1)).map(drop),
+            Dataset::Av1 => {
+                // Sequence ids: 1.. for training, 1,000,001.. for validation.
+                let first_id = 1 + index as u64 * 1_000_000;
+                write_av1_split(&folder, count, seed, first_id, &config, &|| bar.inc(1)).map(drop)
+            }
+        }
+        .with_context(|| format!("cannot write scenes into {}", folder.display()))?;
         bar.finish_and_clear();
         println!(
             "wrote {count} scenes to {} in {:.1}s",
@@ -61,7 +75,7 @@ pub fn synth(args: SynthArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct InspectArgs {
-    /// A scenario folder or scenario parquet.
+    /// A scenario folder, scenario parquet or AV1 sequence CSV.
     scene: PathBuf,
     /// Print JSON.
     #[arg(long)]
@@ -76,8 +90,9 @@ pub struct InspectArgs {
 
 pub fn inspect(args: InspectArgs) -> Result<()> {
     let (scenario, map) = load_scene(&args.scene)?;
+    let dataset = SceneFiles::locate(&args.scene)?.dataset();
     if args.features {
-        let config = FeatureConfig::default();
+        let config = FeatureConfig::for_dataset(dataset);
         let selection = args
             .track
             .clone()
@@ -136,7 +151,7 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
             "{}",
             json!({
                 "scenario_id": scenario.scenario_id, "city": scenario.city, "focal_track_id": scenario.focal_track_id,
-                "num_tracks": scenario.tracks.len(), "num_lane_segments": map.lane_segments.len(),
+                "dataset": dataset.name(), "num_tracks": scenario.tracks.len(), "num_lane_segments": map.lane_segments.len(),
                 "num_crosswalks": map.pedestrian_crossings.len(), "num_drivable_areas": map.drivable_areas.len(),
                 "object_types": counts, "num_timestamps": scenario.num_timestamps, "has_future": has_future, "current_step": t0,
                 "scored_tracks": scenario.tracks.iter().filter(|t| t.category == prophnet_data::ObjectCategory::Scored).count(),
@@ -151,6 +166,15 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         println!(
             "  current step t0 {}",
             t0.map_or("none (no observed row)".to_string(), |t| t.to_string())
+        );
+        println!(
+            "  dataset         {}{}",
+            dataset.name().to_uppercase(),
+            if dataset == Dataset::Av1 {
+                " (no map: map-free)"
+            } else {
+                ""
+            }
         );
         println!("  focal track     {}", scenario.focal_track_id);
         println!("  tracks          {}", scenario.tracks.len());

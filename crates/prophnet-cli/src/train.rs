@@ -1,4 +1,5 @@
-//! `train`: ProphNet training on an AV2 root with train/ and val/ splits.
+//! `train`: ProphNet training on a dataset root with train/ and val/ splits (AV2
+//! scenes or AV1 sequences, detected or given by `--dataset`).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -7,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::skip::{OnBadScene, SkipLog};
-use prophnet_data::TargetSelection;
+use prophnet_data::{detect_dataset, Dataset, TargetSelection};
 use prophnet_model::checkpoint::load_config;
 use prophnet_model::device::device_from_name;
 use prophnet_model::ModelConfig;
@@ -17,13 +18,17 @@ use crate::scene::progress_bar;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// AV2 root holding train/ and val/ split folders.
+    /// Dataset root holding train/ and val/ split folders (AV2 scenes or AV1 CSVs).
     #[arg(long)]
     data: PathBuf,
+    /// av2 | av1 (default: detected from the files under DATA/train).
+    #[arg(long)]
+    dataset: Option<String>,
     /// Run folder.
     #[arg(long)]
     out: PathBuf,
-    /// Model preset: paper | small | tiny.
+    /// Model preset: paper | small | tiny (for AV1 data the same widths with AV1's
+    /// T = 20, H = 30 and no map; `av1-small` names it directly).
     #[arg(long, default_value = "small")]
     preset: String,
     /// Model config JSON (overrides --preset).
@@ -67,6 +72,18 @@ pub struct TrainArgs {
 }
 
 pub fn train(args: TrainArgs) -> Result<()> {
+    let train_dir = args.data.join("train");
+    let val_dir = args.data.join("val");
+    if !train_dir.is_dir() {
+        bail!("{}: no train/ split folder", args.data.display());
+    }
+    let dataset = match args.dataset.as_deref() {
+        Some(name) => {
+            Dataset::parse(name).with_context(|| format!("unknown dataset `{name}` (av2, av1)"))?
+        }
+        None => detect_dataset(&train_dir)
+            .with_context(|| format!("cannot read scenes from {}", train_dir.display()))?,
+    };
     let model_config = if args.resume && args.out.join("config.json").is_file() {
         load_config(&args.out)?
     } else if let Some(path) = &args.config {
@@ -74,9 +91,32 @@ pub fn train(args: TrainArgs) -> Result<()> {
             .with_context(|| format!("cannot read {}", path.display()))?;
         prophnet_model::checkpoint::config_from_json(&text, path)?
     } else {
-        ModelConfig::preset(&args.preset)
-            .with_context(|| format!("unknown preset `{}` (paper, small, tiny)", args.preset))?
+        ModelConfig::preset_for(&args.preset, dataset).with_context(|| {
+            format!(
+                "unknown preset `{}` (paper, small, tiny, av1-small)",
+                args.preset
+            )
+        })?
     };
+    if model_config.features.dataset != dataset {
+        bail!(
+            "the model config is for {} but {} holds {} data",
+            model_config.features.dataset.name().to_uppercase(),
+            train_dir.display(),
+            dataset.name().to_uppercase()
+        );
+    }
+    println!(
+        "dataset: {} (T = {}, H = {}, {})",
+        dataset.name().to_uppercase(),
+        model_config.features.history_steps,
+        model_config.features.future_steps,
+        if model_config.features.map_free() {
+            "map-free".to_string()
+        } else {
+            format!("{} polylines", model_config.features.max_polylines)
+        }
+    );
     let mut train_config = match &args.train_config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -120,11 +160,6 @@ pub fn train(args: TrainArgs) -> Result<()> {
     }
     train_config.max_seconds = args.max_seconds.or(train_config.max_seconds);
     train_config.max_steps = args.max_steps.or(train_config.max_steps);
-    let train_dir = args.data.join("train");
-    let val_dir = args.data.join("val");
-    if !train_dir.is_dir() {
-        bail!("{}: no train/ split folder", args.data.display());
-    }
     let cache = args
         .cache
         .clone()

@@ -11,13 +11,52 @@ pub const NUM_POLYLINE_KINDS: usize = 4;
 pub const NUM_LANE_TYPES: usize = 4;
 /// Lane mark types of AV2 (see [`crate::map::mark_type_index`]).
 pub const NUM_MARK_TYPES: usize = 16;
-/// Object types of AV2 (see [`crate::scenario::ObjectType`]).
-pub const NUM_OBJECT_TYPES: usize = 10;
+/// Object types: the ten of AV2 and AV1's `others` (see [`crate::scenario::ObjectType`]).
+pub const NUM_OBJECT_TYPES: usize = 11;
+/// Object types of models made before AV1 support (their embedding has 10 rows).
+pub const NUM_AV2_OBJECT_TYPES: usize = 10;
+
+/// Which dataset a model or a featurization is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Dataset {
+    /// Argoverse 2: scenario parquet + map JSON, T = 50, H = 60, 10 Hz.
+    #[default]
+    Av2,
+    /// Argoverse 1: one CSV per sequence, no map here, T = 20, H = 30, 10 Hz.
+    Av1,
+}
+
+impl Dataset {
+    pub fn name(self) -> &'static str {
+        match self {
+            Dataset::Av2 => "av2",
+            Dataset::Av1 => "av1",
+        }
+    }
+    /// `av2` / `av1`.
+    pub fn parse(text: &str) -> Option<Self> {
+        match text.to_ascii_lowercase().as_str() {
+            "av2" | "argoverse2" => Some(Dataset::Av2),
+            "av1" | "argoverse1" | "argoverse" => Some(Dataset::Av1),
+            _ => None,
+        }
+    }
+    /// The benchmark's history T and horizon H.
+    pub fn history_and_horizon(self) -> (usize, usize) {
+        match self {
+            Dataset::Av2 => (50, 60),
+            Dataset::Av1 => (20, 30),
+        }
+    }
+}
 
 /// Settings of agent-centric featurization (SPEC "Agent-centric samples").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FeatureConfig {
+    /// The dataset the samples come from (configs without it are AV2's).
+    pub dataset: Dataset,
     /// History length T: the last T timesteps up to the scenario's current step t0
     /// (its last observed timestep, 49 in AV2), i.e. t0−T+1..=t0.
     pub history_steps: usize,
@@ -27,7 +66,8 @@ pub struct FeatureConfig {
     pub max_neighbors: usize,
     /// Neighbour radius R_agent in metres (distance at t0).
     pub agent_radius: f64,
-    /// Maximum number of polylines L_max.
+    /// Maximum number of polylines L_max; 0 = map-free (AV1 here: no HD maps), the
+    /// AcSR then holds the target and its neighbours only.
     pub max_polylines: usize,
     /// Map radius R_map in metres (closest polyline point to the target at t0).
     pub map_radius: f64,
@@ -42,6 +82,7 @@ pub struct FeatureConfig {
 impl Default for FeatureConfig {
     fn default() -> Self {
         Self {
+            dataset: Dataset::Av2,
             history_steps: 50,
             future_steps: 60,
             max_neighbors: 32,
@@ -56,6 +97,25 @@ impl Default for FeatureConfig {
 }
 
 impl FeatureConfig {
+    /// Featurization for a dataset with the paper's sizes: AV2 as [`Default`]; AV1
+    /// with T = 20, H = 30 and no map.
+    pub fn for_dataset(dataset: Dataset) -> Self {
+        let (history_steps, future_steps) = dataset.history_and_horizon();
+        let mut config = Self {
+            dataset,
+            history_steps,
+            future_steps,
+            ..Self::default()
+        };
+        if dataset == Dataset::Av1 {
+            config.max_polylines = 0;
+        }
+        config
+    }
+    /// Whether samples carry no road graph.
+    pub fn map_free(&self) -> bool {
+        self.max_polylines == 0
+    }
     /// Width of a segment feature vector (7, or 9 with sin/cos of α).
     pub fn segment_features(&self) -> usize {
         if self.segment_sincos {

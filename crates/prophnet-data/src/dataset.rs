@@ -1,4 +1,4 @@
-//! A dataset over an AV2 split folder (up to the full dataset's ≈200,000 scenes): an
+//! A dataset over a split folder (AV2 scenes or AV1 sequences) (up to the full dataset's ≈200,000 scenes): an
 //! index of scene files, parallel featurization with rayon streamed into the sharded
 //! sample cache, and reads of single scenes. Nothing here holds the samples of the
 //! whole split: memory stays flat as the split grows.
@@ -12,8 +12,7 @@ use crate::cache::ShardCache;
 use crate::config::{fnv1a, FeatureConfig};
 use crate::error::{DataError, Result};
 use crate::features::{featurize_scenario, AgentSample, TargetSelection, FEATURIZER_VERSION};
-use crate::map::ArgoverseMap;
-use crate::parquet_io::{discover_scenes, load_scenario_parquet, SceneFiles};
+use crate::parquet_io::{discover_scenes, SceneFiles};
 use crate::skip::{OnBadScene, SkipLog};
 
 /// Scenes featurized together (in parallel) while building the cache: bounds the
@@ -72,8 +71,11 @@ pub fn scene_key(split_root: &Path, files: &SceneFiles) -> u64 {
     fnv1a(
         format!(
             "{}#{}",
-            file_stamp(split_root, &files.parquet),
-            file_stamp(split_root, &files.map)
+            file_stamp(split_root, &files.scenario),
+            files
+                .map
+                .as_ref()
+                .map_or_else(|| "no map".into(), |map| file_stamp(split_root, map))
         )
         .as_bytes(),
     )
@@ -202,7 +204,7 @@ impl SplitDataset {
                     Ok(samples) => return Ok((samples, true)),
                     Err(e) => eprintln!(
                         "warning: {e}; featurizing {} again",
-                        files.parquet.display()
+                        files.scenario.display()
                     ),
                 }
             }
@@ -230,7 +232,7 @@ impl SplitDataset {
         let unpaired = std::mem::take(&mut self.unpaired);
         let unpaired_count = unpaired.len();
         for parquet in unpaired {
-            if let Err(error) = SceneFiles::for_parquet(&parquet) {
+            if let Err(error) = SceneFiles::for_file(&parquet) {
                 skips.record(&parquet, error, on_bad)?;
             }
         }
@@ -275,7 +277,7 @@ impl SplitDataset {
                         }
                     }
                     Err(error) => {
-                        skips.record(&self.scenes[i].parquet, error, on_bad)?;
+                        skips.record(&self.scenes[i].scenario, error, on_bad)?;
                         bad[i] = true;
                     }
                 }
@@ -344,14 +346,24 @@ pub fn featurize_files(
     selection: &TargetSelection,
     config: &FeatureConfig,
 ) -> Result<Vec<AgentSample>> {
-    let scenario = load_scenario_parquet(&files.parquet)?;
+    let scenario = files.load_scenario()?;
     for warning in &scenario.warnings {
-        eprintln!("warning: {}: {warning}", files.parquet.display());
+        eprintln!("warning: {}: {warning}", files.scenario.display());
     }
-    let map = ArgoverseMap::from_json_file(&files.map)?;
+    if files.dataset() != config.dataset {
+        return Err(DataError::invalid(
+            &files.scenario,
+            format!(
+                "an {} scene, but the features are configured for {}",
+                files.dataset().name(),
+                config.dataset.name()
+            ),
+        ));
+    }
+    let map = files.load_map()?;
     featurize_scenario(&scenario, &map, selection, config).map_err(|e| match e {
         DataError::Other(message) => DataError::InvalidScenario {
-            path: files.parquet.clone(),
+            path: files.scenario.clone(),
             message,
         },
         other => other,

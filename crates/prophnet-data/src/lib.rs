@@ -1,5 +1,5 @@
-//! Argoverse 2 motion-forecasting data for ProphNet: scenario parquet and map JSON
-//! loading, agent-centric featurization, batching into candle tensors, a cached
+//! Argoverse 2 and Argoverse 1 motion-forecasting data for ProphNet: scenario parquet
+//! and map JSON (AV2) and sequence CSV (AV1, map-free) loading, agent-centric featurization, batching into candle tensors, a cached
 //! dataset over a split folder, and a synthetic scenario generator that writes the
 //! exact AV2 on-disk format.
 //!
@@ -20,6 +20,8 @@ pub mod scenario;
 pub mod skip;
 
 #[cfg(feature = "parquet")]
+pub mod av1;
+#[cfg(feature = "parquet")]
 pub mod dataset;
 #[cfg(feature = "parquet")]
 pub mod parquet_io;
@@ -27,7 +29,7 @@ pub mod parquet_io;
 pub mod synth;
 
 pub use batch::Batch;
-pub use config::FeatureConfig;
+pub use config::{Dataset, FeatureConfig};
 pub use error::{DataError, Result};
 pub use features::{featurize_scenario, AgentSample, SampleMeta, TargetSelection};
 pub use map::ArgoverseMap;
@@ -35,5 +37,6 @@ pub use scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
 
 #[cfg(feature = "parquet")]
 pub use parquet_io::{
-    discover_scenes, load_scenario_parquet, load_scene, scenario_files, Discovery, SceneFiles,
+    detect_dataset, discover_scenes, load_scenario_parquet, load_scene, scenario_files, Discovery,
+    SceneFiles,
 };

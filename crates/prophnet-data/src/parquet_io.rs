@@ -1,5 +1,5 @@
 //! Reading and writing AV2 scenario parquet files with polars, and finding the
-//! files of a scene (the parquet and the map JSON beside it).
+//! files of a scene (the parquet and the map JSON beside it, or an AV1 CSV).
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -14,15 +14,20 @@ use polars::prelude::*;
 use std::sync::Arc;
 
 use crate::atomic::temp_path;
+use crate::av1::{is_av1_csv, load_av1_csv};
+use crate::config::Dataset;
 use crate::error::{DataError, Result};
 use crate::map::ArgoverseMap;
 use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
 
-/// The two files of one AV2 scenario.
+/// The files of one scene: an AV2 scenario parquet and its map JSON, or an AV1
+/// sequence CSV (no map).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SceneFiles {
-    pub parquet: PathBuf,
-    pub map: PathBuf,
+    /// `scenario_<id>.parquet` (AV2) or `<sequence id>.csv` (AV1).
+    pub scenario: PathBuf,
+    /// The AV2 map `log_map_archive_<id>.json`; `None` for AV1 (map-free).
+    pub map: Option<PathBuf>,
 }
 
 /// `scenario_<id>.parquet` → `<id>`.
@@ -35,6 +40,11 @@ fn scenario_id_of(parquet: &Path) -> Option<&str> {
         .filter(|id| !id.is_empty())
 }
 
+/// Whether `path` is named like a scene file (AV2 parquet or AV1 CSV).
+fn is_scene_file(path: &Path) -> bool {
+    scenario_id_of(path).is_some() || is_av1_csv(path)
+}
+
 impl SceneFiles {
     /// The files of the scenario stored as `parquet`: its map is the
     /// `log_map_archive_<id>.json` of the same id in the same folder, and no other.
@@ -42,7 +52,7 @@ impl SceneFiles {
         let id = scenario_id_of(parquet).ok_or_else(|| {
             DataError::invalid(
                 parquet,
-                "a scenario file is named `scenario_<id>.parquet` (its map is `log_map_archive_<id>.json`)",
+                "a scenario file is named `scenario_<id>.parquet` (its map is `log_map_archive_<id>.json`) or, for AV1, `<sequence id>.csv`",
             )
         })?;
         let map = parquet.with_file_name(format!("log_map_archive_{id}.json"));
@@ -53,24 +63,62 @@ impl SceneFiles {
             });
         }
         Ok(Self {
-            parquet: parquet.to_path_buf(),
-            map,
+            scenario: parquet.to_path_buf(),
+            map: Some(map),
         })
     }
 
-    /// Accepts a scenario folder (holding exactly one `scenario_<id>.parquet`) or a
-    /// scenario parquet path; the map is the one with the scenario's own id.
+    /// The scene of one file: an AV1 `<id>.csv` (no map) or an AV2 parquet with its map.
+    pub fn for_file(path: &Path) -> Result<Self> {
+        if is_av1_csv(path) {
+            return Ok(Self {
+                scenario: path.to_path_buf(),
+                map: None,
+            });
+        }
+        Self::for_parquet(path)
+    }
+
+    /// The dataset the files are from.
+    pub fn dataset(&self) -> Dataset {
+        if self.map.is_none() && is_av1_csv(&self.scenario) {
+            Dataset::Av1
+        } else {
+            Dataset::Av2
+        }
+    }
+
+    /// Reads the scenario file (AV2 parquet or AV1 CSV); reader warnings stay in
+    /// [`Scenario::warnings`].
+    pub fn load_scenario(&self) -> Result<Scenario> {
+        match self.dataset() {
+            Dataset::Av1 => load_av1_csv(&self.scenario),
+            Dataset::Av2 => load_scenario_parquet(&self.scenario),
+        }
+    }
+
+    /// Reads the map: the AV2 map JSON, or an empty map for AV1.
+    pub fn load_map(&self) -> Result<ArgoverseMap> {
+        match &self.map {
+            Some(map) => ArgoverseMap::from_json_file(map),
+            None => Ok(ArgoverseMap::default()),
+        }
+    }
+
+    /// Accepts a scenario folder (holding exactly one `scenario_<id>.parquet`), a
+    /// scenario parquet path or an AV1 sequence CSV; an AV2 map is the one with the
+    /// scenario's own id.
     pub fn locate(path: &Path) -> Result<Self> {
         let metadata = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?;
         if !metadata.is_dir() {
-            return Self::for_parquet(path);
+            return Self::for_file(path);
         }
-        let parquets = scenario_parquets_in(path)?;
+        let parquets = scene_files_in(path)?;
         match parquets.as_slice() {
             [] => Err(DataError::NoScenario {
                 path: path.to_path_buf(),
             }),
-            [one] => Self::for_parquet(one),
+            [one] => Self::for_file(one),
             several => Err(DataError::invalid(
                 path,
                 format!(
@@ -83,8 +131,8 @@ impl SceneFiles {
     }
 }
 
-/// The `scenario_*.parquet` files directly in `folder`, sorted.
-fn scenario_parquets_in(folder: &Path) -> Result<Vec<PathBuf>> {
+/// The scene files (`scenario_*.parquet`, AV1 `<id>.csv`) directly in `folder`, sorted.
+fn scene_files_in(folder: &Path) -> Result<Vec<PathBuf>> {
     let folder_for_read = if folder.as_os_str().is_empty() {
         Path::new(".")
     } else {
@@ -93,14 +141,15 @@ fn scenario_parquets_in(folder: &Path) -> Result<Vec<PathBuf>> {
     let mut found: Vec<PathBuf> = std::fs::read_dir(folder_for_read)
         .map_err(|e| DataError::io(folder, e))?
         .filter_map(|entry| entry.ok().map(|e| e.path()))
-        .filter(|p| p.is_file() && scenario_id_of(p).is_some())
+        .filter(|p| p.is_file() && is_scene_file(p))
         .collect();
     found.sort();
     Ok(found)
 }
 
 /// Every scene under `root`, sorted by path:
-/// - a scenario parquet: that scene;
+/// - a scenario parquet or an AV1 sequence CSV: that scene;
+/// - a folder that directly holds AV1 `<sequence id>.csv` files: each is a scene;
 /// - a folder that directly holds `scenario_<id>.parquet` files: each of them is a
 ///   scene (several in one folder are several scenes, never one);
 /// - a split folder (the AV2 layout `<split>/<id>/scenario_<id>.parquet`): the
@@ -132,11 +181,11 @@ pub fn discover_scenes(root: &Path) -> Result<Discovery> {
     let metadata = std::fs::metadata(root).map_err(|e| DataError::io(root, e))?;
     if metadata.is_file() {
         return Ok(Discovery {
-            scenes: vec![SceneFiles::for_parquet(root)?],
+            scenes: vec![SceneFiles::for_file(root)?],
             unpaired: Vec::new(),
         });
     }
-    let mut parquets = scenario_parquets_in(root)?;
+    let mut parquets = scene_files_in(root)?;
     if parquets.is_empty() {
         let mut folders: Vec<PathBuf> = std::fs::read_dir(root)
             .map_err(|e| DataError::io(root, e))?
@@ -152,7 +201,7 @@ pub fn discover_scenes(root: &Path) -> Result<Discovery> {
                 .map(|id| folder.join(format!("scenario_{id}.parquet")));
             match named {
                 Some(parquet) if parquet.is_file() => parquets.push(parquet),
-                _ => parquets.extend(scenario_parquets_in(&folder)?),
+                _ => parquets.extend(scene_files_in(&folder)?),
             }
         }
     }
@@ -163,7 +212,7 @@ pub fn discover_scenes(root: &Path) -> Result<Discovery> {
     }
     let mut found = Discovery::default();
     for parquet in parquets {
-        match SceneFiles::for_parquet(&parquet) {
+        match SceneFiles::for_file(&parquet) {
             Ok(files) => found.scenes.push(files),
             Err(error) => found.unpaired.push((parquet, error)),
         }
@@ -171,12 +220,21 @@ pub fn discover_scenes(root: &Path) -> Result<Discovery> {
     Ok(found)
 }
 
-/// Loads the scenario and its map from a scenario folder or parquet path.
+/// Loads the scenario and its map from a scenario folder, parquet or AV1 CSV path
+/// (an AV1 scene has an empty map).
 pub fn load_scene(path: &Path) -> Result<(Scenario, ArgoverseMap)> {
     let files = SceneFiles::locate(path)?;
-    let scenario = load_scenario_parquet(&files.parquet)?;
-    let map = ArgoverseMap::from_json_file(&files.map)?;
-    Ok((scenario, map))
+    Ok((files.load_scenario()?, files.load_map()?))
+}
+
+/// The dataset of the scenes under `root` (the first scene found decides).
+pub fn detect_dataset(root: &Path) -> Result<Dataset> {
+    let found = discover_scenes(root)?;
+    Ok(found
+        .scenes
+        .first()
+        .map(SceneFiles::dataset)
+        .unwrap_or(Dataset::Av2))
 }
 
 /// The columns of the dataset's own scenario files, in their order. The reader

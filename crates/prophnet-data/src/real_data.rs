@@ -56,3 +56,29 @@ pub fn real_av2_scenes_or_skip(test: &str) -> Option<Vec<PathBuf>> {
     );
     Some(scenes)
 }
+
+/// For tests: the real AV1 sample CSVs (`<root>/av1/<n>.csv`), sorted; `None` (one
+/// line printed) when the variable is unset; fails when they are missing.
+pub fn real_av1_sequences_or_skip(test: &str) -> Option<Vec<PathBuf>> {
+    let root = match real_data_root() {
+        Ok(Some(root)) => root,
+        Ok(None) => {
+            eprintln!("SKIPPED {test}: {REAL_DATA_ENV} is not set (the real AV1 samples are not committed; .ci/run sets it)");
+            return None;
+        }
+        Err(message) => panic!("{test}: {message}"),
+    };
+    let av1 = root.join("av1");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&av1)
+        .unwrap_or_else(|e| panic!("{test}: {}: {e}", av1.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "csv"))
+        .collect();
+    files.sort();
+    assert!(
+        !files.is_empty(),
+        "{test}: no AV1 CSVs in {}",
+        av1.display()
+    );
+    Some(files)
+}

@@ -3,7 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
-/// AV2 object types, in the order of their embedding index.
+/// Object types, in the order of their embedding index: the ten of AV2, then
+/// `others`, the one class AV1 gives every road user that is not the AV.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
 #[serde(rename_all = "snake_case")]
 pub enum ObjectType {
@@ -17,10 +18,12 @@ pub enum ObjectType {
     Construction,
     RiderlessBicycle,
     Unknown,
+    /// AV1's `OTHERS` (and its `AGENT`, whose class AV1 does not give).
+    Others,
 }
 
 impl ObjectType {
-    pub const ALL: [ObjectType; 10] = [
+    pub const ALL: [ObjectType; 11] = [
         ObjectType::Vehicle,
         ObjectType::Pedestrian,
         ObjectType::Motorcyclist,
@@ -31,6 +34,7 @@ impl ObjectType {
         ObjectType::Construction,
         ObjectType::RiderlessBicycle,
         ObjectType::Unknown,
+        ObjectType::Others,
     ];
     /// Parses the AV2 string form (`vehicle`, `riderless_bicycle`, ...).
     pub fn parse(text: &str) -> Option<Self> {
@@ -48,6 +52,7 @@ impl ObjectType {
             ObjectType::Construction => "construction",
             ObjectType::RiderlessBicycle => "riderless_bicycle",
             ObjectType::Unknown => "unknown",
+            ObjectType::Others => "others",
         }
     }
     /// Embedding index (0..NUM_OBJECT_TYPES).

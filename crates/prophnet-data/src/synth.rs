@@ -944,3 +944,36 @@ pub fn write_split(
             .collect()
     })
 }
+
+/// Writes `count` synthetic sequences in the Argoverse 1 format into `split`
+/// (`<split>/<n>.csv`, sequence ids `first_id, first_id + 1, ...`, scene seeds
+/// `seed, seed + 1, ...`): each is the 5 s from 3 s before to 3 s after an AV2
+/// scene's t0 (steps 30..80), so that AV1's t0 (step 19) is the scene's.
+pub fn write_av1_split(
+    split: &Path,
+    count: usize,
+    seed: u64,
+    first_id: u64,
+    config: &SynthConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<PathBuf>> {
+    use crate::av1::{write_av1_csv, AV1_CURRENT_STEP, AV1_SEQUENCE_STEPS};
+    std::fs::create_dir_all(split).map_err(|e| DataError::io(split, e))?;
+    let first_step = 49 - AV1_CURRENT_STEP;
+    use rayon::prelude::*;
+    (0..count)
+        .into_par_iter()
+        .map(|i| {
+            let mut scene = generate_scene(seed.wrapping_add(i as u64), config);
+            // AV1 timestamps are seconds (AV2's are nanoseconds).
+            scene.scenario.start_timestamp = scene
+                .scenario
+                .start_timestamp
+                .map(|ns| ns / 1e9 + first_step as f64 * 0.1);
+            let path = split.join(format!("{}.csv", first_id + i as u64));
+            write_av1_csv(&scene.scenario, first_step, AV1_SEQUENCE_STEPS, &path)?;
+            progress();
+            Ok(path)
+        })
+        .collect()
+}

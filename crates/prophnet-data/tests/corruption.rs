@@ -58,8 +58,8 @@ fn scenario_parquet_reader_never_panics() {
     let dir = tempfile::tempdir().unwrap();
     let folder = write_scene(&generate_scene(77, &SynthConfig::default()), dir.path()).unwrap();
     let files = SceneFiles::locate(&folder).unwrap();
-    let bytes = std::fs::read(&files.parquet).unwrap();
-    let map = ArgoverseMap::from_json_file(&files.map).unwrap();
+    let bytes = std::fs::read(&files.scenario).unwrap();
+    let map = ArgoverseMap::from_json_file(files.map.as_ref().unwrap()).unwrap();
     let path = dir.path().join("scenario_fuzz.parquet");
     let (tried, _) = campaign("scenario parquet", &bytes, 1, budget(), &mut |input| {
         std::fs::write(&path, input).unwrap();
@@ -87,7 +87,7 @@ fn scenario_parquet_reader_never_panics() {
 fn dropped_columns_and_changed_types_are_errors_or_valid() {
     let dir = tempfile::tempdir().unwrap();
     let folder = write_scene(&generate_scene(78, &SynthConfig::default()), dir.path()).unwrap();
-    let batch = read_batch(&SceneFiles::locate(&folder).unwrap().parquet);
+    let batch = read_batch(&SceneFiles::locate(&folder).unwrap().scenario);
     let targets = [
         DataType::Utf8,
         DataType::Int8,

@@ -24,7 +24,7 @@ fn scene_folder(dir: &Path, seed: u64) -> PathBuf {
 }
 
 fn parquet_of(folder: &Path) -> PathBuf {
-    SceneFiles::locate(folder).unwrap().parquet
+    SceneFiles::locate(folder).unwrap().scenario
 }
 
 /// The batch with some columns cast (`Some(type)`) or dropped (`None`), and extra
@@ -223,13 +223,13 @@ fn discovery_pairs_each_scene_with_its_own_map() {
     let files = scenario_files(&flat).unwrap();
     assert_eq!(files.len(), 2);
     for f in &files {
-        let id = f.parquet.file_name().unwrap().to_str().unwrap();
+        let id = f.scenario.file_name().unwrap().to_str().unwrap();
         let id = id
             .strip_prefix("scenario_")
             .unwrap()
             .strip_suffix(".parquet")
             .unwrap();
-        assert_eq!(f.map, flat.join(format!("log_map_archive_{id}.json")));
+        assert_eq!(f.map, Some(flat.join(format!("log_map_archive_{id}.json"))));
     }
     // As one scene, such a folder is refused with a clear message.
     let err = load_scene(&flat).unwrap_err().to_string();
@@ -358,9 +358,9 @@ fn cache_build_resumes_and_survives_corruption() {
 
     // A changed map is a changed scene: its entry is not read.
     let files = set.scenes()[0].clone();
-    let mut map = prophnet_data::ArgoverseMap::from_json_file(&files.map).unwrap();
+    let mut map = prophnet_data::ArgoverseMap::from_json_file(files.map.as_ref().unwrap()).unwrap();
     map.pedestrian_crossings.clear();
-    std::fs::write(&files.map, map.to_json_string()).unwrap();
+    std::fs::write(files.map.as_ref().unwrap(), map.to_json_string()).unwrap();
     let set = open(&split, &cache);
     assert_eq!(set.cached_scenes(), 4);
     let (samples, hit) = set.load_scene(0).unwrap();

@@ -88,14 +88,18 @@ fn every_real_scene_loads_and_featurizes() {
     assert_eq!(files.len(), 7);
     for f in &files {
         let id = f
-            .parquet
+            .scenario
             .parent()
             .unwrap()
             .file_name()
             .unwrap()
             .to_str()
             .unwrap();
-        assert!(f.map.ends_with(format!("log_map_archive_{id}.json")));
+        assert!(f
+            .map
+            .as_ref()
+            .unwrap()
+            .ends_with(format!("log_map_archive_{id}.json")));
     }
 }
 
@@ -146,7 +150,7 @@ fn synthetic_files_have_the_real_schema() {
     };
     let dir = tempfile::tempdir().unwrap();
     let folder = write_scene(&generate_scene(3, &SynthConfig::default()), dir.path()).unwrap();
-    let synthetic = arrow_schema(&scenario_files(&folder).unwrap()[0].parquet);
+    let synthetic = arrow_schema(&scenario_files(&folder).unwrap()[0].scenario);
     let fields = |schema: &arrow::datatypes::Schema| -> Vec<(String, String)> {
         schema
             .fields()
@@ -158,7 +162,7 @@ fn synthetic_files_have_the_real_schema() {
     let mut compared = 0;
     for folder in &scenes {
         let files = scenario_files(folder).unwrap();
-        let real = arrow_schema(&files[0].parquet);
+        let real = arrow_schema(&files[0].scenario);
         if real.fields().len() == AV2_COLUMNS.len() {
             assert_eq!(fields(&real), fields(&synthetic), "{}", folder.display());
             compared += 1;

@@ -45,6 +45,7 @@ fn agent_dict<'py>(py: Python<'py>, m: &metrics::AgentMetrics) -> PyResult<Bound
     d.set_item("MR", f64::from(u8::from(m.miss)))?;
     d.set_item("brier_minFDE", m.brier_min_fde)?;
     d.set_item("minADE_best", m.min_ade_best)?;
+    d.set_item("p_minFDE", m.p_min_fde)?;
     d.set_item("probability", m.probability)?;
     Ok(d)
 }

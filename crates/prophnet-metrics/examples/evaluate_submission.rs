@@ -26,14 +26,14 @@ fn main() -> Result<(), Box<dyn Error>> {
     let mut metrics = MetricsAccumulator::new(&[1, 6]);
     let (mut without_prediction, mut without_truth) = (0, 0);
     for files in &scenes {
-        let scenario = prophnet_data::load_scenario_parquet(&files.parquet)?;
+        let scenario = prophnet_data::load_scenario_parquet(&files.scenario)?;
         let Some(prediction) = submission.scenarios.get(&scenario.scenario_id) else {
             without_prediction += 1;
             continue;
         };
         let focal = scenario
             .focal_track()
-            .ok_or_else(|| format!("{}: no focal track", files.parquet.display()))?;
+            .ok_or_else(|| format!("{}: no focal track", files.scenario.display()))?;
         let track = prediction.tracks.get(&focal.track_id).ok_or_else(|| {
             format!(
                 "scenario {}: no prediction for the focal track",

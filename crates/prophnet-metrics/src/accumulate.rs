@@ -13,6 +13,8 @@ pub struct MetricsAtK {
     pub miss_rate: f64,
     pub brier_min_fde: f64,
     pub min_ade_best: f64,
+    /// AV1's p-minFDE (FDE(j*) + min(−ln p_j*, −ln 0.05)).
+    pub p_min_fde: f64,
 }
 
 /// Means at every requested k, and the number of agents.
@@ -24,7 +26,7 @@ pub struct DatasetMetrics {
 
 impl DatasetMetrics {
     /// The flat object of `prophnet-cli evaluate --json`: `minADE_k`, `minFDE_k`,
-    /// `MR_k`, `brier_minFDE_k`, `minADE_k_bestADE` for each k, and `count`.
+    /// `MR_k`, `brier_minFDE_k`, `minADE_k_bestADE`, `p_minFDE_k` for each k, and `count`.
     pub fn to_flat(&self) -> BTreeMap<String, f64> {
         let mut out = BTreeMap::new();
         for (k, m) in &self.by_k {
@@ -33,6 +35,7 @@ impl DatasetMetrics {
             out.insert(format!("MR_{k}"), m.miss_rate);
             out.insert(format!("brier_minFDE_{k}"), m.brier_min_fde);
             out.insert(format!("minADE_{k}_bestADE"), m.min_ade_best);
+            out.insert(format!("p_minFDE_{k}"), m.p_min_fde);
         }
         out.insert("count".into(), self.count as f64);
         out
@@ -46,6 +49,7 @@ struct Sums {
     misses: f64,
     brier: f64,
     ade_best: f64,
+    p_fde: f64,
 }
 
 /// Accumulates per-agent metrics for a set of k values (default 1 and 6).
@@ -90,6 +94,7 @@ impl MetricsAccumulator {
             sums.misses += f64::from(u8::from(m.miss));
             sums.brier += m.brier_min_fde;
             sums.ade_best += m.min_ade_best;
+            sums.p_fde += m.p_min_fde;
         }
         self.count += 1;
         Ok(per_k)
@@ -111,6 +116,7 @@ impl MetricsAccumulator {
                         miss_rate: s.misses / n,
                         brier_min_fde: s.brier / n,
                         min_ade_best: s.ade_best / n,
+                        p_min_fde: s.p_fde / n,
                     },
                 )
             })

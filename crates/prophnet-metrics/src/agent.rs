@@ -2,8 +2,11 @@
 
 use crate::error::MetricsError;
 
-/// Miss threshold of AV2 (metres); a miss is FDE strictly greater than this.
+/// Miss threshold of AV2 and AV1 (metres); a miss is FDE strictly greater than this.
 pub const MISS_THRESHOLD_M: f64 = 2.0;
+/// argoverse-api's `LOW_PROB_THRESHOLD_FOR_METRICS`: p-minFDE charges at most
+/// −ln 0.05 for an improbable j*.
+pub const LOW_PROBABILITY: f64 = 0.05;
 
 /// Metrics of one agent at one k.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -18,6 +21,8 @@ pub struct AgentMetrics {
     pub brier_min_fde: f64,
     /// The smallest ADE over the kept trajectories (some peers report this).
     pub min_ade_best: f64,
+    /// AV1's p-minFDE: FDE(j*) + min(−ln p_j*, −ln 0.05).
+    pub p_min_fde: f64,
     /// Renormalised probability of j*.
     pub probability: f64,
 }
@@ -143,6 +148,7 @@ pub fn agent_metrics(
         miss: min_fde > MISS_THRESHOLD_M,
         brier_min_fde: min_fde + (1.0 - probability).powi(2),
         min_ade_best,
+        p_min_fde: min_fde + (-probability.ln()).min(-LOW_PROBABILITY.ln()),
         probability,
     })
 }
@@ -231,6 +237,7 @@ mod tests {
         assert_eq!(m.min_fde, 1.0);
         assert_eq!(m.min_ade, 0.5);
         assert!((m.brier_min_fde - (1.0 + 0.09)).abs() < 1e-12);
+        assert!((m.p_min_fde - (1.0 - 0.7f64.ln())).abs() < 1e-12);
         assert!(!m.miss);
     }
 
@@ -242,10 +249,19 @@ mod tests {
         let m = agent_metrics(&[far.clone(), near.clone()], &[0.2, 0.2], &gt, 6, "t").unwrap();
         // Renormalised to 0.5 each; j* = near.
         assert!((m.brier_min_fde - (0.5 + 0.25)).abs() < 1e-12);
-        let m1 = agent_metrics(&[far, near], &[0.6, 0.4], &gt, 1, "t").unwrap();
+        let m1 = agent_metrics(&[far.clone(), near], &[0.6, 0.4], &gt, 1, "t").unwrap();
         assert_eq!(m1.min_fde, 10.0);
         assert_eq!(m1.probability, 1.0);
         assert_eq!(m1.brier_min_fde, 10.0);
+        assert_eq!(m1.p_min_fde, 10.0);
+        // An improbable j* costs at most −ln 0.05 (argoverse-api).
+        let mut many = vec![far.clone(); 30];
+        many.push(vec![[5.0, 0.0], [10.0, 0.0]]);
+        let mut p = vec![0.99 / 30.0; 30];
+        p.push(0.01);
+        let m = agent_metrics(&many, &p, &gt, 31, "t").unwrap();
+        assert_eq!(m.min_fde, 0.0);
+        assert!((m.p_min_fde + LOW_PROBABILITY.ln()).abs() < 1e-12);
     }
 
     #[test]

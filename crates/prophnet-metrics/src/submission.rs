@@ -11,6 +11,8 @@ use crate::error::MetricsError;
 
 /// Horizon of the AV2 challenge (6 s at 10 Hz).
 pub const AV2_HORIZON: usize = 60;
+/// Steps per trajectory of an AV1 forecast (3 s at 10 Hz).
+pub const AV1_HORIZON: usize = 30;
 
 /// Trajectories of one track.
 #[derive(Debug, Clone, PartialEq)]

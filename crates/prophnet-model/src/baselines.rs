@@ -1,6 +1,8 @@
 //! Baselines that run through the same prediction path as ProphNet: constant
-//! velocity, and lane following (our design: follow aligned lane centerlines of
-//! the sample's road graph at the current speed, up to M lane paths).
+//! velocity, lane following (our design: follow aligned lane centerlines of the
+//! sample's road graph at the current speed, up to M lane paths) and the Argoverse
+//! nearest-neighbour baseline (futures of the k training histories nearest to the
+//! agent's, map-free).
 
 use prophnet_data::features::KIND_CENTERLINE;
 use prophnet_data::AgentSample;
@@ -128,5 +130,96 @@ pub fn lane_following(sample: &AgentSample, horizon: usize, max_modes: usize) ->
     AgentPrediction {
         trajectories,
         probabilities,
+    }
+}
+
+/// The Argoverse nearest-neighbour baseline (argoverse-api `nn_train.py`, map-free):
+/// every training history is normalised (translated to its position at t0 and rotated
+/// to its heading there: the agent frame of the samples), and an agent's forecast is
+/// the futures of the `modes` training histories nearest to its own (mean L2 distance
+/// over the steps both observe), nearest first. Probabilities fall with the rank,
+/// p_i ∝ 1 / (i + 1) (the original baseline gives none), so k = 1 keeps the nearest.
+#[derive(Debug, Clone)]
+pub struct NearestNeighbors {
+    /// Per training entry: T × 2 history positions.
+    histories: Vec<Vec<[f32; 2]>>,
+    /// Per training entry: H × 2 future positions.
+    futures: Vec<Vec<[f32; 2]>>,
+    modes: usize,
+}
+
+impl NearestNeighbors {
+    /// An empty index for `modes` trajectories per forecast.
+    pub fn new(modes: usize) -> Self {
+        Self {
+            histories: Vec::new(),
+            futures: Vec::new(),
+            modes: modes.max(1),
+        }
+    }
+
+    /// Adds a training sample: only one whose history and future are observed at
+    /// every step (a whole training trajectory); returns whether it was kept.
+    pub fn add(&mut self, sample: &AgentSample) -> bool {
+        let full = |mask: &[u8]| !mask.is_empty() && mask.iter().all(|&m| m == 1);
+        if !full(&sample.history_mask) || !full(&sample.future_mask) {
+            return false;
+        }
+        self.histories
+            .push(sample.history.chunks(6).map(|s| [s[0], s[1]]).collect());
+        self.futures
+            .push(sample.future.chunks(2).map(|p| [p[0], p[1]]).collect());
+        true
+    }
+
+    pub fn len(&self) -> usize {
+        self.histories.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.histories.is_empty()
+    }
+
+    /// The forecast of one agent (agent frame); constant velocity when the index is
+    /// empty or the sample's sizes differ from the training samples'.
+    pub fn predict(&self, sample: &AgentSample, horizon: usize) -> AgentPrediction {
+        let t = sample.history_mask.len();
+        let usable =
+            !self.is_empty() && self.histories[0].len() == t && self.futures[0].len() == horizon;
+        if !usable {
+            return constant_velocity(sample, horizon);
+        }
+        let query: Vec<Option<[f32; 2]>> = (0..t)
+            .map(|s| {
+                (sample.history_mask[s] == 1)
+                    .then(|| [sample.history[s * 6], sample.history[s * 6 + 1]])
+            })
+            .collect();
+        let mut nearest: Vec<(f32, usize)> = self
+            .histories
+            .iter()
+            .enumerate()
+            .map(|(i, history)| {
+                let (sum, count) = query
+                    .iter()
+                    .zip(history)
+                    .filter_map(|(q, h)| q.map(|q| dist(q, *h)))
+                    .fold((0.0f32, 0usize), |(s, c), d| (s + d, c + 1));
+                (sum / count.max(1) as f32, i)
+            })
+            .collect();
+        let keep = self.modes.min(nearest.len());
+        nearest.select_nth_unstable_by(keep - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        nearest.truncate(keep);
+        nearest.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let weights: Vec<f32> = (0..keep).map(|i| 1.0 / (i as f32 + 1.0)).collect();
+        let total: f32 = weights.iter().sum();
+        AgentPrediction {
+            trajectories: nearest
+                .iter()
+                .map(|&(_, i)| self.futures[i].clone())
+                .collect(),
+            probabilities: weights.iter().map(|w| w / total).collect(),
+        }
     }
 }

@@ -119,6 +119,14 @@ pub struct ModelConfig {
     /// a freshly initialised head covers realistic distances.
     pub output_scale: f64,
     pub trajectory_prior: TrajectoryPrior,
+    /// Rows of the object-type embedding: 11 (AV2's ten and AV1's `others`); configs
+    /// saved before AV1 support have no such field and 10 rows.
+    #[serde(default = "legacy_object_types")]
+    pub num_object_types: usize,
+}
+
+fn legacy_object_types() -> usize {
+    prophnet_data::config::NUM_AV2_OBJECT_TYPES
 }
 
 impl Default for ModelConfig {
@@ -154,6 +162,7 @@ impl ModelConfig {
             output_distribution: OutputDistribution::Gaussian,
             output_scale: 10.0,
             trajectory_prior: TrajectoryPrior::None,
+            num_object_types: prophnet_data::config::NUM_OBJECT_TYPES,
         }
     }
 
@@ -170,6 +179,18 @@ impl ModelConfig {
         c.trajectory_prior = TrajectoryPrior::ConstantVelocity;
         c.features.include_scored_targets = true;
         c.dropout = 0.0;
+        c
+    }
+
+    /// The small model for Argoverse 1 (map-free, T = 20, H = 30, 8 neighbours):
+    /// the same widths as [`ModelConfig::small`].
+    pub fn av1_small() -> Self {
+        let mut c = Self::small();
+        c.features = FeatureConfig {
+            max_neighbors: c.features.max_neighbors,
+            include_scored_targets: true,
+            ..FeatureConfig::for_dataset(prophnet_data::Dataset::Av1)
+        };
         c
     }
 
@@ -193,14 +214,32 @@ impl ModelConfig {
         c
     }
 
-    /// A preset by name: `paper`, `small`, `tiny`.
+    /// A preset by name: `paper`, `small`, `tiny` (AV2), `av1-small` (AV1).
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "paper" | "default" => Some(Self::paper()),
             "small" => Some(Self::small()),
             "tiny" => Some(Self::tiny()),
+            "av1-small" | "av1" => Some(Self::av1_small()),
             _ => None,
         }
+    }
+
+    /// The preset for `dataset`: `name` as given for AV2; for AV1 the same widths
+    /// with AV1's T, H and no map (`paper` → D = 256 map-free, `small` → `av1-small`).
+    pub fn preset_for(name: &str, dataset: prophnet_data::Dataset) -> Option<Self> {
+        let mut config = Self::preset(name)?;
+        if dataset != config.features.dataset {
+            let (t, h) = dataset.history_and_horizon();
+            config.features = FeatureConfig {
+                history_steps: t,
+                future_steps: h,
+                max_neighbors: config.features.max_neighbors,
+                include_scored_targets: config.features.include_scored_targets,
+                ..FeatureConfig::for_dataset(dataset)
+            };
+        }
+        Some(config)
     }
 
     pub fn head_dim(&self) -> usize {
@@ -235,6 +274,20 @@ impl ModelConfig {
         }
         if self.features.history_steps == 0 || self.features.future_steps == 0 {
             return Err("history_steps and future_steps must be positive".into());
+        }
+        if self.num_object_types < prophnet_data::config::NUM_AV2_OBJECT_TYPES {
+            return Err(format!(
+                "num_object_types {} is below the {} object types of AV2",
+                self.num_object_types,
+                prophnet_data::config::NUM_AV2_OBJECT_TYPES
+            ));
+        }
+        if self.features.dataset == prophnet_data::Dataset::Av1
+            && self.num_object_types < prophnet_data::config::NUM_OBJECT_TYPES
+        {
+            return Err(
+                "an AV1 model needs the `others` object type (num_object_types = 11)".into(),
+            );
         }
         if self.features.segments_per_polyline == 0 {
             return Err("segments_per_polyline must be positive".into());

@@ -3,9 +3,7 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Embedding, VarBuilder, VarMap};
-use prophnet_data::config::{
-    AGENT_FEATURES, NUM_LANE_TYPES, NUM_MARK_TYPES, NUM_OBJECT_TYPES, NUM_POLYLINE_KINDS,
-};
+use prophnet_data::config::{AGENT_FEATURES, NUM_LANE_TYPES, NUM_MARK_TYPES, NUM_POLYLINE_KINDS};
 use prophnet_data::Batch;
 
 use crate::aip::AipFusion;
@@ -53,17 +51,81 @@ pub struct StageTimes {
     pub total: f64,
 }
 
+/// G_road (shared by all polylines) and the embeddings of the polyline attributes.
+#[derive(Debug, Clone)]
+struct RoadEncoding {
+    road_encoder: SequenceEncoder,
+    polyline_kind_embedding: Embedding,
+    lane_type_embedding: Embedding,
+    mark_type_embedding: Embedding,
+    intersection_embedding: Embedding,
+}
+
+impl RoadEncoding {
+    /// Parameters sit at the top level of the model (`road_encoder`,
+    /// `polyline_kind_embedding`, ...), as before map-free models existed.
+    fn new(config: &ModelConfig, vb: &VarBuilder) -> Result<Self> {
+        let d = config.d_model;
+        let f = &config.features;
+        Ok(Self {
+            road_encoder: SequenceEncoder::new(
+                config,
+                f.segment_features(),
+                f.segments_per_polyline,
+                vb.pp("road_encoder"),
+            )?,
+            polyline_kind_embedding: crate::init::embedding(
+                NUM_POLYLINE_KINDS,
+                d,
+                vb.pp("polyline_kind_embedding"),
+            )?,
+            lane_type_embedding: crate::init::embedding(
+                NUM_LANE_TYPES,
+                d,
+                vb.pp("lane_type_embedding"),
+            )?,
+            mark_type_embedding: crate::init::embedding(
+                NUM_MARK_TYPES,
+                d,
+                vb.pp("mark_type_embedding"),
+            )?,
+            intersection_embedding: crate::init::embedding(2, d, vb.pp("intersection_embedding"))?,
+        })
+    }
+
+    /// Compact polyline encodings (A, L, D): max-pool over segments plus the
+    /// attribute embeddings.
+    fn forward(&self, batch: &Batch, d: usize, train: bool) -> Result<Tensor> {
+        let (a, l, p, f) = batch.polylines.dims4()?;
+        let polylines = batch.polylines.reshape((a * l, p, f))?;
+        let segment_mask = Tensor::ones((a * l, p), DType::F32, polylines.device())?;
+        let road_compact = self
+            .road_encoder
+            .forward_max_pool(&polylines, &segment_mask, train)?
+            .reshape((a, l, d))?;
+        ((road_compact
+            + self
+                .polyline_kind_embedding
+                .forward(&batch.polyline_kinds)?)?
+            + self
+                .lane_type_embedding
+                .forward(&batch.polyline_lane_types)?)?
+            + (self.mark_type_embedding.forward(&batch.polyline_marks)?
+                + self
+                    .intersection_embedding
+                    .forward(&batch.polyline_intersections)?)?
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct ProphNet {
     pub config: ModelConfig,
     history_encoder: SequenceEncoder,
     relation_encoder: SequenceEncoder,
-    road_encoder: SequenceEncoder,
+    /// G_road and the polyline attribute embeddings; `None` for a map-free model
+    /// (`features.max_polylines = 0`, AV1 here).
+    road: Option<RoadEncoding>,
     object_type_embedding: Embedding,
-    polyline_kind_embedding: Embedding,
-    lane_type_embedding: Embedding,
-    mark_type_embedding: Embedding,
-    intersection_embedding: Embedding,
     proposals: ProposalGenerator,
     anchors: AnchorLearner,
     fusion: AipFusion,
@@ -108,33 +170,16 @@ impl ProphNet {
                 f.history_steps,
                 vb.pp("relation_encoder"),
             )?,
-            road_encoder: SequenceEncoder::new(
-                config,
-                f.segment_features(),
-                f.segments_per_polyline,
-                vb.pp("road_encoder"),
-            )?,
+            road: if f.map_free() {
+                None
+            } else {
+                Some(RoadEncoding::new(config, &vb)?)
+            },
             object_type_embedding: crate::init::embedding(
-                NUM_OBJECT_TYPES,
+                config.num_object_types,
                 d,
                 vb.pp("object_type_embedding"),
             )?,
-            polyline_kind_embedding: crate::init::embedding(
-                NUM_POLYLINE_KINDS,
-                d,
-                vb.pp("polyline_kind_embedding"),
-            )?,
-            lane_type_embedding: crate::init::embedding(
-                NUM_LANE_TYPES,
-                d,
-                vb.pp("lane_type_embedding"),
-            )?,
-            mark_type_embedding: crate::init::embedding(
-                NUM_MARK_TYPES,
-                d,
-                vb.pp("mark_type_embedding"),
-            )?,
-            intersection_embedding: crate::init::embedding(2, d, vb.pp("intersection_embedding"))?,
             proposals: ProposalGenerator::new(config, vb.pp("proposals"))?,
             anchors: AnchorLearner::new(config, vb.pp("anchors"))?,
             fusion: AipFusion::new(config, vb.pp("fusion"))?,
@@ -166,14 +211,15 @@ impl ProphNet {
         &self.proposals.queries
     }
 
-    /// Encoders and AcSR: returns (F_hist (A, T, D), S (A, 1+B+L, D), S mask (A, 1+B+L)).
+    /// Encoders and AcSR: returns (F_hist (A, T, D), S (A, 1+B+L, D), S mask (A, 1+B+L));
+    /// a map-free model has no L part.
     pub fn encode(&self, batch: &Batch, train: bool) -> Result<(Tensor, Tensor, Tensor)> {
         let (a, t, _six) = batch.history.dims3()?;
         let (_a, b, _t, _f) = batch.neighbors.dims4()?;
-        let (_a, l, p, f) = batch.polylines.dims4()?;
+        let (_a, _l, p, _f) = batch.polylines.dims4()?;
         let d = self.config.d_model;
         if t != self.config.features.history_steps
-            || p != self.config.features.segments_per_polyline
+            || (self.road.is_some() && p != self.config.features.segments_per_polyline)
         {
             candle_core::bail!(
                 "batch has T={t}, P={p} but the model expects T={}, P={}",
@@ -195,37 +241,31 @@ impl ProphNet {
                 .forward_at(&neighbors, &neighbor_mask, t - 1, train)?;
         let relation_compact = (relation.reshape((a, b, d))?
             + self.object_type_embedding.forward(&batch.neighbor_types)?)?;
-        // G_road over all polylines as one batch; compact = max-pool over segments.
-        let polylines = batch.polylines.reshape((a * l, p, f))?;
-        let segment_mask = Tensor::ones((a * l, p), DType::F32, polylines.device())?;
-        let road_compact = self
-            .road_encoder
-            .forward_max_pool(&polylines, &segment_mask, train)?
-            .reshape((a, l, d))?;
-        let road_compact = (((road_compact
-            + self
-                .polyline_kind_embedding
-                .forward(&batch.polyline_kinds)?)?
-            + self
-                .lane_type_embedding
-                .forward(&batch.polyline_lane_types)?)?
-            + (self.mark_type_embedding.forward(&batch.polyline_marks)?
-                + self
-                    .intersection_embedding
-                    .forward(&batch.polyline_intersections)?)?)?;
-        let scene = Tensor::cat(
-            &[
-                history_compact.unsqueeze(1)?,
-                relation_compact,
-                road_compact,
-            ],
-            1,
-        )?;
-        let target_valid = Tensor::ones((a, 1), DType::F32, scene.device())?;
-        let scene_mask = Tensor::cat(
-            &[&target_valid, &batch.neighbor_valid, &batch.polyline_valid],
-            1,
-        )?;
+        let target_valid = Tensor::ones((a, 1), DType::F32, history_compact.device())?;
+        let (scene, scene_mask) = match &self.road {
+            // G_road over all polylines as one batch; compact = max-pool over segments.
+            Some(road) => {
+                let road_compact = road.forward(batch, d, train)?;
+                let scene = Tensor::cat(
+                    &[
+                        history_compact.unsqueeze(1)?,
+                        relation_compact,
+                        road_compact,
+                    ],
+                    1,
+                )?;
+                let mask = Tensor::cat(
+                    &[&target_valid, &batch.neighbor_valid, &batch.polyline_valid],
+                    1,
+                )?;
+                (scene, mask)
+            }
+            // Map-free: the AcSR holds the target and its neighbours only.
+            None => (
+                Tensor::cat(&[history_compact.unsqueeze(1)?, relation_compact], 1)?,
+                Tensor::cat(&[&target_valid, &batch.neighbor_valid], 1)?,
+            ),
+        };
         Ok((history_encoding, scene, scene_mask))
     }
 

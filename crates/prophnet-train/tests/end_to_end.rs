@@ -187,7 +187,7 @@ fn the_loader_skips_a_scene_that_breaks_mid_run() {
     let model = ModelConfig::tiny();
     let dataset =
         SplitDataset::open(&split, model.features.clone(), TargetSelection::Focal, None).unwrap();
-    std::fs::remove_file(&dataset.scenes()[2].parquet).unwrap();
+    std::fs::remove_file(&dataset.scenes()[2].scenario).unwrap();
     let plan = EpochPlan {
         epoch: 0,
         batch_size: 2,

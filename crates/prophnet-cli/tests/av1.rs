@@ -1,0 +1,209 @@
+//! Argoverse 1 through the command line: synthetic AV1-format sequences (and the real
+//! samples, read in place from `PROPHNET_REAL_DATA`) → train a map-free model →
+//! predict → evaluate, with the constant-velocity and nearest-neighbour baselines
+//! through the same path, and the refusals a user meets with the wrong model.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use prophnet_data::real_data::real_av1_sequences_or_skip;
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_prophnet-cli"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn ok(args: &[&str]) -> (String, String) {
+    let out = run(args);
+    assert!(
+        out.status.success(),
+        "{args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn fails(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(!out.status.success(), "{args:?} should fail");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    stderr
+}
+
+fn metrics(data: &Path, submission: &Path) -> serde_json::Value {
+    let (stdout, _) = ok(&[
+        "evaluate",
+        "--data",
+        data.to_str().unwrap(),
+        "--submission",
+        submission.to_str().unwrap(),
+        "--json",
+    ]);
+    serde_json::from_str(stdout.lines().last().unwrap()).unwrap()
+}
+
+#[test]
+fn av1_train_predict_evaluate_with_baselines() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("av1");
+    ok(&[
+        "synth",
+        "--format",
+        "av1",
+        "--out",
+        data.to_str().unwrap(),
+        "--scenes",
+        "24",
+        "--seed",
+        "3",
+        "--split-val",
+        "6",
+    ]);
+    assert!(data.join("train/1.csv").is_file() && data.join("val/1000001.csv").is_file());
+    let val = data.join("val");
+    let run_dir = dir.path().join("run");
+    let (stdout, _) = ok(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        run_dir.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--max-steps",
+        "6",
+        "--batch-size",
+        "8",
+    ]);
+    assert!(
+        stdout.contains("dataset: AV1 (T = 20, H = 30, map-free)"),
+        "{stdout}"
+    );
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["features"]["dataset"], "av1");
+    assert_eq!(config["features"]["max_polylines"], 0);
+    assert_eq!(config["features"]["future_steps"], 30);
+    // The map-free checkpoint has no road weights.
+    let weights = std::fs::read(run_dir.join("model.safetensors")).unwrap();
+    let tensors = safetensors::SafeTensors::deserialize(&weights).unwrap();
+    let names = tensors.names();
+    assert!(names.iter().any(|n| n.starts_with("relation_encoder")));
+    assert!(
+        !names
+            .iter()
+            .any(|n| n.starts_with("road_encoder") || n.contains("polyline")),
+        "{names:?}"
+    );
+
+    let mut scores = Vec::new();
+    for (model, extra) in [
+        ("prophnet", vec!["--checkpoint", run_dir.to_str().unwrap()]),
+        ("constant-velocity", vec![]),
+        (
+            "nearest-neighbor",
+            vec!["--train-data", data.join("train").to_str().unwrap()],
+        ),
+    ] {
+        let out = dir.path().join(format!("{model}.parquet"));
+        let mut args = vec![
+            "predict",
+            val.to_str().unwrap(),
+            "--model",
+            model,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ];
+        args.extend(extra.iter().copied());
+        let (_, stderr) = ok(&args);
+        assert!(stderr.contains("data: AV1"), "{stderr}");
+        let m = metrics(&val, &out);
+        assert_eq!(m["count"], 6);
+        for key in [
+            "minADE_6",
+            "minFDE_6",
+            "MR_6",
+            "brier_minFDE_6",
+            "p_minFDE_6",
+            "minFDE_1",
+        ] {
+            assert!(m[key].as_f64().unwrap().is_finite(), "{model} {key}: {m}");
+        }
+        scores.push(m["minFDE_6"].as_f64().unwrap());
+    }
+    // Six futures of nearby training histories beat a single straight line.
+    assert!(
+        scores[2] < scores[1],
+        "NN {} vs CV {}",
+        scores[2],
+        scores[1]
+    );
+
+    // Wrong model for the data: refused, naming both datasets; no output file.
+    let out = dir.path().join("wrong.parquet");
+    let synth_av2 = dir.path().join("av2");
+    ok(&[
+        "synth",
+        "--out",
+        synth_av2.to_str().unwrap(),
+        "--scenes",
+        "1",
+    ]);
+    let err = fails(&[
+        "predict",
+        synth_av2.to_str().unwrap(),
+        "--checkpoint",
+        run_dir.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("made for AV1") && err.contains("the data is AV2"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let err = fails(&[
+        "predict",
+        val.to_str().unwrap(),
+        "--model",
+        "nearest-neighbor",
+    ]);
+    assert!(err.contains("--train-data"), "{err}");
+}
+
+#[test]
+fn real_av1_samples_with_baselines() {
+    let Some(files) = real_av1_sequences_or_skip("real_av1_samples_with_baselines") else {
+        return;
+    };
+    let folder = files[0].parent().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (stdout, _) = ok(&["inspect", files[0].to_str().unwrap(), "--json"]);
+    let value: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(value["dataset"], "av1");
+    assert_eq!(value["current_step"], 19);
+    let out = dir.path().join("cv.json");
+    ok(&[
+        "predict",
+        folder.to_str().unwrap(),
+        "--model",
+        "constant-velocity",
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    let m = metrics(folder, &out);
+    assert_eq!(m["count"], files.len() as u64);
+    // k = 1 and k = 6 agree for a single trajectory; p-minFDE adds −ln 1 = 0.
+    assert_eq!(m["minFDE_1"], m["minFDE_6"]);
+    assert_eq!(m["p_minFDE_6"], m["minFDE_6"]);
+    assert!(m["minFDE_6"].as_f64().unwrap() > 0.1);
+}

@@ -1,0 +1,530 @@
+//! Argoverse 1 motion-forecasting sequences (one CSV per sequence) → typed
+//! [`Scenario`]s, map-free, and the writer of the same format (synthetic data, tests).
+//!
+//! Format (SPEC, AV1): `TIMESTAMP, TRACK_ID, OBJECT_TYPE, X, Y, CITY_NAME`, 10 Hz, 50
+//! steps (20 on the test split); the file stem is the integer sequence id. Steps are
+//! the rank of the sorted unique timestamps; t0 = step 19. `AGENT` is the focal track,
+//! `AV` (a vehicle) and `OTHERS` are neighbours; `OTHERS` (and `AGENT`, whose class
+//! the files do not give) get [`ObjectType::Others`].
+//!
+//! The files hold positions only. Velocity and heading are derived per track, inside
+//! the history (steps ≤ t0) and inside the future separately, so that no input ever
+//! sees a position after t0 (see [`derive_kinematics`]).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use crate::error::{DataError, Result};
+use crate::parquet_io::MAX_COORDINATE;
+use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
+
+/// History steps T of AV1 (2 s at 10 Hz): t0 = step 19.
+pub const AV1_HISTORY_STEPS: usize = 20;
+/// The current step t0 of every AV1 sequence.
+pub const AV1_CURRENT_STEP: usize = AV1_HISTORY_STEPS - 1;
+/// Steps of a training/validation sequence (5 s): H = 30 after t0.
+pub const AV1_SEQUENCE_STEPS: usize = 50;
+/// The AV's track id in every AV1 file.
+pub const AV1_AV_TRACK_ID: &str = "00000000-0000-0000-0000-000000000000";
+/// Seconds per step.
+pub const AV1_STEP_SECONDS: f64 = 0.1;
+/// Columns every AV1 CSV must have (`CITY_NAME` is read when present).
+pub const AV1_REQUIRED_COLUMNS: [&str; 5] = ["TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y"];
+/// Velocity is the displacement over up to this many steps back (0.3 s), which
+/// averages the tracker's position noise.
+pub const VELOCITY_WINDOW_STEPS: usize = 3;
+/// Below this speed (m/s) a heading from the velocity is noise: the last moving
+/// heading is held instead.
+pub const MOVING_SPEED: f64 = 1.0;
+
+/// `<integer>.csv` → the sequence id.
+pub fn sequence_id_of(path: &Path) -> Option<u64> {
+    if path.extension()?.to_str()? != "csv" {
+        return None;
+    }
+    path.file_stem()?.to_str()?.parse().ok()
+}
+
+/// Whether `path` is named like an AV1 sequence file (`<integer>.csv`).
+pub fn is_av1_csv(path: &Path) -> bool {
+    sequence_id_of(path).is_some()
+}
+
+/// Splits one CSV line into fields (RFC 4180: fields may be quoted, `""` inside a
+/// quoted field is one quote). AV1 files quote nothing, but a file re-saved by a
+/// spreadsheet or pandas may.
+fn split_csv_line(line: &str) -> std::result::Result<Vec<String>, String> {
+    let line = line.strip_suffix('\r').unwrap_or(line);
+    let mut fields = Vec::new();
+    let mut field = String::new();
+    let mut chars = line.chars().peekable();
+    let mut quoted = false;
+    let mut at_field_start = true;
+    while let Some(c) = chars.next() {
+        match (quoted, c) {
+            (false, '"') if at_field_start => quoted = true,
+            (true, '"') if chars.peek() == Some(&'"') => {
+                chars.next();
+                field.push('"');
+            }
+            (true, '"') => quoted = false,
+            (false, ',') => {
+                fields.push(std::mem::take(&mut field));
+                at_field_start = true;
+                continue;
+            }
+            (_, c) => field.push(c),
+        }
+        at_field_start = false;
+    }
+    if quoted {
+        return Err("unterminated quoted field".into());
+    }
+    fields.push(field);
+    Ok(fields)
+}
+
+/// One parsed row.
+struct Row {
+    timestamp: f64,
+    track: usize,
+    position: [f64; 2],
+}
+
+/// Reads one AV1 sequence CSV. Errors name the file and, for a bad value, its line
+/// and column; a sequence without exactly one `AGENT`, with fewer than 20 or more
+/// than 50 steps, or whose `AGENT` is not observed at t0 is refused.
+pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
+    let sequence_id = sequence_id_of(path).ok_or_else(|| {
+        DataError::invalid(
+            path,
+            "an AV1 sequence file is named `<sequence id>.csv` (an integer)",
+        )
+    })?;
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    let text = String::from_utf8(bytes)
+        .map_err(|e| DataError::invalid(path, format!("not a UTF-8 text file: {e}")))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let headers: Vec<String> = match lines.next() {
+        Some((_, line)) => split_csv_line(line)
+            .map_err(|message| DataError::invalid(path, format!("line 1: {message}")))?,
+        None => Vec::new(),
+    };
+    let column = |name: &str| headers.iter().position(|h| h.trim() == name);
+    let mut indices = [0usize; 5];
+    for (slot, name) in indices.iter_mut().zip(AV1_REQUIRED_COLUMNS) {
+        *slot = column(name).ok_or_else(|| DataError::Column {
+            path: path.to_path_buf(),
+            column: name.into(),
+            message: format!(
+                "missing (an AV1 sequence has the columns {}, CITY_NAME; found {})",
+                AV1_REQUIRED_COLUMNS.join(", "),
+                if headers.is_empty() {
+                    "an empty file".to_string()
+                } else {
+                    headers.join(", ")
+                }
+            ),
+        })?;
+    }
+    let [ts_col, id_col, type_col, x_col, y_col] = indices;
+    let city_col = column("CITY_NAME");
+
+    let mut track_ids: Vec<String> = Vec::new();
+    let mut track_types: Vec<&'static str> = Vec::new();
+    let mut track_index: BTreeMap<String, usize> = BTreeMap::new();
+    let mut rows: Vec<Row> = Vec::new();
+    let mut city: Option<String> = None;
+    for (line_index, text_line) in lines {
+        let line = line_index + 1; // 1-based
+        let record = split_csv_line(text_line)
+            .map_err(|message| DataError::invalid(path, format!("line {line}: {message}")))?;
+        if record.len() != headers.len() {
+            return Err(DataError::invalid(
+                path,
+                format!(
+                    "line {line}: {} fields but the header has {}",
+                    record.len(),
+                    headers.len()
+                ),
+            ));
+        }
+        let field = |col: usize| record.get(col).map_or("", |f| f.trim());
+        let number = |col: usize, name: &str| -> Result<f64> {
+            let text = field(col);
+            let value: f64 = text.parse().map_err(|_| DataError::Column {
+                path: path.to_path_buf(),
+                column: name.into(),
+                message: format!("line {line}: `{text}` is not a number"),
+            })?;
+            if !value.is_finite() {
+                return Err(DataError::Column {
+                    path: path.to_path_buf(),
+                    column: name.into(),
+                    message: format!("line {line}: non-finite value {text}"),
+                });
+            }
+            Ok(value)
+        };
+        let timestamp = number(ts_col, "TIMESTAMP")?;
+        let x = number(x_col, "X")?;
+        let y = number(y_col, "Y")?;
+        for (value, name) in [(x, "X"), (y, "Y")] {
+            if value.abs() > MAX_COORDINATE {
+                return Err(DataError::Column {
+                    path: path.to_path_buf(),
+                    column: name.into(),
+                    message: format!("line {line}: {value} is beyond ±{MAX_COORDINATE:e} m"),
+                });
+            }
+        }
+        let kind = match field(type_col) {
+            "AGENT" => "AGENT",
+            "AV" => "AV",
+            "OTHERS" => "OTHERS",
+            other => {
+                return Err(DataError::Column {
+                    path: path.to_path_buf(),
+                    column: "OBJECT_TYPE".into(),
+                    message: format!("line {line}: `{other}` is not AGENT, AV or OTHERS"),
+                })
+            }
+        };
+        let id = field(id_col);
+        if id.is_empty() {
+            return Err(DataError::Column {
+                path: path.to_path_buf(),
+                column: "TRACK_ID".into(),
+                message: format!("line {line}: empty track id"),
+            });
+        }
+        let track = match track_index.get(id) {
+            Some(&index) => {
+                if track_types[index] != kind {
+                    return Err(DataError::Column {
+                        path: path.to_path_buf(),
+                        column: "OBJECT_TYPE".into(),
+                        message: format!(
+                            "line {line}: track {id} is {kind} here but {} before",
+                            track_types[index]
+                        ),
+                    });
+                }
+                index
+            }
+            None => {
+                track_index.insert(id.to_owned(), track_ids.len());
+                track_ids.push(id.to_owned());
+                track_types.push(kind);
+                track_ids.len() - 1
+            }
+        };
+        if city.is_none() {
+            city = city_col
+                .map(|c| field(c).to_owned())
+                .filter(|c| !c.is_empty());
+        }
+        rows.push(Row {
+            timestamp,
+            track,
+            position: [x, y],
+        });
+    }
+
+    let agents: Vec<usize> = (0..track_ids.len())
+        .filter(|&i| track_types[i] == "AGENT")
+        .collect();
+    let focal = match agents.as_slice() {
+        [one] => *one,
+        [] => {
+            return Err(DataError::invalid(
+                path,
+                "no AGENT track (AV1 sequences have exactly one)",
+            ))
+        }
+        several => {
+            return Err(DataError::invalid(
+                path,
+                format!(
+                    "{} AGENT tracks ({} and {}); AV1 sequences have exactly one",
+                    several.len(),
+                    track_ids[several[0]],
+                    track_ids[several[1]]
+                ),
+            ))
+        }
+    };
+
+    // Steps = rank of the sorted unique timestamps.
+    let mut stamps: Vec<f64> = rows.iter().map(|r| r.timestamp).collect();
+    stamps.sort_by(f64::total_cmp);
+    stamps.dedup();
+    let steps = stamps.len();
+    if steps < AV1_HISTORY_STEPS {
+        return Err(DataError::invalid(
+            path,
+            format!("{steps} timestamps; an AV1 sequence has at least the {AV1_HISTORY_STEPS} history steps"),
+        ));
+    }
+    if steps > AV1_SEQUENCE_STEPS {
+        return Err(DataError::invalid(
+            path,
+            format!("{steps} timestamps; an AV1 sequence has at most {AV1_SEQUENCE_STEPS} (5 s at 10 Hz)"),
+        ));
+    }
+    let mut warnings = Vec::new();
+    if steps != AV1_SEQUENCE_STEPS && steps != AV1_HISTORY_STEPS {
+        warnings.push(format!(
+            "{steps} timestamps (AV1 sequences have 50, or 20 on the test split): the future after step {} is masked",
+            steps - 1
+        ));
+    }
+    let step_of = |timestamp: f64| {
+        stamps
+            .binary_search_by(|s| s.total_cmp(&timestamp))
+            .expect("timestamp among the unique ones")
+    };
+
+    let mut states: Vec<Vec<TrackState>> = vec![Vec::new(); track_ids.len()];
+    for row in &rows {
+        let timestep = step_of(row.timestamp);
+        states[row.track].push(TrackState {
+            timestep,
+            observed: timestep <= AV1_CURRENT_STEP,
+            position: row.position,
+            heading: 0.0,
+            velocity: [0.0, 0.0],
+        });
+    }
+    let mut tracks = Vec::with_capacity(track_ids.len());
+    for (index, mut track_states) in states.into_iter().enumerate() {
+        track_states.sort_by_key(|s| s.timestep);
+        if let Some(pair) = track_states
+            .windows(2)
+            .find(|w| w[0].timestep == w[1].timestep)
+        {
+            return Err(DataError::invalid(
+                path,
+                format!(
+                    "track {} has two rows at timestamp {} (step {})",
+                    track_ids[index], stamps[pair[0].timestep], pair[0].timestep
+                ),
+            ));
+        }
+        let split = track_states.partition_point(|s| s.timestep <= AV1_CURRENT_STEP);
+        let (history, future) = track_states.split_at_mut(split);
+        derive_kinematics(history);
+        derive_kinematics(future);
+        let full = track_states.len() == steps;
+        let (object_type, category) = match track_types[index] {
+            "AGENT" => (ObjectType::Others, ObjectCategory::Focal),
+            "AV" => (ObjectType::Vehicle, full_category(full)),
+            _ => (ObjectType::Others, full_category(full)),
+        };
+        tracks.push(Track {
+            track_id: track_ids[index].clone(),
+            object_type,
+            category,
+            states: track_states,
+        });
+    }
+    if tracks[focal].state_at(AV1_CURRENT_STEP).is_none() {
+        return Err(DataError::invalid(
+            path,
+            format!(
+                "the AGENT track {} has no row at t0 (step {AV1_CURRENT_STEP})",
+                track_ids[focal]
+            ),
+        ));
+    }
+    Ok(Scenario {
+        scenario_id: sequence_id.to_string(),
+        city,
+        focal_track_id: track_ids[focal].clone(),
+        map_id: None,
+        slice_id: None,
+        start_timestamp: stamps.first().copied(),
+        end_timestamp: stamps.last().copied(),
+        num_timestamps: Some(AV1_SEQUENCE_STEPS),
+        tracks,
+        warnings,
+    })
+}
+
+/// A neighbour observed at every step of the sequence is a training target
+/// (scored); one that starts late, ends early or skips steps is not.
+fn full_category(full: bool) -> ObjectCategory {
+    if full {
+        ObjectCategory::Scored
+    } else {
+        ObjectCategory::Unscored
+    }
+}
+
+/// Velocity and heading of consecutive states of one track (sorted, one part: the
+/// history or the future), from positions only:
+/// - velocity at a state = displacement from the earliest state within
+///   [`VELOCITY_WINDOW_STEPS`] steps before it, divided by the elapsed time (gaps
+///   count); the first state of the part looks forward the same way; a lone state
+///   has velocity 0;
+/// - heading = direction of that velocity when the speed is at least
+///   [`MOVING_SPEED`]; a slower state holds the heading of the last moving state
+///   (or, before any, of the first one); a track that never moves in the part
+///   faces along its overall displacement, or 0 (east) when it did not move at all.
+pub fn derive_kinematics(states: &mut [TrackState]) {
+    let n = states.len();
+    if n == 0 {
+        return;
+    }
+    for i in 0..n {
+        let step = states[i].timestep;
+        let back = (0..i).find(|&j| step - states[j].timestep <= VELOCITY_WINDOW_STEPS);
+        let pair = match back {
+            Some(j) => Some((j, i)),
+            None => (i + 1..n)
+                .rev()
+                .find(|&k| states[k].timestep - step <= VELOCITY_WINDOW_STEPS)
+                .map(|k| (i, k)),
+        };
+        states[i].velocity = match pair {
+            Some((from, to)) => {
+                let dt = (states[to].timestep - states[from].timestep) as f64 * AV1_STEP_SECONDS;
+                [
+                    (states[to].position[0] - states[from].position[0]) / dt,
+                    (states[to].position[1] - states[from].position[1]) / dt,
+                ]
+            }
+            None => [0.0, 0.0],
+        };
+    }
+    let moving_heading = |s: &TrackState| {
+        let speed = s.velocity[0].hypot(s.velocity[1]);
+        (speed >= MOVING_SPEED).then(|| s.velocity[1].atan2(s.velocity[0]))
+    };
+    let first_moving = states.iter().find_map(moving_heading);
+    let fallback = first_moving.unwrap_or_else(|| {
+        let (first, last) = (states[0].position, states[n - 1].position);
+        let (dx, dy) = (last[0] - first[0], last[1] - first[1]);
+        if dx.hypot(dy) > 0.5 {
+            dy.atan2(dx)
+        } else {
+            0.0
+        }
+    });
+    let mut held = fallback;
+    for state in states.iter_mut() {
+        if let Some(heading) = moving_heading(state) {
+            held = heading;
+        }
+        state.heading = held;
+    }
+}
+
+/// Writes a scenario in the AV1 CSV format: steps `first_step..first_step + steps`
+/// of every track become rows (timestamps 0.1 s apart from `start_timestamp`), the
+/// focal track is `AGENT`, a track with id [`AV1_AV_TRACK_ID`] is `AV`, the rest
+/// `OTHERS`. Used to make AV1-format data from synthetic scenes.
+pub fn write_av1_csv(
+    scenario: &Scenario,
+    first_step: usize,
+    steps: usize,
+    path: &Path,
+) -> Result<()> {
+    let mut text = String::from("TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n");
+    let city = scenario.city.as_deref().unwrap_or("PIT");
+    let start = scenario.start_timestamp.unwrap_or(315_968_000.0);
+    let mut rows: Vec<(usize, String)> = Vec::new();
+    for track in &scenario.tracks {
+        let kind = if track.track_id == scenario.focal_track_id {
+            "AGENT"
+        } else if track.track_id == AV1_AV_TRACK_ID {
+            "AV"
+        } else {
+            "OTHERS"
+        };
+        for state in &track.states {
+            if !(first_step..first_step + steps).contains(&state.timestep) {
+                continue;
+            }
+            let step = state.timestep - first_step;
+            rows.push((
+                step,
+                format!(
+                    "{:.6},{},{kind},{},{},{city}\n",
+                    start + step as f64 * AV1_STEP_SECONDS,
+                    track.track_id,
+                    state.position[0],
+                    state.position[1]
+                ),
+            ));
+        }
+    }
+    rows.sort_by_key(|(step, _)| *step);
+    for (_, row) in rows {
+        text.push_str(&row);
+    }
+    crate::atomic::write_atomic(path, text.as_bytes()).map_err(|e| DataError::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(timestep: usize, x: f64, y: f64) -> TrackState {
+        TrackState {
+            timestep,
+            observed: true,
+            position: [x, y],
+            heading: 0.0,
+            velocity: [0.0, 0.0],
+        }
+    }
+
+    #[test]
+    fn csv_lines_split_with_quotes() {
+        assert_eq!(split_csv_line("1,a,AGENT").unwrap(), ["1", "a", "AGENT"]);
+        assert_eq!(
+            split_csv_line("\"1\",\"a,\"\"b\",,x\r").unwrap(),
+            ["1", "a,\"b", "", "x"]
+        );
+        assert!(split_csv_line("\"open,1").is_err());
+    }
+
+    #[test]
+    fn kinematics_of_a_straight_track_with_a_gap() {
+        // 10 m/s north-east at 45°, step 3 missing.
+        let v = 10.0 / 2f64.sqrt();
+        let mut states: Vec<TrackState> = [0, 1, 2, 4, 5]
+            .iter()
+            .map(|&s| state(s, s as f64 * v * 0.1, s as f64 * v * 0.1))
+            .collect();
+        derive_kinematics(&mut states);
+        for s in &states {
+            assert!((s.velocity[0] - v).abs() < 1e-9, "{s:?}");
+            assert!((s.heading - std::f64::consts::FRAC_PI_4).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn a_stopping_track_holds_its_heading_and_a_parked_one_faces_east() {
+        // Moving west, then stopped for 5 steps.
+        let mut states: Vec<TrackState> =
+            (0..10).map(|s| state(s, -(s.min(4) as f64), 0.0)).collect();
+        derive_kinematics(&mut states);
+        assert!(states
+            .iter()
+            .all(|s| (s.heading.abs() - std::f64::consts::PI).abs() < 1e-9));
+        assert!(states[9].velocity[0].abs() < 1e-9);
+        let mut parked: Vec<TrackState> = (0..5).map(|s| state(s, 3.0, 4.0)).collect();
+        derive_kinematics(&mut parked);
+        assert!(parked
+            .iter()
+            .all(|s| s.heading == 0.0 && s.velocity == [0.0, 0.0]));
+        let mut lone = vec![state(7, 1.0, 1.0)];
+        derive_kinematics(&mut lone);
+        assert_eq!(lone[0].velocity, [0.0, 0.0]);
+    }
+}

@@ -1,0 +1,215 @@
+//! The Argoverse 1 reader: the real sample CSVs (read in place through
+//! `PROPHNET_REAL_DATA`), synthetic AV1-format sequences, and bad files.
+
+use std::path::Path;
+
+use prophnet_data::av1::{load_av1_csv, AV1_CURRENT_STEP, AV1_SEQUENCE_STEPS};
+use prophnet_data::dataset::SplitDataset;
+use prophnet_data::real_data::real_av1_sequences_or_skip;
+use prophnet_data::synth::{generate_scene, write_av1_split, SynthConfig};
+use prophnet_data::{
+    discover_scenes, featurize_scenario, load_scene, ArgoverseMap, Dataset, FeatureConfig,
+    ObjectCategory, ObjectType, SceneFiles, TargetSelection,
+};
+
+/// Rows of a CSV counted independently of the reader: (rows, AGENT rows, unique timestamps).
+fn count_rows(path: &Path) -> (usize, usize, usize) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let kind = header.iter().position(|h| *h == "OBJECT_TYPE").unwrap();
+    let ts = header.iter().position(|h| *h == "TIMESTAMP").unwrap();
+    let (mut rows, mut agent) = (0, 0);
+    let mut stamps = std::collections::BTreeSet::new();
+    for line in lines {
+        let fields: Vec<&str> = line.split(',').collect();
+        rows += 1;
+        agent += usize::from(fields[kind] == "AGENT");
+        stamps.insert(fields[ts].to_string());
+    }
+    (rows, agent, stamps.len())
+}
+
+#[test]
+fn real_av1_samples_load_and_featurize() {
+    let Some(files) = real_av1_sequences_or_skip("real_av1_samples_load_and_featurize") else {
+        return;
+    };
+    let config = FeatureConfig::for_dataset(Dataset::Av1);
+    for path in &files {
+        let scenario = load_av1_csv(path).unwrap_or_else(|e| panic!("{e}"));
+        let (rows, agent_rows, stamps) = count_rows(path);
+        assert_eq!(stamps, AV1_SEQUENCE_STEPS, "{}", path.display());
+        assert_eq!(
+            scenario
+                .tracks
+                .iter()
+                .map(|t| t.states.len())
+                .sum::<usize>(),
+            rows
+        );
+        assert_eq!(scenario.current_step(), Some(AV1_CURRENT_STEP));
+        let focal = scenario.focal_track().unwrap();
+        assert_eq!(focal.states.len(), agent_rows);
+        assert_eq!(focal.category, ObjectCategory::Focal);
+        assert!(scenario
+            .tracks
+            .iter()
+            .any(|t| t.object_type == ObjectType::Vehicle && t.track_id.ends_with("0000")));
+        assert_eq!(
+            scenario.scenario_id,
+            path.file_stem().unwrap().to_str().unwrap()
+        );
+        let (loaded, map) = load_scene(path).unwrap();
+        assert_eq!(loaded, scenario);
+        assert_eq!(map, ArgoverseMap::default());
+        let samples =
+            featurize_scenario(&scenario, &map, &TargetSelection::FocalAndScored, &config).unwrap();
+        let s = &samples[0];
+        assert_eq!(s.history_mask.len(), 20);
+        assert_eq!(s.future_mask.len(), 30);
+        assert!(
+            s.future_mask.iter().all(|m| *m == 1),
+            "AGENT is observed 5 s"
+        );
+        assert!(s.history_mask.iter().all(|m| *m == 1));
+        assert_eq!(s.num_polylines(), 0);
+        // The frame's origin is the AGENT at t0, its x axis the derived heading.
+        let at_t0 = focal.state_at(AV1_CURRENT_STEP).unwrap();
+        assert_eq!(s.meta.origin, at_t0.position);
+        assert_eq!(&s.history[19 * 6..19 * 6 + 2], &[0.0, 0.0]);
+        assert!(s.history[19 * 6 + 3].abs() < 1e-4, "velocity along x at t0");
+        // Extra training targets: every track observed at all 50 steps.
+        let full = scenario
+            .tracks
+            .iter()
+            .filter(|t| t.states.len() == AV1_SEQUENCE_STEPS && t.track_id != focal.track_id)
+            .count();
+        assert_eq!(samples.len(), 1 + full, "{}", path.display());
+    }
+    // The folder is one split of 5 sequences.
+    let folder = files[0].parent().unwrap();
+    let found = discover_scenes(folder).unwrap();
+    assert_eq!(found.scenes.len(), files.len());
+    assert!(found.scenes.iter().all(|f| f.dataset() == Dataset::Av1));
+}
+
+#[test]
+fn synthetic_av1_sequences_match_their_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = SynthConfig::default();
+    let written = write_av1_split(dir.path(), 3, 7, 100, &config, &|| {}).unwrap();
+    assert_eq!(written[0], dir.path().join("100.csv"));
+    for (i, path) in written.iter().enumerate() {
+        let scenario = load_av1_csv(path).unwrap();
+        let scene = generate_scene(7 + i as u64, &config);
+        let original = scene.scenario.focal_track().unwrap();
+        let focal = scenario.focal_track().unwrap();
+        assert_eq!(focal.track_id, original.track_id);
+        for state in &focal.states {
+            let source = original.state_at(state.timestep + 30).unwrap();
+            assert!((state.position[0] - source.position[0]).abs() < 1e-9);
+        }
+        assert_eq!(scenario.current_step(), Some(19));
+    }
+    let mut set = SplitDataset::open(
+        dir.path(),
+        FeatureConfig::for_dataset(Dataset::Av1),
+        TargetSelection::FocalAndScored,
+        Some(&dir.path().join("cache")),
+    )
+    .unwrap();
+    let mut skips = prophnet_data::skip::SkipLog::default();
+    let stats = set
+        .build_cache(&|_| {}, prophnet_data::skip::OnBadScene::Fail, &mut skips)
+        .unwrap();
+    assert_eq!(stats.scenes, 3);
+    assert!(stats.samples > 3);
+    // AV2 features on AV1 files are refused per scene, naming the file.
+    let err = prophnet_data::dataset::featurize_files(
+        &SceneFiles::for_file(&written[0]).unwrap(),
+        &TargetSelection::Focal,
+        &FeatureConfig::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("100.csv") && err.contains("av1 scene"),
+        "{err}"
+    );
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// A valid sequence of `steps` steps: AGENT moving east at 10 m/s, one OTHERS.
+fn sequence(steps: usize) -> String {
+    let mut text = String::from("TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n");
+    for s in 0..steps {
+        let t = 100.0 + s as f64 * 0.1;
+        text.push_str(&format!("{t:.1},a,AGENT,{},5.0,PIT\n", s as f64));
+        text.push_str(&format!(
+            "{t:.1},b,OTHERS,3.0,{},PIT\n",
+            2.0 + s as f64 * 0.5
+        ));
+    }
+    text
+}
+
+#[test]
+fn bad_av1_files_name_the_file_and_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = write(dir.path(), "1.csv", &sequence(50));
+    let scenario = load_av1_csv(&good).unwrap();
+    let agent = scenario.focal_track().unwrap();
+    assert!((agent.state_at(19).unwrap().velocity[0] - 10.0).abs() < 1e-9);
+    assert!(agent.state_at(19).unwrap().heading.abs() < 1e-12);
+    let other = scenario.track("b").unwrap();
+    assert!((other.state_at(5).unwrap().heading - std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+    // A test-split sequence (20 steps) loads, with no future.
+    let test = load_av1_csv(&write(dir.path(), "2.csv", &sequence(20))).unwrap();
+    assert!(!test.has_future(19));
+    assert_eq!(test.future_capacity(19), 30);
+
+    let cases: Vec<(&str, String, &str)> = vec![
+        (
+            "3.csv",
+            sequence(50).replace("TIMESTAMP,", "TIME,"),
+            "TIMESTAMP",
+        ),
+        ("4.csv", sequence(50).replace("AGENT", "OTHERS"), "no AGENT"),
+        (
+            "5.csv",
+            sequence(50).replace("b,OTHERS", "b,AGENT"),
+            "2 AGENT tracks",
+        ),
+        (
+            "6.csv",
+            sequence(50).replacen(",5.0,PIT", ",abc,PIT", 1),
+            "`abc` is not a number",
+        ),
+        ("7.csv", sequence(19), "19 timestamps"),
+        ("8.csv", sequence(51), "at most 50"),
+        (
+            "9.csv",
+            sequence(50).replacen("OTHERS", "CAR", 1),
+            "not AGENT, AV or OTHERS",
+        ),
+        ("10.csv", String::new(), "TIMESTAMP"),
+    ];
+    for (name, text, expected) in cases {
+        let path = write(dir.path(), name, &text);
+        let err = load_av1_csv(&path).unwrap_err().to_string();
+        assert!(
+            err.contains(name) && err.contains(expected),
+            "{name}: {err}"
+        );
+    }
+    let err = load_av1_csv(&write(dir.path(), "seq.csv", &sequence(50)))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("<sequence id>.csv"), "{err}");
+}
