@@ -22,9 +22,15 @@ struct Cli {
 enum Task {
     /// Train and evaluate (defaults: synthetic data, small preset, ~13 min on 2 cores).
     Train {
-        /// AV2 root with train/ and val/ (default: generated under data/synthetic).
+        /// Dataset root with train/ and val/: AV2 scenes or AV1 CSVs (default: AV2
+        /// scenes generated under data/synthetic). On AV1 the baselines are constant
+        /// velocity and nearest neighbour, and --update-default-model writes
+        /// fixtures/model-av1.
         #[arg(long)]
         data: Option<PathBuf>,
+        /// Training config JSON (passed to `prophnet-cli train --train-config`).
+        #[arg(long)]
+        train_config: Option<PathBuf>,
         #[arg(long, default_value = "small")]
         preset: String,
         /// Model config JSON.
@@ -214,6 +220,7 @@ fn curves_svg(train_log: &[Value], val_log: &[Value]) -> String {
 fn train_task(args: Task) -> Result<()> {
     let Task::Train {
         data,
+        train_config,
         preset,
         config,
         epochs,
@@ -287,6 +294,10 @@ fn train_task(args: Task) -> Result<()> {
         Some(cfg) => c.arg("--config").arg(cfg),
         None => c.args(["--preset", &preset]),
     };
+    if let Some(train_config) = &train_config {
+        c.arg("--train-config").arg(train_config);
+    }
+    let av1 = is_av1_root(&data);
     if max_seconds > 0.0 {
         c.args(["--max-seconds", &max_seconds.to_string()]);
     }
@@ -299,8 +310,21 @@ fn train_task(args: Task) -> Result<()> {
         out.display()
     );
     run(c)?;
+    let baselines: [(&str, &str); 2] = if av1 {
+        [
+            ("constant_velocity", "constant-velocity"),
+            ("nearest_neighbor", "nearest-neighbor"),
+        ]
+    } else {
+        [
+            ("constant_velocity", "constant-velocity"),
+            ("lane_following", "lane-following"),
+        ]
+    };
     println!(
-        "[4/4] evaluating ProphNet, constant velocity and lane following on {} ...",
+        "[4/4] evaluating ProphNet, {} and {} on {} ...",
+        baselines[0].1,
+        baselines[1].1,
         data.join("val").display()
     );
     let checkpoint = if out.join("best/model.safetensors").is_file() {
@@ -310,11 +334,7 @@ fn train_task(args: Task) -> Result<()> {
     };
     let val = data.join("val");
     let mut metrics = serde_json::Map::new();
-    for (name, model) in [
-        ("prophnet", "prophnet"),
-        ("constant_velocity", "constant-velocity"),
-        ("lane_following", "lane-following"),
-    ] {
+    for (name, model) in std::iter::once(("prophnet", "prophnet")).chain(baselines) {
         let submission = out.join(format!("val_{name}.parquet"));
         let mut c = cli();
         c.args(["predict"])
@@ -323,7 +343,9 @@ fn train_task(args: Task) -> Result<()> {
             .arg("--out")
             .arg(&submission)
             .arg("--checkpoint")
-            .arg(&checkpoint);
+            .arg(&checkpoint)
+            .arg("--train-data")
+            .arg(data.join("train"));
         run(c)?;
         let value = cli_json(&[
             "evaluate",
@@ -361,7 +383,7 @@ fn train_task(args: Task) -> Result<()> {
         "MR_6",
         "brier-minFDE_6"
     );
-    for name in ["prophnet", "constant_velocity", "lane_following"] {
+    for name in std::iter::once("prophnet").chain(baselines.iter().map(|b| b.0)) {
         let m = &metrics[name];
         let f = |k: &str| m[k].as_f64().unwrap_or(f64::NAN);
         println!(
@@ -383,15 +405,32 @@ fn train_task(args: Task) -> Result<()> {
         started.elapsed().as_secs_f64()
     );
     if update_default_model {
-        let target = root().join("fixtures/model");
+        let target = root().join(if av1 {
+            "fixtures/model-av1"
+        } else {
+            "fixtures/model"
+        });
         std::fs::create_dir_all(&target)?;
         for file in ["config.json", "model.safetensors"] {
             std::fs::copy(checkpoint.join(file), target.join(file))
                 .with_context(|| format!("cannot copy {file}"))?;
         }
+        for file in ["metrics.json", "curves.svg"] {
+            std::fs::copy(out.join(file), target.join(file))
+                .with_context(|| format!("cannot copy {file}"))?;
+        }
         println!("updated the default model in {}", target.display());
     }
     Ok(())
+}
+
+/// Whether a dataset root holds AV1 sequences (`train/<n>.csv`).
+fn is_av1_root(data: &Path) -> bool {
+    std::fs::read_dir(data.join("train")).is_ok_and(|entries| {
+        entries
+            .filter_map(|e| e.ok())
+            .any(|e| e.path().extension().is_some_and(|x| x == "csv"))
+    })
 }
 
 fn main() -> Result<()> {

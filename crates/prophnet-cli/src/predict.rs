@@ -790,6 +790,12 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
                 m.min_ade, m.min_fde, m.miss_rate, m.brier_min_fde, m.p_min_fde, m.min_ade_best
             );
         }
+        println!(
+            "smoothness (mean second difference of the most probable trajectory): {:.4} m/step² vs {:.4} for the ground truth ({:.2}×)",
+            metrics.top1_second_difference,
+            metrics.truth_second_difference,
+            metrics.top1_second_difference / metrics.truth_second_difference.max(1e-12)
+        );
     }
     Ok(())
 }

@@ -204,11 +204,13 @@ pub fn render_scene(
         }
     }
     let _ = writeln!(svg, "</g>");
+    // History length at 10 Hz: 5 s in AV2 (t0 = 49), 2 s in AV1 (t0 = 19).
+    let others = format!("other agents ({} s history)", (t0 + 1) as f64 / 10.0);
     let legend = [
         ("#2e86de", "target history"),
         ("#27ae60", "true future"),
         ("#e74c3c", "predictions (width ∝ probability)"),
-        ("#6c7a89", "other agents (5 s history)"),
+        ("#6c7a89", others.as_str()),
     ];
     let _ = writeln!(
         svg,

@@ -142,6 +142,59 @@ impl AgentSample {
     pub fn has_future(&self) -> bool {
         self.future_mask.iter().any(|m| *m != 0)
     }
+    /// Mirrors the sample across its x axis (y → −y; training augmentation): every
+    /// state's y, vy and sin θ, the future's y, and each segment's y components and
+    /// angle change sign, and left and right boundaries swap. The agent frame stays
+    /// the agent frame (the target still faces +x). A mirrored AV2 scene drives on the
+    /// left, so the augmentation is meant for map-free data (AV1 here).
+    pub fn mirror(&mut self) {
+        for state in self
+            .history
+            .chunks_mut(AGENT_FEATURES)
+            .chain(self.neighbors.chunks_mut(AGENT_FEATURES))
+        {
+            state[1] = -state[1];
+            state[3] = -state[3];
+            state[4] = -state[4];
+        }
+        for point in self
+            .future
+            .chunks_mut(2)
+            .chain(self.polyline_points.chunks_mut(2))
+        {
+            point[1] = -point[1];
+        }
+        let width = if self.polyline_kinds.is_empty() {
+            0
+        } else {
+            self.polylines.len() / self.polyline_kinds.len() / self.segments_per_polyline()
+        };
+        if width >= 7 {
+            for segment in self.polylines.chunks_mut(width) {
+                // (a−b)/‖a−b‖ y, c/‖c‖ y, α, and sin α when present.
+                segment[1] = -segment[1];
+                segment[4] = -segment[4];
+                segment[6] = -segment[6];
+                if width >= 8 {
+                    segment[7] = -segment[7];
+                }
+            }
+        }
+        for kind in &mut self.polyline_kinds {
+            *kind = match *kind {
+                KIND_LEFT_BOUNDARY => KIND_RIGHT_BOUNDARY,
+                KIND_RIGHT_BOUNDARY => KIND_LEFT_BOUNDARY,
+                other => other,
+            };
+        }
+    }
+    /// Segments per polyline P (from the stored points: P + 1 per polyline).
+    fn segments_per_polyline(&self) -> usize {
+        let l = self.polyline_kinds.len().max(1);
+        (self.polyline_points.len() / l / 2)
+            .saturating_sub(1)
+            .max(1)
+    }
     /// Keeps the neighbours and polylines whose index `keep_*` says true (training
     /// augmentation drops elements at random).
     pub fn retain_elements(&mut self, keep_neighbor: &[bool], keep_polyline: &[bool]) {

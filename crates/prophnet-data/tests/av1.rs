@@ -213,3 +213,78 @@ fn bad_av1_files_name_the_file_and_the_problem() {
         .to_string();
     assert!(err.contains("<sequence id>.csv"), "{err}");
 }
+
+/// The mirror augmentation equals featurizing the mirrored scene (y → −y of every
+/// position and velocity, heading → −heading), its segment features equal those of
+/// the mirrored points, and mirroring twice gives the sample back.
+#[test]
+fn mirroring_a_sample_is_featurizing_the_mirrored_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    let written = write_av1_split(dir.path(), 2, 21, 1, &SynthConfig::default(), &|| {}).unwrap();
+    let config = FeatureConfig::for_dataset(Dataset::Av1);
+    for path in &written {
+        let scenario = load_av1_csv(path).unwrap();
+        let mut mirrored = scenario.clone();
+        for track in &mut mirrored.tracks {
+            for state in &mut track.states {
+                state.position[1] = -state.position[1];
+                state.velocity[1] = -state.velocity[1];
+                state.heading = -state.heading;
+            }
+        }
+        let map = ArgoverseMap::default();
+        let selection = TargetSelection::FocalAndScored;
+        let samples = featurize_scenario(&scenario, &map, &selection, &config).unwrap();
+        let expected = featurize_scenario(&mirrored, &map, &selection, &config).unwrap();
+        for (sample, expected) in samples.iter().zip(&expected) {
+            let mut sample = sample.clone();
+            sample.mirror();
+            for (a, b) in sample.history.iter().zip(&expected.history) {
+                assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+            }
+            for (a, b) in sample.neighbors.iter().zip(&expected.neighbors) {
+                assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+            }
+            for (a, b) in sample.future.iter().zip(&expected.future) {
+                assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+            }
+        }
+    }
+    // With a road graph: segment features follow the mirrored points; twice = identity.
+    let scene = generate_scene(4, &SynthConfig::default());
+    let features = FeatureConfig::default();
+    let sample = featurize_scenario(
+        &scene.scenario,
+        &scene.map,
+        &TargetSelection::Focal,
+        &features,
+    )
+    .unwrap()
+    .remove(0);
+    assert!(sample.num_polylines() > 0);
+    let mut mirrored = sample.clone();
+    mirrored.mirror();
+    let p = features.segments_per_polyline;
+    let width = features.segment_features();
+    for i in 0..sample.num_polylines() {
+        let points = &mirrored.polyline_points[i * (p + 1) * 2..(i + 1) * (p + 1) * 2];
+        for s in 0..p {
+            let mut recomputed = Vec::new();
+            prophnet_data::geometry::segment_features(
+                [points[2 * s] as f64, points[2 * s + 1] as f64],
+                [points[2 * s + 2] as f64, points[2 * s + 3] as f64],
+                features.segment_sincos,
+                &mut recomputed,
+            );
+            let stored = &mirrored.polylines[(i * p + s) * width..(i * p + s + 1) * width];
+            for (j, (a, b)) in stored.iter().zip(&recomputed).enumerate() {
+                let close = (a - b).abs() < 1e-3
+                    || (j == 6 && ((a - b).abs() - 2.0 * std::f32::consts::PI).abs() < 1e-3);
+                assert!(close, "polyline {i} segment {s} feature {j}: {a} vs {b}");
+            }
+        }
+    }
+    assert_ne!(mirrored, sample);
+    mirrored.mirror();
+    assert_eq!(mirrored, sample);
+}

@@ -189,3 +189,43 @@ fn cache_entries_and_shards_never_panic() {
         all_ok
     });
 }
+
+#[test]
+fn av1_csv_reader_never_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    let written = prophnet_data::synth::write_av1_split(
+        dir.path(),
+        1,
+        5,
+        42,
+        &SynthConfig::default(),
+        &|| {},
+    )
+    .unwrap();
+    let bytes = std::fs::read(&written[0]).unwrap();
+    let config = FeatureConfig::for_dataset(prophnet_data::Dataset::Av1);
+    let path = dir.path().join("7.csv");
+    let (tried, rejected) = campaign("AV1 CSV", &bytes, 12, budget(), &mut |input| {
+        std::fs::write(&path, input).unwrap();
+        match prophnet_data::av1::load_av1_csv(&path) {
+            Ok(scenario) => {
+                // What loads must featurize or fail with an error naming the scene.
+                let _ = featurize_scenario(
+                    &scenario,
+                    &ArgoverseMap::default(),
+                    &TargetSelection::FocalAndScored,
+                    &config,
+                );
+                true
+            }
+            Err(error) => {
+                assert!(error.to_string().contains("7.csv"), "{error}");
+                false
+            }
+        }
+    });
+    assert!(
+        tried > 100 && rejected > 0,
+        "{tried} tried, {rejected} rejected"
+    );
+}

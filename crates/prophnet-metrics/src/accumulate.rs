@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use crate::agent::{agent_metrics, AgentMetrics};
+use crate::agent::{agent_metrics, mean_second_difference, AgentMetrics};
 use crate::error::MetricsError;
 
 /// Dataset means at one k.
@@ -22,6 +22,11 @@ pub struct MetricsAtK {
 pub struct DatasetMetrics {
     pub by_k: BTreeMap<usize, MetricsAtK>,
     pub count: usize,
+    /// Mean second difference (m/step², see [`mean_second_difference`]) of the most
+    /// probable trajectory, and of the ground truth: how smooth the forecasts are
+    /// against real motion.
+    pub top1_second_difference: f64,
+    pub truth_second_difference: f64,
 }
 
 impl DatasetMetrics {
@@ -38,6 +43,8 @@ impl DatasetMetrics {
             out.insert(format!("p_minFDE_{k}"), m.p_min_fde);
         }
         out.insert("count".into(), self.count as f64);
+        out.insert("second_diff_top1".into(), self.top1_second_difference);
+        out.insert("second_diff_truth".into(), self.truth_second_difference);
         out
     }
 }
@@ -58,6 +65,7 @@ pub struct MetricsAccumulator {
     ks: Vec<usize>,
     sums: Vec<Sums>,
     count: usize,
+    second_difference_sums: [f64; 2],
 }
 
 impl Default for MetricsAccumulator {
@@ -72,6 +80,7 @@ impl MetricsAccumulator {
             ks: ks.to_vec(),
             sums: vec![Sums::default(); ks.len()],
             count: 0,
+            second_difference_sums: [0.0; 2],
         }
     }
 
@@ -96,6 +105,19 @@ impl MetricsAccumulator {
             sums.ade_best += m.min_ade_best;
             sums.p_fde += m.p_min_fde;
         }
+        // The most probable trajectory (the first on a tie, as top-k keeps it).
+        let top1 = (0..probabilities.len())
+            .reduce(|best, i| {
+                if probabilities[i] > probabilities[best] {
+                    i
+                } else {
+                    best
+                }
+            })
+            .unwrap_or(0);
+        self.second_difference_sums[0] +=
+            mean_second_difference(&trajectories[top1]).unwrap_or(0.0);
+        self.second_difference_sums[1] += mean_second_difference(ground_truth).unwrap_or(0.0);
         self.count += 1;
         Ok(per_k)
     }
@@ -124,12 +146,15 @@ impl MetricsAccumulator {
         DatasetMetrics {
             by_k,
             count: self.count,
+            top1_second_difference: self.second_difference_sums[0] / n,
+            truth_second_difference: self.second_difference_sums[1] / n,
         }
     }
 
     pub fn reset(&mut self) {
         self.sums.iter_mut().for_each(|s| *s = Sums::default());
         self.count = 0;
+        self.second_difference_sums = [0.0; 2];
     }
 
     pub fn count(&self) -> usize {

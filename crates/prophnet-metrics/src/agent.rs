@@ -42,6 +42,24 @@ pub(crate) fn ade(trajectory: &[[f64; 2]], ground_truth: &[[f64; 2]]) -> f64 {
         / ground_truth.len() as f64
 }
 
+/// Smoothness of a trajectory: the mean over its inner steps of the second
+/// difference ‖p[t+1] − 2·p[t] + p[t−1]‖ (metres per step²); 0 for a straight line at
+/// constant speed, large for a zigzag. `None` below three points.
+pub fn mean_second_difference(trajectory: &[[f64; 2]]) -> Option<f64> {
+    if trajectory.len() < 3 {
+        return None;
+    }
+    let total: f64 = trajectory
+        .windows(3)
+        .map(|w| {
+            let x = w[2][0] - 2.0 * w[1][0] + w[0][0];
+            let y = w[2][1] - 2.0 * w[1][1] + w[0][1];
+            x.hypot(y)
+        })
+        .sum();
+    Some(total / (trajectory.len() - 2) as f64)
+}
+
 /// Checks one agent's forecast: counts, lengths, NaN, probabilities in [0, 1].
 pub fn validate_forecast(
     trajectories: &[Vec<[f64; 2]>],
@@ -270,6 +288,16 @@ mod tests {
         let m = agent_metrics(&[straight(4.0, 2)], &[1.0], &gt, 6, "t").unwrap();
         assert_eq!(m.min_fde, 0.0);
         assert_eq!(m.brier_min_fde, 0.0);
+    }
+
+    #[test]
+    fn second_difference_of_a_line_a_curve_and_a_zigzag() {
+        assert_eq!(mean_second_difference(&straight(10.0, 5)), Some(0.0));
+        let accelerating: Vec<[f64; 2]> = (0..5).map(|t| [(t * t) as f64, 0.0]).collect();
+        assert_eq!(mean_second_difference(&accelerating), Some(2.0));
+        let zigzag: Vec<[f64; 2]> = (0..5).map(|t| [t as f64, (t % 2) as f64]).collect();
+        assert_eq!(mean_second_difference(&zigzag), Some(2.0));
+        assert_eq!(mean_second_difference(&straight(1.0, 2)), None);
     }
 
     #[test]

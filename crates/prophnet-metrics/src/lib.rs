@@ -77,7 +77,7 @@ pub mod submission;
 pub mod columnar;
 
 pub use accumulate::{DatasetMetrics, MetricsAccumulator, MetricsAtK};
-pub use agent::{agent_metrics, AgentMetrics, MISS_THRESHOLD_M};
+pub use agent::{agent_metrics, mean_second_difference, AgentMetrics, MISS_THRESHOLD_M};
 pub use error::MetricsError;
 pub use joint::{joint_metrics, JointAccumulator, JointMetrics};
 pub use submission::{ScenarioPrediction, Submission, TrackPrediction};

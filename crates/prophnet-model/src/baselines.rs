@@ -223,3 +223,71 @@ impl NearestNeighbors {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prophnet_data::{ObjectCategory, ObjectType, SampleMeta};
+
+    /// A map-free sample moving along x at `speed` m/s (T = 4, H = 3), with a full
+    /// future that continues at `future_speed`.
+    fn sample(speed: f32, future_speed: f32) -> AgentSample {
+        let t = 4;
+        let history: Vec<f32> = (0..t)
+            .flat_map(|s| {
+                let x = (s as f32 - 3.0) * speed * DT;
+                [x, 0.0, speed, 0.0, 0.0, 1.0]
+            })
+            .collect();
+        AgentSample {
+            meta: SampleMeta {
+                scenario_id: format!("{speed}"),
+                track_id: "a".into(),
+                object_type: ObjectType::Others,
+                category: ObjectCategory::Focal,
+                origin: [0.0, 0.0],
+                heading: 0.0,
+            },
+            history,
+            history_mask: vec![1; t],
+            neighbors: vec![],
+            neighbor_mask: vec![],
+            neighbor_types: vec![],
+            polylines: vec![],
+            polyline_kinds: vec![],
+            polyline_lane_types: vec![],
+            polyline_marks: vec![],
+            polyline_intersections: vec![],
+            polyline_points: vec![],
+            future: (1..=3)
+                .flat_map(|s| [s as f32 * future_speed * DT, 0.0])
+                .collect(),
+            future_mask: vec![1; 3],
+        }
+    }
+
+    #[test]
+    fn nearest_neighbours_are_the_closest_histories_in_order() {
+        let mut index = NearestNeighbors::new(2);
+        for speed in [2.0, 10.0, 5.0] {
+            assert!(index.add(&sample(speed, speed * 1.5)));
+        }
+        let mut partial = sample(3.0, 3.0);
+        partial.future_mask[2] = 0;
+        assert!(
+            !index.add(&partial),
+            "an incomplete future is not a training trajectory"
+        );
+        assert_eq!(index.len(), 3);
+        // A 7 m/s history: nearest 5 m/s, then 10 m/s (2 m/s is farther at every step).
+        let prediction = index.predict(&sample(7.0, 0.0), 3);
+        assert_eq!(prediction.trajectories.len(), 2);
+        assert!((prediction.trajectories[0][2][0] - 3.0 * 7.5 * DT).abs() < 1e-5);
+        assert!((prediction.trajectories[1][2][0] - 3.0 * 15.0 * DT).abs() < 1e-5);
+        assert!((prediction.probabilities[0] - 2.0 / 3.0).abs() < 1e-6);
+        assert!((prediction.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        // An empty index falls back to constant velocity.
+        let empty = NearestNeighbors::new(6).predict(&sample(6.0, 0.0), 3);
+        assert_eq!(empty.trajectories.len(), 1);
+    }
+}

@@ -119,6 +119,13 @@ pub struct ModelConfig {
     /// a freshly initialised head covers realistic distances.
     pub output_scale: f64,
     pub trajectory_prior: TrajectoryPrior,
+    /// Smooth trajectories: 0 = the head outputs every step's position (the paper);
+    /// C > 0 = it outputs C control points per axis and the H positions are a fixed
+    /// Bernstein basis of degree C applied to them (the basis term that is 1 at t0 is
+    /// left out, so every trajectory starts at the agent), which makes each forecast
+    /// a polynomial curve: no step-to-step zigzag. Configs without the field are 0.
+    #[serde(default)]
+    pub trajectory_basis: usize,
     /// Rows of the object-type embedding: 11 (AV2's ten and AV1's `others`); configs
     /// saved before AV1 support have no such field and 10 rows.
     #[serde(default = "legacy_object_types")]
@@ -163,6 +170,7 @@ impl ModelConfig {
             output_scale: 10.0,
             trajectory_prior: TrajectoryPrior::None,
             num_object_types: prophnet_data::config::NUM_OBJECT_TYPES,
+            trajectory_basis: 0,
         }
     }
 
@@ -274,6 +282,12 @@ impl ModelConfig {
         }
         if self.features.history_steps == 0 || self.features.future_steps == 0 {
             return Err("history_steps and future_steps must be positive".into());
+        }
+        if self.trajectory_basis > self.features.future_steps {
+            return Err(format!(
+                "trajectory_basis {} exceeds the {} future steps",
+                self.trajectory_basis, self.features.future_steps
+            ));
         }
         if self.num_object_types < prophnet_data::config::NUM_AV2_OBJECT_TYPES {
             return Err(format!(

@@ -63,7 +63,16 @@ pub fn macs_per_agent(cfg: &ModelConfig, shapes: Shapes) -> u64 {
     if cfg.fusion == FusionKind::Attention {
         macs += attention_macs(cfg, cfg.num_proposals, cfg.num_proposals);
     }
-    let per_mode = d * d + d * h * cfg.output_distribution.values_per_step() as u64 + d * d + d;
+    // The trajectory layer: H × values per step, or C control points × 2 + H × scales
+    // and then the (H × C) basis product per axis.
+    let (outputs, basis_macs) = if cfg.trajectory_basis == 0 {
+        (h * cfg.output_distribution.values_per_step() as u64, 0)
+    } else {
+        let c = cfg.trajectory_basis as u64;
+        let scales = cfg.output_distribution.values_per_step() as u64 - 2;
+        (c * 2 + h * scales, h * c * 2)
+    };
+    let per_mode = d * d + d * outputs + basis_macs + d * d + d;
     macs += (cfg.num_hydra_heads * cfg.num_modes) as u64 * per_mode;
     macs
 }

@@ -42,7 +42,29 @@ pub fn draw_subsets(k: usize, m: usize, n: usize, seed: u64) -> Vec<Vec<u32>> {
     subsets
 }
 
-/// One head: a shared per-mode MLP to H × (2 + scale params) and a logit.
+/// The H × C smooth-trajectory basis: Bernstein polynomials b_{j,C}(τ), j = 1..=C, of
+/// degree C at τ = t / H for the future steps t = 1..=H. Every column is 0 at τ = 0
+/// (the agent's position at t0), so C control points per axis give a degree-C curve
+/// through the origin.
+pub fn bernstein_basis(horizon: usize, control_points: usize) -> Vec<f32> {
+    let degree = control_points;
+    let binomial = |n: usize, k: usize| -> f64 {
+        (0..k).fold(1.0, |acc, i| acc * (n - i) as f64 / (i + 1) as f64)
+    };
+    let mut basis = Vec::with_capacity(horizon * control_points);
+    for t in 1..=horizon {
+        let tau = t as f64 / horizon as f64;
+        for j in 1..=degree {
+            let value =
+                binomial(degree, j) * tau.powi(j as i32) * (1.0 - tau).powi((degree - j) as i32);
+            basis.push(value as f32);
+        }
+    }
+    basis
+}
+
+/// One head: a shared per-mode MLP to H × (2 + scale params) (or C control points ×
+/// 2 + H × scale params with a smooth basis) and a logit.
 #[derive(Debug, Clone)]
 pub struct PredictionHead {
     norm: LayerNorm,
@@ -55,6 +77,8 @@ pub struct PredictionHead {
     horizon: usize,
     values_per_step: usize,
     output_scale: f64,
+    /// (H, C) smooth basis, when the config asks for one.
+    basis: Option<Tensor>,
 }
 
 /// Raw outputs of all heads.
@@ -81,6 +105,21 @@ impl HydraHeads {
         let d = cfg.d_model;
         let h = cfg.features.future_steps;
         let values_per_step = cfg.output_distribution.values_per_step();
+        let c = cfg.trajectory_basis;
+        let outputs = if c == 0 {
+            h * values_per_step
+        } else {
+            c * 2 + h * (values_per_step - 2)
+        };
+        let basis = if c == 0 {
+            None
+        } else {
+            Some(Tensor::from_vec(
+                bernstein_basis(h, c),
+                (h, c),
+                vb.device(),
+            )?)
+        };
         let heads = subsets
             .iter()
             .enumerate()
@@ -89,13 +128,14 @@ impl HydraHeads {
                 Ok(PredictionHead {
                     norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
                     hidden: dense(d, d, vb.pp("hidden"))?,
-                    trajectory: dense(d, h * values_per_step, vb.pp("trajectory"))?,
+                    trajectory: dense(d, outputs, vb.pp("trajectory"))?,
                     logit_hidden: dense(d, d, vb.pp("logit_hidden"))?,
                     logit: dense_no_bias(d, 1, vb.pp("logit"))?,
                     subset: Tensor::new(subset.as_slice(), vb.device())?,
                     horizon: h,
                     values_per_step,
                     output_scale: cfg.output_scale,
+                    basis: basis.clone(),
                 })
             })
             .collect::<Result<_>>()?;
@@ -114,14 +154,31 @@ impl HydraHeads {
                 .forward_t(&aip.index_select(&head.subset, 1)?, train)?;
             let m = head.subset.dims1()?;
             let hidden = head.hidden.forward(&rows)?.fast_gelu()?;
-            let out = head.trajectory.forward(&hidden)?.reshape((
-                a,
-                m,
-                head.horizon,
-                head.values_per_step,
-            ))?;
-            means.push((out.narrow(3, 0, 2)? * head.output_scale)?);
-            scales.push(out.narrow(3, 2, head.values_per_step - 2)?);
+            let out = head.trajectory.forward(&hidden)?;
+            let scale_values = head.values_per_step - 2;
+            match &head.basis {
+                None => {
+                    let out = out.reshape((a, m, head.horizon, head.values_per_step))?;
+                    means.push((out.narrow(3, 0, 2)? * head.output_scale)?);
+                    scales.push(out.narrow(3, 2, scale_values)?);
+                }
+                Some(basis) => {
+                    // (A, M, C·2) control points → (A·M, C, 2) → basis (H, C) → (A, M, H, 2).
+                    let c = basis.dim(1)?;
+                    let control = out.narrow(2, 0, c * 2)?.reshape((a * m, c, 2))?;
+                    let positions = basis.broadcast_matmul(&control.contiguous()?)?.reshape((
+                        a,
+                        m,
+                        head.horizon,
+                        2,
+                    ))?;
+                    means.push((positions * head.output_scale)?);
+                    scales.push(
+                        out.narrow(2, c * 2, head.horizon * scale_values)?
+                            .reshape((a, m, head.horizon, scale_values))?,
+                    );
+                }
+            }
             let logit = head
                 .logit
                 .forward(&head.logit_hidden.forward(&rows)?.fast_gelu()?)?;
@@ -137,7 +194,26 @@ impl HydraHeads {
 
 #[cfg(test)]
 mod tests {
-    use super::draw_subsets;
+    use super::{bernstein_basis, draw_subsets};
+
+    #[test]
+    fn bernstein_basis_starts_at_the_agent_and_reproduces_a_straight_line() {
+        let (h, c) = (30, 5);
+        let basis = bernstein_basis(h, c);
+        assert_eq!(basis.len(), h * c);
+        // Control points j/C · L on a line give the line itself: x(τ) = τ·L.
+        for t in 0..h {
+            let x: f32 = (0..c)
+                .map(|j| basis[t * c + j] * (j + 1) as f32 / c as f32 * 12.0)
+                .sum();
+            let expected = (t + 1) as f32 / h as f32 * 12.0;
+            assert!((x - expected).abs() < 1e-4, "step {t}: {x} vs {expected}");
+        }
+        // Partition of unity with the left-out b_0: Σ_j b_j(τ) = 1 − (1 − τ)^C.
+        let tau = 1.0f32 / h as f32;
+        let sum: f32 = basis[..c].iter().sum();
+        assert!((sum - (1.0 - (1.0 - tau).powi(c as i32))).abs() < 1e-5);
+    }
 
     #[test]
     fn subsets_cover_every_proposal() {

@@ -619,3 +619,60 @@ fn loss_by_hand() {
         .unwrap();
     assert_eq!(total, 0.0);
 }
+
+/// Map-free (AV1-style: no polylines) with smooth Bernstein trajectories: every
+/// parameter still learns, the checkpoint has no road weights, and each forecast is
+/// a polynomial of degree C in the step (its (C+1)-th finite difference vanishes).
+#[test]
+fn map_free_smooth_model_learns_and_is_polynomial() {
+    let mut config = ModelConfig::tiny();
+    config.features.max_polylines = 0;
+    config.trajectory_basis = 4;
+    config.trajectory_prior = prophnet_model::config::TrajectoryPrior::None;
+    let varmap = VarMap::new();
+    let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+    let all = samples(&config, 3);
+    assert!(all.iter().all(|s| s.num_polylines() == 0));
+    let batch = Batch::collate(&all, &config.features, &Device::Cpu).unwrap();
+    let out = model.forward_t(&batch, true).unwrap();
+    let loss = prophnet_loss(&out, &batch, &config).unwrap();
+    let grads = loss.total.backward().unwrap();
+    let data = varmap.data().lock().unwrap();
+    assert!(!data
+        .keys()
+        .any(|k| k.contains("road") || k.contains("polyline")));
+    for (name, var) in data.iter() {
+        let g = grads.get(var.as_tensor()).map(|g| {
+            g.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        });
+        assert!(g.unwrap_or(0.0) > 0.0, "no gradient for {name}");
+    }
+    drop(data);
+    let means = out.means.to_dtype(DType::F64).unwrap();
+    let (a, n, m, h, _) = means.dims5().unwrap();
+    let values = means.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    for trajectory in 0..a * n * m {
+        for axis in 0..2 {
+            // Steps t = 1..=H plus the origin at t = 0.
+            let mut series: Vec<f64> = std::iter::once(0.0)
+                .chain((0..h).map(|t| values[(trajectory * h + t) * 2 + axis]))
+                .collect();
+            for _ in 0..=config.trajectory_basis {
+                series = series.windows(2).map(|w| w[1] - w[0]).collect();
+            }
+            let scale = values
+                .iter()
+                .fold(0.0f64, |acc, v| acc.max(v.abs()))
+                .max(1.0);
+            assert!(series.iter().all(|d| d.abs() < 1e-3 * scale), "{series:?}");
+        }
+    }
+    // And it still predicts M modes that sum to 1.
+    let predictions = model.predict(&batch).unwrap();
+    assert!((predictions[0].probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+}

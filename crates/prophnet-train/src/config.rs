@@ -29,6 +29,12 @@ pub struct TrainConfig {
     pub grad_clip: f64,
     /// Probability of dropping each relation / road element (augmentation).
     pub element_drop_prob: f64,
+    /// Probability of mirroring a sample across the agent's x axis (augmentation;
+    /// meant for map-free data: a mirrored AV2 map drives on the left). 0 = off.
+    pub mirror_prob: f64,
+    /// Share of static extra targets (not focal, moving < 1 m over T + H) kept each
+    /// epoch; 1 = all (they are easy and, on AV1, about half of the extra targets).
+    pub static_target_keep: f64,
     /// Seed of shuffling and augmentation.
     pub seed: u64,
     /// Stop after this many optimizer steps in total (None = all epochs).
@@ -59,6 +65,8 @@ impl Default for TrainConfig {
             adam_eps: 1e-8,
             grad_clip: 5.0,
             element_drop_prob: 0.1,
+            mirror_prob: 0.0,
+            static_target_keep: 1.0,
             seed: 0,
             max_steps: None,
             max_seconds: None,

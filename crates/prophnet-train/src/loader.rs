@@ -1,6 +1,6 @@
 //! Data loading overlapped with compute: a loader thread reads scenes (from the
 //! sample cache, featurizing on a miss) in parallel chunks, applies the element
-//! dropping augmentation, batches, and hands batches over a bounded queue.
+//! dropping and mirroring augmentations, batches, and hands batches over a bounded queue.
 
 use std::sync::mpsc::{sync_channel, Receiver};
 use std::sync::Arc;
@@ -22,6 +22,10 @@ pub struct EpochPlan {
     pub epoch: usize,
     pub batch_size: usize,
     pub drop_prob: f64,
+    /// Probability of mirroring each sample (y → −y).
+    pub mirror_prob: f64,
+    /// Share of static non-focal targets kept (see [`is_static_extra_target`]).
+    pub static_target_keep: f64,
     pub seed: u64,
     /// Batches to skip at the start (resume in the middle of an epoch).
     pub skip_batches: usize,
@@ -54,6 +58,27 @@ pub fn drop_elements(sample: &mut AgentSample, p: f64, rng: &mut StdRng) {
         }
     }
     sample.retain_elements(&keep_neighbors, &keep_polylines);
+}
+
+/// A target that is not the focal track and moves less than 1 m in its whole
+/// observed history and future (a parked car): easy, and common (about half of the
+/// extra AV1 training targets).
+pub fn is_static_extra_target(sample: &AgentSample) -> bool {
+    if sample.meta.category == prophnet_data::ObjectCategory::Focal {
+        return false;
+    }
+    let far = |x: f32, y: f32| x * x + y * y >= 1.0;
+    let history_moves = sample
+        .history
+        .chunks(6)
+        .zip(&sample.history_mask)
+        .any(|(s, m)| *m == 1 && far(s[0], s[1]));
+    let future_moves = sample
+        .future
+        .chunks(2)
+        .zip(&sample.future_mask)
+        .any(|(p, m)| *m == 1 && far(p[0], p[1]));
+    !history_moves && !future_moves
 }
 
 /// A running epoch loader.
@@ -92,6 +117,9 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
             let mut samples = samples;
             for s in &mut samples {
                 drop_elements(s, plan.drop_prob, &mut rng);
+                if plan.mirror_prob > 0.0 && rng.random_bool(plan.mirror_prob.min(1.0)) {
+                    s.mirror();
+                }
             }
             let batch = Batch::collate(&samples, &features, &Device::Cpu).map_err(TrainError::from);
             sender.send(batch.map(|b| (index, b))).is_ok()
@@ -113,16 +141,34 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
                     }
                 })
                 .collect();
+            // Samples of a chunk of scenes are shuffled together (seeded): a batch
+            // then mixes many scenes instead of a few scenes' neighbouring agents.
+            let chunk_index = batch_index as u64;
+            let mut rng = StdRng::seed_from_u64(
+                plan.seed
+                    ^ ((plan.epoch as u64) << 40)
+                    ^ chunk_index.wrapping_mul(0x9E37_79B9)
+                    ^ 0x5EED,
+            );
             for samples in loaded {
-                pending.extend(samples.into_iter().filter(AgentSample::has_future));
-                while pending.len() >= plan.batch_size {
-                    let rest = pending.split_off(plan.batch_size);
-                    let full = std::mem::replace(&mut pending, rest);
-                    if !emit(full, batch_index) {
-                        return;
+                for sample in samples.into_iter().filter(AgentSample::has_future) {
+                    if plan.static_target_keep < 1.0
+                        && is_static_extra_target(&sample)
+                        && !rng.random_bool(plan.static_target_keep.max(0.0))
+                    {
+                        continue;
                     }
-                    batch_index += 1;
+                    pending.push(sample);
                 }
+            }
+            pending.shuffle(&mut rng);
+            while pending.len() >= plan.batch_size {
+                let rest = pending.split_off(plan.batch_size);
+                let full = std::mem::replace(&mut pending, rest);
+                if !emit(full, batch_index) {
+                    return;
+                }
+                batch_index += 1;
             }
         }
         if !pending.is_empty() {

@@ -277,6 +277,8 @@ pub fn train(
             epoch: state.epoch,
             batch_size: train_config.batch_size,
             drop_prob: train_config.element_drop_prob,
+            mirror_prob: train_config.mirror_prob,
+            static_target_keep: train_config.static_target_keep,
             seed: train_config.seed,
             skip_batches: state.batch_in_epoch,
             chunk: train_config.loader_chunk,

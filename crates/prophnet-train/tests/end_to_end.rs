@@ -189,6 +189,8 @@ fn the_loader_skips_a_scene_that_breaks_mid_run() {
         SplitDataset::open(&split, model.features.clone(), TargetSelection::Focal, None).unwrap();
     std::fs::remove_file(&dataset.scenes()[2].scenario).unwrap();
     let plan = EpochPlan {
+        mirror_prob: 0.0,
+        static_target_keep: 1.0,
         epoch: 0,
         batch_size: 2,
         drop_prob: 0.0,
