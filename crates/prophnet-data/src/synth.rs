@@ -31,6 +31,8 @@ const LANE_WIDTH: f64 = 3.6;
 const DT: f64 = 0.1;
 const STEPS: usize = 110;
 const OBSERVED_STEPS: usize = 50;
+/// Bumper-to-bumper length subtracted from a leader's centre distance (metres).
+const VEHICLE_LENGTH: f64 = 4.5;
 
 /// Settings of the generator.
 #[derive(Debug, Clone, PartialEq)]
@@ -576,21 +578,8 @@ fn simulate(vehicles: &mut [Vehicle]) {
                 }
             }
             // Leader: nearest vehicle ahead within a lane-wide corridor.
-            let d = unit(h);
-            let mut gap = f64::INFINITY;
-            let mut leader_speed = v.speed;
-            for (j, (q, _, speed)) in snapshot.iter().enumerate() {
-                if j == i {
-                    continue;
-                }
-                let rel = [q[0] - p[0], q[1] - p[1]];
-                let ahead = rel[0] * d[0] + rel[1] * d[1];
-                let side = (rel[0] * d[1] - rel[1] * d[0]).abs();
-                if ahead > 0.0 && ahead < 60.0 && side < 1.8 && ahead < gap {
-                    gap = ahead - 4.5;
-                    leader_speed = *speed;
-                }
-            }
+            let (gap, leader_speed) =
+                leader(&snapshot, i, p, h).unwrap_or((f64::INFINITY, v.speed));
             let (a_max, b_comf, s0, headway): (f64, f64, f64, f64) = (1.5, 2.0, 2.0, 1.2);
             let free = 1.0 - (v.speed / v.desired_speed.max(0.1)).powi(4);
             let interaction = if gap.is_finite() {
@@ -901,6 +890,26 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
     }
 }
 
+/// The vehicle that `snapshot[me]` (at `p`, heading `h`) follows: the nearest by
+/// centre distance ahead within 60 m in a 1.8 m corridor; returns the bumper-to-bumper
+/// gap and its speed.
+fn leader(snapshot: &[([f64; 2], f64, f64)], me: usize, p: [f64; 2], h: f64) -> Option<(f64, f64)> {
+    let d = unit(h);
+    let mut best: Option<(f64, f64)> = None;
+    for (j, (q, _, speed)) in snapshot.iter().enumerate() {
+        if j == me {
+            continue;
+        }
+        let rel = [q[0] - p[0], q[1] - p[1]];
+        let ahead = rel[0] * d[0] + rel[1] * d[1];
+        let side = (rel[0] * d[1] - rel[1] * d[0]).abs();
+        if ahead > 0.0 && ahead < 60.0 && side < 1.8 && best.is_none_or(|(b, _)| ahead < b) {
+            best = Some((ahead, *speed));
+        }
+    }
+    best.map(|(ahead, speed)| (ahead - VEHICLE_LENGTH, speed))
+}
+
 /// Writes one scene as `<split>/<id>/scenario_<id>.parquet` + `log_map_archive_<id>.json`.
 pub fn write_scene(scene: &SynthScene, split: &Path) -> Result<PathBuf> {
     let id = &scene.scenario.scenario_id;
@@ -976,4 +985,27 @@ pub fn write_av1_split(
             Ok(path)
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::leader;
+
+    #[test]
+    fn the_leader_is_the_nearest_vehicle_ahead() {
+        // Me at the origin facing +x; ahead at 20 m (listed first) and at 17 m: the
+        // 17 m one leads (the old search compared 17 with the first one's reduced
+        // gap, 15.5, and kept the farther car). Behind and beside are ignored.
+        let snapshot = [
+            ([0.0, 0.0], 0.0, 10.0),
+            ([20.0, 0.0], 0.0, 5.0),
+            ([17.0, 0.5], 0.0, 3.0),
+            ([-5.0, 0.0], 0.0, 9.0),
+            ([8.0, 3.0], 0.0, 1.0),
+        ];
+        let (gap, speed) = leader(&snapshot, 0, [0.0, 0.0], 0.0).unwrap();
+        assert_eq!(speed, 3.0);
+        assert!((gap - (17.0 - super::VEHICLE_LENGTH)).abs() < 1e-12);
+        assert!(leader(&snapshot[..1], 0, [0.0, 0.0], 0.0).is_none());
+    }
 }
