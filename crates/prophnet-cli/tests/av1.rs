@@ -4,37 +4,11 @@
 //! through the same path, and the refusals a user meets with the wrong model.
 
 use std::path::Path;
-use std::process::{Command, Output};
+mod common;
+
+use common::{fails, ok_with_stderr as ok};
 
 use prophnet_data::real_data::real_av1_sequences_or_skip;
-
-fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_prophnet-cli"))
-        .args(args)
-        .output()
-        .expect("the binary runs")
-}
-
-fn ok(args: &[&str]) -> (String, String) {
-    let out = run(args);
-    assert!(
-        out.status.success(),
-        "{args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = run(args);
-    assert!(!out.status.success(), "{args:?} should fail");
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!stderr.contains("panicked"), "{stderr}");
-    stderr
-}
 
 fn metrics(data: &Path, submission: &Path) -> serde_json::Value {
     let (stdout, _) = ok(&[

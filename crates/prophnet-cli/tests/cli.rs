@@ -3,14 +3,12 @@
 //! input (clear error, non-zero exit, no partial output).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
+
+use common::{bin, fails, ok, run};
 
 use prophnet_data::real_data::real_av2_scenes_or_skip;
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_prophnet-cli"))
-}
 
 /// A synthetic scene folder `<dir>/<id>/` (seed 11) and its id.
 fn fixture(dir: &Path) -> (PathBuf, String) {
@@ -21,28 +19,6 @@ fn fixture(dir: &Path) -> (PathBuf, String) {
 
 fn parquet_of(folder: &Path, id: &str) -> PathBuf {
     folder.join(format!("scenario_{id}.parquet"))
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("the binary runs")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    assert!(
-        out.status.success(),
-        "{args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = run(args);
-    assert!(!out.status.success(), "{args:?} should fail");
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!stderr.contains("panicked"), "{stderr}");
-    stderr
 }
 
 fn json_line(text: &str) -> serde_json::Value {

@@ -30,55 +30,48 @@ pub fn real_data_root() -> Result<Option<PathBuf>, String> {
     }
 }
 
-/// For tests: the scenario folders of the real AV2 scenes (`<root>/av2/<id>/`),
-/// sorted. Prints one line and returns `None` when the variable is unset; panics
-/// (fails the test) when it is set but the folder or its `av2/` scenes are missing.
-pub fn real_av2_scenes_or_skip(test: &str) -> Option<Vec<PathBuf>> {
+/// The entries of `<root>/<folder>` that `keep` accepts, sorted: `None` (one line
+/// printed) when the variable is unset; fails the test when they are missing.
+fn real_entries_or_skip(
+    test: &str,
+    folder: &str,
+    what: &str,
+    keep: impl Fn(&std::path::Path) -> bool,
+) -> Option<Vec<PathBuf>> {
     let root = match real_data_root() {
         Ok(Some(root)) => root,
         Ok(None) => {
-            eprintln!("SKIPPED {test}: {REAL_DATA_ENV} is not set (the real AV2 scenes are not committed; .ci/run sets it)");
+            eprintln!("SKIPPED {test}: {REAL_DATA_ENV} is not set (the real {what} are not committed; .ci/run sets it)");
             return None;
         }
         Err(message) => panic!("{test}: {message}"),
     };
-    let av2 = root.join("av2");
-    let mut scenes: Vec<PathBuf> = std::fs::read_dir(&av2)
-        .unwrap_or_else(|e| panic!("{test}: {}: {e}", av2.display()))
+    let dir = root.join(folder);
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{test}: {}: {e}", dir.display()))
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir())
+        .filter(|p| keep(p))
         .collect();
-    scenes.sort();
+    entries.sort();
     assert!(
-        !scenes.is_empty(),
-        "{test}: no scene folders in {}",
-        av2.display()
+        !entries.is_empty(),
+        "{test}: no {what} in {}",
+        dir.display()
     );
-    Some(scenes)
+    Some(entries)
+}
+
+/// For tests: the scenario folders of the real AV2 scenes (`<root>/av2/<id>/`),
+/// sorted. Prints one line and returns `None` when the variable is unset; panics
+/// (fails the test) when it is set but the folder or its `av2/` scenes are missing.
+pub fn real_av2_scenes_or_skip(test: &str) -> Option<Vec<PathBuf>> {
+    real_entries_or_skip(test, "av2", "AV2 scenes", |p| p.is_dir())
 }
 
 /// For tests: the real AV1 sample CSVs (`<root>/av1/<n>.csv`), sorted; `None` (one
 /// line printed) when the variable is unset; fails when they are missing.
 pub fn real_av1_sequences_or_skip(test: &str) -> Option<Vec<PathBuf>> {
-    let root = match real_data_root() {
-        Ok(Some(root)) => root,
-        Ok(None) => {
-            eprintln!("SKIPPED {test}: {REAL_DATA_ENV} is not set (the real AV1 samples are not committed; .ci/run sets it)");
-            return None;
-        }
-        Err(message) => panic!("{test}: {message}"),
-    };
-    let av1 = root.join("av1");
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&av1)
-        .unwrap_or_else(|e| panic!("{test}: {}: {e}", av1.display()))
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "csv"))
-        .collect();
-    files.sort();
-    assert!(
-        !files.is_empty(),
-        "{test}: no AV1 CSVs in {}",
-        av1.display()
-    );
-    Some(files)
+    real_entries_or_skip(test, "av1", "AV1 samples", |p| {
+        p.extension().is_some_and(|x| x == "csv")
+    })
 }

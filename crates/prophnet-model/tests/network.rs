@@ -198,6 +198,27 @@ fn padding_never_changes_outputs() {
         .any(|(a, b)| (a - b).abs() > 1e-3));
 }
 
+/// The parameters of `varmap` whose gradient is absent or zero.
+fn parameters_without_gradient(
+    varmap: &VarMap,
+    grads: &candle_core::backprop::GradStore,
+) -> Vec<String> {
+    let data = varmap.data().lock().unwrap();
+    data.iter()
+        .filter(|(_, var)| {
+            grads.get(var.as_tensor()).map_or(0.0, |g| {
+                g.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            }) == 0.0
+        })
+        .map(|(name, _)| name.clone())
+        .collect()
+}
+
 #[test]
 fn every_parameter_gets_a_gradient() {
     let (config, varmap, model) = tiny();
@@ -205,26 +226,8 @@ fn every_parameter_gets_a_gradient() {
     let out = model.forward_t(&batch, true).unwrap();
     let loss = prophnet_loss(&out, &batch, &config).unwrap();
     let grads = loss.total.backward().unwrap();
-    let data = varmap.data().lock().unwrap();
-    let mut missing = Vec::new();
-    for (name, var) in data.iter() {
-        let norm = grads
-            .get(var.as_tensor())
-            .map(|g| {
-                g.abs()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-            })
-            .unwrap_or(0.0);
-        if norm == 0.0 {
-            missing.push(name.clone());
-        }
-    }
+    let missing = parameters_without_gradient(&varmap, &grads);
     assert!(missing.is_empty(), "no gradient for {missing:?}");
-    drop(data);
     // Every proposal query row reaches a head: each row's gradient is non-zero,
     // at the paper's K = 12, M = 6, N = 3 with the default seed too.
     for config in [config, {
@@ -637,22 +640,12 @@ fn map_free_smooth_model_learns_and_is_polynomial() {
     let out = model.forward_t(&batch, true).unwrap();
     let loss = prophnet_loss(&out, &batch, &config).unwrap();
     let grads = loss.total.backward().unwrap();
-    let data = varmap.data().lock().unwrap();
-    assert!(!data
-        .keys()
+    let names: Vec<String> = varmap.data().lock().unwrap().keys().cloned().collect();
+    assert!(!names
+        .iter()
         .any(|k| k.contains("road") || k.contains("polyline")));
-    for (name, var) in data.iter() {
-        let g = grads.get(var.as_tensor()).map(|g| {
-            g.abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        });
-        assert!(g.unwrap_or(0.0) > 0.0, "no gradient for {name}");
-    }
-    drop(data);
+    let missing = parameters_without_gradient(&varmap, &grads);
+    assert!(missing.is_empty(), "no gradient for {missing:?}");
     let means = out.means.to_dtype(DType::F64).unwrap();
     let (a, n, m, h, _) = means.dims5().unwrap();
     let values = means.flatten_all().unwrap().to_vec1::<f64>().unwrap();
