@@ -483,26 +483,33 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     let mut optimizer = prophnet_train::optimizer::Adam::new(&varmap, 0.9, 0.999, 1e-8)?;
     let samples = random_samples(cfg, args.batch_size, args.neighbors, args.polylines, 11);
     let batch = Batch::collate(&samples, &cfg.features, device)?;
-    let mut step_ms = || -> Result<f64> {
+    // Median step and median stage times (ms): forward + loss, backward, Adam.
+    let mut step_ms = || -> Result<(f64, [f64; 3])> {
         prophnet_train::train_step(&model, &mut optimizer, &batch, 1e-4, 5.0)?;
         let mut times = Vec::new();
+        let mut stages: [Vec<f64>; 3] = Default::default();
         for _ in 0..args.runs.clamp(1, 10) {
             let start = Instant::now();
-            prophnet_train::train_step(&model, &mut optimizer, &batch, 1e-4, 5.0)?;
+            let stats = prophnet_train::train_step(&model, &mut optimizer, &batch, 1e-4, 5.0)?;
             times.push(start.elapsed().as_secs_f64());
+            stages[0].push(stats.times.forward);
+            stages[1].push(stats.times.backward);
+            stages[2].push(stats.times.optimizer);
         }
-        Ok(median(&mut times) * 1e3)
+        let stages_ms = stages.map(|mut values| median(&mut values) * 1e3);
+        Ok((median(&mut times) * 1e3, stages_ms))
     };
-    let fast = step_ms()?;
+    let (fast, [forward_ms, backward_ms, optimizer_ms]) = step_ms()?;
     // Training runs the composed ops either way (the fast kernels are for
     // inference); timed twice as a check that nothing changed there.
     let reference = if args.no_reference {
         None
     } else {
-        Some(with_reference_path(&mut step_ms)?)
+        Some(with_reference_path(&mut step_ms)?.0)
     };
     let per_s = |ms: f64| args.batch_size as f64 / (ms / 1e3);
     let value = serde_json::json!({"stage": "train", "batch_size": args.batch_size, "median_step_ms": fast, "samples_per_s": per_s(fast),
+        "forward_ms": forward_ms, "backward_ms": backward_ms, "optimizer_ms": optimizer_ms, "peak_rss_bytes": crate::memory::peak_rss_bytes(),
         "reference_median_step_ms": reference, "reference_samples_per_s": reference.map(per_s),
         "threads": threads, "device": device_name(device), "preset": args.preset, "neighbors": args.neighbors, "polylines": args.polylines});
     if args.json {
@@ -515,6 +522,10 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
             args.neighbors,
             args.polylines,
             per_s(fast)
+        );
+        println!(
+            "  stages (medians): forward + loss {forward_ms:.1} ms, backward {backward_ms:.1} ms, Adam {optimizer_ms:.1} ms; peak resident memory {}",
+            crate::memory::format_bytes(crate::memory::peak_rss_bytes())
         );
         if let Some(reference) = reference {
             println!(

@@ -14,5 +14,5 @@ pub mod validate;
 pub use config::{LrSchedule, TrainConfig};
 pub use error::TrainError;
 pub use run::{train, RunSummary, TrainData};
-pub use step::{train_step, StepStats};
+pub use step::{train_step, StepStats, StepTimes};
 pub use validate::{evaluate_dataset, evaluate_samples, predictions_for_samples};

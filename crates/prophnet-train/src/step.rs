@@ -16,6 +16,19 @@ pub struct StepStats {
     pub endpoint: f32,
     pub grad_norm: f64,
     pub lr: f64,
+    /// Wall-clock seconds of the step's stages.
+    pub times: StepTimes,
+}
+
+/// Seconds per stage of one training step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepTimes {
+    /// Forward pass and loss.
+    pub forward: f64,
+    /// Backward pass (candle autograd) and the gradient norm.
+    pub backward: f64,
+    /// The Adam update.
+    pub optimizer: f64,
 }
 
 /// Runs one optimizer step on `batch`.
@@ -26,10 +39,13 @@ pub fn train_step(
     lr: f64,
     grad_clip: f64,
 ) -> Result<StepStats> {
+    let clock = std::time::Instant::now();
     let output = model.forward_t(batch, true)?;
     let loss = prophnet_loss(&output, batch, &model.config)?;
+    let forward = clock.elapsed().as_secs_f64();
     let grads = loss.total.backward()?;
     let grad_norm = optimizer.grad_norm(&grads)?;
+    let backward = clock.elapsed().as_secs_f64() - forward;
     let scale = if grad_clip > 0.0 && grad_norm > grad_clip {
         grad_clip / grad_norm
     } else {
@@ -45,7 +61,13 @@ pub fn train_step(
             "the gradient norm became {grad_norm} (loss {total}); the weights were not updated"
         );
     }
+    let before_update = clock.elapsed().as_secs_f64();
     optimizer.step(&grads, lr, scale)?;
+    let times = StepTimes {
+        forward,
+        backward,
+        optimizer: clock.elapsed().as_secs_f64() - before_update,
+    };
     Ok(StepStats {
         loss: total,
         regression,
@@ -53,5 +75,6 @@ pub fn train_step(
         endpoint,
         grad_norm,
         lr,
+        times,
     })
 }
