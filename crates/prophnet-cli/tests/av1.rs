@@ -121,6 +121,13 @@ fn av1_train_predict_evaluate_with_baselines() {
         scores[1]
     );
 
+    // Without --checkpoint, AV1 input gets the shipped AV1 model.
+    let (_, stderr) = ok(&["predict", val.to_str().unwrap(), "--quiet"]);
+    assert!(
+        stderr.contains("fixtures/model-av1") && stderr.contains("real Argoverse 1"),
+        "{stderr}"
+    );
+
     // Wrong model for the data: refused, naming both datasets; no output file.
     let out = dir.path().join("wrong.parquet");
     let synth_av2 = dir.path().join("av2");
