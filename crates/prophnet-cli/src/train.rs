@@ -62,6 +62,9 @@ pub struct TrainArgs {
     val_scenes: Option<usize>,
     #[arg(long)]
     seed: Option<u64>,
+    /// Start a new run from the weights of this model folder (fine-tuning).
+    #[arg(long)]
+    init_from: Option<PathBuf>,
     /// Learning-rate schedule: step (the paper's) or cosine.
     #[arg(long)]
     schedule: Option<String>,
@@ -157,6 +160,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
     }
     if let Some(v) = args.seed {
         train_config.seed = v;
+    }
+    if let Some(dir) = &args.init_from {
+        train_config.init_from = Some(crate::models::resolve_checkpoint(dir)?);
     }
     train_config.max_seconds = args.max_seconds.or(train_config.max_seconds);
     train_config.max_steps = args.max_steps.or(train_config.max_steps);

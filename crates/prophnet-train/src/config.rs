@@ -37,6 +37,10 @@ pub struct TrainConfig {
     pub static_target_keep: f64,
     /// Seed of shuffling and augmentation.
     pub seed: u64,
+    /// Fine-tuning: a new run starts from the weights of this model folder (its
+    /// architecture must match; the feature config may differ, e.g. the targets).
+    /// Ignored when a run resumes.
+    pub init_from: Option<std::path::PathBuf>,
     /// Stop after this many optimizer steps in total (None = all epochs).
     pub max_steps: Option<usize>,
     /// Stop (with a checkpoint) once training has run this long, in seconds.
@@ -68,6 +72,7 @@ impl Default for TrainConfig {
             mirror_prob: 0.0,
             static_target_keep: 1.0,
             seed: 0,
+            init_from: None,
             max_steps: None,
             max_seconds: None,
             checkpoint_every: 200,

@@ -216,6 +216,14 @@ pub fn train(
     } else {
         let _ = std::fs::remove_file(run_dir.join(TRAIN_LOG));
         let _ = std::fs::remove_file(run_dir.join(VAL_LOG));
+        if let Some(init) = &train_config.init_from {
+            let subsets = load_into_varmap(init, model_config, &varmap, device)?;
+            if subsets != model.hydra_subsets() {
+                let vb =
+                    candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
+                model = ProphNet::new(model_config, Some(subsets), vb)?;
+            }
+        }
     }
     let json = serde_json::to_string_pretty(train_config).expect("config serializes");
     write_atomic(&run_dir.join(TRAIN_CONFIG_FILE), json.as_bytes())?;
