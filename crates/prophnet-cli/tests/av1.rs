@@ -77,6 +77,39 @@ fn av1_train_predict_evaluate_with_baselines() {
         "{names:?}"
     );
 
+    // Fine-tuning starts from the run's weights; another architecture is refused.
+    let ft = dir.path().join("ft");
+    let data_arg = data.to_str().unwrap();
+    ok(&[
+        "train",
+        "--data",
+        data_arg,
+        "--out",
+        ft.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--init-from",
+        run_dir.to_str().unwrap(),
+        "--max-steps",
+        "1",
+        "--batch-size",
+        "8",
+    ]);
+    let err = fails(&[
+        "train",
+        "--data",
+        data_arg,
+        "--out",
+        dir.path().join("ft2").to_str().unwrap(),
+        "--preset",
+        "small",
+        "--init-from",
+        run_dir.to_str().unwrap(),
+        "--max-steps",
+        "1",
+    ]);
+    assert!(err.contains("model.safetensors"), "{err}");
+
     let mut scores = Vec::new();
     for (model, extra) in [
         ("prophnet", vec!["--checkpoint", run_dir.to_str().unwrap()]),
