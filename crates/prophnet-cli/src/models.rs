@@ -12,14 +12,22 @@ use prophnet_model::baselines::{constant_velocity, lane_following, NearestNeighb
 use prophnet_model::checkpoint::{config_from_json, load_model, model_from_bytes};
 use prophnet_model::{AgentPrediction, ProphNet};
 
+/// The embedded default models (config JSON, weights), when their folders existed at
+/// build time.
 #[cfg(default_model)]
-const DEFAULT_CONFIG: &str = include_str!("../../../fixtures/model/config.json");
-#[cfg(default_model)]
-const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../../../fixtures/model/model.safetensors");
+const DEFAULT_AV2: Option<(&str, &[u8])> = Some((
+    include_str!("../../../fixtures/model/config.json"),
+    include_bytes!("../../../fixtures/model/model.safetensors"),
+));
+#[cfg(not(default_model))]
+const DEFAULT_AV2: Option<(&str, &[u8])> = None;
 #[cfg(default_model_av1)]
-const DEFAULT_AV1_CONFIG: &str = include_str!("../../../fixtures/model-av1/config.json");
-#[cfg(default_model_av1)]
-const DEFAULT_AV1_WEIGHTS: &[u8] = include_bytes!("../../../fixtures/model-av1/model.safetensors");
+const DEFAULT_AV1: Option<(&str, &[u8])> = Some((
+    include_str!("../../../fixtures/model-av1/config.json"),
+    include_bytes!("../../../fixtures/model-av1/model.safetensors"),
+));
+#[cfg(not(default_model_av1))]
+const DEFAULT_AV1: Option<(&str, &[u8])> = None;
 
 /// What the embedded default models were trained on (shown by `predict`).
 pub const DEFAULT_AV2_ORIGIN: &str = "the default AV2 model shipped in fixtures/model (small preset, trained on synthetic AV2-format scenes by `cargo xtask train`)";
@@ -45,46 +53,31 @@ pub enum Forecaster {
     },
 }
 
-/// The default AV2 model embedded at build time.
-pub fn default_model(device: &Device) -> Result<ProphNet> {
-    #[cfg(default_model)]
-    {
-        let origin = Path::new("<embedded fixtures/model>");
-        let config = config_from_json(DEFAULT_CONFIG, origin)?;
-        Ok(model_from_bytes(&config, DEFAULT_WEIGHTS, device, origin)?)
-    }
-    #[cfg(not(default_model))]
-    {
-        let _ = (device, config_from_json, model_from_bytes);
-        bail!("this build has no default model (fixtures/model/ was missing at build time); pass --checkpoint RUN_DIR")
-    }
-}
-
-/// The default AV1 model embedded at build time.
-pub fn default_av1_model(device: &Device) -> Result<ProphNet> {
-    #[cfg(default_model_av1)]
-    {
-        let origin = Path::new("<embedded fixtures/model-av1>");
-        let config = config_from_json(DEFAULT_AV1_CONFIG, origin)?;
-        Ok(model_from_bytes(
-            &config,
-            DEFAULT_AV1_WEIGHTS,
-            device,
-            origin,
-        )?)
-    }
-    #[cfg(not(default_model_av1))]
-    {
-        let _ = (device, config_from_json, model_from_bytes);
-        bail!("this build has no default AV1 model (fixtures/model-av1/ was missing at build time); pass --checkpoint RUN_DIR")
-    }
+/// An embedded default model; `folder` names it in errors.
+fn embedded_model(
+    embedded: Option<(&str, &[u8])>,
+    folder: &str,
+    device: &Device,
+) -> Result<ProphNet> {
+    let Some((config, weights)) = embedded else {
+        bail!("this build has no default model for this dataset ({folder}/ was missing at build time); pass --checkpoint RUN_DIR")
+    };
+    let origin = PathBuf::from(format!("<embedded {folder}>"));
+    let config = config_from_json(config, &origin)?;
+    Ok(model_from_bytes(&config, weights, device, &origin)?)
 }
 
 /// The default model for `dataset` and where it came from.
 pub fn default_model_for(dataset: Dataset, device: &Device) -> Result<(ProphNet, &'static str)> {
     match dataset {
-        Dataset::Av2 => Ok((default_model(device)?, DEFAULT_AV2_ORIGIN)),
-        Dataset::Av1 => Ok((default_av1_model(device)?, DEFAULT_AV1_ORIGIN)),
+        Dataset::Av2 => Ok((
+            embedded_model(DEFAULT_AV2, "fixtures/model", device)?,
+            DEFAULT_AV2_ORIGIN,
+        )),
+        Dataset::Av1 => Ok((
+            embedded_model(DEFAULT_AV1, "fixtures/model-av1", device)?,
+            DEFAULT_AV1_ORIGIN,
+        )),
     }
 }
 
@@ -134,7 +127,8 @@ pub fn nearest_neighbor_index(
 impl Forecaster {
     /// `kind`: prophnet | constant-velocity | lane-following | nearest-neighbor, for
     /// data of `dataset`. Without a checkpoint ProphNet is the dataset's default
-    /// model; a checkpoint made for another dataset (or another T/H) is refused.
+    /// model; a checkpoint made for another dataset is refused (a T or H the data
+    /// cannot hold is refused per scene by featurization).
     /// `train_data` is the training split the nearest-neighbour baseline looks up.
     pub fn open(
         kind: &str,

@@ -12,7 +12,6 @@ use prophnet_data::{
     TargetSelection,
 };
 use prophnet_metrics::columnar::{read_parquet, write_parquet, SubmissionWriter};
-use prophnet_metrics::submission::{AV1_HORIZON, AV2_HORIZON};
 use prophnet_metrics::{
     joint_metrics, JointAccumulator, MetricsAccumulator, ScenarioPrediction, Submission,
     TrackPrediction,
@@ -598,10 +597,8 @@ fn future_of(
 
 /// The benchmark horizon of the scenes' dataset (AV2 60, AV1 30).
 fn horizon_of(scenes: &[SceneFiles]) -> usize {
-    match scenes.first().map_or(Dataset::Av2, SceneFiles::dataset) {
-        Dataset::Av2 => AV2_HORIZON,
-        Dataset::Av1 => AV1_HORIZON,
-    }
+    let dataset = scenes.first().map_or(Dataset::Av2, SceneFiles::dataset);
+    dataset.history_and_horizon().1
 }
 
 pub fn evaluate(args: EvaluateArgs) -> Result<()> {
