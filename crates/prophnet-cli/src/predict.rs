@@ -8,7 +8,7 @@ use clap::Args;
 use prophnet_data::dataset::featurize_files;
 use prophnet_data::skip::{skip_list_beside, OnBadScene, SkipLog};
 use prophnet_data::{
-    discover_scenes, AgentSample, ArgoverseMap, Dataset, ObjectCategory, Scenario, SceneFiles,
+    dataset_of, discover_scenes, AgentSample, ArgoverseMap, ObjectCategory, Scenario, SceneFiles,
     TargetSelection,
 };
 use prophnet_metrics::columnar::{read_parquet, write_parquet, SubmissionWriter};
@@ -200,7 +200,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         }
     }
     let device = device_from_name(&args.device)?;
-    let dataset = scenes.first().map_or(Dataset::Av2, SceneFiles::dataset);
+    let dataset = dataset_of(&scenes);
     let forecaster = Forecaster::open(
         &args.model,
         args.checkpoint.as_deref(),
@@ -597,8 +597,7 @@ fn future_of(
 
 /// The benchmark horizon of the scenes' dataset (AV2 60, AV1 30).
 fn horizon_of(scenes: &[SceneFiles]) -> usize {
-    let dataset = scenes.first().map_or(Dataset::Av2, SceneFiles::dataset);
-    dataset.history_and_horizon().1
+    dataset_of(scenes).history_and_horizon().1
 }
 
 pub fn evaluate(args: EvaluateArgs) -> Result<()> {

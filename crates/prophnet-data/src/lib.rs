@@ -37,6 +37,6 @@ pub use scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
 
 #[cfg(feature = "parquet")]
 pub use parquet_io::{
-    detect_dataset, discover_scenes, load_scenario_parquet, load_scene, scenario_files, Discovery,
-    SceneFiles,
+    dataset_of, detect_dataset, discover_scenes, load_scenario_parquet, load_scene, scenario_files,
+    Discovery, SceneFiles,
 };

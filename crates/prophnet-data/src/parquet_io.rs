@@ -227,14 +227,15 @@ pub fn load_scene(path: &Path) -> Result<(Scenario, ArgoverseMap)> {
     Ok((files.load_scenario()?, files.load_map()?))
 }
 
-/// The dataset of the scenes under `root` (the first scene found decides).
+/// The dataset of a list of scenes: the first one decides (AV2 when empty); a scene
+/// of the other dataset is refused when it is featurized.
+pub fn dataset_of(scenes: &[SceneFiles]) -> Dataset {
+    scenes.first().map_or(Dataset::Av2, SceneFiles::dataset)
+}
+
+/// The dataset of the scenes under `root` ([`dataset_of`] what it finds).
 pub fn detect_dataset(root: &Path) -> Result<Dataset> {
-    let found = discover_scenes(root)?;
-    Ok(found
-        .scenes
-        .first()
-        .map(SceneFiles::dataset)
-        .unwrap_or(Dataset::Av2))
+    Ok(dataset_of(&discover_scenes(root)?.scenes))
 }
 
 /// The columns of the dataset's own scenario files, in their order. The reader

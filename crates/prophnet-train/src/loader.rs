@@ -143,6 +143,7 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
                 .collect();
             // Samples of a chunk of scenes are shuffled together (seeded): a batch
             // then mixes many scenes instead of a few scenes' neighbouring agents.
+            // Seeded by the batch index at the chunk's start: the same on a resume.
             let chunk_index = batch_index as u64;
             let mut rng = StdRng::seed_from_u64(
                 plan.seed
