@@ -9,9 +9,11 @@ fn main() {
         ("model", "default_model"),
         ("model-av1", "default_model_av1"),
     ] {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../fixtures")
-            .join(folder);
+        // Read when the script runs, not baked in when it is compiled: a target folder
+        // shared by two clones (`.ci/run` caches one) reuses the compiled script.
+        let manifest_dir =
+            std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR");
+        let dir = Path::new(&manifest_dir).join("../../fixtures").join(folder);
         println!("cargo::rustc-check-cfg=cfg({cfg})");
         println!("cargo::rerun-if-changed={}", dir.display());
         println!(

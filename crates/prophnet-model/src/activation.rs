@@ -7,13 +7,13 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-const SQRT_2_OVER_PI: f32 = 0.797_884_6;
-const COEFF: f32 = 0.044_715;
+pub(crate) const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+pub(crate) const COEFF: f32 = 0.044_715;
 
 /// tanh as a [13/6] rational function of the input clamped to ±7.905 (beyond that
 /// tanh is 1 in f32); absolute error below 4e-7. Branch-free, so it vectorises.
 #[inline(always)]
-fn tanh_rational(x: f32) -> f32 {
+pub(crate) fn tanh_rational(x: f32) -> f32 {
     const ALPHA: [f32; 7] = [
         4.893_524_6e-3,
         6.372_619_3e-4,
@@ -71,7 +71,10 @@ impl CustomOp1 for ParallelGelu {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        // d/dx ½x(1 + tanh(u)), u = √(2/π)(x + 0.044715x³).
+        if crate::cpu::training::applies(arg) {
+            return crate::cpu::training::gelu_backward(arg, grad_res).map(Some);
+        }
+        // Reference: d/dx ½x(1 + tanh(u)), u = √(2/π)(x + 0.044715x³).
         let x2 = arg.sqr()?;
         let u = ((arg + (arg * &x2)? * f64::from(COEFF))? * f64::from(SQRT_2_OVER_PI))?;
         let t = u.tanh()?;

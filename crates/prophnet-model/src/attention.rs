@@ -83,6 +83,19 @@ impl MultiHeadAttention {
         let k = self.split_heads(&self.key.forward(keys)?)?;
         let v = self.split_heads(&self.value.forward(keys)?)?;
         let mut scores = q.matmul(&k.t()?)?;
+        if train && crate::cpu::training::applies(&scores) {
+            let all_valid;
+            let key_mask = match key_mask {
+                Some(mask) => mask,
+                None => {
+                    all_valid = Tensor::ones((1, scores.dim(3)?), DType::F32, scores.device())?;
+                    &all_valid
+                }
+            };
+            let weights = crate::cpu::training::masked_softmax(&scores, key_mask)?;
+            let context = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, s_q, d))?;
+            return self.output.forward(&context);
+        }
         if let Some(mask) = key_mask {
             scores = mask_scores(&scores, mask)?;
         }

@@ -60,9 +60,14 @@ impl Module for Dense {
         let dims = x.dims().to_vec();
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        let out = self
-            .inner
-            .forward(&x.contiguous()?.reshape((rows, in_dim))?)?;
+        let flat = x.contiguous()?.reshape((rows, in_dim))?;
+        let out = match self.inner.bias() {
+            // The bias add as one op whose backward sums columns in one pass.
+            Some(bias) if crate::cpu::training::applies(x) => {
+                crate::cpu::training::bias_add(&flat.matmul(&self.inner.weight().t()?)?, bias)?
+            }
+            _ => self.inner.forward(&flat)?,
+        };
         let mut shape = dims;
         let last = shape.len() - 1;
         shape[last] = out.dim(1)?;

@@ -181,7 +181,11 @@ impl SequenceEncoder {
         if let Some(blocks) = self.fused_blocks(x, train) {
             return self.forward_fused(blocks, x, mask, EncoderOutput::MaxPool);
         }
-        masked_max_pool(&self.forward(x, mask, train)?, mask)
+        let h = self.forward(x, mask, train)?;
+        if crate::cpu::training::applies(&h) {
+            return crate::cpu::training::masked_max_pool(&h, mask);
+        }
+        masked_max_pool(&h, mask)
     }
 
     /// `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D).

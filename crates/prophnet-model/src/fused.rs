@@ -45,6 +45,10 @@ pub struct Kernels {
     pub fold_input: bool,
     /// The fused attention core ([`crate::fused_attention`]); off: composed ops.
     pub attention: bool,
+    /// Ops with fused backward passes ([`crate::cpu::training`]: LayerNorm in
+    /// training, GELU′, the dense layers' bias add, the masked attention softmax);
+    /// off: candle's composed ops and their autograd.
+    pub training: bool,
 }
 
 impl Kernels {
@@ -52,12 +56,14 @@ impl Kernels {
         encoders: true,
         fold_input: true,
         attention: true,
+        training: true,
     };
     /// The reference path: candle's composed ops and matmul only.
     pub const NONE: Self = Self {
         encoders: false,
         fold_input: false,
         attention: false,
+        training: false,
     };
 }
 

@@ -44,11 +44,30 @@ impl SpatialGatingUnit {
         })
     }
 
+    /// A unit from its parameters (tests).
+    #[cfg(test)]
+    pub(crate) fn from_parts(
+        norm: LayerNorm,
+        spatial_weight: Tensor,
+        spatial_bias: Tensor,
+    ) -> Self {
+        let ffn = norm.weight.dims1().unwrap_or(0);
+        Self {
+            norm,
+            spatial_weight,
+            spatial_bias,
+            ffn,
+        }
+    }
+
     /// `z`: (N, S, 2·D_ffn), `mask`: (N, S) with 1 for valid steps → (N, S, D_ffn).
     pub fn forward(&self, z: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (n, s, width) = z.dims3()?;
         if width != 2 * self.ffn {
             candle_core::bail!("spatial gating expects width {}, got {width}", 2 * self.ffn);
+        }
+        if crate::cpu::training::applies(z) {
+            return self.fused_training(z, mask, None);
         }
         let u = z.narrow(D::Minus1, 0, self.ffn)?;
         let v = self
@@ -68,11 +87,28 @@ impl SpatialGatingUnit {
 }
 
 impl SpatialGatingUnit {
+    /// The unit as one op with a fused backward ([`crate::cpu::training::spatial_gate`]).
+    fn fused_training(&self, z: &Tensor, mask: &Tensor, at: Option<usize>) -> Result<Tensor> {
+        crate::cpu::training::spatial_gate(
+            z,
+            mask,
+            &self.spatial_weight,
+            &self.spatial_bias,
+            &self.norm.weight,
+            &self.norm.bias,
+            self.norm.eps,
+            at,
+        )
+    }
+
     /// Like [`SpatialGatingUnit::forward`] but only for sequence position `at`:
     /// `z`: (N, S, 2·D_ffn) → (N, D_ffn). One row of the spatial weight instead of
     /// the whole S × S mixing.
     pub fn forward_at(&self, z: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
         let (n, s, _width) = z.dims3()?;
+        if crate::cpu::training::applies(z) {
+            return self.fused_training(z, mask, Some(at));
+        }
         let u = z
             .narrow(1, at, 1)?
             .narrow(D::Minus1, 0, self.ffn)?

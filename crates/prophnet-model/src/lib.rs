@@ -17,7 +17,9 @@
 //! - [`fused`]: the one-block gMLP encoders with the input projection folded in,
 //!   and [`fused::with_kernels`] / [`fused::with_reference_path`] to switch the
 //!   fast kernels off for a scope;
-//! - [`fused_attention`]: the attention core (scores, softmax, weighted values).
+//! - [`fused_attention`]: the attention core (scores, softmax, weighted values);
+//! - [`cpu::training`]: training kernels (LayerNorm, GELU′, bias add, masked
+//!   softmax) as custom ops with fused backward passes.
 
 pub mod activation;
 pub mod aip;
@@ -27,6 +29,7 @@ pub mod baselines;
 pub mod checkpoint;
 pub mod compare;
 pub mod config;
+pub mod cpu;
 pub mod dense;
 pub mod device;
 pub mod encoder;

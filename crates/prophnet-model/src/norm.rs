@@ -32,6 +32,9 @@ impl LayerNorm {
             let x = x.contiguous()?;
             return candle_nn::ops::layer_norm(&x, &self.weight, &self.bias, self.eps as f32);
         }
+        if crate::cpu::training::applies(x) {
+            return crate::cpu::training::layer_norm(x, &self.weight, &self.bias, self.eps);
+        }
         self.forward(x)
     }
 }

@@ -448,6 +448,73 @@ fn fast_kernels_match_the_reference_on_the_whole_network() {
     assert_outputs_close("fast vs reference", &fast, &reference);
 }
 
+/// Training at the paper's width class (D = 64, small preset, random weights): the
+/// loss and every parameter's gradient of the fast training path (the fused ops of
+/// `prophnet_model::cpu::training` and their backward kernels) equal the reference
+/// path's (candle's composed ops and autograd).
+#[test]
+fn fast_training_path_gives_the_reference_loss_and_gradients() {
+    use prophnet_model::fused::{fast_kernel_calls, fast_kernels_available, with_reference_path};
+    if !fast_kernels_available() {
+        eprintln!("SKIPPED fast_training_path_gives_the_reference_loss_and_gradients: no FMA on this CPU, the training kernels never run");
+        return;
+    }
+    let mut config = ModelConfig::small();
+    config.dropout = 0.0;
+    assert!(config.d_model >= 64);
+    let varmap = VarMap::new();
+    let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+    randomize(&varmap);
+    let batch = Batch::collate(&samples(&config, 3), &config.features, &Device::Cpu).unwrap();
+    let step = || {
+        let out = model.forward_t(&batch, true).unwrap();
+        let loss = prophnet_loss(&out, &batch, &config).unwrap().total;
+        let grads = loss.backward().unwrap();
+        (loss.to_scalar::<f32>().unwrap(), grads)
+    };
+    let (reference_loss, reference) = with_reference_path(step);
+    let before = fast_kernel_calls();
+    let (fast_loss, fast) = step();
+    // Forward and backward kernels of LayerNorm, GELU, bias add, softmax, gating, pool.
+    assert!(
+        fast_kernel_calls() >= before + 50,
+        "the training kernels did not run"
+    );
+    let relative = (fast_loss - reference_loss).abs() / reference_loss.abs().max(1.0);
+    assert!(
+        relative < 1e-4,
+        "loss {fast_loss} vs reference {reference_loss}"
+    );
+    let data = varmap.data().lock().unwrap();
+    assert!(data.len() > 50);
+    let scale_of = |t: &Tensor| {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let largest = data
+        .values()
+        .map(|var| scale_of(reference.get(var.as_tensor()).unwrap()))
+        .fold(0f32, f32::max);
+    for (name, var) in data.iter() {
+        let expected = reference.get(var.as_tensor()).expect(name);
+        let got = fast.get(var.as_tensor()).expect(name);
+        let scale = scale_of(expected);
+        let diff = prophnet_model::compare::max_abs_diff(got, expected).unwrap();
+        // 1e-4 of the parameter's own gradient, plus an f32 rounding floor of 1e-6 of
+        // the largest gradient: the attention key biases have a true gradient of 0
+        // (softmax ignores a shift shared by all keys), so both paths give only noise.
+        let tolerance = 1e-4 * scale + 1e-6 * largest;
+        assert!(
+            diff <= tolerance,
+            "{name}: gradients differ by {diff} (scale {scale}, tolerance {tolerance})"
+        );
+    }
+}
+
 /// Property at D = 64 with random weights: padding the batch with more masked
 /// neighbours and polylines (a batch mate that has more of them) never changes an
 /// agent's outputs, on the fast path and on the reference path.

@@ -1,0 +1,1284 @@
+//! Fused CPU training kernels: candle custom ops whose backward pass is one fused
+//! kernel as well, for the element-wise chains that dominate a training step.
+//!
+//! candle's autograd runs one graph node per primitive op; each node's backward
+//! allocates a zero gradient, adds into it, and a broadcast (a bias, a LayerNorm
+//! weight) reduces its gradient with a strided scalar loop. A composed LayerNorm is
+//! nine nodes, GELU's analytic derivative eleven. Here each is one node:
+//!
+//! - [`layer_norm`]: (x, γ, β) → LN(x); backward: dx, dγ, dβ in one pass over the rows
+//!   (per-task partial sums of dγ/dβ, added at the end);
+//! - [`gelu_backward`]: grad ⊙ GELU′(x) (the derivative of [`crate::activation::gelu`]);
+//! - [`bias_add`]: y + b over rows; backward: grad itself and its column sums;
+//! - [`masked_softmax`]: the attention softmax over valid keys (padded keys get weight
+//!   0, a row without valid keys uniform weights, as the reference); backward:
+//!   y ⊙ (g − Σ y·g) on valid keys, 0 elsewhere.
+//!
+//! Rows are split over rayon tasks and compiled for the CPU's widest SIMD through
+//! `pulp`. The composed candle ops stay the reference (`Kernels::NONE`); the tests
+//! compare values and finite-difference gradients against them.
+
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+};
+use rayon::prelude::*;
+
+use crate::fused::{contiguous_f32, count_fast_kernel_call, lane_sum_by, with_simd};
+
+/// Whether the training kernels apply to `x`: CPU, f32 and enabled on this thread
+/// ([`crate::fused::Kernels::training`]).
+pub fn applies(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == DType::F32 && crate::fused::enabled_kernels().training
+}
+
+/// Rows per rayon task: about 16k values, so that a task outweighs its scheduling.
+fn rows_per_task(width: usize) -> usize {
+    ((1 << 14) / width.max(1)).max(1)
+}
+
+/// Mean and 1/σ of one row (variance of the centred row, as the reference).
+#[inline(always)]
+fn row_moments(row: &[f32], eps: f32) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mean = lane_sum_by(row, |v| v) / n;
+    let variance = lane_sum_by(row, |v| (v - mean) * (v - mean)) / n;
+    (mean, 1.0 / (variance + eps).sqrt())
+}
+
+fn check_width(what: &str, layout: &Layout, width: usize) -> Result<usize> {
+    let dims = layout.dims();
+    let last = dims.last().copied().unwrap_or(0);
+    if last != width || width == 0 {
+        candle_core::bail!(
+            "{what}: last dimension {last} does not match the parameter width {width}"
+        );
+    }
+    Ok(layout.shape().elem_count() / width)
+}
+
+struct LayerNormOp {
+    eps: f32,
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "train-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let x = contiguous_f32(xs, xl, "layer norm")?;
+        let weight = contiguous_f32(ws, wl, "layer norm weight")?;
+        let bias = contiguous_f32(bs, bl, "layer norm bias")?;
+        let width = weight.len();
+        check_width("layer norm", xl, width)?;
+        if bias.len() != width {
+            candle_core::bail!("layer norm: bias of {} for width {width}", bias.len());
+        }
+        let eps = self.eps;
+        let mut out = vec![0f32; x.len()];
+        let chunk = rows_per_task(width) * width;
+        out.par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk))
+            .for_each(|(out, x)| {
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        for (out, x) in out.chunks_exact_mut(width).zip(x.chunks_exact(width)) {
+                            let (mean, inv_std) = row_moments(x, eps);
+                            for (((o, &v), &w), &b) in out.iter_mut().zip(x).zip(weight).zip(bias) {
+                                *o = ((v - mean) * inv_std).mul_add(w, b);
+                            }
+                        }
+                    },
+                )
+            });
+        Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        _bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let width = weight.dim(0)?;
+        let rows = x.elem_count() / width;
+        let packed = x.contiguous()?.apply_op3_no_bwd(
+            &weight.contiguous()?,
+            &grad.contiguous()?,
+            &LayerNormBackward { eps: self.eps },
+        )?;
+        let grad_x = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
+        let grad_weight = packed.get(rows)?;
+        let grad_bias = packed.get(rows + 1)?;
+        Ok((Some(grad_x), Some(grad_weight), Some(grad_bias)))
+    }
+}
+
+/// (x, γ, grad) → (rows + 2, width): dx row by row, then dγ, then dβ.
+struct LayerNormBackward {
+    eps: f32,
+}
+
+impl CustomOp3 for LayerNormBackward {
+    fn name(&self) -> &'static str {
+        "train-layer-norm-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let x = contiguous_f32(xs, xl, "layer norm backward")?;
+        let weight = contiguous_f32(ws, wl, "layer norm backward weight")?;
+        let grad = contiguous_f32(gs, gl, "layer norm backward gradient")?;
+        let width = weight.len();
+        let rows = check_width("layer norm backward", xl, width)?;
+        if grad.len() != x.len() {
+            candle_core::bail!(
+                "layer norm backward: gradient of {} values for {}",
+                grad.len(),
+                x.len()
+            );
+        }
+        let eps = self.eps;
+        let n = width as f32;
+        let mut out = vec![0f32; (rows + 2) * width];
+        let (grad_x, sums) = out.split_at_mut(rows * width);
+        let chunk = rows_per_task(width) * width;
+        let partials: Vec<Vec<f32>> = grad_x
+            .par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk))
+            .zip(grad.par_chunks(chunk))
+            .map(|((grad_x, x), grad)| {
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        // [dγ | dβ] of this task's rows, and g ⊙ γ of one row.
+                        let mut partial = vec![0f32; 2 * width];
+                        let mut scaled = vec![0f32; width];
+                        for ((grad_x, x), grad) in grad_x
+                            .chunks_exact_mut(width)
+                            .zip(x.chunks_exact(width))
+                            .zip(grad.chunks_exact(width))
+                        {
+                            let (mean, inv_std) = row_moments(x, eps);
+                            let (grad_weight, grad_bias) = partial.split_at_mut(width);
+                            for i in 0..width {
+                                let normed = (x[i] - mean) * inv_std;
+                                grad_weight[i] = grad[i].mul_add(normed, grad_weight[i]);
+                                grad_bias[i] += grad[i];
+                                scaled[i] = grad[i] * weight[i];
+                            }
+                            let mean_scaled = lane_sum_by(&scaled, |v| v) / n;
+                            let mut dot = 0f32;
+                            for i in 0..width {
+                                dot = scaled[i].mul_add((x[i] - mean) * inv_std, dot);
+                            }
+                            let mean_dot = dot / n;
+                            for i in 0..width {
+                                let normed = (x[i] - mean) * inv_std;
+                                grad_x[i] = inv_std * (scaled[i] - mean_scaled - normed * mean_dot);
+                            }
+                        }
+                        partial
+                    },
+                )
+            })
+            .collect();
+        for partial in partials {
+            for (sum, value) in sums.iter_mut().zip(partial) {
+                *sum += value;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((rows + 2, width))))
+    }
+}
+
+/// LayerNorm over the last dimension with one fused kernel forward and backward.
+/// `x`: (…, D), `weight`, `bias`: (D).
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        LayerNormOp { eps: eps as f32 },
+    )
+}
+
+/// GELU′(x) (tanh form): ½(1 + t) + ½x(1 − t²)·√(2/π)(1 + 3·0.044715·x²),
+/// t = tanh(√(2/π)(x + 0.044715x³)).
+#[inline(always)]
+fn gelu_derivative(x: f32) -> f32 {
+    use crate::activation::{tanh_rational, COEFF, SQRT_2_OVER_PI};
+    let x2 = x * x;
+    let t = tanh_rational(SQRT_2_OVER_PI * x * COEFF.mul_add(x2, 1.0));
+    let du = SQRT_2_OVER_PI * (3.0 * COEFF).mul_add(x2, 1.0);
+    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du
+}
+
+struct GeluBackward;
+
+impl CustomOp2 for GeluBackward {
+    fn name(&self) -> &'static str {
+        "train-gelu-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let x = contiguous_f32(xs, xl, "gelu backward")?;
+        let grad = contiguous_f32(gs, gl, "gelu backward gradient")?;
+        if x.len() != grad.len() {
+            candle_core::bail!(
+                "gelu backward: gradient of {} values for {}",
+                grad.len(),
+                x.len()
+            );
+        }
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(1 << 14)
+            .zip(x.par_chunks(1 << 14))
+            .zip(grad.par_chunks(1 << 14))
+            .for_each(|((out, x), grad)| {
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        for ((o, &v), &g) in out.iter_mut().zip(x).zip(grad) {
+                            *o = g * gelu_derivative(v);
+                        }
+                    },
+                )
+            });
+        Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+}
+
+/// grad ⊙ GELU′(x) in one pass (the backward of [`crate::activation::gelu`]).
+pub fn gelu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op2_no_bwd(&grad.contiguous()?, &GeluBackward)
+}
+
+struct BiasAdd;
+
+impl CustomOp2 for BiasAdd {
+    fn name(&self) -> &'static str {
+        "train-bias-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ys: &CpuStorage,
+        yl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let y = contiguous_f32(ys, yl, "bias add")?;
+        let bias = contiguous_f32(bs, bl, "bias add bias")?;
+        let width = bias.len();
+        check_width("bias add", yl, width)?;
+        let mut out = y.to_vec();
+        let chunk = rows_per_task(width) * width;
+        out.par_chunks_mut(chunk).for_each(|out| {
+            with_simd(
+                #[inline(always)]
+                || {
+                    for row in out.chunks_exact_mut(width) {
+                        for (o, &b) in row.iter_mut().zip(bias) {
+                            *o += b;
+                        }
+                    }
+                },
+            )
+        });
+        Ok((CpuStorage::F32(out), yl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _y: &Tensor,
+        _bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad_bias = grad.contiguous()?.apply_op1_no_bwd(&ColumnSums)?;
+        Ok((Some(grad.clone()), Some(grad_bias)))
+    }
+}
+
+/// (…, W) → (W): the sum over all leading dimensions.
+struct ColumnSums;
+
+impl CustomOp1 for ColumnSums {
+    fn name(&self) -> &'static str {
+        "train-column-sums"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let values = contiguous_f32(storage, layout, "column sums")?;
+        let width = layout.dims().last().copied().unwrap_or(0);
+        if width == 0 {
+            candle_core::bail!("column sums of an empty tensor");
+        }
+        let chunk = rows_per_task(width) * width;
+        let partials: Vec<Vec<f32>> = values
+            .par_chunks(chunk)
+            .map(|rows| {
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        let mut sums = vec![0f32; width];
+                        for row in rows.chunks_exact(width) {
+                            for (s, &v) in sums.iter_mut().zip(row) {
+                                *s += v;
+                            }
+                        }
+                        sums
+                    },
+                )
+            })
+            .collect();
+        let mut sums = vec![0f32; width];
+        for partial in partials {
+            for (s, v) in sums.iter_mut().zip(partial) {
+                *s += v;
+            }
+        }
+        Ok((CpuStorage::F32(sums), Shape::from(width)))
+    }
+}
+
+/// `y`: (…, W) + `bias`: (W), broadcast over the leading dimensions; its backward
+/// sums the gradient's columns in one pass instead of candle's strided reduction.
+pub fn bias_add(y: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    y.contiguous()?.apply_op2(&bias.contiguous()?, BiasAdd)
+}
+
+/// Which mask row governs score row `row` when `rows` score rows share `mask_rows`.
+fn mask_layout(scores: &Layout, mask: &Layout) -> Result<(usize, usize, usize)> {
+    let keys = scores.dims().last().copied().unwrap_or(0);
+    let mask_dims = mask.dims();
+    if mask_dims.len() != 2 || mask_dims[1] != keys || keys == 0 {
+        candle_core::bail!(
+            "masked softmax: mask {mask_dims:?} does not match scores {:?}",
+            scores.dims()
+        );
+    }
+    let rows = scores.shape().elem_count() / keys;
+    let mask_rows = mask_dims[0];
+    if mask_rows == 0 || !rows.is_multiple_of(mask_rows) {
+        candle_core::bail!("masked softmax: {rows} score rows cannot share {mask_rows} mask rows");
+    }
+    Ok((keys, rows, rows / mask_rows))
+}
+
+struct MaskedSoftmax;
+
+impl CustomOp2 for MaskedSoftmax {
+    fn name(&self) -> &'static str {
+        "train-masked-softmax"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ss: &CpuStorage,
+        sl: &Layout,
+        ms: &CpuStorage,
+        ml: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let scores = contiguous_f32(ss, sl, "masked softmax")?;
+        let mask = contiguous_f32(ms, ml, "masked softmax mask")?;
+        let (keys, _rows, rows_per_mask) = mask_layout(sl, ml)?;
+        let mut out = vec![0f32; scores.len()];
+        let chunk = rows_per_mask * keys;
+        out.par_chunks_mut(chunk)
+            .zip(scores.par_chunks(chunk))
+            .zip(mask.par_chunks(keys))
+            .for_each(|((out, scores), mask)| {
+                let valid = |j: usize| crate::fused_attention::key_is_valid(mask[j]);
+                let any_valid = (0..keys).any(valid);
+                for (out, scores) in out.chunks_exact_mut(keys).zip(scores.chunks_exact(keys)) {
+                    if !any_valid {
+                        out.fill(1.0 / keys as f32);
+                        continue;
+                    }
+                    let max = (0..keys)
+                        .filter(|&j| valid(j))
+                        .map(|j| scores[j])
+                        .fold(f32::NEG_INFINITY, f32::max);
+                    let mut total = 0f32;
+                    for j in 0..keys {
+                        let e = if valid(j) {
+                            (scores[j] - max).exp()
+                        } else {
+                            0.0
+                        };
+                        out[j] = e;
+                        total += e;
+                    }
+                    let inv = 1.0 / total;
+                    for o in out.iter_mut() {
+                        *o *= inv;
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), sl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _scores: &Tensor,
+        mask: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad_scores = res.contiguous()?.apply_op3_no_bwd(
+            &grad.contiguous()?,
+            &mask.contiguous()?,
+            &MaskedSoftmaxBackward,
+        )?;
+        Ok((Some(grad_scores), None))
+    }
+}
+
+/// (weights y, grad g, mask) → y ⊙ (g − Σ y·g) over valid keys; 0 for padded keys
+/// and for rows without valid keys (their scores were replaced by a constant).
+struct MaskedSoftmaxBackward;
+
+impl CustomOp3 for MaskedSoftmaxBackward {
+    fn name(&self) -> &'static str {
+        "train-masked-softmax-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ys: &CpuStorage,
+        yl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+        ms: &CpuStorage,
+        ml: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let weights = contiguous_f32(ys, yl, "masked softmax backward")?;
+        let grad = contiguous_f32(gs, gl, "masked softmax backward gradient")?;
+        let mask = contiguous_f32(ms, ml, "masked softmax backward mask")?;
+        let (keys, _rows, rows_per_mask) = mask_layout(yl, ml)?;
+        if grad.len() != weights.len() {
+            candle_core::bail!(
+                "masked softmax backward: gradient of {} values for {}",
+                grad.len(),
+                weights.len()
+            );
+        }
+        let mut out = vec![0f32; weights.len()];
+        let chunk = rows_per_mask * keys;
+        out.par_chunks_mut(chunk)
+            .zip(weights.par_chunks(chunk))
+            .zip(grad.par_chunks(chunk))
+            .zip(mask.par_chunks(keys))
+            .for_each(|(((out, weights), grad), mask)| {
+                let valid: Vec<bool> = mask
+                    .iter()
+                    .map(|&m| crate::fused_attention::key_is_valid(m))
+                    .collect();
+                if !valid.iter().any(|&v| v) {
+                    return;
+                }
+                for ((out, y), g) in out
+                    .chunks_exact_mut(keys)
+                    .zip(weights.chunks_exact(keys))
+                    .zip(grad.chunks_exact(keys))
+                {
+                    let dot: f32 = (0..keys).filter(|&j| valid[j]).map(|j| y[j] * g[j]).sum();
+                    for j in 0..keys {
+                        out[j] = if valid[j] { y[j] * (g[j] - dot) } else { 0.0 };
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), yl.shape().clone()))
+    }
+}
+
+/// Softmax over the last dimension of `scores` (…, S_k) restricted to valid keys
+/// (`key_mask` ≥ 0.5; (M, S_k), every block of rows/M consecutive score rows shares
+/// one mask row — (N, S_k) for (N, H, S_q, S_k) scores). Padded keys get weight 0;
+/// a row without valid keys gets uniform weights and no gradient, as
+/// [`crate::attention::mask_scores`] + softmax does.
+pub fn masked_softmax(scores: &Tensor, key_mask: &Tensor) -> Result<Tensor> {
+    scores
+        .contiguous()?
+        .apply_op2(&key_mask.to_dtype(DType::F32)?.contiguous()?, MaskedSoftmax)
+}
+
+/// The gMLP spatial gating unit in one op: `z` = [u | v] (N, S, 2F) →
+/// u ⊙ (W_masked · LN(v) + b) at every position (N, S, F) or at one (N, F).
+/// `params` is [W (S·S) | b (S) | γ (F) | β (F)] flattened, the mask (N, S) is a
+/// constant of the op (masked steps' columns of W are multiplied by the mask).
+struct SpatialGate {
+    mask: Vec<f32>,
+    sequence: usize,
+    ffn: usize,
+    at: Option<usize>,
+    eps: f32,
+}
+
+impl SpatialGate {
+    /// The output positions.
+    fn positions(&self) -> std::ops::Range<usize> {
+        match self.at {
+            Some(at) => at..at + 1,
+            None => 0..self.sequence,
+        }
+    }
+
+    fn check(&self, z: &Layout, params: usize) -> Result<usize> {
+        let (s, f) = (self.sequence, self.ffn);
+        let dims = z.dims();
+        if dims.len() != 3 || dims[1] != s || dims[2] != 2 * f || params != s * s + s + 2 * f {
+            candle_core::bail!(
+                "spatial gate: input {dims:?} and {params} parameters do not match S = {s}, D_ffn = {f}"
+            );
+        }
+        if self.mask.len() != dims[0] * s {
+            candle_core::bail!(
+                "spatial gate: mask of {} values for {dims:?}",
+                self.mask.len()
+            );
+        }
+        Ok(dims[0])
+    }
+
+    /// LN(v) of one sequence into `normed` (S × F), and each step's (mean, 1/σ).
+    #[inline(always)]
+    fn normalize(
+        &self,
+        z: &[f32],
+        gamma: &[f32],
+        beta: &[f32],
+        normed: &mut [f32],
+        moments: &mut [(f32, f32)],
+    ) {
+        let f = self.ffn;
+        for ((row, out), moment) in z
+            .chunks_exact(2 * f)
+            .zip(normed.chunks_exact_mut(f))
+            .zip(moments.iter_mut())
+        {
+            let v = &row[f..];
+            *moment = row_moments(v, self.eps);
+            let (mean, inv_std) = *moment;
+            for (((o, &x), &g), &b) in out.iter_mut().zip(v).zip(gamma).zip(beta) {
+                *o = ((x - mean) * inv_std).mul_add(g, b);
+            }
+        }
+    }
+
+    /// mixed_s = Σ_t W[s, t]·m_t·LN(v)_t + b_s for the output position `s`.
+    #[inline(always)]
+    fn mix(
+        &self,
+        weight: &[f32],
+        bias: &[f32],
+        mask: &[f32],
+        normed: &[f32],
+        s: usize,
+        mixed: &mut [f32],
+    ) {
+        let (len, f) = (self.sequence, self.ffn);
+        mixed.fill(bias[s]);
+        for t in 0..len {
+            let w = weight[s * len + t] * mask[t];
+            if w == 0.0 {
+                continue;
+            }
+            for (m, &v) in mixed.iter_mut().zip(&normed[t * f..(t + 1) * f]) {
+                *m = w.mul_add(v, *m);
+            }
+        }
+    }
+}
+
+impl CustomOp2 for SpatialGate {
+    fn name(&self) -> &'static str {
+        "train-spatial-gate"
+    }
+
+    fn cpu_fwd(
+        &self,
+        zs: &CpuStorage,
+        zl: &Layout,
+        ps: &CpuStorage,
+        pl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let z = contiguous_f32(zs, zl, "spatial gate")?;
+        let params = contiguous_f32(ps, pl, "spatial gate parameters")?;
+        let n = self.check(zl, params.len())?;
+        let (len, f) = (self.sequence, self.ffn);
+        let (weight, rest) = params.split_at(len * len);
+        let (bias, rest) = rest.split_at(len);
+        let (gamma, beta) = rest.split_at(f);
+        let outputs = self.positions().len();
+        let mut out = vec![0f32; n * outputs * f];
+        out.par_chunks_mut(outputs * f)
+            .zip(z.par_chunks(len * 2 * f))
+            .zip(self.mask.par_chunks(len))
+            .for_each_init(
+                || (vec![0f32; len * f], vec![(0f32, 0f32); len]),
+                |(normed, moments), ((out, z), mask)| {
+                    with_simd(
+                        #[inline(always)]
+                        || {
+                            self.normalize(z, gamma, beta, normed, moments);
+                            for (s, out) in self.positions().zip(out.chunks_exact_mut(f)) {
+                                self.mix(weight, bias, mask, normed, s, out);
+                                for (o, &u) in out.iter_mut().zip(&z[s * 2 * f..s * 2 * f + f]) {
+                                    *o *= u;
+                                }
+                            }
+                        },
+                    )
+                },
+            );
+        let shape = match self.at {
+            Some(_) => Shape::from((n, f)),
+            None => Shape::from((n, len, f)),
+        };
+        Ok((CpuStorage::F32(out), shape))
+    }
+
+    fn bwd(
+        &self,
+        z: &Tensor,
+        params: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let packed = z.contiguous()?.apply_op3_no_bwd(
+            &params.contiguous()?,
+            &grad.contiguous()?,
+            &SpatialGateBackward(self),
+        )?;
+        let values = z.elem_count();
+        let grad_z = packed.narrow(0, 0, values)?.reshape(z.shape())?;
+        let grad_params = packed.narrow(0, values, params.elem_count())?;
+        Ok((Some(grad_z), Some(grad_params)))
+    }
+}
+
+/// (z, params, grad) → [dz | dparams] flattened.
+struct SpatialGateBackward<'a>(&'a SpatialGate);
+
+impl CustomOp3 for SpatialGateBackward<'_> {
+    fn name(&self) -> &'static str {
+        "train-spatial-gate-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        zs: &CpuStorage,
+        zl: &Layout,
+        ps: &CpuStorage,
+        pl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let gate = self.0;
+        let z = contiguous_f32(zs, zl, "spatial gate backward")?;
+        let params = contiguous_f32(ps, pl, "spatial gate backward parameters")?;
+        let grad = contiguous_f32(gs, gl, "spatial gate backward gradient")?;
+        let n = gate.check(zl, params.len())?;
+        let (len, f) = (gate.sequence, gate.ffn);
+        let outputs = gate.positions().len();
+        if grad.len() != n * outputs * f {
+            candle_core::bail!("spatial gate backward: gradient of {} values", grad.len());
+        }
+        let (weight, rest) = params.split_at(len * len);
+        let (bias, rest) = rest.split_at(len);
+        let (gamma, beta) = rest.split_at(f);
+        let mut out = vec![0f32; z.len() + params.len()];
+        let (grad_z, grad_params) = out.split_at_mut(z.len());
+        // Sequences per task: enough work to outweigh a task's partial sums.
+        let per_task = (4096 / (len * f).max(1)).max(1);
+        let partials: Vec<Vec<f32>> = grad_z
+            .par_chunks_mut(per_task * len * 2 * f)
+            .zip(z.par_chunks(per_task * len * 2 * f))
+            .zip(grad.par_chunks(per_task * outputs * f))
+            .zip(gate.mask.par_chunks(per_task * len))
+            .map(|(((grad_z, z), grad), mask)| {
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        let mut partial = vec![0f32; params.len()];
+                        let mut normed = vec![0f32; len * f];
+                        let mut moments = vec![(0f32, 0f32); len];
+                        let mut mixed = vec![0f32; f];
+                        let mut grad_mixed = vec![0f32; f];
+                        let mut grad_normed = vec![0f32; len * f];
+                        let mut scaled = vec![0f32; f];
+                        for (((grad_z, z), grad), mask) in grad_z
+                            .chunks_exact_mut(len * 2 * f)
+                            .zip(z.chunks_exact(len * 2 * f))
+                            .zip(grad.chunks_exact(outputs * f))
+                            .zip(mask.chunks_exact(len))
+                        {
+                            gate.normalize(z, gamma, beta, &mut normed, &mut moments);
+                            grad_normed.fill(0.0);
+                            let (grad_weight, rest) = partial.split_at_mut(len * len);
+                            let (grad_bias, grad_norm) = rest.split_at_mut(len);
+                            for (s, grad) in gate.positions().zip(grad.chunks_exact(f)) {
+                                gate.mix(weight, bias, mask, &normed, s, &mut mixed);
+                                let u = &z[s * 2 * f..s * 2 * f + f];
+                                let grad_u = &mut grad_z[s * 2 * f..s * 2 * f + f];
+                                let mut bias_sum = 0f32;
+                                for i in 0..f {
+                                    grad_u[i] = grad[i] * mixed[i];
+                                    grad_mixed[i] = grad[i] * u[i];
+                                    bias_sum += grad_mixed[i];
+                                }
+                                grad_bias[s] += bias_sum;
+                                for t in 0..len {
+                                    if mask[t] == 0.0 {
+                                        continue;
+                                    }
+                                    let row = &normed[t * f..(t + 1) * f];
+                                    let dot = lane_sum_by_pair(&grad_mixed, row);
+                                    grad_weight[s * len + t] += mask[t] * dot;
+                                    let w = weight[s * len + t] * mask[t];
+                                    for (g, &d) in
+                                        grad_normed[t * f..(t + 1) * f].iter_mut().zip(&grad_mixed)
+                                    {
+                                        *g = w.mul_add(d, *g);
+                                    }
+                                }
+                            }
+                            // LayerNorm backward of each step's v half.
+                            let (grad_gamma, grad_beta) = grad_norm.split_at_mut(f);
+                            for t in 0..len {
+                                let (mean, inv_std) = moments[t];
+                                let v = &z[t * 2 * f + f..(t + 1) * 2 * f];
+                                let dn = &grad_normed[t * f..(t + 1) * f];
+                                let mut sum_scaled = 0f32;
+                                let mut dot = 0f32;
+                                for i in 0..f {
+                                    let x_hat = (v[i] - mean) * inv_std;
+                                    grad_gamma[i] = dn[i].mul_add(x_hat, grad_gamma[i]);
+                                    grad_beta[i] += dn[i];
+                                    scaled[i] = dn[i] * gamma[i];
+                                    sum_scaled += scaled[i];
+                                    dot = scaled[i].mul_add(x_hat, dot);
+                                }
+                                let (mean_scaled, mean_dot) =
+                                    (sum_scaled / f as f32, dot / f as f32);
+                                let grad_v = &mut grad_z[t * 2 * f + f..(t + 1) * 2 * f];
+                                for i in 0..f {
+                                    let x_hat = (v[i] - mean) * inv_std;
+                                    grad_v[i] =
+                                        inv_std * (scaled[i] - mean_scaled - x_hat * mean_dot);
+                                }
+                            }
+                        }
+                        partial
+                    },
+                )
+            })
+            .collect();
+        for partial in partials {
+            for (sum, value) in grad_params.iter_mut().zip(partial) {
+                *sum += value;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from(z.len() + params.len())))
+    }
+}
+
+/// Σ a_i·b_i in 16 lanes (vectorises).
+#[inline(always)]
+fn lane_sum_by_pair(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 16];
+    let mut chunks_a = a.chunks_exact(16);
+    let mut chunks_b = b.chunks_exact(16);
+    for (ca, cb) in (&mut chunks_a).zip(&mut chunks_b) {
+        for ((lane, &x), &y) in lanes.iter_mut().zip(ca).zip(cb) {
+            *lane = x.mul_add(y, *lane);
+        }
+    }
+    let tail: f32 = chunks_a
+        .remainder()
+        .iter()
+        .zip(chunks_b.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    lanes.iter().sum::<f32>() + tail
+}
+
+/// The whole spatial gating unit as one op with a fused backward: `z` (N, S, 2F)
+/// = [u | v], `mask` (N, S), `weight` (S, S), `bias` (S), `norm_weight`/`norm_bias`
+/// (F) → u ⊙ (W_masked·LN(v) + b): (N, S, F), or (N, F) at position `at` only.
+#[allow(clippy::too_many_arguments)]
+pub fn spatial_gate(
+    z: &Tensor,
+    mask: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    norm_weight: &Tensor,
+    norm_bias: &Tensor,
+    eps: f64,
+    at: Option<usize>,
+) -> Result<Tensor> {
+    let (n, s, width) = z.dims3()?;
+    let params = Tensor::cat(&[&weight.flatten_all()?, bias, norm_weight, norm_bias], 0)?;
+    let mask = mask.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    if mask.len() != n * s {
+        candle_core::bail!("spatial gate: mask of {} values for ({n}, {s})", mask.len());
+    }
+    if at.is_some_and(|at| at >= s) {
+        candle_core::bail!("spatial gate: position {at:?} outside S = {s}");
+    }
+    z.contiguous()?.apply_op2(
+        &params,
+        SpatialGate {
+            mask,
+            sequence: s,
+            ffn: width / 2,
+            at,
+            eps: eps as f32,
+        },
+    )
+}
+
+/// Max over the valid positions (mask ≥ 0.5) of (N, S, D) → (N, D); 0 for a
+/// sequence without one; NaN propagates. Backward: the gradient goes to each
+/// maximum's position only (the argmax, kept from the forward).
+struct MaskedMaxPool {
+    mask: Vec<f32>,
+    argmax: std::sync::Mutex<Vec<u32>>,
+}
+
+impl CustomOp1 for MaskedMaxPool {
+    fn name(&self) -> &'static str {
+        "train-masked-max-pool"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let h = contiguous_f32(storage, layout, "masked max pool")?;
+        let (n, s, d) = layout.shape().dims3()?;
+        if self.mask.len() != n * s {
+            candle_core::bail!(
+                "masked max pool: mask of {} values for ({n}, {s})",
+                self.mask.len()
+            );
+        }
+        let mut out = vec![0f32; n * d];
+        let mut argmax = vec![u32::MAX; n * d];
+        out.par_chunks_mut(d)
+            .zip(argmax.par_chunks_mut(d))
+            .zip(h.par_chunks(s * d))
+            .zip(self.mask.par_chunks(s))
+            .for_each(|(((out, argmax), h), mask)| {
+                for (t, row) in h.chunks_exact(d).enumerate() {
+                    if !crate::fused_attention::key_is_valid(mask[t]) {
+                        continue;
+                    }
+                    for ((o, a), &v) in out.iter_mut().zip(argmax.iter_mut()).zip(row) {
+                        // The first valid value, then any larger one or a NaN (kept).
+                        if *a == u32::MAX || (!o.is_nan() && (v.is_nan() || v > *o)) {
+                            *o = v;
+                            *a = t as u32;
+                        }
+                    }
+                }
+            });
+        *self
+            .argmax
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("max pool lock".into()))? = argmax;
+        Ok((CpuStorage::F32(out), Shape::from((n, d))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (n, s, d) = arg.dims3()?;
+        let argmax = self
+            .argmax
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("max pool lock".into()))?;
+        let grad = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let mut out = vec![0f32; n * s * d];
+        for (i, (&a, &g)) in argmax.iter().zip(&grad).enumerate() {
+            if a != u32::MAX {
+                let (row, col) = (i / d, i % d);
+                out[(row * s + a as usize) * d + col] = g;
+            }
+        }
+        Ok(Some(Tensor::from_vec(out, (n, s, d), arg.device())?))
+    }
+}
+
+/// [`crate::encoder::masked_max_pool`] as one op whose backward scatters the
+/// gradient to the argmax: `h` (N, S, D), `mask` (N, S) → (N, D).
+pub fn masked_max_pool(h: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let mask = mask.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    h.contiguous()?.apply_op1(MaskedMaxPool {
+        mask,
+        argmax: std::sync::Mutex::new(Vec::new()),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// Central finite differences of `loss(x)` along every coordinate of `x`
+    /// (f64 on the host, evaluated through `f32` tensors).
+    fn finite_difference(x: &[f32], shape: &[usize], loss: &dyn Fn(&Tensor) -> f64) -> Vec<f64> {
+        let h = 1e-2f32;
+        (0..x.len())
+            .map(|i| {
+                let mut plus = x.to_vec();
+                plus[i] += h;
+                let mut minus = x.to_vec();
+                minus[i] -= h;
+                let at = |v: Vec<f32>| loss(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap());
+                (at(plus) - at(minus)) / (2.0 * f64::from(h))
+            })
+            .collect()
+    }
+
+    fn weighted_sum(y: &Tensor, probe: &Tensor) -> f64 {
+        (y * probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    }
+
+    fn assert_close(what: &str, analytic: &[f32], numeric: &[f64], tolerance: f64) {
+        assert_eq!(analytic.len(), numeric.len(), "{what}: lengths");
+        for (i, (&a, &n)) in analytic.iter().zip(numeric).enumerate() {
+            let error = (f64::from(a) - n).abs();
+            assert!(
+                error <= tolerance * (1.0 + n.abs()),
+                "{what}[{i}]: analytic {a} vs finite difference {n}"
+            );
+        }
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    fn skip_without_fma(name: &str) -> bool {
+        if !crate::fused::fast_kernels_available() {
+            eprintln!("SKIPPED {name}: this CPU has no FMA, so the training kernels never run");
+            return true;
+        }
+        false
+    }
+
+    #[test]
+    fn layer_norm_matches_the_reference_and_finite_differences() {
+        if skip_without_fma("layer_norm_matches_the_reference_and_finite_differences") {
+            return;
+        }
+        let device = Device::Cpu;
+        let (rows, width) = (7, 12);
+        let x = Tensor::randn(0.5f32, 2.0, (rows, width), &device).unwrap();
+        let weight = Tensor::randn(1f32, 0.5, width, &device).unwrap();
+        let bias = Tensor::randn(0f32, 0.5, width, &device).unwrap();
+        let probe = Tensor::randn(0f32, 1.0, (rows, width), &device).unwrap();
+        let reference = crate::norm::LayerNorm {
+            weight: weight.clone(),
+            bias: bias.clone(),
+            eps: 1e-5,
+        };
+        let before = crate::fused::fast_kernel_calls();
+        let fused = layer_norm(&x, &weight, &bias, 1e-5).unwrap();
+        assert!(
+            crate::fused::fast_kernel_calls() > before,
+            "the kernel did not run"
+        );
+        let composed = candle_core::Module::forward(&reference, &x).unwrap();
+        assert!(crate::compare::max_abs_diff(&fused, &composed).unwrap() < 1e-5);
+
+        let (xv, wv, bv) = (
+            Var::from_tensor(&x).unwrap(),
+            Var::from_tensor(&weight).unwrap(),
+            Var::from_tensor(&bias).unwrap(),
+        );
+        let out = layer_norm(xv.as_tensor(), wv.as_tensor(), bv.as_tensor(), 1e-5).unwrap();
+        let grads = (out * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let loss_x =
+            |x: &Tensor| weighted_sum(&layer_norm(x, &weight, &bias, 1e-5).unwrap(), &probe);
+        let loss_w = |w: &Tensor| weighted_sum(&layer_norm(&x, w, &bias, 1e-5).unwrap(), &probe);
+        let loss_b = |b: &Tensor| weighted_sum(&layer_norm(&x, &weight, b, 1e-5).unwrap(), &probe);
+        for (what, var, loss, shape) in [
+            (
+                "dx",
+                &xv,
+                &loss_x as &dyn Fn(&Tensor) -> f64,
+                vec![rows, width],
+            ),
+            ("dγ", &wv, &loss_w, vec![width]),
+            ("dβ", &bv, &loss_b, vec![width]),
+        ] {
+            let analytic = values(grads.get(var.as_tensor()).unwrap());
+            let numeric = finite_difference(&values(var.as_tensor()), &shape, loss);
+            assert_close(what, &analytic, &numeric, 2e-2);
+        }
+    }
+
+    #[test]
+    fn gelu_backward_matches_finite_differences() {
+        if skip_without_fma("gelu_backward_matches_finite_differences") {
+            return;
+        }
+        let device = Device::Cpu;
+        let x = Tensor::randn(0f32, 2.5, 97, &device).unwrap();
+        let probe = Tensor::randn(0f32, 1.0, 97, &device).unwrap();
+        let analytic = values(&gelu_backward(&x, &probe).unwrap());
+        let numeric = finite_difference(&values(&x), &[97], &|x: &Tensor| {
+            weighted_sum(&crate::activation::gelu(x).unwrap(), &probe)
+        });
+        assert_close("GELU′", &analytic, &numeric, 1e-2);
+    }
+
+    #[test]
+    fn bias_add_gradients_are_the_gradient_and_its_column_sums() {
+        if skip_without_fma("bias_add_gradients_are_the_gradient_and_its_column_sums") {
+            return;
+        }
+        let device = Device::Cpu;
+        let y = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 300, 5), &device).unwrap()).unwrap();
+        let bias = Var::from_tensor(&Tensor::randn(0f32, 1.0, 5, &device).unwrap()).unwrap();
+        let probe = Tensor::randn(0f32, 1.0, (3, 300, 5), &device).unwrap();
+        let out = bias_add(y.as_tensor(), bias.as_tensor()).unwrap();
+        let expected = y.as_tensor().broadcast_add(bias.as_tensor()).unwrap();
+        assert!(crate::compare::max_abs_diff(&out, &expected).unwrap() < 1e-6);
+        let grads = (out * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let dy = grads.get(y.as_tensor()).unwrap();
+        assert!(crate::compare::max_abs_diff(dy, &probe).unwrap() < 1e-6);
+        let db = grads.get(bias.as_tensor()).unwrap();
+        let expected = probe.sum((0, 1)).unwrap();
+        assert!(crate::compare::max_abs_diff(db, &expected).unwrap() < 1e-4);
+    }
+
+    #[test]
+    fn masked_softmax_matches_the_reference_and_finite_differences() {
+        if skip_without_fma("masked_softmax_matches_the_reference_and_finite_differences") {
+            return;
+        }
+        let device = Device::Cpu;
+        let (n, heads, queries, keys) = (4, 2, 3, 5);
+        let scores = Tensor::randn(0f32, 2.0, (n, heads, queries, keys), &device).unwrap();
+        // Agent 1 has a single valid key, agent 2 none (uniform weights, no gradient),
+        // agent 3 a key at 0.7 (valid) and one at 0.3 (padded).
+        let mask = Tensor::new(
+            &[
+                [1f32, 1., 0., 1., 1.],
+                [0., 0., 1., 0., 0.],
+                [0., 0., 0., 0., 0.],
+                [1., 0.7, 0.3, 1., 0.],
+            ],
+            &device,
+        )
+        .unwrap();
+        let probe = Tensor::randn(0f32, 1.0, (n, heads, queries, keys), &device).unwrap();
+        let fused = masked_softmax(&scores, &mask).unwrap();
+        let reference = crate::fused::with_reference_path(|| {
+            candle_nn::ops::softmax(
+                &crate::attention::mask_scores(&scores, &mask).unwrap(),
+                candle_core::D::Minus1,
+            )
+            .unwrap()
+        });
+        assert!(crate::compare::max_abs_diff(&fused, &reference).unwrap() < 1e-6);
+        let var = Var::from_tensor(&scores).unwrap();
+        let grads = (masked_softmax(var.as_tensor(), &mask).unwrap() * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let analytic = values(grads.get(var.as_tensor()).unwrap());
+        let numeric = finite_difference(&values(&scores), &[n, heads, queries, keys], &|s| {
+            weighted_sum(&masked_softmax(s, &mask).unwrap(), &probe)
+        });
+        assert_close("dscores", &analytic, &numeric, 1e-2);
+        // Without any mask row (one row shared by all): plain softmax.
+        let all = Tensor::ones((1, keys), DType::F32, &device).unwrap();
+        let plain = candle_nn::ops::softmax(&scores, candle_core::D::Minus1).unwrap();
+        let fused = masked_softmax(&scores, &all).unwrap();
+        assert!(crate::compare::max_abs_diff(&fused, &plain).unwrap() < 1e-6);
+    }
+    #[test]
+    fn spatial_gate_matches_the_reference_and_finite_differences() {
+        if skip_without_fma("spatial_gate_matches_the_reference_and_finite_differences") {
+            return;
+        }
+        let device = Device::Cpu;
+        let (n, s, f) = (3, 4, 5);
+        let z = Tensor::randn(0f32, 1.0, (n, s, 2 * f), &device).unwrap();
+        let mask = Tensor::new(
+            &[[1f32, 1., 1., 1.], [1., 0., 1., 0.], [0.7, 1., 0., 1.]],
+            &device,
+        )
+        .unwrap();
+        let weight = Tensor::randn(0f32, 0.5, (s, s), &device).unwrap();
+        let bias = Tensor::randn(1f32, 0.5, s, &device).unwrap();
+        let gamma = Tensor::randn(1f32, 0.3, f, &device).unwrap();
+        let beta = Tensor::randn(0f32, 0.3, f, &device).unwrap();
+        let eps = 1e-5;
+        // The reference: the composed unit of `crate::gmlp`.
+        let unit = crate::gmlp::SpatialGatingUnit::from_parts(
+            crate::norm::LayerNorm {
+                weight: gamma.clone(),
+                bias: beta.clone(),
+                eps,
+            },
+            weight.clone(),
+            bias.clone(),
+        );
+        for at in [None, Some(2)] {
+            let fused = spatial_gate(&z, &mask, &weight, &bias, &gamma, &beta, eps, at).unwrap();
+            let reference = crate::fused::with_reference_path(|| match at {
+                None => unit.forward(&z, &mask, true).unwrap(),
+                Some(at) => unit.forward_at(&z, &mask, at, true).unwrap(),
+            });
+            assert!(crate::compare::max_abs_diff(&fused, &reference).unwrap() < 1e-5);
+            let probe = Tensor::randn(0f32, 1.0, fused.shape(), &device).unwrap();
+            let vars: Vec<Var> = [&z, &weight, &bias, &gamma, &beta]
+                .iter()
+                .map(|t| Var::from_tensor(t).unwrap())
+                .collect();
+            let before = crate::fused::fast_kernel_calls();
+            let out = spatial_gate(
+                vars[0].as_tensor(),
+                &mask,
+                vars[1].as_tensor(),
+                vars[2].as_tensor(),
+                vars[3].as_tensor(),
+                vars[4].as_tensor(),
+                eps,
+                at,
+            )
+            .unwrap();
+            let grads = (out * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            assert!(
+                crate::fused::fast_kernel_calls() >= before + 2,
+                "forward and backward kernels"
+            );
+            let inputs = [&z, &weight, &bias, &gamma, &beta];
+            for (which, (name, var)) in ["dz", "dW", "db", "dγ", "dβ"].iter().zip(&vars).enumerate()
+            {
+                let loss = |t: &Tensor| {
+                    let mut args = inputs;
+                    args[which] = t;
+                    weighted_sum(
+                        &spatial_gate(args[0], &mask, args[1], args[2], args[3], args[4], eps, at)
+                            .unwrap(),
+                        &probe,
+                    )
+                };
+                let analytic = values(grads.get(var.as_tensor()).unwrap());
+                let numeric =
+                    finite_difference(&values(inputs[which]), inputs[which].dims(), &loss);
+                assert_close(&format!("{name} at {at:?}"), &analytic, &numeric, 2e-2);
+            }
+        }
+    }
+
+    #[test]
+    fn masked_max_pool_matches_the_reference_and_routes_gradients_to_the_argmax() {
+        if skip_without_fma(
+            "masked_max_pool_matches_the_reference_and_routes_gradients_to_the_argmax",
+        ) {
+            return;
+        }
+        let device = Device::Cpu;
+        let (n, s, d) = (3, 5, 4);
+        let h = Tensor::randn(0f32, 1.0, (n, s, d), &device).unwrap();
+        let mask = Tensor::new(
+            &[
+                [1f32, 1., 0., 1., 1.],
+                [0., 0., 0., 0., 0.],
+                [0., 1., 1., 0., 0.],
+            ],
+            &device,
+        )
+        .unwrap();
+        let fused = masked_max_pool(&h, &mask).unwrap();
+        let reference = crate::encoder::masked_max_pool(&h, &mask).unwrap();
+        assert!(crate::compare::max_abs_diff(&fused, &reference).unwrap() < 1e-7);
+        let probe = Tensor::randn(0f32, 1.0, (n, d), &device).unwrap();
+        let var = Var::from_tensor(&h).unwrap();
+        let grads = (masked_max_pool(var.as_tensor(), &mask).unwrap() * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let analytic = values(grads.get(var.as_tensor()).unwrap());
+        let numeric = finite_difference(&values(&h), &[n, s, d], &|t| {
+            weighted_sum(&masked_max_pool(t, &mask).unwrap(), &probe)
+        });
+        assert_close("dh", &analytic, &numeric, 1e-2);
+        // NaN at a valid position propagates; at a padded one it is ignored.
+        let mut raw = values(&h);
+        raw[0] = f32::NAN; // sequence 0, step 0 (valid), channel 0
+        raw[2 * s * d] = f32::NAN; // sequence 2, step 0 (padded), channel 0
+        let nan_input = Tensor::from_vec(raw, (n, s, d), &device).unwrap();
+        let pooled = masked_max_pool(&nan_input, &mask)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        assert!(pooled[0][0].is_nan());
+        assert!(!pooled[2][0].is_nan());
+    }
+}
