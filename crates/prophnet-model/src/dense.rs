@@ -54,20 +54,21 @@ impl Dense {
 impl Module for Dense {
     /// `x`: (…, in) → (…, out).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(bias) = self.inner.bias() {
+            if crate::cpu::training::applies(x) {
+                // One op with a fused backward (crate::cpu::training::linear).
+                return crate::cpu::training::linear(x, self.inner.weight(), bias);
+            }
+        }
         if x.rank() < 2 {
             return self.inner.forward(x);
         }
         let dims = x.dims().to_vec();
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        let flat = x.contiguous()?.reshape((rows, in_dim))?;
-        let out = match self.inner.bias() {
-            // The bias add as one op whose backward sums columns in one pass.
-            Some(bias) if crate::cpu::training::applies(x) => {
-                crate::cpu::training::bias_add(&flat.matmul(&self.inner.weight().t()?)?, bias)?
-            }
-            _ => self.inner.forward(&flat)?,
-        };
+        let out = self
+            .inner
+            .forward(&x.contiguous()?.reshape((rows, in_dim))?)?;
         let mut shape = dims;
         let last = shape.len() - 1;
         shape[last] = out.dim(1)?;

@@ -9,7 +9,8 @@
 //! - [`layer_norm`]: (x, γ, β) → LN(x); backward: dx, dγ, dβ in one pass over the rows
 //!   (per-task partial sums of dγ/dβ, added at the end);
 //! - [`gelu_backward`]: grad ⊙ GELU′(x) (the derivative of [`crate::activation::gelu`]);
-//! - [`bias_add`]: y + b over rows; backward: grad itself and its column sums;
+//! - [`linear`]: x·Wᵀ + b (a dense layer) as one node; backward: dx, dW (candle's
+//!   GEMM) and db (one column-sum pass);
 //! - [`masked_softmax`]: the attention softmax over valid keys (padded keys get weight
 //!   0, a row without valid keys uniform weights, as the reference); backward:
 //!   y ⊙ (g − Σ y·g) on valid keys, 0 elsewhere.
@@ -281,55 +282,94 @@ pub fn gelu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
         .apply_op2_no_bwd(&grad.contiguous()?, &GeluBackward)
 }
 
-struct BiasAdd;
+/// `y = x·Wᵀ + b` for `x` (…, in), `W` (out, in), `b` (out) as one graph node:
+/// forward on the tiled GEMM of [`crate::matmul`] over rayon row blocks; backward
+/// dx = g·W and dW = gᵀ·x on candle's GEMM and db = Σ_rows g in one pass. (As
+/// candle ops a dense layer is a reshape, a transpose, a matmul and a bias add, each
+/// with its own zero-filled gradient buffer in backward.)
+struct Linear;
 
-impl CustomOp2 for BiasAdd {
+/// Rows per rayon task of the forward GEMM (a multiple of its 12-row tile).
+const LINEAR_ROWS_PER_TASK: usize = 96;
+
+fn linear_dims(x: &Shape, w: &Shape) -> Result<(usize, usize, usize)> {
+    let (out, input) = w.dims2()?;
+    let last = x.dims().last().copied().unwrap_or(0);
+    if last != input || input == 0 {
+        candle_core::bail!("linear: input width {last} does not match the weight ({out}, {input})");
+    }
+    Ok((x.elem_count() / input, input, out))
+}
+
+impl CustomOp3 for Linear {
     fn name(&self) -> &'static str {
-        "train-bias-add"
+        "train-linear"
     }
 
     fn cpu_fwd(
         &self,
-        ys: &CpuStorage,
-        yl: &Layout,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
         bs: &CpuStorage,
         bl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         count_fast_kernel_call();
-        let y = contiguous_f32(ys, yl, "bias add")?;
-        let bias = contiguous_f32(bs, bl, "bias add bias")?;
-        let width = bias.len();
-        check_width("bias add", yl, width)?;
-        let mut out = y.to_vec();
-        let chunk = rows_per_task(width) * width;
-        out.par_chunks_mut(chunk).for_each(|out| {
-            with_simd(
-                #[inline(always)]
-                || {
-                    for row in out.chunks_exact_mut(width) {
-                        for (o, &b) in row.iter_mut().zip(bias) {
-                            *o += b;
-                        }
-                    }
-                },
-            )
-        });
-        Ok((CpuStorage::F32(out), yl.shape().clone()))
+        let x = contiguous_f32(xs, xl, "linear")?;
+        let weight = contiguous_f32(ws, wl, "linear weight")?;
+        let bias = contiguous_f32(bs, bl, "linear bias")?;
+        let (rows, input, out) = linear_dims(xl.shape(), wl.shape())?;
+        if bias.len() != out {
+            candle_core::bail!("linear: bias of {} for {out} outputs", bias.len());
+        }
+        let mut packed = crate::matmul::PackedB::default();
+        packed.pack_transposed(weight.chunks_exact(input), input);
+        let mut y = vec![0f32; rows * out];
+        y.par_chunks_mut(LINEAR_ROWS_PER_TASK * out)
+            .zip(x.par_chunks(LINEAR_ROWS_PER_TASK * input))
+            .for_each_init(Vec::new, |a_pack, (y, x)| {
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        crate::matmul::gemm_rows(
+                            |r| &x[r * input..(r + 1) * input],
+                            x.len() / input,
+                            &packed,
+                            Some(bias),
+                            y,
+                            out,
+                            0,
+                            a_pack,
+                        )
+                    },
+                )
+            });
+        let mut dims = xl.dims().to_vec();
+        *dims.last_mut().expect("rank ≥ 1") = out;
+        Ok((CpuStorage::F32(y), Shape::from(dims)))
     }
 
     fn bwd(
         &self,
-        _y: &Tensor,
+        x: &Tensor,
+        weight: &Tensor,
         _bias: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad_bias = grad.contiguous()?.apply_op1_no_bwd(&ColumnSums)?;
-        Ok((Some(grad.clone()), Some(grad_bias)))
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (rows, input, out) = linear_dims(x.shape(), weight.shape())?;
+        let grad = grad.detach().contiguous()?.reshape((rows, out))?;
+        let x2 = x.detach().reshape((rows, input))?;
+        let grad_x = grad.matmul(&weight.detach())?.reshape(x.shape())?;
+        let grad_w = grad.t()?.matmul(&x2)?;
+        let grad_b = grad.apply_op1_no_bwd(&ColumnSums)?;
+        Ok((Some(grad_x), Some(grad_w), Some(grad_b)))
     }
 }
 
-/// (…, W) → (W): the sum over all leading dimensions.
+/// (…, W) → (W): the sum over all leading dimensions in one pass (candle reduces a
+/// leading dimension with a strided scalar loop).
 struct ColumnSums;
 
 impl CustomOp1 for ColumnSums {
@@ -372,10 +412,11 @@ impl CustomOp1 for ColumnSums {
     }
 }
 
-/// `y`: (…, W) + `bias`: (W), broadcast over the leading dimensions; its backward
-/// sums the gradient's columns in one pass instead of candle's strided reduction.
-pub fn bias_add(y: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    y.contiguous()?.apply_op2(&bias.contiguous()?, BiasAdd)
+/// A dense layer with bias as one op with a fused backward: `x` (…, in), `weight`
+/// (out, in), `bias` (out) → (…, out).
+pub fn linear(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, Linear)
 }
 
 /// Which mask row governs score row `row` when `rows` score rows share `mask_rows`.
@@ -1080,28 +1121,63 @@ mod tests {
     }
 
     #[test]
-    fn bias_add_gradients_are_the_gradient_and_its_column_sums() {
-        if skip_without_fma("bias_add_gradients_are_the_gradient_and_its_column_sums") {
+    fn linear_matches_candle_and_finite_differences() {
+        if skip_without_fma("linear_matches_candle_and_finite_differences") {
             return;
         }
         let device = Device::Cpu;
-        let y = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 300, 5), &device).unwrap()).unwrap();
-        let bias = Var::from_tensor(&Tensor::randn(0f32, 1.0, 5, &device).unwrap()).unwrap();
-        let probe = Tensor::randn(0f32, 1.0, (3, 300, 5), &device).unwrap();
-        let out = bias_add(y.as_tensor(), bias.as_tensor()).unwrap();
-        let expected = y.as_tensor().broadcast_add(bias.as_tensor()).unwrap();
-        assert!(crate::compare::max_abs_diff(&out, &expected).unwrap() < 1e-6);
-        let grads = (out * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
+        // Small (finite differences) and large (the multi-threaded GEMM).
+        for (lead, input, out, check_numeric) in [((2, 7), 5, 3, true), ((6, 50), 40, 30, false)] {
+            let x = Tensor::randn(0f32, 1.0, (lead.0, lead.1, input), &device).unwrap();
+            let weight = Tensor::randn(0f32, 0.5, (out, input), &device).unwrap();
+            let bias = Tensor::randn(0f32, 0.5, out, &device).unwrap();
+            let probe = Tensor::randn(0f32, 1.0, (lead.0, lead.1, out), &device).unwrap();
+            let vars: Vec<Var> = [&x, &weight, &bias]
+                .iter()
+                .map(|t| Var::from_tensor(t).unwrap())
+                .collect();
+            let fused = linear(
+                vars[0].as_tensor(),
+                vars[1].as_tensor(),
+                vars[2].as_tensor(),
+            )
             .unwrap();
-        let dy = grads.get(y.as_tensor()).unwrap();
-        assert!(crate::compare::max_abs_diff(dy, &probe).unwrap() < 1e-6);
-        let db = grads.get(bias.as_tensor()).unwrap();
-        let expected = probe.sum((0, 1)).unwrap();
-        assert!(crate::compare::max_abs_diff(db, &expected).unwrap() < 1e-4);
+            let candle = candle_nn::Linear::new(
+                vars[1].as_tensor().clone(),
+                Some(vars[2].as_tensor().clone()),
+            );
+            let reference = candle_core::Module::forward(&candle, vars[0].as_tensor()).unwrap();
+            assert!(crate::compare::max_abs_diff(&fused, &reference).unwrap() < 1e-4);
+            let grads = (fused * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let expected = (reference * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let inputs = [&x, &weight, &bias];
+            for (which, (name, var)) in ["dx", "dW", "db"].iter().zip(&vars).enumerate() {
+                let got = grads.get(var.as_tensor()).unwrap();
+                let want = expected.get(var.as_tensor()).unwrap();
+                let diff = crate::compare::max_abs_diff(got, want).unwrap();
+                assert!(diff < 1e-3, "{name}: {diff} from candle's autograd");
+                if check_numeric {
+                    let loss = |t: &Tensor| {
+                        let mut args = inputs;
+                        args[which] = t;
+                        weighted_sum(&linear(args[0], args[1], args[2]).unwrap(), &probe)
+                    };
+                    let numeric =
+                        finite_difference(&values(inputs[which]), inputs[which].dims(), &loss);
+                    assert_close(name, &values(got), &numeric, 1e-2);
+                }
+            }
+        }
     }
 
     #[test]
