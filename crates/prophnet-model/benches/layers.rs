@@ -8,9 +8,9 @@ use std::time::Instant;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use prophnet_model::attention::AttentionLayer;
+use prophnet_model::cpu::with_reference_path;
 use prophnet_model::dense::dense;
 use prophnet_model::encoder::SequenceEncoder;
-use prophnet_model::fused::with_reference_path;
 use prophnet_model::gmlp::GmlpBlock;
 use prophnet_model::norm::layer_norm;
 use prophnet_model::ModelConfig;
@@ -58,7 +58,7 @@ fn main() -> candle_core::Result<()> {
     });
     time("GELU on (N, S, 2·D_ffn), candle", runs, || z.gelu());
     time("GELU on (N, S, 2·D_ffn), parallel", runs, || {
-        prophnet_model::activation::gelu(&z)
+        prophnet_model::cpu::activation::gelu(&z)
     });
     time("LayerNorm fused (eval)", runs, || norm.forward_t(&x, false));
     time("LayerNorm composed (train)", runs, || {

@@ -4,7 +4,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::activation::FastGelu;
+use crate::cpu::activation::FastGelu;
 use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 

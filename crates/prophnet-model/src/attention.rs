@@ -4,9 +4,9 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Dropout, VarBuilder};
 
-use crate::activation::FastGelu;
+use crate::cpu::activation::FastGelu;
+use crate::cpu::attention::attention_core;
 use crate::dense::{dense, Dense};
-use crate::fused_attention::attention_core;
 use crate::norm::{layer_norm, softmax_last, LayerNorm};
 
 /// Multi-head scaled dot-product attention.
@@ -21,7 +21,7 @@ pub struct MultiHeadAttention {
 }
 
 /// Masks attention scores (N, H, S_q, S_k) with a key mask (N, S_k): scores of
-/// padded keys (mask < 0.5, the rule of [`crate::fused_attention::key_is_valid`])
+/// padded keys (mask < 0.5, the rule of [`crate::cpu::attention::key_is_valid`])
 /// become −1e9 exactly, so a row with no real key has equal scores and uniform
 /// weights — the same as the fast path, whatever the scores' size.
 pub fn mask_scores(scores: &Tensor, key_mask: &Tensor) -> Result<Tensor> {
@@ -65,11 +65,7 @@ impl MultiHeadAttention {
     ) -> Result<Tensor> {
         let (n, s_q, d) = queries.dims3()?;
         let (_n, _s_k, _d) = keys.dims3()?;
-        if !train
-            && crate::fused::enabled_kernels().attention
-            && queries.device().is_cpu()
-            && queries.dtype() == DType::F32
-        {
+        if !train && crate::cpu::runs(crate::cpu::Kernel::Attention, queries) {
             let context = attention_core(
                 &self.query.forward(queries)?,
                 &self.key.forward(keys)?,
@@ -217,7 +213,7 @@ mod tests {
     /// weights and padded keys (one agent with a single valid key).
     #[test]
     fn fused_attention_equals_the_reference_path() {
-        if !crate::fused::fast_kernels_available() {
+        if !crate::cpu::fast_kernels_available() {
             eprintln!("SKIPPED fused_attention_equals_the_reference_path: this CPU has no FMA, so the fast kernels never run and there is nothing to compare");
             return;
         }
@@ -264,13 +260,13 @@ mod tests {
                 };
                 (full, first)
             };
-            let before = crate::fused::fast_kernel_calls();
+            let before = crate::cpu::fast_kernel_calls();
             let fused = run(&layer);
             assert!(
-                crate::fused::fast_kernel_calls() > before,
+                crate::cpu::fast_kernel_calls() > before,
                 "the fast attention core did not run"
             );
-            let reference = crate::fused::with_reference_path(|| run(&layer));
+            let reference = crate::cpu::with_reference_path(|| run(&layer));
             for (name, a, b) in [
                 ("all queries", &fused.0, &reference.0),
                 ("first token", &fused.1, &reference.1),

@@ -37,6 +37,14 @@ impl Dense {
         self.inner.bias()
     }
 
+    /// The parameters as the CPU kernels take them.
+    pub fn weights(&self) -> crate::cpu::LinearWeights<'_> {
+        crate::cpu::LinearWeights {
+            weight: self.inner.weight(),
+            bias: self.inner.bias(),
+        }
+    }
+
     /// The layer restricted to outputs `start..start + len` (shares the weights).
     pub fn outputs(&self, start: usize, len: usize) -> Result<Self> {
         Ok(Self {

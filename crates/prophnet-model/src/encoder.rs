@@ -4,10 +4,10 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{conv1d, Conv1d, Conv1dConfig, VarBuilder};
 
-use crate::activation::FastGelu;
 use crate::config::{EncoderKind, ModelConfig};
+use crate::cpu::activation::FastGelu;
+use crate::cpu::encoder::{EncoderOutput, FusedEncoder};
 use crate::dense::{dense, Dense};
-use crate::fused::{EncoderOutput, FusedEncoder};
 use crate::gmlp::GmlpBlock;
 use crate::norm::{layer_norm, LayerNorm};
 
@@ -130,11 +130,9 @@ impl SequenceEncoder {
     fn fused_blocks(&self, x: &Tensor, train: bool) -> Option<&[GmlpBlock]> {
         match &self.blocks {
             Blocks::Gmlp(blocks)
-                if crate::fused::enabled_kernels().encoders
-                    && !train
+                if !train
                     && !blocks.is_empty()
-                    && x.device().is_cpu()
-                    && x.dtype() == candle_core::DType::F32 =>
+                    && crate::cpu::runs(crate::cpu::Kernel::Encoders, x) =>
             {
                 Some(blocks)
             }
@@ -142,7 +140,7 @@ impl SequenceEncoder {
         }
     }
 
-    /// The fused evaluation path (see [`crate::fused`]): a one-block encoder as one
+    /// The fused evaluation path (see [`crate::cpu::encoder`]): a one-block encoder as one
     /// [`FusedEncoder`] (input projection folded in), otherwise block by block with
     /// fused gating units.
     fn forward_fused(
@@ -153,8 +151,13 @@ impl SequenceEncoder {
         output: EncoderOutput,
     ) -> Result<Tensor> {
         if let [block] = blocks {
-            if crate::fused::enabled_kernels().fold_input {
-                return FusedEncoder::new(&self.input, block, &self.norm)?.forward(x, mask, output);
+            if crate::cpu::runs(crate::cpu::Kernel::FoldedEncoder, x) {
+                return FusedEncoder::new(
+                    self.input.weights(),
+                    block.weights(),
+                    self.norm.weights(),
+                )?
+                .forward(x, mask, output);
             }
         }
         let mut h = self.input.forward(x)?;
@@ -270,7 +273,7 @@ mod tests {
     /// `f32::max`, which hides NaN).
     #[test]
     fn max_pool_reads_only_valid_positions_and_keeps_nan() {
-        use crate::fused::with_reference_path;
+        use crate::cpu::with_reference_path;
         let device = Device::Cpu;
         let cfg = ModelConfig::tiny();
         let varmap = VarMap::new();
@@ -333,8 +336,8 @@ mod tests {
     /// random (not near-identity) weights and masks that drop steps.
     #[test]
     fn fused_kernels_equal_the_reference_path() {
-        use crate::fused::{fast_kernel_calls, with_kernels, with_reference_path, Kernels};
-        if !crate::fused::fast_kernels_available() {
+        use crate::cpu::{fast_kernel_calls, with_kernels, with_reference_path, Kernels};
+        if !crate::cpu::fast_kernels_available() {
             eprintln!("SKIPPED fused_kernels_equal_the_reference_path: this CPU has no FMA, so the fast kernels never run and there is nothing to compare");
             return;
         }

@@ -78,7 +78,7 @@ pub fn macs_per_agent(cfg: &ModelConfig, shapes: Shapes) -> u64 {
 }
 
 /// Multiply-adds of a one-block gMLP encoder on the fast CPU path
-/// ([`crate::fused`]): the folded projection for `v` at every step and for `u` at
+/// ([`crate::cpu::encoder`]): the folded projection for `v` at every step and for `u` at
 /// the `outputs` positions, the mixing, output projection and residual there.
 fn folded_encoder_macs(cfg: &ModelConfig, sequence: usize, outputs: usize, input: usize) -> u64 {
     let (s, o, i) = (sequence as u64, outputs as u64, input as u64);
@@ -88,7 +88,7 @@ fn folded_encoder_macs(cfg: &ModelConfig, sequence: usize, outputs: usize, input
 
 /// Multiply-adds per target agent that the fast CPU inference path actually
 /// executes (all steps valid): gMLP encoders with the input projection folded in
-/// ([`crate::fused`]), relation encodings at t0 only, the last AcSR layer for the
+/// ([`crate::cpu::encoder`]), relation encodings at t0 only, the last AcSR layer for the
 /// target token only. `None` where that path does not apply (encoders other than
 /// one-block gMLP).
 pub fn executed_macs_per_agent(cfg: &ModelConfig, shapes: Shapes) -> Option<u64> {

@@ -4,7 +4,7 @@
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::activation::FastGelu;
+use crate::cpu::activation::FastGelu;
 use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 
@@ -87,6 +87,15 @@ impl SpatialGatingUnit {
 }
 
 impl SpatialGatingUnit {
+    /// The parameters as the CPU kernels take them.
+    pub fn weights(&self) -> crate::cpu::GatingWeights<'_> {
+        crate::cpu::GatingWeights {
+            norm: self.norm.weights(),
+            spatial_weight: &self.spatial_weight,
+            spatial_bias: &self.spatial_bias,
+        }
+    }
+
     /// The unit as one op with a fused backward ([`crate::cpu::training::spatial_gate`]).
     fn fused_training(&self, z: &Tensor, mask: &Tensor, at: Option<usize>) -> Result<Tensor> {
         crate::cpu::training::spatial_gate(
@@ -166,12 +175,22 @@ impl GmlpBlock {
 }
 
 impl GmlpBlock {
+    /// The parameters as the CPU kernels take them.
+    pub fn weights(&self) -> crate::cpu::BlockWeights<'_> {
+        crate::cpu::BlockWeights {
+            norm: self.norm.weights(),
+            channel_in: self.channel_in.weights(),
+            gating: self.gating.weights(),
+            channel_out: self.channel_out.weights(),
+        }
+    }
+
     /// [`GmlpBlock::forward`] in evaluation on the CPU with the gating unit as one
-    /// fused pass ([`crate::fused::gating`]); the channel projections are candle's.
+    /// fused pass ([`crate::cpu::encoder::gating`]); the channel projections are candle's.
     pub fn forward_fused(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
         let (_n, _s, _d) = x.dims3()?;
         let z = self.channel_in.forward(&self.norm.forward_t(x, false)?)?;
-        let gated = crate::fused::gating(&self.gating, &z, mask)?;
+        let gated = crate::cpu::encoder::gating(self.gating.weights(), &z, mask)?;
         x + self.channel_out.forward(&gated)?
     }
 
@@ -186,7 +205,7 @@ impl GmlpBlock {
             .channel_in
             .outputs(0, ffn)?
             .forward(&normed.narrow(1, at, 1)?.reshape((n, d))?)?;
-        let gated = crate::fused::gating_at(&self.gating, &u, &v, mask, at)?;
+        let gated = crate::cpu::encoder::gating_at(self.gating.weights(), &u, &v, mask, at)?;
         x.narrow(1, at, 1)?.reshape((n, d))? + self.channel_out.forward(&gated)?
     }
 }

@@ -5,7 +5,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::activation::FastGelu;
+use crate::cpu::activation::FastGelu;
 use crate::dense::{dense, dense_no_bias, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 use rand::rngs::StdRng;

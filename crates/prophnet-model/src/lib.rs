@@ -12,16 +12,10 @@
 //! - [`nms`]: NMS ensembling down to M trajectories;
 //! - [`loss`]: hard-assigned NLL + mode CE + anchor smooth-L1.
 //!
-//! CPU speed (same outputs, checked against candle's composed ops):
-//! - [`matmul`]: a tiled single-threaded GEMM core used inside the fused kernels;
-//! - [`fused`]: the one-block gMLP encoders with the input projection folded in,
-//!   and [`fused::with_kernels`] / [`fused::with_reference_path`] to switch the
-//!   fast kernels off for a scope;
-//! - [`fused_attention`]: the attention core (scores, softmax, weighted values);
-//! - [`cpu::training`]: training kernels (LayerNorm, GELU′, bias add, masked
-//!   softmax) as custom ops with fused backward passes.
+//! CPU speed: [`cpu`] holds every fast kernel (inference and training, with their
+//! backward passes) and the one dispatch point [`cpu::runs`]; the layers above call
+//! it and otherwise run candle's ops, the reference the kernels are tested against.
 
-pub mod activation;
 pub mod aip;
 pub mod anchors;
 pub mod attention;
@@ -34,13 +28,10 @@ pub mod dense;
 pub mod device;
 pub mod encoder;
 pub mod flops;
-pub mod fused;
-pub mod fused_attention;
 pub mod gmlp;
 pub mod hydra;
 pub mod init;
 pub mod loss;
-pub mod matmul;
 pub mod model;
 pub mod nms;
 pub mod norm;

@@ -26,6 +26,15 @@ pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
 }
 
 impl LayerNorm {
+    /// The parameters as the CPU kernels take them.
+    pub fn weights(&self) -> crate::cpu::NormWeights<'_> {
+        crate::cpu::NormWeights {
+            weight: &self.weight,
+            bias: &self.bias,
+            eps: self.eps,
+        }
+    }
+
     /// `x`: (…, size).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         if !train {

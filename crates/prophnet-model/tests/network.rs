@@ -427,7 +427,7 @@ fn assert_outputs_close(
 /// (candle's ops), and the eval path against the training path.
 #[test]
 fn fast_kernels_match_the_reference_on_the_whole_network() {
-    use prophnet_model::fused::{fast_kernel_calls, fast_kernels_available, with_reference_path};
+    use prophnet_model::cpu::{fast_kernel_calls, fast_kernels_available, with_reference_path};
     let mut config = ModelConfig::small();
     config.dropout = 0.0;
     assert!(config.d_model >= 64);
@@ -454,7 +454,7 @@ fn fast_kernels_match_the_reference_on_the_whole_network() {
 /// path's (candle's composed ops and autograd).
 #[test]
 fn fast_training_path_gives_the_reference_loss_and_gradients() {
-    use prophnet_model::fused::{fast_kernel_calls, fast_kernels_available, with_reference_path};
+    use prophnet_model::cpu::{fast_kernel_calls, fast_kernels_available, with_reference_path};
     if !fast_kernels_available() {
         eprintln!("SKIPPED fast_training_path_gives_the_reference_loss_and_gradients: no FMA on this CPU, the training kernels never run");
         return;
@@ -520,7 +520,7 @@ fn fast_training_path_gives_the_reference_loss_and_gradients() {
 /// agent's outputs, on the fast path and on the reference path.
 #[test]
 fn extra_padding_leaves_outputs_unchanged_at_paper_width() {
-    use prophnet_model::fused::with_reference_path;
+    use prophnet_model::cpu::with_reference_path;
     let mut config = ModelConfig::small();
     config.dropout = 0.0;
     let varmap = VarMap::new();

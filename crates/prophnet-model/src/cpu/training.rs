@@ -8,7 +8,7 @@
 //!
 //! - [`layer_norm`]: (x, γ, β) → LN(x); backward: dx, dγ, dβ in one pass over the rows
 //!   (per-task partial sums of dγ/dβ, added at the end);
-//! - [`gelu_backward`]: grad ⊙ GELU′(x) (the derivative of [`crate::activation::gelu`]);
+//! - [`gelu_backward`]: grad ⊙ GELU′(x) (the derivative of [`crate::cpu::activation::gelu`]);
 //! - [`linear`]: x·Wᵀ + b (a dense layer) as one node; backward: dx, dW (candle's
 //!   GEMM) and db (one column-sum pass);
 //! - [`masked_softmax`]: the attention softmax over valid keys (padded keys get weight
@@ -24,12 +24,11 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
-use crate::fused::{contiguous_f32, count_fast_kernel_call, lane_sum_by, with_simd};
+use super::{contiguous_f32, count_fast_kernel_call, lane_sum_by, with_simd, Kernel};
 
-/// Whether the training kernels apply to `x`: CPU, f32 and enabled on this thread
-/// ([`crate::fused::Kernels::training`]).
+/// Whether the training kernels run on `x` ([`super::runs`] with [`Kernel::Training`]).
 pub fn applies(x: &Tensor) -> bool {
-    x.device().is_cpu() && x.dtype() == DType::F32 && crate::fused::enabled_kernels().training
+    super::runs(Kernel::Training, x)
 }
 
 /// Rows per rayon task: about 16k values, so that a task outweighs its scheduling.
@@ -227,7 +226,7 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
 /// t = tanh(√(2/π)(x + 0.044715x³)).
 #[inline(always)]
 fn gelu_derivative(x: f32) -> f32 {
-    use crate::activation::{tanh_rational, COEFF, SQRT_2_OVER_PI};
+    use crate::cpu::activation::{tanh_rational, COEFF, SQRT_2_OVER_PI};
     let x2 = x * x;
     let t = tanh_rational(SQRT_2_OVER_PI * x * COEFF.mul_add(x2, 1.0));
     let du = SQRT_2_OVER_PI * (3.0 * COEFF).mul_add(x2, 1.0);
@@ -276,14 +275,14 @@ impl CustomOp2 for GeluBackward {
     }
 }
 
-/// grad ⊙ GELU′(x) in one pass (the backward of [`crate::activation::gelu`]).
+/// grad ⊙ GELU′(x) in one pass (the backward of [`crate::cpu::activation::gelu`]).
 pub fn gelu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
     x.contiguous()?
         .apply_op2_no_bwd(&grad.contiguous()?, &GeluBackward)
 }
 
 /// `y = x·Wᵀ + b` for `x` (…, in), `W` (out, in), `b` (out) as one graph node:
-/// forward on the tiled GEMM of [`crate::matmul`] over rayon row blocks; backward
+/// forward on the tiled GEMM of [`crate::cpu::matmul`] over rayon row blocks; backward
 /// dx = g·W and dW = gᵀ·x on candle's GEMM and db = Σ_rows g in one pass. (As
 /// candle ops a dense layer is a reshape, a transpose, a matmul and a bias add, each
 /// with its own zero-filled gradient buffer in backward.)
@@ -323,7 +322,7 @@ impl CustomOp3 for Linear {
         if bias.len() != out {
             candle_core::bail!("linear: bias of {} for {out} outputs", bias.len());
         }
-        let mut packed = crate::matmul::PackedB::default();
+        let mut packed = super::matmul::PackedB::default();
         packed.pack_transposed(weight.chunks_exact(input), input);
         let mut y = vec![0f32; rows * out];
         y.par_chunks_mut(LINEAR_ROWS_PER_TASK * out)
@@ -332,7 +331,7 @@ impl CustomOp3 for Linear {
                 with_simd(
                     #[inline(always)]
                     || {
-                        crate::matmul::gemm_rows(
+                        super::matmul::gemm_rows(
                             |r| &x[r * input..(r + 1) * input],
                             x.len() / input,
                             &packed,
@@ -461,7 +460,7 @@ impl CustomOp2 for MaskedSoftmax {
             .zip(scores.par_chunks(chunk))
             .zip(mask.par_chunks(keys))
             .for_each(|((out, scores), mask)| {
-                let valid = |j: usize| crate::fused_attention::key_is_valid(mask[j]);
+                let valid = |j: usize| crate::cpu::attention::key_is_valid(mask[j]);
                 let any_valid = (0..keys).any(valid);
                 for (out, scores) in out.chunks_exact_mut(keys).zip(scores.chunks_exact(keys)) {
                     if !any_valid {
@@ -546,7 +545,7 @@ impl CustomOp3 for MaskedSoftmaxBackward {
             .for_each(|(((out, weights), grad), mask)| {
                 let valid: Vec<bool> = mask
                     .iter()
-                    .map(|&m| crate::fused_attention::key_is_valid(m))
+                    .map(|&m| crate::cpu::attention::key_is_valid(m))
                     .collect();
                 if !valid.iter().any(|&v| v) {
                     return;
@@ -946,7 +945,7 @@ impl CustomOp1 for MaskedMaxPool {
             .zip(self.mask.par_chunks(s))
             .for_each(|(((out, argmax), h), mask)| {
                 for (t, row) in h.chunks_exact(d).enumerate() {
-                    if !crate::fused_attention::key_is_valid(mask[t]) {
+                    if !crate::cpu::attention::key_is_valid(mask[t]) {
                         continue;
                     }
                     for ((o, a), &v) in out.iter_mut().zip(argmax.iter_mut()).zip(row) {
@@ -1041,7 +1040,7 @@ mod tests {
     }
 
     fn skip_without_fma(name: &str) -> bool {
-        if !crate::fused::fast_kernels_available() {
+        if !crate::cpu::fast_kernels_available() {
             eprintln!("SKIPPED {name}: this CPU has no FMA, so the training kernels never run");
             return true;
         }
@@ -1064,10 +1063,10 @@ mod tests {
             bias: bias.clone(),
             eps: 1e-5,
         };
-        let before = crate::fused::fast_kernel_calls();
+        let before = crate::cpu::fast_kernel_calls();
         let fused = layer_norm(&x, &weight, &bias, 1e-5).unwrap();
         assert!(
-            crate::fused::fast_kernel_calls() > before,
+            crate::cpu::fast_kernel_calls() > before,
             "the kernel did not run"
         );
         let composed = candle_core::Module::forward(&reference, &x).unwrap();
@@ -1115,7 +1114,7 @@ mod tests {
         let probe = Tensor::randn(0f32, 1.0, 97, &device).unwrap();
         let analytic = values(&gelu_backward(&x, &probe).unwrap());
         let numeric = finite_difference(&values(&x), &[97], &|x: &Tensor| {
-            weighted_sum(&crate::activation::gelu(x).unwrap(), &probe)
+            weighted_sum(&crate::cpu::activation::gelu(x).unwrap(), &probe)
         });
         assert_close("GELU′", &analytic, &numeric, 1e-2);
     }
@@ -1202,7 +1201,7 @@ mod tests {
         .unwrap();
         let probe = Tensor::randn(0f32, 1.0, (n, heads, queries, keys), &device).unwrap();
         let fused = masked_softmax(&scores, &mask).unwrap();
-        let reference = crate::fused::with_reference_path(|| {
+        let reference = crate::cpu::with_reference_path(|| {
             candle_nn::ops::softmax(
                 &crate::attention::mask_scores(&scores, &mask).unwrap(),
                 candle_core::D::Minus1,
@@ -1258,7 +1257,7 @@ mod tests {
         );
         for at in [None, Some(2)] {
             let fused = spatial_gate(&z, &mask, &weight, &bias, &gamma, &beta, eps, at).unwrap();
-            let reference = crate::fused::with_reference_path(|| match at {
+            let reference = crate::cpu::with_reference_path(|| match at {
                 None => unit.forward(&z, &mask, true).unwrap(),
                 Some(at) => unit.forward_at(&z, &mask, at, true).unwrap(),
             });
@@ -1268,7 +1267,7 @@ mod tests {
                 .iter()
                 .map(|t| Var::from_tensor(t).unwrap())
                 .collect();
-            let before = crate::fused::fast_kernel_calls();
+            let before = crate::cpu::fast_kernel_calls();
             let out = spatial_gate(
                 vars[0].as_tensor(),
                 &mask,
@@ -1287,7 +1286,7 @@ mod tests {
                 .backward()
                 .unwrap();
             assert!(
-                crate::fused::fast_kernel_calls() >= before + 2,
+                crate::cpu::fast_kernel_calls() >= before + 2,
                 "forward and backward kernels"
             );
             let inputs = [&z, &weight, &bias, &gamma, &beta];

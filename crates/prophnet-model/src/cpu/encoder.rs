@@ -1,6 +1,6 @@
-//! Fused CPU inference kernels for the sequence encoders (evaluation only; training
-//! and other devices use the composed candle ops, which are also the reference the
-//! tests compare these kernels against).
+//! Fused CPU inference kernels for the sequence encoders (evaluation; training uses
+//! [`super::training`], other devices the composed candle ops, which are also the
+//! reference the tests compare these kernels against).
 //!
 //! The first gMLP block of an encoder sees `h = A·x + c`, the input projection of a
 //! narrow input (F_in = 6 for agents, 9 for polyline segments). Its pre-norm
@@ -26,145 +26,15 @@
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::activation::gelu_scalar;
-use crate::dense::Dense;
-use crate::gmlp::{GmlpBlock, SpatialGatingUnit};
-use crate::matmul::{gemm_rows, PackedB};
-use crate::norm::LayerNorm;
-
-/// Which fast CPU kernels may run. All on by default; [`with_kernels`] changes the
-/// set for a scope on one thread (like `torch.no_grad()`), which the tests and
-/// `prophnet-cli bench` use to compare against the reference path.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Kernels {
-    /// Fused gMLP blocks (this module): GELU, gating norm, masked mixing and gate
-    /// in one pass per sequence; off: composed candle ops.
-    pub encoders: bool,
-    /// With `encoders`: one-block encoders as a single [`FusedEncoder`] with the
-    /// input projection folded into the block; off: block by block, op for op.
-    pub fold_input: bool,
-    /// The fused attention core ([`crate::fused_attention`]); off: composed ops.
-    pub attention: bool,
-    /// Ops with fused backward passes ([`crate::cpu::training`]: LayerNorm in
-    /// training, GELU′, the dense layers' bias add, the masked attention softmax);
-    /// off: candle's composed ops and their autograd.
-    pub training: bool,
-}
-
-impl Kernels {
-    pub const ALL: Self = Self {
-        encoders: true,
-        fold_input: true,
-        attention: true,
-        training: true,
-    };
-    /// The reference path: candle's composed ops and matmul only.
-    pub const NONE: Self = Self {
-        encoders: false,
-        fold_input: false,
-        attention: false,
-        training: false,
-    };
-}
-
-thread_local! {
-    static KERNELS: std::cell::Cell<Kernels> = const { std::cell::Cell::new(Kernels::ALL) };
-}
-
-/// Runs `work` on this thread with only the fast kernels in `kernels` enabled.
-pub fn with_kernels<R>(kernels: Kernels, work: impl FnOnce() -> R) -> R {
-    struct Restore(Kernels);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            KERNELS.with(|set| set.set(self.0));
-        }
-    }
-    let _restore = Restore(KERNELS.with(|set| set.replace(kernels)));
-    work()
-}
-
-/// Runs `work` on this thread on the reference path ([`Kernels::NONE`]): every
-/// layer runs candle's composed ops, which the fast kernels are tested
-/// and benchmarked against.
-pub fn with_reference_path<R>(work: impl FnOnce() -> R) -> R {
-    with_kernels(Kernels::NONE, work)
-}
-
-/// The fast kernels enabled on this thread: none on CPUs without FMA, where the
-/// kernels' `mul_add` would be a library call.
-pub fn enabled_kernels() -> Kernels {
-    static FMA: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    if !*FMA.get_or_init(crate::matmul::cpu_has_fma) {
-        return Kernels::NONE;
-    }
-    KERNELS.with(|set| set.get())
-}
-
-thread_local! {
-    /// Fast CPU kernel launches made from this thread (every fused op's CPU forward
-    /// counts one), so tests can assert that the fast path really ran.
-    static FAST_KERNEL_CALLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
-}
-
-/// How many fast-kernel launches this thread has made so far.
-pub fn fast_kernel_calls() -> usize {
-    FAST_KERNEL_CALLS.with(std::cell::Cell::get)
-}
-
-pub(crate) fn count_fast_kernel_call() {
-    FAST_KERNEL_CALLS.with(|calls| calls.set(calls.get() + 1));
-}
-
-/// Whether this CPU runs the fast kernels at all (FMA); where it does not, the
-/// kernel-equivalence tests say so and compare nothing.
-pub fn fast_kernels_available() -> bool {
-    crate::matmul::cpu_has_fma()
-}
-
-/// Runs `work` compiled with the best SIMD instruction set this CPU supports.
-pub(crate) fn with_simd<R>(work: impl FnOnce() -> R) -> R {
-    struct Work<F>(F);
-    impl<R, F: FnOnce() -> R> pulp::WithSimd for Work<F> {
-        type Output = R;
-        #[inline(always)]
-        fn with_simd<S: pulp::Simd>(self, _simd: S) -> R {
-            (self.0)()
-        }
-    }
-    pulp::Arch::new().dispatch(Work(work))
-}
+use super::activation::gelu_scalar;
+use super::matmul::{gemm_rows, PackedB};
+use super::{
+    contiguous_f32, count_fast_kernel_call, lane_sum_by, with_simd, BlockWeights, GatingWeights,
+    LinearWeights, NormWeights,
+};
 
 fn f32_values(tensor: &Tensor) -> Result<Vec<f32>> {
     tensor.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
-}
-
-/// The contiguous f32 slice of a custom op's argument.
-pub(crate) fn contiguous_f32<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    what: &str,
-) -> Result<&'a [f32]> {
-    let CpuStorage::F32(values) = storage else {
-        candle_core::bail!("{what}: fused kernels support f32 only")
-    };
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        candle_core::bail!("{what}: fused kernels need a contiguous input")
-    };
-    Ok(&values[start..end])
-}
-
-/// Σ f(v) over `values`, accumulated in 16 lanes so that it vectorises (the order
-/// differs from a sequential sum only by rounding).
-#[inline(always)]
-pub(crate) fn lane_sum_by(values: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut lanes = [0f32; 16];
-    let mut chunks = values.chunks_exact(16);
-    for chunk in &mut chunks {
-        for (lane, &v) in lanes.iter_mut().zip(chunk) {
-            *lane += f(v);
-        }
-    }
-    lanes.iter().sum::<f32>() + chunks.remainder().iter().map(|&v| f(v)).sum::<f32>()
 }
 
 /// In-place LayerNorm of one row (mean, then variance of the centred row).
@@ -196,17 +66,17 @@ struct GatingParams {
 }
 
 impl GatingParams {
-    fn new(gating: &SpatialGatingUnit) -> Result<Self> {
+    fn new(gating: GatingWeights) -> Result<Self> {
         let (sequence, _) = gating.spatial_weight.dims2()?;
-        let norm_weight = f32_values(&gating.norm.weight)?;
+        let norm_weight = f32_values(gating.norm.weight)?;
         Ok(Self {
             sequence,
             ffn: norm_weight.len(),
             norm_weight,
-            norm_bias: f32_values(&gating.norm.bias)?,
+            norm_bias: f32_values(gating.norm.bias)?,
             norm_eps: gating.norm.eps as f32,
-            spatial_weight: f32_values(&gating.spatial_weight)?,
-            spatial_bias: f32_values(&gating.spatial_bias)?,
+            spatial_weight: f32_values(gating.spatial_weight)?,
+            spatial_bias: f32_values(gating.spatial_bias)?,
         })
     }
 
@@ -276,25 +146,25 @@ pub(crate) struct FoldedFirstBlock {
 
 impl FoldedFirstBlock {
     /// Folds `input` (F_in → D) into `block`'s pre-norm and channel projection.
-    pub(crate) fn new(input: &Dense, block: &GmlpBlock) -> Result<Self> {
-        let (d_model, input_features) = input.weight().dims2()?;
-        let a = f32_values(input.weight())?;
-        let c = match input.bias() {
+    pub(crate) fn new(input: LinearWeights, block: BlockWeights) -> Result<Self> {
+        let (d_model, input_features) = input.weight.dims2()?;
+        let a = f32_values(input.weight)?;
+        let c = match input.bias {
             Some(bias) => f32_values(bias)?,
             None => vec![0.0; d_model],
         };
-        let (width, d_in) = block.channel_in.weight().dims2()?;
+        let (width, d_in) = block.channel_in.weight.dims2()?;
         if d_in != d_model {
             candle_core::bail!("first gMLP block expects width {d_in}, input gives {d_model}");
         }
         let ffn = width / 2;
-        let w_in = f32_values(block.channel_in.weight())?;
-        let b_in = match block.channel_in.bias() {
+        let w_in = f32_values(block.channel_in.weight)?;
+        let b_in = match block.channel_in.bias {
             Some(bias) => f32_values(bias)?,
             None => vec![0.0; width],
         };
-        let gamma = f32_values(&block.norm.weight)?;
-        let beta = f32_values(&block.norm.bias)?;
+        let gamma = f32_values(block.norm.weight)?;
+        let beta = f32_values(block.norm.bias)?;
 
         // Centre A's columns and c over the D channels.
         let mut a_centered = vec![0f64; d_model * input_features];
@@ -345,7 +215,7 @@ impl FoldedFirstBlock {
             projection_scaled_bias[o] = m as f32;
             projection_offset[o] = k as f32;
         }
-        let gating = GatingParams::new(&block.gating)?;
+        let gating = GatingParams::new(block.gating)?;
         if gating.ffn != ffn {
             candle_core::bail!(
                 "gMLP gating width {} but channel projection to 2 × {ffn}",
@@ -545,7 +415,7 @@ fn gelu_into(source: &[f32], row: &mut [f32]) {
 
 /// SGU(GELU(z)) over every position: `z`: (N, S, 2·D_ffn) channel projections,
 /// `mask`: (N, S) → (N, S, D_ffn).
-pub fn gating(unit: &SpatialGatingUnit, z: &Tensor, mask: &Tensor) -> Result<Tensor> {
+pub fn gating(unit: GatingWeights, z: &Tensor, mask: &Tensor) -> Result<Tensor> {
     let (_n, _s, _w) = z.dims3()?;
     let params = GatingParams::new(unit)?;
     let z = z.contiguous()?;
@@ -563,7 +433,7 @@ pub fn gating(unit: &SpatialGatingUnit, z: &Tensor, mask: &Tensor) -> Result<Ten
 /// SGU(GELU(·)) at the one position `at`: `u`: (N, D_ffn) the u half of the
 /// channel projection there, `v`: (N, S, D_ffn) the v half everywhere → (N, D_ffn).
 pub fn gating_at(
-    unit: &SpatialGatingUnit,
+    unit: GatingWeights,
     u: &Tensor,
     v: &Tensor,
     mask: &Tensor,
@@ -595,9 +465,9 @@ struct ResidualNorm {
 }
 
 impl ResidualNorm {
-    fn new(input: &Dense, norm: &LayerNorm) -> Result<Self> {
-        let (d_model, input_features) = input.weight().dims2()?;
-        let a = f32_values(input.weight())?;
+    fn new(input: LinearWeights, norm: NormWeights) -> Result<Self> {
+        let (d_model, input_features) = input.weight.dims2()?;
+        let a = f32_values(input.weight)?;
         let mut input_t = vec![0f32; input_features * d_model];
         for d in 0..d_model {
             for i in 0..input_features {
@@ -607,12 +477,12 @@ impl ResidualNorm {
         Ok(Self {
             d_model,
             input_t,
-            input_bias: match input.bias() {
+            input_bias: match input.bias {
                 Some(bias) => f32_values(bias)?,
                 None => vec![0.0; d_model],
             },
-            norm_weight: f32_values(&norm.weight)?,
-            norm_bias: f32_values(&norm.bias)?,
+            norm_weight: f32_values(norm.weight)?,
+            norm_bias: f32_values(norm.bias)?,
             norm_eps: norm.eps as f32,
         })
     }
@@ -659,21 +529,21 @@ pub struct FusedEncoder {
 
 impl FusedEncoder {
     /// From the encoder's input projection, its single gMLP block and its final norm.
-    pub fn new(input: &Dense, block: &GmlpBlock, norm: &LayerNorm) -> Result<Self> {
+    pub fn new(input: LinearWeights, block: BlockWeights, norm: NormWeights) -> Result<Self> {
         let folded = FoldedFirstBlock::new(input, block)?;
-        let (d_model, ffn) = block.channel_out.weight().dims2()?;
+        let (d_model, ffn) = block.channel_out.weight.dims2()?;
         if ffn != folded.ffn || d_model != folded.d_model {
             candle_core::bail!(
                 "gMLP output projection ({d_model}, {ffn}) does not match the block"
             );
         }
-        let weight = f32_values(block.channel_out.weight())?;
+        let weight = f32_values(block.channel_out.weight)?;
         let mut output_weight = PackedB::default();
         output_weight.pack_transposed(weight.chunks_exact(ffn), ffn);
         Ok(Self {
             folded,
             output_weight,
-            output_bias: match block.channel_out.bias() {
+            output_bias: match block.channel_out.bias {
                 Some(bias) => f32_values(bias)?,
                 None => vec![0.0; d_model],
             },

@@ -51,14 +51,14 @@ impl CustomOp1 for ParallelGelu {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        crate::fused::count_fast_kernel_call();
-        let input = crate::fused::contiguous_f32(storage, layout, "parallel-gelu")?;
+        crate::cpu::count_fast_kernel_call();
+        let input = crate::cpu::contiguous_f32(storage, layout, "parallel-gelu")?;
         let mut output = vec![0f32; input.len()];
         output
             .par_chunks_mut(1 << 14)
             .zip(input.par_chunks(1 << 14))
             .for_each(|(out, inp)| {
-                crate::fused::with_simd(
+                crate::cpu::with_simd(
                     #[inline(always)]
                     || {
                         for (o, i) in out.iter_mut().zip(inp) {

@@ -1,10 +1,10 @@
 //! A register-blocked single-threaded GEMM core for the fused CPU kernels
-//! ([`crate::fused`], [`crate::fused_attention`]): 12 × 32 output tiles held in 24
+//! ([`crate::cpu::encoder`], [`crate::cpu::attention`]): 12 × 32 output tiles held in 24
 //! vector registers, the right operand packed into 32-column panels, rows packed per
 //! call. The kernels call it from inside their rayon tasks on cache-resident
 //! blocks (a chunk of encoder rows, one attention head), where candle's matmul — a
 //! parallel call per product — cannot go. Linear layers use candle's matmul.
-//! Callers run it under [`crate::fused::with_simd`] so that it is compiled for the
+//! Callers run it under [`crate::cpu::with_simd`] so that it is compiled for the
 //! CPU's widest SIMD, and only on CPUs with FMA ([`cpu_has_fma`]).
 
 /// Output tile: MR rows × NR columns.
@@ -150,7 +150,7 @@ mod tests {
     use candle_core::{Device, Tensor};
 
     use super::{gemm_rows, PackedB};
-    use crate::fused::with_simd;
+    use crate::cpu::with_simd;
 
     /// Against candle's matmul, with sizes that leave partial tiles, a bias, an
     /// output stride and offset, and both ways of packing the right operand.

@@ -8,8 +8,8 @@
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::fused::{contiguous_f32, lane_sum_by, with_simd};
-use crate::matmul::{gemm_rows, PackedB};
+use super::matmul::{gemm_rows, PackedB};
+use super::{contiguous_f32, lane_sum_by, with_simd};
 
 /// e^x for x ≤ 0 (about 2^−126 below −87.3) with about 2e-7 relative error: x = n·ln 2 + r
 /// (Cody–Waite split of ln 2, |r| ≤ ln 2 / 2), e^r by its degree-7 Taylor
@@ -68,7 +68,7 @@ struct Scratch {
 
 impl AttentionCore {
     /// One agent: `q`: (S_q × D), `k`, `v`: (S_k × D) → `out`: (S_q × D). Both
-    /// products run on the tiled GEMM core of [`crate::matmul`].
+    /// products run on the tiled GEMM core of [`crate::cpu::matmul`].
     #[inline(always)]
     fn agent(
         &self,
@@ -173,7 +173,7 @@ impl CustomOp3 for AttentionCore {
         v_storage: &CpuStorage,
         v_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        crate::fused::count_fast_kernel_call();
+        crate::cpu::count_fast_kernel_call();
         let q = contiguous_f32(q_storage, q_layout, "attention queries")?;
         let k = contiguous_f32(k_storage, k_layout, "attention keys")?;
         let v = contiguous_f32(v_storage, v_layout, "attention values")?;
