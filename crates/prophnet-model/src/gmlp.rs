@@ -98,16 +98,7 @@ impl SpatialGatingUnit {
 
     /// The unit as one op with a fused backward ([`crate::cpu::training::spatial_gate`]).
     fn fused_training(&self, z: &Tensor, mask: &Tensor, at: Option<usize>) -> Result<Tensor> {
-        crate::cpu::training::spatial_gate(
-            z,
-            mask,
-            &self.spatial_weight,
-            &self.spatial_bias,
-            &self.norm.weight,
-            &self.norm.bias,
-            self.norm.eps,
-            at,
-        )
+        crate::cpu::training::spatial_gate(z, mask, self.weights(), at)
     }
 
     /// Like [`SpatialGatingUnit::forward`] but only for sequence position `at`:
@@ -165,6 +156,26 @@ impl GmlpBlock {
 
     /// The block's output at position `at` only: `x`: (N, S, D) → (N, D).
     pub fn forward_at(&self, x: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
+        if crate::cpu::training::applies(x) {
+            // The u half of the channel projection only at `at` (the v half mixes
+            // every step), then the gating unit as one op with u apart.
+            let (n, _s, d) = x.dims3()?;
+            let ffn = self.gating.ffn;
+            let normed = self.norm.forward_t(x, train)?;
+            let v = self
+                .channel_in
+                .outputs(ffn, ffn)?
+                .forward(&normed)?
+                .fast_gelu()?;
+            let u = self
+                .channel_in
+                .outputs(0, ffn)?
+                .forward(&normed.narrow(1, at, 1)?.reshape((n, d))?)?
+                .fast_gelu()?;
+            let gated =
+                crate::cpu::training::spatial_gate_at(&u, &v, mask, self.gating.weights(), at)?;
+            return x.narrow(1, at, 1)?.reshape((n, d))? + self.channel_out.forward(&gated)?;
+        }
         let z = self
             .channel_in
             .forward(&self.norm.forward_t(x, train)?)?

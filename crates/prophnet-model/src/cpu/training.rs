@@ -576,16 +576,93 @@ pub fn masked_softmax(scores: &Tensor, key_mask: &Tensor) -> Result<Tensor> {
         .apply_op2(&key_mask.to_dtype(DType::F32)?.contiguous()?, MaskedSoftmax)
 }
 
-/// The gMLP spatial gating unit in one op: `z` = [u | v] (N, S, 2F) →
-/// u ⊙ (W_masked · LN(v) + b) at every position (N, S, F) or at one (N, F).
-/// `params` is [W (S·S) | b (S) | γ (F) | β (F)] flattened, the mask (N, S) is a
-/// constant of the op (masked steps' columns of W are multiplied by the mask).
+/// The gMLP spatial gating unit in one op: u ⊙ (W_masked · LN(v) + b) at every
+/// position (N, S, F) or at one (N, F). `params` is [W (S·S) | b (S) | γ (F) | β (F)]
+/// flattened; the mask (N, S) is a constant of the op (masked steps' columns of W
+/// are multiplied by the mask). u and v come either together, z = [u | v]
+/// (N, S, 2F), or apart — u (N, F) at the one output position and v (N, S, F) —
+/// so that where one position is read the u half of the channel projection is
+/// computed there only.
 struct SpatialGate {
     mask: Vec<f32>,
     sequence: usize,
     ffn: usize,
     at: Option<usize>,
     eps: f32,
+}
+
+/// One sequence's u and v rows, in either input layout.
+#[derive(Clone, Copy)]
+struct GateRows<'a> {
+    u: &'a [f32],
+    v: &'a [f32],
+    /// Row stride and column offset of u and v; `u_first`: the position of u's row 0.
+    u_stride: usize,
+    v_stride: usize,
+    v_offset: usize,
+    u_first: usize,
+    ffn: usize,
+}
+
+impl<'a> GateRows<'a> {
+    /// z = [u | v] (S × 2F).
+    fn combined(z: &'a [f32], ffn: usize) -> Self {
+        Self {
+            u: z,
+            v: z,
+            u_stride: 2 * ffn,
+            v_stride: 2 * ffn,
+            v_offset: ffn,
+            u_first: 0,
+            ffn,
+        }
+    }
+
+    /// u (1 × F) at position `at`, v (S × F).
+    fn split(u: &'a [f32], v: &'a [f32], at: usize, ffn: usize) -> Self {
+        Self {
+            u,
+            v,
+            u_stride: ffn,
+            v_stride: ffn,
+            v_offset: 0,
+            u_first: at,
+            ffn,
+        }
+    }
+
+    #[inline(always)]
+    fn u(&self, s: usize) -> &'a [f32] {
+        let start = (s - self.u_first) * self.u_stride;
+        &self.u[start..start + self.ffn]
+    }
+
+    #[inline(always)]
+    fn v(&self, t: usize) -> &'a [f32] {
+        let start = t * self.v_stride + self.v_offset;
+        &self.v[start..start + self.ffn]
+    }
+}
+
+/// The parameters, split out of the flat `params`.
+struct GateParams<'a> {
+    weight: &'a [f32],
+    bias: &'a [f32],
+    gamma: &'a [f32],
+    beta: &'a [f32],
+}
+
+/// Per-task scratch of the backward pass.
+struct GateScratch {
+    normed: Vec<f32>,
+    moments: Vec<(f32, f32)>,
+    mixed: Vec<f32>,
+    grad_mixed: Vec<f32>,
+    grad_normed: Vec<f32>,
+    scaled: Vec<f32>,
+    /// dL/du at the output positions and dL/dv at every step of one sequence.
+    grad_u: Vec<f32>,
+    grad_v: Vec<f32>,
 }
 
 impl SpatialGate {
@@ -597,13 +674,38 @@ impl SpatialGate {
         }
     }
 
-    fn check(&self, z: &Layout, params: usize) -> Result<usize> {
+    fn params<'a>(&self, params: &'a [f32]) -> Result<GateParams<'a>> {
         let (s, f) = (self.sequence, self.ffn);
-        let dims = z.dims();
-        if dims.len() != 3 || dims[1] != s || dims[2] != 2 * f || params != s * s + s + 2 * f {
+        if params.len() != s * s + s + 2 * f {
             candle_core::bail!(
-                "spatial gate: input {dims:?} and {params} parameters do not match S = {s}, D_ffn = {f}"
+                "spatial gate: {} parameters for S = {s}, D_ffn = {f}",
+                params.len()
             );
+        }
+        let (weight, rest) = params.split_at(s * s);
+        let (bias, rest) = rest.split_at(s);
+        let (gamma, beta) = rest.split_at(f);
+        Ok(GateParams {
+            weight,
+            bias,
+            gamma,
+            beta,
+        })
+    }
+
+    /// The number of sequences, checking the inputs' shapes.
+    fn sequences(&self, v: &Layout, width: usize, u: Option<&Layout>) -> Result<usize> {
+        let (s, f) = (self.sequence, self.ffn);
+        let dims = v.dims();
+        if dims.len() != 3 || dims[1] != s || dims[2] != width {
+            candle_core::bail!(
+                "spatial gate: input {dims:?} does not match S = {s}, width {width}"
+            );
+        }
+        if let Some(u) = u {
+            if u.dims() != [dims[0], f] {
+                candle_core::bail!("spatial gate: u {:?} for v {dims:?}", u.dims());
+            }
         }
         if self.mask.len() != dims[0] * s {
             candle_core::bail!(
@@ -618,22 +720,21 @@ impl SpatialGate {
     #[inline(always)]
     fn normalize(
         &self,
-        z: &[f32],
-        gamma: &[f32],
-        beta: &[f32],
+        rows: GateRows,
+        p: &GateParams,
         normed: &mut [f32],
         moments: &mut [(f32, f32)],
     ) {
         let f = self.ffn;
-        for ((row, out), moment) in z
-            .chunks_exact(2 * f)
-            .zip(normed.chunks_exact_mut(f))
+        for (t, (out, moment)) in normed
+            .chunks_exact_mut(f)
             .zip(moments.iter_mut())
+            .enumerate()
         {
-            let v = &row[f..];
+            let v = rows.v(t);
             *moment = row_moments(v, self.eps);
             let (mean, inv_std) = *moment;
-            for (((o, &x), &g), &b) in out.iter_mut().zip(v).zip(gamma).zip(beta) {
+            for (((o, &x), &g), &b) in out.iter_mut().zip(v).zip(p.gamma).zip(p.beta) {
                 *o = ((x - mean) * inv_std).mul_add(g, b);
             }
         }
@@ -641,19 +742,11 @@ impl SpatialGate {
 
     /// mixed_s = Σ_t W[s, t]·m_t·LN(v)_t + b_s for the output position `s`.
     #[inline(always)]
-    fn mix(
-        &self,
-        weight: &[f32],
-        bias: &[f32],
-        mask: &[f32],
-        normed: &[f32],
-        s: usize,
-        mixed: &mut [f32],
-    ) {
+    fn mix(&self, p: &GateParams, mask: &[f32], normed: &[f32], s: usize, mixed: &mut [f32]) {
         let (len, f) = (self.sequence, self.ffn);
-        mixed.fill(bias[s]);
+        mixed.fill(p.bias[s]);
         for t in 0..len {
-            let w = weight[s * len + t] * mask[t];
+            let w = p.weight[s * len + t] * mask[t];
             if w == 0.0 {
                 continue;
             }
@@ -662,8 +755,146 @@ impl SpatialGate {
             }
         }
     }
+
+    /// The forward pass of one sequence into `out` (outputs × F).
+    #[inline(always)]
+    fn forward_sequence(
+        &self,
+        rows: GateRows,
+        p: &GateParams,
+        mask: &[f32],
+        out: &mut [f32],
+        normed: &mut [f32],
+        moments: &mut [(f32, f32)],
+    ) {
+        let f = self.ffn;
+        self.normalize(rows, p, normed, moments);
+        for (s, out) in self.positions().zip(out.chunks_exact_mut(f)) {
+            self.mix(p, mask, normed, s, out);
+            for (o, &u) in out.iter_mut().zip(rows.u(s)) {
+                *o *= u;
+            }
+        }
+    }
+
+    fn scratch(&self) -> GateScratch {
+        let (len, f) = (self.sequence, self.ffn);
+        GateScratch {
+            normed: vec![0f32; len * f],
+            moments: vec![(0f32, 0f32); len],
+            mixed: vec![0f32; f],
+            grad_mixed: vec![0f32; f],
+            grad_normed: vec![0f32; len * f],
+            scaled: vec![0f32; f],
+            grad_u: vec![0f32; self.positions().len() * f],
+            grad_v: vec![0f32; len * f],
+        }
+    }
+
+    /// The backward pass of one sequence: `scratch.grad_u`, `scratch.grad_v`, and the
+    /// parameter gradients added into `partial` ([dW | db | dγ | dβ]).
+    #[inline(always)]
+    fn backward_sequence(
+        &self,
+        rows: GateRows,
+        p: &GateParams,
+        mask: &[f32],
+        grad: &[f32],
+        partial: &mut [f32],
+        scratch: &mut GateScratch,
+    ) {
+        let (len, f) = (self.sequence, self.ffn);
+        let GateScratch {
+            normed,
+            moments,
+            mixed,
+            grad_mixed,
+            grad_normed,
+            scaled,
+            grad_u,
+            grad_v,
+        } = scratch;
+        self.normalize(rows, p, normed, moments);
+        grad_normed.fill(0.0);
+        let (grad_weight, rest) = partial.split_at_mut(len * len);
+        let (grad_bias, grad_norm) = rest.split_at_mut(len);
+        for ((s, grad), grad_u) in self
+            .positions()
+            .zip(grad.chunks_exact(f))
+            .zip(grad_u.chunks_exact_mut(f))
+        {
+            self.mix(p, mask, normed, s, mixed);
+            let u = rows.u(s);
+            let mut bias_sum = 0f32;
+            for i in 0..f {
+                grad_u[i] = grad[i] * mixed[i];
+                grad_mixed[i] = grad[i] * u[i];
+                bias_sum += grad_mixed[i];
+            }
+            grad_bias[s] += bias_sum;
+            for t in 0..len {
+                if mask[t] == 0.0 {
+                    continue;
+                }
+                let dot = lane_sum_by_pair(grad_mixed, &normed[t * f..(t + 1) * f]);
+                grad_weight[s * len + t] += mask[t] * dot;
+                let w = p.weight[s * len + t] * mask[t];
+                for (g, &d) in grad_normed[t * f..(t + 1) * f]
+                    .iter_mut()
+                    .zip(grad_mixed.iter())
+                {
+                    *g = w.mul_add(d, *g);
+                }
+            }
+        }
+        // LayerNorm backward of each step's v row.
+        let (grad_gamma, grad_beta) = grad_norm.split_at_mut(f);
+        for t in 0..len {
+            let (mean, inv_std) = moments[t];
+            let v = rows.v(t);
+            let dn = &grad_normed[t * f..(t + 1) * f];
+            let mut sum_scaled = 0f32;
+            let mut dot = 0f32;
+            for i in 0..f {
+                let x_hat = (v[i] - mean) * inv_std;
+                grad_gamma[i] = dn[i].mul_add(x_hat, grad_gamma[i]);
+                grad_beta[i] += dn[i];
+                scaled[i] = dn[i] * p.gamma[i];
+                sum_scaled += scaled[i];
+                dot = scaled[i].mul_add(x_hat, dot);
+            }
+            let (mean_scaled, mean_dot) = (sum_scaled / f as f32, dot / f as f32);
+            let grad_v = &mut grad_v[t * f..(t + 1) * f];
+            for i in 0..f {
+                let x_hat = (v[i] - mean) * inv_std;
+                grad_v[i] = inv_std * (scaled[i] - mean_scaled - x_hat * mean_dot);
+            }
+        }
+    }
+
+    fn output_shape(&self, n: usize) -> Shape {
+        match self.at {
+            Some(_) => Shape::from((n, self.ffn)),
+            None => Shape::from((n, self.sequence, self.ffn)),
+        }
+    }
+
+    /// Sequences per backward task: enough work to outweigh a task's partial sums.
+    fn per_task(&self) -> usize {
+        (4096 / (self.sequence * self.ffn).max(1)).max(1)
+    }
+
+    /// Adds the tasks' partial parameter gradients into `grad_params`.
+    fn reduce(partials: Vec<Vec<f32>>, grad_params: &mut [f32]) {
+        for partial in partials {
+            for (sum, value) in grad_params.iter_mut().zip(partial) {
+                *sum += value;
+            }
+        }
+    }
 }
 
+/// u and v together: (z, params) → output.
 impl CustomOp2 for SpatialGate {
     fn name(&self) -> &'static str {
         "train-spatial-gate"
@@ -678,12 +909,9 @@ impl CustomOp2 for SpatialGate {
     ) -> Result<(CpuStorage, Shape)> {
         count_fast_kernel_call();
         let z = contiguous_f32(zs, zl, "spatial gate")?;
-        let params = contiguous_f32(ps, pl, "spatial gate parameters")?;
-        let n = self.check(zl, params.len())?;
+        let p = self.params(contiguous_f32(ps, pl, "spatial gate parameters")?)?;
         let (len, f) = (self.sequence, self.ffn);
-        let (weight, rest) = params.split_at(len * len);
-        let (bias, rest) = rest.split_at(len);
-        let (gamma, beta) = rest.split_at(f);
+        let n = self.sequences(zl, 2 * f, None)?;
         let outputs = self.positions().len();
         let mut out = vec![0f32; n * outputs * f];
         out.par_chunks_mut(outputs * f)
@@ -695,22 +923,19 @@ impl CustomOp2 for SpatialGate {
                     with_simd(
                         #[inline(always)]
                         || {
-                            self.normalize(z, gamma, beta, normed, moments);
-                            for (s, out) in self.positions().zip(out.chunks_exact_mut(f)) {
-                                self.mix(weight, bias, mask, normed, s, out);
-                                for (o, &u) in out.iter_mut().zip(&z[s * 2 * f..s * 2 * f + f]) {
-                                    *o *= u;
-                                }
-                            }
+                            self.forward_sequence(
+                                GateRows::combined(z, f),
+                                &p,
+                                mask,
+                                out,
+                                normed,
+                                moments,
+                            )
                         },
                     )
                 },
             );
-        let shape = match self.at {
-            Some(_) => Shape::from((n, f)),
-            None => Shape::from((n, len, f)),
-        };
-        Ok((CpuStorage::F32(out), shape))
+        Ok((CpuStorage::F32(out), self.output_shape(n)))
     }
 
     fn bwd(
@@ -732,7 +957,81 @@ impl CustomOp2 for SpatialGate {
     }
 }
 
-/// (z, params, grad) → [dz | dparams] flattened.
+/// u apart: (u, v, params) → output at `at`.
+impl CustomOp3 for SpatialGate {
+    fn name(&self) -> &'static str {
+        "train-spatial-gate-at"
+    }
+
+    fn cpu_fwd(
+        &self,
+        us: &CpuStorage,
+        ul: &Layout,
+        vs: &CpuStorage,
+        vl: &Layout,
+        ps: &CpuStorage,
+        pl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let u = contiguous_f32(us, ul, "spatial gate u")?;
+        let v = contiguous_f32(vs, vl, "spatial gate v")?;
+        let p = self.params(contiguous_f32(ps, pl, "spatial gate parameters")?)?;
+        let (len, f) = (self.sequence, self.ffn);
+        let n = self.sequences(vl, f, Some(ul))?;
+        let Some(at) = self.at else {
+            candle_core::bail!("spatial gate: u apart needs an output position");
+        };
+        let mut out = vec![0f32; n * f];
+        out.par_chunks_mut(f)
+            .zip(u.par_chunks(f))
+            .zip(v.par_chunks(len * f))
+            .zip(self.mask.par_chunks(len))
+            .for_each_init(
+                || (vec![0f32; len * f], vec![(0f32, 0f32); len]),
+                |(normed, moments), (((out, u), v), mask)| {
+                    with_simd(
+                        #[inline(always)]
+                        || {
+                            self.forward_sequence(
+                                GateRows::split(u, v, at, f),
+                                &p,
+                                mask,
+                                out,
+                                normed,
+                                moments,
+                            )
+                        },
+                    )
+                },
+            );
+        Ok((CpuStorage::F32(out), self.output_shape(n)))
+    }
+
+    fn bwd(
+        &self,
+        u: &Tensor,
+        v: &Tensor,
+        params: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let u_v = Tensor::cat(&[&u.detach().flatten_all()?, &v.detach().flatten_all()?], 0)?;
+        let packed = u_v.apply_op3_no_bwd(
+            &params.contiguous()?,
+            &grad.contiguous()?,
+            &SpatialGateBackward(self),
+        )?;
+        let (u_len, v_len) = (u.elem_count(), v.elem_count());
+        let grad_u = packed.narrow(0, 0, u_len)?.reshape(u.shape())?;
+        let grad_v = packed.narrow(0, u_len, v_len)?.reshape(v.shape())?;
+        let grad_params = packed.narrow(0, u_len + v_len, params.elem_count())?;
+        Ok((Some(grad_u), Some(grad_v), Some(grad_params)))
+    }
+}
+
+/// (inputs, params, grad) → [d inputs | dparams] flattened. The inputs are z
+/// (N, S, 2F) for u and v together, or [u (N·F) | v (N·S·F)] flattened for u apart
+/// (`at` set and the length tells which).
 struct SpatialGateBackward<'a>(&'a SpatialGate);
 
 impl CustomOp3 for SpatialGateBackward<'_> {
@@ -742,8 +1041,8 @@ impl CustomOp3 for SpatialGateBackward<'_> {
 
     fn cpu_fwd(
         &self,
-        zs: &CpuStorage,
-        zl: &Layout,
+        xs: &CpuStorage,
+        xl: &Layout,
         ps: &CpuStorage,
         pl: &Layout,
         gs: &CpuStorage,
@@ -751,111 +1050,117 @@ impl CustomOp3 for SpatialGateBackward<'_> {
     ) -> Result<(CpuStorage, Shape)> {
         count_fast_kernel_call();
         let gate = self.0;
-        let z = contiguous_f32(zs, zl, "spatial gate backward")?;
+        let inputs = contiguous_f32(xs, xl, "spatial gate backward")?;
         let params = contiguous_f32(ps, pl, "spatial gate backward parameters")?;
+        let p = gate.params(params)?;
         let grad = contiguous_f32(gs, gl, "spatial gate backward gradient")?;
-        let n = gate.check(zl, params.len())?;
         let (len, f) = (gate.sequence, gate.ffn);
         let outputs = gate.positions().len();
+        let n = gate.mask.len() / len;
         if grad.len() != n * outputs * f {
-            candle_core::bail!("spatial gate backward: gradient of {} values", grad.len());
+            candle_core::bail!(
+                "spatial gate backward: gradient of {} values for {n} sequences",
+                grad.len()
+            );
         }
-        let (weight, rest) = params.split_at(len * len);
-        let (bias, rest) = rest.split_at(len);
-        let (gamma, beta) = rest.split_at(f);
-        let mut out = vec![0f32; z.len() + params.len()];
-        let (grad_z, grad_params) = out.split_at_mut(z.len());
-        // Sequences per task: enough work to outweigh a task's partial sums.
-        let per_task = (4096 / (len * f).max(1)).max(1);
-        let partials: Vec<Vec<f32>> = grad_z
-            .par_chunks_mut(per_task * len * 2 * f)
-            .zip(z.par_chunks(per_task * len * 2 * f))
-            .zip(grad.par_chunks(per_task * outputs * f))
-            .zip(gate.mask.par_chunks(per_task * len))
-            .map(|(((grad_z, z), grad), mask)| {
-                with_simd(
-                    #[inline(always)]
-                    || {
-                        let mut partial = vec![0f32; params.len()];
-                        let mut normed = vec![0f32; len * f];
-                        let mut moments = vec![(0f32, 0f32); len];
-                        let mut mixed = vec![0f32; f];
-                        let mut grad_mixed = vec![0f32; f];
-                        let mut grad_normed = vec![0f32; len * f];
-                        let mut scaled = vec![0f32; f];
-                        for (((grad_z, z), grad), mask) in grad_z
-                            .chunks_exact_mut(len * 2 * f)
-                            .zip(z.chunks_exact(len * 2 * f))
-                            .zip(grad.chunks_exact(outputs * f))
-                            .zip(mask.chunks_exact(len))
-                        {
-                            gate.normalize(z, gamma, beta, &mut normed, &mut moments);
-                            grad_normed.fill(0.0);
-                            let (grad_weight, rest) = partial.split_at_mut(len * len);
-                            let (grad_bias, grad_norm) = rest.split_at_mut(len);
-                            for (s, grad) in gate.positions().zip(grad.chunks_exact(f)) {
-                                gate.mix(weight, bias, mask, &normed, s, &mut mixed);
-                                let u = &z[s * 2 * f..s * 2 * f + f];
-                                let grad_u = &mut grad_z[s * 2 * f..s * 2 * f + f];
-                                let mut bias_sum = 0f32;
-                                for i in 0..f {
-                                    grad_u[i] = grad[i] * mixed[i];
-                                    grad_mixed[i] = grad[i] * u[i];
-                                    bias_sum += grad_mixed[i];
+        let combined = inputs.len() == n * len * 2 * f;
+        let split = gate.at.is_some() && inputs.len() == n * f + n * len * f;
+        if !combined && !split {
+            candle_core::bail!(
+                "spatial gate backward: {} input values for {n} sequences",
+                inputs.len()
+            );
+        }
+        let mut out = vec![0f32; inputs.len() + params.len()];
+        let (grad_inputs, grad_params) = out.split_at_mut(inputs.len());
+        let per_task = gate.per_task();
+        let partials: Vec<Vec<f32>> = if combined {
+            grad_inputs
+                .par_chunks_mut(per_task * len * 2 * f)
+                .zip(inputs.par_chunks(per_task * len * 2 * f))
+                .zip(grad.par_chunks(per_task * outputs * f))
+                .zip(gate.mask.par_chunks(per_task * len))
+                .map(|(((grad_z, z), grad), mask)| {
+                    with_simd(
+                        #[inline(always)]
+                        || {
+                            let mut partial = vec![0f32; params.len()];
+                            let mut scratch = gate.scratch();
+                            for (((grad_z, z), grad), mask) in grad_z
+                                .chunks_exact_mut(len * 2 * f)
+                                .zip(z.chunks_exact(len * 2 * f))
+                                .zip(grad.chunks_exact(outputs * f))
+                                .zip(mask.chunks_exact(len))
+                            {
+                                gate.backward_sequence(
+                                    GateRows::combined(z, f),
+                                    &p,
+                                    mask,
+                                    grad,
+                                    &mut partial,
+                                    &mut scratch,
+                                );
+                                for (s, grad_u) in
+                                    gate.positions().zip(scratch.grad_u.chunks_exact(f))
+                                {
+                                    grad_z[s * 2 * f..s * 2 * f + f].copy_from_slice(grad_u);
                                 }
-                                grad_bias[s] += bias_sum;
-                                for t in 0..len {
-                                    if mask[t] == 0.0 {
-                                        continue;
-                                    }
-                                    let row = &normed[t * f..(t + 1) * f];
-                                    let dot = lane_sum_by_pair(&grad_mixed, row);
-                                    grad_weight[s * len + t] += mask[t] * dot;
-                                    let w = weight[s * len + t] * mask[t];
-                                    for (g, &d) in
-                                        grad_normed[t * f..(t + 1) * f].iter_mut().zip(&grad_mixed)
-                                    {
-                                        *g = w.mul_add(d, *g);
-                                    }
+                                for (t, grad_v) in scratch.grad_v.chunks_exact(f).enumerate() {
+                                    grad_z[t * 2 * f + f..(t + 1) * 2 * f].copy_from_slice(grad_v);
                                 }
                             }
-                            // LayerNorm backward of each step's v half.
-                            let (grad_gamma, grad_beta) = grad_norm.split_at_mut(f);
-                            for t in 0..len {
-                                let (mean, inv_std) = moments[t];
-                                let v = &z[t * 2 * f + f..(t + 1) * 2 * f];
-                                let dn = &grad_normed[t * f..(t + 1) * f];
-                                let mut sum_scaled = 0f32;
-                                let mut dot = 0f32;
-                                for i in 0..f {
-                                    let x_hat = (v[i] - mean) * inv_std;
-                                    grad_gamma[i] = dn[i].mul_add(x_hat, grad_gamma[i]);
-                                    grad_beta[i] += dn[i];
-                                    scaled[i] = dn[i] * gamma[i];
-                                    sum_scaled += scaled[i];
-                                    dot = scaled[i].mul_add(x_hat, dot);
-                                }
-                                let (mean_scaled, mean_dot) =
-                                    (sum_scaled / f as f32, dot / f as f32);
-                                let grad_v = &mut grad_z[t * 2 * f + f..(t + 1) * 2 * f];
-                                for i in 0..f {
-                                    let x_hat = (v[i] - mean) * inv_std;
-                                    grad_v[i] =
-                                        inv_std * (scaled[i] - mean_scaled - x_hat * mean_dot);
-                                }
-                            }
-                        }
-                        partial
-                    },
+                            partial
+                        },
+                    )
+                })
+                .collect()
+        } else {
+            let at = gate.at.expect("split inputs have a position");
+            let (u, v) = inputs.split_at(n * f);
+            let (grad_u_all, grad_v_all) = grad_inputs.split_at_mut(n * f);
+            grad_u_all
+                .par_chunks_mut(per_task * f)
+                .zip(grad_v_all.par_chunks_mut(per_task * len * f))
+                .zip(
+                    u.par_chunks(per_task * f)
+                        .zip(v.par_chunks(per_task * len * f)),
                 )
-            })
-            .collect();
-        for partial in partials {
-            for (sum, value) in grad_params.iter_mut().zip(partial) {
-                *sum += value;
-            }
-        }
-        Ok((CpuStorage::F32(out), Shape::from(z.len() + params.len())))
+                .zip(
+                    grad.par_chunks(per_task * f)
+                        .zip(gate.mask.par_chunks(per_task * len)),
+                )
+                .map(|(((grad_u, grad_v), (u, v)), (grad, mask))| {
+                    with_simd(
+                        #[inline(always)]
+                        || {
+                            let mut partial = vec![0f32; params.len()];
+                            let mut scratch = gate.scratch();
+                            for (((grad_u, grad_v), (u, v)), (grad, mask)) in grad_u
+                                .chunks_exact_mut(f)
+                                .zip(grad_v.chunks_exact_mut(len * f))
+                                .zip(u.chunks_exact(f).zip(v.chunks_exact(len * f)))
+                                .zip(grad.chunks_exact(f).zip(mask.chunks_exact(len)))
+                            {
+                                gate.backward_sequence(
+                                    GateRows::split(u, v, at, f),
+                                    &p,
+                                    mask,
+                                    grad,
+                                    &mut partial,
+                                    &mut scratch,
+                                );
+                                grad_u.copy_from_slice(&scratch.grad_u);
+                                grad_v.copy_from_slice(&scratch.grad_v);
+                            }
+                            partial
+                        },
+                    )
+                })
+                .collect()
+        };
+        SpatialGate::reduce(partials, grad_params);
+        let total = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(total)))
     }
 }
 
@@ -880,21 +1185,55 @@ fn lane_sum_by_pair(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// The whole spatial gating unit as one op with a fused backward: `z` (N, S, 2F)
-/// = [u | v], `mask` (N, S), `weight` (S, S), `bias` (S), `norm_weight`/`norm_bias`
-/// (F) → u ⊙ (W_masked·LN(v) + b): (N, S, F), or (N, F) at position `at` only.
-#[allow(clippy::too_many_arguments)]
+/// = [u | v], `mask` (N, S), the unit's parameters → u ⊙ (W_masked·LN(v) + b):
+/// (N, S, F), or (N, F) at position `at` only.
 pub fn spatial_gate(
     z: &Tensor,
     mask: &Tensor,
-    weight: &Tensor,
-    bias: &Tensor,
-    norm_weight: &Tensor,
-    norm_bias: &Tensor,
-    eps: f64,
+    weights: super::GatingWeights,
     at: Option<usize>,
 ) -> Result<Tensor> {
     let (n, s, width) = z.dims3()?;
-    let params = Tensor::cat(&[&weight.flatten_all()?, bias, norm_weight, norm_bias], 0)?;
+    let gate = spatial_gate_op(weights, mask, n, s, width / 2, at)?;
+    z.contiguous()?.apply_op2(&gate_params(weights)?, gate)
+}
+
+/// [`spatial_gate`] at position `at` with u apart: `u` (N, F) — the u half of the
+/// channel projection at `at` only — and `v` (N, S, F) → (N, F).
+pub fn spatial_gate_at(
+    u: &Tensor,
+    v: &Tensor,
+    mask: &Tensor,
+    weights: super::GatingWeights,
+    at: usize,
+) -> Result<Tensor> {
+    let (n, s, f) = v.dims3()?;
+    let gate = spatial_gate_op(weights, mask, n, s, f, Some(at))?;
+    u.contiguous()?
+        .apply_op3(&v.contiguous()?, &gate_params(weights)?, gate)
+}
+
+/// [W | b | γ | β] flattened (a graph node: its gradient splits back to the four).
+fn gate_params(weights: super::GatingWeights) -> Result<Tensor> {
+    Tensor::cat(
+        &[
+            &weights.spatial_weight.flatten_all()?,
+            weights.spatial_bias,
+            weights.norm.weight,
+            weights.norm.bias,
+        ],
+        0,
+    )
+}
+
+fn spatial_gate_op(
+    weights: super::GatingWeights,
+    mask: &Tensor,
+    n: usize,
+    s: usize,
+    ffn: usize,
+    at: Option<usize>,
+) -> Result<SpatialGate> {
     let mask = mask.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
     if mask.len() != n * s {
         candle_core::bail!("spatial gate: mask of {} values for ({n}, {s})", mask.len());
@@ -902,16 +1241,16 @@ pub fn spatial_gate(
     if at.is_some_and(|at| at >= s) {
         candle_core::bail!("spatial gate: position {at:?} outside S = {s}");
     }
-    z.contiguous()?.apply_op2(
-        &params,
-        SpatialGate {
-            mask,
-            sequence: s,
-            ffn: width / 2,
-            at,
-            eps: eps as f32,
-        },
-    )
+    if weights.norm.weight.dims1()? != ffn || weights.spatial_weight.dims2()? != (s, s) {
+        candle_core::bail!("spatial gate: parameters do not match S = {s}, D_ffn = {ffn}");
+    }
+    Ok(SpatialGate {
+        mask,
+        sequence: s,
+        ffn,
+        at,
+        eps: weights.norm.eps as f32,
+    })
 }
 
 /// Max over the valid positions (mask ≥ 0.5) of (N, S, D) → (N, D); 0 for a
@@ -1346,31 +1685,42 @@ mod tests {
             weight.clone(),
             bias.clone(),
         );
-        for at in [None, Some(2)] {
-            let fused = spatial_gate(&z, &mask, &weight, &bias, &gamma, &beta, eps, at).unwrap();
+        // u and v together (every position, one position) and apart (one position).
+        let run = |args: [&Tensor; 5], at: Option<usize>, apart: bool| -> Tensor {
+            let weights = crate::cpu::GatingWeights {
+                norm: crate::cpu::NormWeights {
+                    weight: args[3],
+                    bias: args[4],
+                    eps,
+                },
+                spatial_weight: args[1],
+                spatial_bias: args[2],
+            };
+            match (at, apart) {
+                (Some(at), true) => {
+                    let u = args[0].narrow(1, at, 1).unwrap().narrow(2, 0, f).unwrap();
+                    let v = args[0].narrow(2, f, f).unwrap();
+                    spatial_gate_at(&u.squeeze(1).unwrap(), &v, &mask, weights, at).unwrap()
+                }
+                _ => spatial_gate(args[0], &mask, weights, at).unwrap(),
+            }
+        };
+        for (at, apart) in [(None, false), (Some(2), false), (Some(2), true)] {
+            let inputs = [&z, &weight, &bias, &gamma, &beta];
+            let fused = run(inputs, at, apart);
             let reference = crate::cpu::with_reference_path(|| match at {
                 None => unit.forward(&z, &mask, true).unwrap(),
                 Some(at) => unit.forward_at(&z, &mask, at, true).unwrap(),
             });
             assert!(crate::compare::max_abs_diff(&fused, &reference).unwrap() < 1e-5);
             let probe = Tensor::randn(0f32, 1.0, fused.shape(), &device).unwrap();
-            let vars: Vec<Var> = [&z, &weight, &bias, &gamma, &beta]
+            let vars: Vec<Var> = inputs
                 .iter()
                 .map(|t| Var::from_tensor(t).unwrap())
                 .collect();
             let before = crate::cpu::fast_kernel_calls();
-            let out = spatial_gate(
-                vars[0].as_tensor(),
-                &mask,
-                vars[1].as_tensor(),
-                vars[2].as_tensor(),
-                vars[3].as_tensor(),
-                vars[4].as_tensor(),
-                eps,
-                at,
-            )
-            .unwrap();
-            let grads = (out * &probe)
+            let var_args = [0, 1, 2, 3, 4].map(|i| vars[i].as_tensor());
+            let grads = (run(var_args, at, apart) * &probe)
                 .unwrap()
                 .sum_all()
                 .unwrap()
@@ -1380,22 +1730,22 @@ mod tests {
                 crate::cpu::fast_kernel_calls() >= before + 2,
                 "forward and backward kernels"
             );
-            let inputs = [&z, &weight, &bias, &gamma, &beta];
             for (which, (name, var)) in ["dz", "dW", "db", "dγ", "dβ"].iter().zip(&vars).enumerate()
             {
                 let loss = |t: &Tensor| {
                     let mut args = inputs;
                     args[which] = t;
-                    weighted_sum(
-                        &spatial_gate(args[0], &mask, args[1], args[2], args[3], args[4], eps, at)
-                            .unwrap(),
-                        &probe,
-                    )
+                    weighted_sum(&run(args, at, apart), &probe)
                 };
                 let analytic = values(grads.get(var.as_tensor()).unwrap());
                 let numeric =
                     finite_difference(&values(inputs[which]), inputs[which].dims(), &loss);
-                assert_close(&format!("{name} at {at:?}"), &analytic, &numeric, 2e-2);
+                assert_close(
+                    &format!("{name} at {at:?}, u apart {apart}"),
+                    &analytic,
+                    &numeric,
+                    2e-2,
+                );
             }
         }
     }
