@@ -52,7 +52,7 @@ enum Task {
         #[arg(long, default_value_t = 32)]
         batch_size: usize,
         /// Synthetic scenes (train, val) when generating.
-        #[arg(long, default_value_t = 3000)]
+        #[arg(long, default_value_t = 8000)]
         train_scenes: usize,
         #[arg(long, default_value_t = 200)]
         val_scenes: usize,

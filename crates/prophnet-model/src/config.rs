@@ -175,7 +175,8 @@ impl ModelConfig {
     }
 
     /// A small model for CPU training demos (D = 64, B_max = 8, L_max = 48, means
-    /// relative to constant velocity).
+    /// relative to constant velocity, smooth trajectories: 6 Bernstein control points
+    /// per axis).
     pub fn small() -> Self {
         let mut c = Self::paper();
         c.d_model = 64;
@@ -187,6 +188,7 @@ impl ModelConfig {
         c.trajectory_prior = TrajectoryPrior::ConstantVelocity;
         c.features.include_scored_targets = true;
         c.dropout = 0.0;
+        c.trajectory_basis = 6;
         c
     }
 

@@ -36,6 +36,16 @@ fn rows_per_task(width: usize) -> usize {
     ((1 << 14) / width.max(1)).max(1)
 }
 
+/// Adds per-task partial sums into `sums` (in task order, so results are the same
+/// for the same split of the work).
+fn add_partials(partials: Vec<Vec<f32>>, sums: &mut [f32]) {
+    for partial in partials {
+        for (sum, value) in sums.iter_mut().zip(partial) {
+            *sum += value;
+        }
+    }
+}
+
 /// Mean and 1/σ of one row (variance of the centred row, as the reference).
 #[inline(always)]
 fn row_moments(row: &[f32], eps: f32) -> (f32, f32) {
@@ -203,11 +213,7 @@ impl CustomOp3 for LayerNormBackward {
                 )
             })
             .collect();
-        for partial in partials {
-            for (sum, value) in sums.iter_mut().zip(partial) {
-                *sum += value;
-            }
-        }
+        add_partials(partials, sums);
         Ok((CpuStorage::F32(out), Shape::from((rows + 2, width))))
     }
 }
@@ -402,11 +408,7 @@ impl CustomOp1 for ColumnSums {
             })
             .collect();
         let mut sums = vec![0f32; width];
-        for partial in partials {
-            for (s, v) in sums.iter_mut().zip(partial) {
-                *s += v;
-            }
-        }
+        add_partials(partials, &mut sums);
         Ok((CpuStorage::F32(sums), Shape::from(width)))
     }
 }
@@ -777,6 +779,29 @@ impl SpatialGate {
         }
     }
 
+    /// The forward pass of `n` sequences (rows of sequence `i`: `rows(i)`), in parallel.
+    fn forward_all<'a>(
+        &self,
+        n: usize,
+        p: &GateParams,
+        rows: impl Fn(usize) -> GateRows<'a> + Sync,
+    ) -> Vec<f32> {
+        let (len, f) = (self.sequence, self.ffn);
+        let outputs = self.positions().len();
+        let mut out = vec![0f32; n * outputs * f];
+        out.par_chunks_mut(outputs * f).enumerate().for_each_init(
+            || (vec![0f32; len * f], vec![(0f32, 0f32); len]),
+            |(normed, moments), (i, out)| {
+                let mask = &self.mask[i * len..(i + 1) * len];
+                with_simd(
+                    #[inline(always)]
+                    || self.forward_sequence(rows(i), p, mask, out, normed, moments),
+                )
+            },
+        );
+        out
+    }
+
     fn scratch(&self) -> GateScratch {
         let (len, f) = (self.sequence, self.ffn);
         GateScratch {
@@ -883,15 +908,6 @@ impl SpatialGate {
     fn per_task(&self) -> usize {
         (4096 / (self.sequence * self.ffn).max(1)).max(1)
     }
-
-    /// Adds the tasks' partial parameter gradients into `grad_params`.
-    fn reduce(partials: Vec<Vec<f32>>, grad_params: &mut [f32]) {
-        for partial in partials {
-            for (sum, value) in grad_params.iter_mut().zip(partial) {
-                *sum += value;
-            }
-        }
-    }
 }
 
 /// u and v together: (z, params) → output.
@@ -912,29 +928,9 @@ impl CustomOp2 for SpatialGate {
         let p = self.params(contiguous_f32(ps, pl, "spatial gate parameters")?)?;
         let (len, f) = (self.sequence, self.ffn);
         let n = self.sequences(zl, 2 * f, None)?;
-        let outputs = self.positions().len();
-        let mut out = vec![0f32; n * outputs * f];
-        out.par_chunks_mut(outputs * f)
-            .zip(z.par_chunks(len * 2 * f))
-            .zip(self.mask.par_chunks(len))
-            .for_each_init(
-                || (vec![0f32; len * f], vec![(0f32, 0f32); len]),
-                |(normed, moments), ((out, z), mask)| {
-                    with_simd(
-                        #[inline(always)]
-                        || {
-                            self.forward_sequence(
-                                GateRows::combined(z, f),
-                                &p,
-                                mask,
-                                out,
-                                normed,
-                                moments,
-                            )
-                        },
-                    )
-                },
-            );
+        let out = self.forward_all(n, &p, |i| {
+            GateRows::combined(&z[i * len * 2 * f..(i + 1) * len * 2 * f], f)
+        });
         Ok((CpuStorage::F32(out), self.output_shape(n)))
     }
 
@@ -981,29 +977,14 @@ impl CustomOp3 for SpatialGate {
         let Some(at) = self.at else {
             candle_core::bail!("spatial gate: u apart needs an output position");
         };
-        let mut out = vec![0f32; n * f];
-        out.par_chunks_mut(f)
-            .zip(u.par_chunks(f))
-            .zip(v.par_chunks(len * f))
-            .zip(self.mask.par_chunks(len))
-            .for_each_init(
-                || (vec![0f32; len * f], vec![(0f32, 0f32); len]),
-                |(normed, moments), (((out, u), v), mask)| {
-                    with_simd(
-                        #[inline(always)]
-                        || {
-                            self.forward_sequence(
-                                GateRows::split(u, v, at, f),
-                                &p,
-                                mask,
-                                out,
-                                normed,
-                                moments,
-                            )
-                        },
-                    )
-                },
-            );
+        let out = self.forward_all(n, &p, |i| {
+            GateRows::split(
+                &u[i * f..(i + 1) * f],
+                &v[i * len * f..(i + 1) * len * f],
+                at,
+                f,
+            )
+        });
         Ok((CpuStorage::F32(out), self.output_shape(n)))
     }
 
@@ -1158,7 +1139,7 @@ impl CustomOp3 for SpatialGateBackward<'_> {
                 })
                 .collect()
         };
-        SpatialGate::reduce(partials, grad_params);
+        add_partials(partials, grad_params);
         let total = out.len();
         Ok((CpuStorage::F32(out), Shape::from(total)))
     }
@@ -1759,7 +1740,12 @@ mod tests {
         }
         let device = Device::Cpu;
         let (n, s, d) = (3, 5, 4);
-        let h = Tensor::randn(0f32, 1.0, (n, s, d), &device).unwrap();
+        // Distinct values 0.1 apart (a scrambled ramp): the finite difference (h = 0.01)
+        // never moves a maximum to another position.
+        let ramp: Vec<f32> = (0..n * s * d)
+            .map(|i| ((i * 37) % 61) as f32 * 0.1 - 3.0)
+            .collect();
+        let h = Tensor::from_vec(ramp, (n, s, d), &device).unwrap();
         let mask = Tensor::new(
             &[
                 [1f32, 1., 0., 1., 1.],
