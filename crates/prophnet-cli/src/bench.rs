@@ -333,7 +333,8 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     // Cumulative kernel sets, each timed in this run: the reference, then one fast
     // kernel family added at a time. The third row still computes the network op
     // for op as written; the fourth adds the exact algebraic fold of the encoders'
-    // input projection and pre-norm.
+    // input projection and pre-norm; the fifth the training kernels (dense layers as
+    // one op on the tiled GEMM, which also run in evaluation).
     let ablation: Vec<(&str, Timing)> = if args.ablation {
         let steps = [
             ("reference (candle ops)", Kernels::NONE),
@@ -348,10 +349,18 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
                 "+ fused gMLP gating (op for op)",
                 Kernels {
                     fold_input: false,
+                    training: false,
                     ..Kernels::ALL
                 },
             ),
-            ("+ input projection folded (all)", Kernels::ALL),
+            (
+                "+ input projection folded",
+                Kernels {
+                    training: false,
+                    ..Kernels::ALL
+                },
+            ),
+            ("+ training kernels' dense layer etc. (all)", Kernels::ALL),
         ];
         steps
             .into_iter()

@@ -63,7 +63,7 @@ impl Module for Dense {
     /// `x`: (…, in) → (…, out).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if let Some(bias) = self.inner.bias() {
-            if crate::cpu::training::applies(x) {
+            if crate::cpu::in_training_scope() && crate::cpu::training::applies(x) {
                 // One op with a fused backward (crate::cpu::training::linear).
                 return crate::cpu::training::linear(x, self.inner.weight(), bias);
             }

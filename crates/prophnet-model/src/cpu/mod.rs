@@ -27,6 +27,31 @@ pub mod encoder;
 pub mod matmul;
 pub mod training;
 
+thread_local! {
+    static TRAINING_SCOPE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `work` with this thread in (or out of) a training forward pass, like
+/// `torch.enable_grad()`: layers without a train flag of their own (dense layers) use
+/// the training kernels inside it — one graph node with a fused backward — and
+/// candle's matmul outside it, which is faster when no gradient is taken.
+/// [`crate::ProphNet::forward_t`] sets it from its `train` argument.
+pub fn with_training_scope<R>(training: bool, work: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            TRAINING_SCOPE.with(|scope| scope.set(self.0));
+        }
+    }
+    let _restore = Restore(TRAINING_SCOPE.with(|scope| scope.replace(training)));
+    work()
+}
+
+/// Whether this thread is inside a training forward pass ([`with_training_scope`]).
+pub fn in_training_scope() -> bool {
+    TRAINING_SCOPE.with(std::cell::Cell::get)
+}
+
 /// A dense layer's parameters as the kernels read them (`weight`: (out, in)).
 #[derive(Debug, Clone, Copy)]
 pub struct LinearWeights<'a> {
