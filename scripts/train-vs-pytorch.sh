@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Training throughput of ProphNet-rs against the eager-PyTorch peer, in the same run, on
 # the same machine and thread count: one training step (forward, hydra + endpoint loss,
-# backward, Adam) at the two shapes of issue #13. Prints a table with the ratio.
+# backward, Adam) at the two shapes of issue #13, with the paper's per-step head on both
+# sides (`--trajectory-basis 0`). Prints a table with the ratio.
 #
 #   scripts/train-vs-pytorch.sh PYTHON_WITH_TORCH [THREADS] [RUNS]
 #
@@ -20,7 +21,7 @@ out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 # name | our flags | peer flags
 rows=(
-  "small-32|--preset small --batch-size 32 --neighbors 8 --polylines 48|--batch 32 --dim 64 --neighbors 8 --polylines 48"
+  "small-32|--preset small --trajectory-basis 0 --batch-size 32 --neighbors 8 --polylines 48|--batch 32 --dim 64 --neighbors 8 --polylines 48"
   "paper-8|--preset paper --batch-size 8|--batch 8"
 )
 for row in "${rows[@]}"; do

@@ -61,6 +61,10 @@ pub struct BenchArgs {
     /// Also time each fast-kernel family added one at a time (same run).
     #[arg(long)]
     ablation: bool,
+    /// Override the preset's trajectory parametrisation (0 = the paper's per-step
+    /// outputs, as the PyTorch peer computes; the small preset uses 6 control points).
+    #[arg(long)]
+    trajectory_basis: Option<usize>,
 }
 
 /// Random samples at the given shapes with realistic masks: some history steps
@@ -152,6 +156,9 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     let mut cfg = ModelConfig::preset(&args.preset)
         .with_context(|| format!("unknown preset `{}`", args.preset))?;
     cfg.features.segments_per_polyline = args.segments;
+    if let Some(basis) = args.trajectory_basis {
+        cfg.trajectory_basis = basis;
+    }
     match args.stage.as_str() {
         "model" => bench_model(&args, &cfg, &device, threads),
         "train" => bench_train(&args, &cfg, &device, threads),
