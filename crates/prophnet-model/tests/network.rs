@@ -422,12 +422,9 @@ fn assert_outputs_close(
     }
 }
 
-/// The whole network at the paper's width class (D = 64, small preset) with random,
-/// not near-identity, weights: the fast CPU kernels against the reference path
-/// (candle's ops), and the eval path against the training path.
-#[test]
-fn fast_kernels_match_the_reference_on_the_whole_network() {
-    use prophnet_model::cpu::{fast_kernel_calls, fast_kernels_available, with_reference_path};
+/// The small preset (D = 64) without dropout, with [`randomize`]d weights, and a batch
+/// of three synthetic scenes' samples.
+fn random_small_model() -> (ModelConfig, VarMap, ProphNet, Batch) {
     let mut config = ModelConfig::small();
     config.dropout = 0.0;
     assert!(config.d_model >= 64);
@@ -435,6 +432,16 @@ fn fast_kernels_match_the_reference_on_the_whole_network() {
     let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
     randomize(&varmap);
     let batch = Batch::collate(&samples(&config, 3), &config.features, &Device::Cpu).unwrap();
+    (config, varmap, model, batch)
+}
+
+/// The whole network at the paper's width class (D = 64, small preset) with random,
+/// not near-identity, weights: the fast CPU kernels against the reference path
+/// (candle's ops), and the eval path against the training path.
+#[test]
+fn fast_kernels_match_the_reference_on_the_whole_network() {
+    use prophnet_model::cpu::{fast_kernel_calls, fast_kernels_available, with_reference_path};
+    let (_config, _varmap, model, batch) = random_small_model();
     let reference = with_reference_path(|| model.forward_t(&batch, false).unwrap());
     let training = model.forward_t(&batch, true).unwrap();
     assert_outputs_close("train vs eval reference", &training, &reference);
@@ -459,13 +466,7 @@ fn fast_training_path_gives_the_reference_loss_and_gradients() {
         eprintln!("SKIPPED fast_training_path_gives_the_reference_loss_and_gradients: no FMA on this CPU, the training kernels never run");
         return;
     }
-    let mut config = ModelConfig::small();
-    config.dropout = 0.0;
-    assert!(config.d_model >= 64);
-    let varmap = VarMap::new();
-    let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
-    randomize(&varmap);
-    let batch = Batch::collate(&samples(&config, 3), &config.features, &Device::Cpu).unwrap();
+    let (config, varmap, model, batch) = random_small_model();
     let step = || {
         let out = model.forward_t(&batch, true).unwrap();
         let loss = prophnet_loss(&out, &batch, &config).unwrap().total;

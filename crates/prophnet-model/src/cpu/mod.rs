@@ -37,13 +37,23 @@ thread_local! {
 /// candle's matmul outside it, which is faster when no gradient is taken.
 /// [`crate::ProphNet::forward_t`] sets it from its `train` argument.
 pub fn with_training_scope<R>(training: bool, work: impl FnOnce() -> R) -> R {
-    struct Restore(bool);
-    impl Drop for Restore {
+    with_thread_setting(&TRAINING_SCOPE, training, work)
+}
+
+/// Runs `work` with the thread-local `setting` set to `value`, restoring the previous
+/// value afterwards (also when `work` panics).
+fn with_thread_setting<T: Copy + 'static, R>(
+    setting: &'static std::thread::LocalKey<std::cell::Cell<T>>,
+    value: T,
+    work: impl FnOnce() -> R,
+) -> R {
+    struct Restore<T: Copy + 'static>(&'static std::thread::LocalKey<std::cell::Cell<T>>, T);
+    impl<T: Copy + 'static> Drop for Restore<T> {
         fn drop(&mut self) {
-            TRAINING_SCOPE.with(|scope| scope.set(self.0));
+            self.0.with(|cell| cell.set(self.1));
         }
     }
-    let _restore = Restore(TRAINING_SCOPE.with(|scope| scope.replace(training)));
+    let _restore = Restore(setting, setting.with(|cell| cell.replace(value)));
     work()
 }
 
@@ -153,14 +163,7 @@ thread_local! {
 
 /// Runs `work` on this thread with only the fast kernels in `kernels` enabled.
 pub fn with_kernels<R>(kernels: Kernels, work: impl FnOnce() -> R) -> R {
-    struct Restore(Kernels);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            KERNELS.with(|set| set.set(self.0));
-        }
-    }
-    let _restore = Restore(KERNELS.with(|set| set.replace(kernels)));
-    work()
+    with_thread_setting(&KERNELS, kernels, work)
 }
 
 /// Runs `work` on this thread on the reference path ([`Kernels::NONE`]): every
