@@ -55,6 +55,51 @@ fn row_moments(row: &[f32], eps: f32) -> (f32, f32) {
     (mean, 1.0 / (variance + eps).sqrt())
 }
 
+/// out = LN(x) of one row given its moments: ((x − mean)·inv_std)·γ + β.
+#[inline(always)]
+fn layer_norm_row(
+    x: &[f32],
+    (mean, inv_std): (f32, f32),
+    gamma: &[f32],
+    beta: &[f32],
+    out: &mut [f32],
+) {
+    for (((o, &v), &g), &b) in out.iter_mut().zip(x).zip(gamma).zip(beta) {
+        *o = ((v - mean) * inv_std).mul_add(g, b);
+    }
+}
+
+/// LayerNorm backward of one row given its moments: dx into `grad_x`, dγ and dβ added
+/// into `grad_gamma` and `grad_beta`; `scaled` is scratch of the row's width.
+#[inline(always)]
+fn layer_norm_row_backward(
+    x: &[f32],
+    (mean, inv_std): (f32, f32),
+    grad: &[f32],
+    gamma: &[f32],
+    grad_x: &mut [f32],
+    grad_gamma: &mut [f32],
+    grad_beta: &mut [f32],
+    scaled: &mut [f32],
+) {
+    let width = x.len();
+    let mut sum_scaled = 0f32;
+    let mut dot = 0f32;
+    for i in 0..width {
+        let x_hat = (x[i] - mean) * inv_std;
+        grad_gamma[i] = grad[i].mul_add(x_hat, grad_gamma[i]);
+        grad_beta[i] += grad[i];
+        scaled[i] = grad[i] * gamma[i];
+        sum_scaled += scaled[i];
+        dot = scaled[i].mul_add(x_hat, dot);
+    }
+    let (mean_scaled, mean_dot) = (sum_scaled / width as f32, dot / width as f32);
+    for i in 0..width {
+        let x_hat = (x[i] - mean) * inv_std;
+        grad_x[i] = inv_std * (scaled[i] - mean_scaled - x_hat * mean_dot);
+    }
+}
+
 fn check_width(what: &str, layout: &Layout, width: usize) -> Result<usize> {
     let dims = layout.dims();
     let last = dims.last().copied().unwrap_or(0);
@@ -103,10 +148,7 @@ impl CustomOp3 for LayerNormOp {
                     #[inline(always)]
                     || {
                         for (out, x) in out.chunks_exact_mut(width).zip(x.chunks_exact(width)) {
-                            let (mean, inv_std) = row_moments(x, eps);
-                            for (((o, &v), &w), &b) in out.iter_mut().zip(x).zip(weight).zip(bias) {
-                                *o = ((v - mean) * inv_std).mul_add(w, b);
-                            }
+                            layer_norm_row(x, row_moments(x, eps), weight, bias, out);
                         }
                     },
                 )
@@ -169,7 +211,6 @@ impl CustomOp3 for LayerNormBackward {
             );
         }
         let eps = self.eps;
-        let n = width as f32;
         let mut out = vec![0f32; (rows + 2) * width];
         let (grad_x, sums) = out.split_at_mut(rows * width);
         let chunk = rows_per_task(width) * width;
@@ -189,24 +230,17 @@ impl CustomOp3 for LayerNormBackward {
                             .zip(x.chunks_exact(width))
                             .zip(grad.chunks_exact(width))
                         {
-                            let (mean, inv_std) = row_moments(x, eps);
                             let (grad_weight, grad_bias) = partial.split_at_mut(width);
-                            for i in 0..width {
-                                let normed = (x[i] - mean) * inv_std;
-                                grad_weight[i] = grad[i].mul_add(normed, grad_weight[i]);
-                                grad_bias[i] += grad[i];
-                                scaled[i] = grad[i] * weight[i];
-                            }
-                            let mean_scaled = lane_sum_by(&scaled, |v| v) / n;
-                            let mut dot = 0f32;
-                            for i in 0..width {
-                                dot = scaled[i].mul_add((x[i] - mean) * inv_std, dot);
-                            }
-                            let mean_dot = dot / n;
-                            for i in 0..width {
-                                let normed = (x[i] - mean) * inv_std;
-                                grad_x[i] = inv_std * (scaled[i] - mean_scaled - normed * mean_dot);
-                            }
+                            layer_norm_row_backward(
+                                x,
+                                row_moments(x, eps),
+                                grad,
+                                weight,
+                                grad_x,
+                                grad_weight,
+                                grad_bias,
+                                &mut scaled,
+                            );
                         }
                         partial
                     },
@@ -735,10 +769,7 @@ impl SpatialGate {
         {
             let v = rows.v(t);
             *moment = row_moments(v, self.eps);
-            let (mean, inv_std) = *moment;
-            for (((o, &x), &g), &b) in out.iter_mut().zip(v).zip(p.gamma).zip(p.beta) {
-                *o = ((x - mean) * inv_std).mul_add(g, b);
-            }
+            layer_norm_row(v, *moment, p.gamma, p.beta, out);
         }
     }
 
@@ -875,25 +906,16 @@ impl SpatialGate {
         // LayerNorm backward of each step's v row.
         let (grad_gamma, grad_beta) = grad_norm.split_at_mut(f);
         for t in 0..len {
-            let (mean, inv_std) = moments[t];
-            let v = rows.v(t);
-            let dn = &grad_normed[t * f..(t + 1) * f];
-            let mut sum_scaled = 0f32;
-            let mut dot = 0f32;
-            for i in 0..f {
-                let x_hat = (v[i] - mean) * inv_std;
-                grad_gamma[i] = dn[i].mul_add(x_hat, grad_gamma[i]);
-                grad_beta[i] += dn[i];
-                scaled[i] = dn[i] * p.gamma[i];
-                sum_scaled += scaled[i];
-                dot = scaled[i].mul_add(x_hat, dot);
-            }
-            let (mean_scaled, mean_dot) = (sum_scaled / f as f32, dot / f as f32);
-            let grad_v = &mut grad_v[t * f..(t + 1) * f];
-            for i in 0..f {
-                let x_hat = (v[i] - mean) * inv_std;
-                grad_v[i] = inv_std * (scaled[i] - mean_scaled - x_hat * mean_dot);
-            }
+            layer_norm_row_backward(
+                rows.v(t),
+                moments[t],
+                &grad_normed[t * f..(t + 1) * f],
+                p.gamma,
+                &mut grad_v[t * f..(t + 1) * f],
+                grad_gamma,
+                grad_beta,
+                scaled,
+            );
         }
     }
 
