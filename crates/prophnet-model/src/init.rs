@@ -6,7 +6,7 @@
 //! holds (a checkpoint, a var map that has it) is returned untouched.
 //!
 //! The seed is set for the scope of a model's construction with [`with_init_seed`]
-//! (what `ProphNet::new` does), like `fused::with_kernels`.
+//! (what `ProphNet::new` does), like `cpu::with_kernels`.
 
 use std::cell::Cell;
 

@@ -136,8 +136,9 @@ pub struct Kernels {
     /// The fused attention core ([`crate::cpu::attention`]); off: composed ops.
     pub attention: bool,
     /// Ops with fused backward passes ([`crate::cpu::training`]: LayerNorm in
-    /// training, GELU′, the dense layers' bias add, the masked attention softmax);
-    /// off: candle's composed ops and their autograd.
+    /// training, GELU′, dense layers in a training pass, the masked attention
+    /// softmax, the gating unit, the max-pool, Adam); off: candle's composed ops and
+    /// their autograd.
     pub training: bool,
 }
 
