@@ -1,11 +1,11 @@
 //! Multi-head attention with a key-padding mask, and the pre-norm transformer
 //! layers built on it (self-attention over AcSR, cross-attention for proposals).
 
-use candle_core::{DType, Module, Result, Tensor};
-use candle_nn::{Dropout, VarBuilder};
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
 
 use crate::cpu::activation::FastGelu;
-use crate::cpu::attention::attention_core;
+use crate::cpu::attention::{attention_core, attention_core_train};
 use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, softmax_last, LayerNorm};
 
@@ -75,23 +75,21 @@ impl MultiHeadAttention {
             )?;
             return self.output.forward(&context);
         }
+        if train && crate::cpu::training::applies(queries) {
+            // One node with a fused backward (crate::cpu::attention::attention_core_train).
+            let context = attention_core_train(
+                &self.query.forward(queries)?,
+                &self.key.forward(keys)?,
+                &self.value.forward(keys)?,
+                key_mask,
+                self.heads,
+            )?;
+            return self.output.forward(&context);
+        }
         let q = (self.split_heads(&self.query.forward(queries)?)? / (self.head_dim as f64).sqrt())?;
         let k = self.split_heads(&self.key.forward(keys)?)?;
         let v = self.split_heads(&self.value.forward(keys)?)?;
         let mut scores = q.matmul(&k.t()?)?;
-        if train && crate::cpu::training::applies(&scores) {
-            let all_valid;
-            let key_mask = match key_mask {
-                Some(mask) => mask,
-                None => {
-                    all_valid = Tensor::ones((1, scores.dim(3)?), DType::F32, scores.device())?;
-                    &all_valid
-                }
-            };
-            let weights = crate::cpu::training::masked_softmax(&scores, key_mask)?;
-            let context = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, s_q, d))?;
-            return self.output.forward(&context);
-        }
         if let Some(mask) = key_mask {
             scores = mask_scores(&scores, mask)?;
         }
@@ -120,6 +118,30 @@ impl FeedForward {
 impl Module for FeedForward {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.fc2.forward(&self.fc1.forward(x)?.fast_gelu()?)
+    }
+}
+
+/// Inverted dropout on the residual branches: the identity in evaluation and at
+/// p = 0 (candle's `Dropout` draws and applies a mask even then); in training on the
+/// CPU one fused node ([`crate::cpu::training::dropout`]), elsewhere candle's op.
+#[derive(Debug, Clone)]
+pub struct Dropout {
+    probability: f32,
+}
+
+impl Dropout {
+    pub fn new(probability: f32) -> Self {
+        Self { probability }
+    }
+
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if !train || self.probability == 0.0 {
+            Ok(x.clone())
+        } else if crate::cpu::training::applies(x) {
+            crate::cpu::training::dropout(x, self.probability)
+        } else {
+            candle_nn::ops::dropout(x, self.probability)
+        }
     }
 }
 

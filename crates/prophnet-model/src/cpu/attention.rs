@@ -1,15 +1,19 @@
 //! Fused multi-head attention core for CPU inference: per agent, for every head,
 //! scores = q·kᵀ/√d over the valid keys, softmax, and the weighted sum of values,
 //! read straight from the (N, S, D) projections (no head split or merge copies, no
-//! (N, H, S_q, S_k) score tensor, padded keys skipped). Evaluation only; the
-//! composed candle ops in [`crate::attention`] are the reference it is tested
-//! against and the path used for training.
+//! (N, H, S_q, S_k) score tensor, padded keys skipped). [`attention_core`] is the
+//! evaluation op; [`attention_core_train`] runs the same forward, keeps the softmax
+//! weights of the valid keys, and has a fused backward pass (dq, dk, dv per agent and
+//! head on the same GEMM core). The composed candle ops in [`crate::attention`] are
+//! the reference both are tested against.
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use std::sync::OnceLock;
+
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
 use super::matmul::{gemm_rows, PackedB};
-use super::{contiguous_f32, lane_sum_by, with_simd};
+use super::{contiguous_f32, lane_sum_by, lane_sum_by_pair, with_simd};
 
 /// e^x for x ≤ 0 (about 2^−126 below −87.3) with about 2e-7 relative error: x = n·ln 2 + r
 /// (Cody–Waite split of ln 2, |r| ≤ ln 2 / 2), e^r by its degree-7 Taylor
@@ -79,6 +83,7 @@ impl AttentionCore {
         d: usize,
         scratch: &mut Scratch,
         out: &mut [f32],
+        mut saved: Option<&mut SavedWeights>,
     ) {
         let head_dim = d / self.heads;
         let scale = 1.0 / (head_dim as f32).sqrt();
@@ -103,6 +108,12 @@ impl AttentionCore {
         }
         let valid = keys.len();
         weights.resize(s_q * valid, 0.0);
+        if let Some(saved) = saved.as_deref_mut() {
+            saved.keys.clone_from(keys);
+            saved.uniform = uniform;
+            saved.weights.clear();
+            saved.weights.reserve(self.heads * s_q * valid);
+        }
         for head in 0..self.heads {
             let offset = head * head_dim;
             if uniform {
@@ -134,6 +145,9 @@ impl AttentionCore {
                     }
                 }
             }
+            if let Some(saved) = saved.as_deref_mut() {
+                saved.weights.extend_from_slice(weights);
+            }
             values_packed.pack_rows(
                 keys.iter().map(|&j| head_slice(v, j, d, offset, head_dim)),
                 head_dim,
@@ -159,12 +173,21 @@ pub fn key_is_valid(mask: f32) -> bool {
     mask >= 0.5
 }
 
-impl CustomOp3 for AttentionCore {
-    fn name(&self) -> &'static str {
-        "fused-attention-core"
-    }
+/// One agent's softmax weights over its valid keys, kept by the training forward.
+#[derive(Debug, Default, Clone)]
+struct SavedWeights {
+    /// The valid keys (all keys when `uniform`).
+    keys: Vec<usize>,
+    /// No key was valid: the weights are uniform and do not depend on q or k.
+    uniform: bool,
+    /// (H × S_q × keys.len()): head by head.
+    weights: Vec<f32>,
+}
 
-    fn cpu_fwd(
+impl AttentionCore {
+    /// The forward pass over all agents, with each agent's weights when `save` is set.
+    #[allow(clippy::too_many_arguments)]
+    fn run(
         &self,
         q_storage: &CpuStorage,
         q_layout: &Layout,
@@ -172,19 +195,61 @@ impl CustomOp3 for AttentionCore {
         k_layout: &Layout,
         v_storage: &CpuStorage,
         v_layout: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+        save: bool,
+    ) -> Result<(CpuStorage, Shape, Vec<SavedWeights>)> {
         crate::cpu::count_fast_kernel_call();
         let q = contiguous_f32(q_storage, q_layout, "attention queries")?;
         let k = contiguous_f32(k_storage, k_layout, "attention keys")?;
         let v = contiguous_f32(v_storage, v_layout, "attention values")?;
         let (n, s_q, d) = q_layout.shape().dims3()?;
-        let (n_k, s_k, d_k) = k_layout.shape().dims3()?;
-        if n_k != n || d_k != d || v_layout.shape().dims() != k_layout.shape().dims() {
+        let (_n, s_k, _d) = self.check(q_layout.shape(), k_layout.shape(), v_layout.shape())?;
+        let mut output = vec![0f32; n * s_q * d];
+        let mut saved = vec![SavedWeights::default(); if save { n } else { 0 }];
+        let mut saved_slots: Vec<Option<&mut SavedWeights>> = if save {
+            saved.iter_mut().map(Some).collect()
+        } else {
+            (0..n).map(|_| None).collect()
+        };
+        output
+            .par_chunks_mut(s_q * d)
+            .zip(saved_slots.par_iter_mut())
+            .enumerate()
+            .for_each(|(agent, (out, slot))| {
+                with_simd(
+                    #[inline(always)]
+                    || {
+                        let mut scratch = Scratch::default();
+                        self.agent(
+                            &q[agent * s_q * d..(agent + 1) * s_q * d],
+                            &k[agent * s_k * d..(agent + 1) * s_k * d],
+                            &v[agent * s_k * d..(agent + 1) * s_k * d],
+                            self.agent_mask(agent, s_k),
+                            d,
+                            &mut scratch,
+                            out,
+                            slot.as_deref_mut(),
+                        );
+                    },
+                )
+            });
+        drop(saved_slots);
+        Ok((CpuStorage::F32(output), Shape::from((n, s_q, d)), saved))
+    }
+
+    /// Agent `agent`'s key mask, if any.
+    fn agent_mask(&self, agent: usize, s_k: usize) -> Option<&[f32]> {
+        self.key_mask
+            .as_deref()
+            .map(|mask| &mask[agent * s_k..(agent + 1) * s_k])
+    }
+
+    /// Checks the shapes of q (N, S_q, D), k and v (N, S_k, D) and the mask; → (N, S_k, D).
+    fn check(&self, q: &Shape, k: &Shape, v: &Shape) -> Result<(usize, usize, usize)> {
+        let (n, _s_q, d) = q.dims3()?;
+        let (n_k, s_k, d_k) = k.dims3()?;
+        if n_k != n || d_k != d || v.dims() != k.dims() {
             candle_core::bail!(
-                "fused attention: queries {:?}, keys {:?}, values {:?} do not match",
-                q_layout.shape(),
-                k_layout.shape(),
-                v_layout.shape()
+                "fused attention: queries {q:?}, keys {k:?}, values {v:?} do not match"
             );
         }
         if d % self.heads != 0 {
@@ -201,35 +266,301 @@ impl CustomOp3 for AttentionCore {
                 );
             }
         }
-        let mut output = vec![0f32; n * s_q * d];
-        output
-            .par_chunks_mut(s_q * d)
+        Ok((n, s_k, d))
+    }
+}
+
+impl CustomOp3 for AttentionCore {
+    fn name(&self) -> &'static str {
+        "fused-attention-core"
+    }
+
+    fn cpu_fwd(
+        &self,
+        q_storage: &CpuStorage,
+        q_layout: &Layout,
+        k_storage: &CpuStorage,
+        k_layout: &Layout,
+        v_storage: &CpuStorage,
+        v_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (output, shape, _) = self.run(
+            q_storage, q_layout, k_storage, k_layout, v_storage, v_layout, false,
+        )?;
+        Ok((output, shape))
+    }
+}
+
+/// The training op: [`AttentionCore`]'s forward, which keeps the weights, and its
+/// backward.
+struct TrainingAttention {
+    core: AttentionCore,
+    saved: OnceLock<Vec<SavedWeights>>,
+}
+
+/// Scratch of one agent's backward pass.
+#[derive(Default)]
+struct BackwardScratch {
+    packed: PackedB,
+    /// (S_q × keys): dP, then dS.
+    score_grad: Vec<f32>,
+    /// A transposed (keys × S_q) matrix: Pᵀ, then dSᵀ.
+    transposed: Vec<f32>,
+    /// (keys × head_dim): dv or dk of the valid keys, before the scatter.
+    compact: Vec<f32>,
+    a_pack: Vec<f32>,
+}
+
+/// `out` (cols × rows) = `matrix` (rows × cols)ᵀ.
+#[inline(always)]
+fn transpose_into(matrix: &[f32], rows: usize, cols: usize, out: &mut Vec<f32>) {
+    out.clear();
+    out.resize(rows * cols, 0.0);
+    for (i, row) in matrix.chunks_exact(cols).enumerate() {
+        for (j, &value) in row.iter().enumerate() {
+            out[j * rows + i] = value;
+        }
+    }
+}
+
+impl TrainingAttention {
+    /// One agent's gradients (dq, dk, dv start zeroed): per head, with P the saved
+    /// weights over the valid keys and dO the output gradient,
+    /// dv = Pᵀ·dO, dP = dO·vᵀ, dS = P ⊙ (dP − rowsum(P ⊙ dP))/√d, dq = dS·k, dk = dSᵀ·q.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn agent_backward(
+        &self,
+        (q, k, v): (&[f32], &[f32], &[f32]),
+        grad_out: &[f32],
+        saved: &SavedWeights,
+        d: usize,
+        scratch: &mut BackwardScratch,
+        (dq, dk, dv): (&mut [f32], &mut [f32], &mut [f32]),
+    ) {
+        let heads = self.core.heads;
+        let head_dim = d / heads;
+        let scale = 1.0 / (head_dim as f32).sqrt();
+        let s_q = q.len() / d;
+        let keys = &saved.keys;
+        let valid = keys.len();
+        let BackwardScratch {
+            packed,
+            score_grad,
+            transposed,
+            compact,
+            a_pack,
+        } = scratch;
+        compact.resize(valid * head_dim, 0.0);
+        let scatter = |compact: &[f32], target: &mut [f32], offset: usize| {
+            for (row, &j) in compact.chunks_exact(head_dim).zip(keys) {
+                target[j * d + offset..j * d + offset + head_dim].copy_from_slice(row);
+            }
+        };
+        for head in 0..heads {
+            let offset = head * head_dim;
+            let weights = &saved.weights[head * s_q * valid..(head + 1) * s_q * valid];
+            // dv = Pᵀ·dO.
+            transpose_into(weights, s_q, valid, transposed);
+            packed.pack_rows(
+                (0..s_q).map(|i| head_slice(grad_out, i, d, offset, head_dim)),
+                head_dim,
+            );
+            let pt: &[f32] = transposed;
+            gemm_rows(
+                |j| &pt[j * s_q..(j + 1) * s_q],
+                valid,
+                packed,
+                None,
+                compact,
+                head_dim,
+                0,
+                a_pack,
+            );
+            scatter(compact, dv, offset);
+            if saved.uniform {
+                // Constant scores: q and k get no gradient.
+                continue;
+            }
+            // dP = dO·vᵀ over the valid keys.
+            packed.pack_transposed(
+                keys.iter().map(|&j| head_slice(v, j, d, offset, head_dim)),
+                head_dim,
+            );
+            score_grad.resize(s_q * valid, 0.0);
+            gemm_rows(
+                |i| head_slice(grad_out, i, d, offset, head_dim),
+                s_q,
+                packed,
+                None,
+                score_grad,
+                valid,
+                0,
+                a_pack,
+            );
+            // dS = P ⊙ (dP − Σ P·dP), times the score scale.
+            for (ds_row, p_row) in score_grad
+                .chunks_exact_mut(valid)
+                .zip(weights.chunks_exact(valid))
+            {
+                let dot = lane_sum_by_pair(p_row, ds_row);
+                for (ds, &p) in ds_row.iter_mut().zip(p_row) {
+                    *ds = p * (*ds - dot) * scale;
+                }
+            }
+            // dq = dS·k (this head's columns of dq).
+            packed.pack_rows(
+                keys.iter().map(|&j| head_slice(k, j, d, offset, head_dim)),
+                head_dim,
+            );
+            let ds: &[f32] = score_grad;
+            gemm_rows(
+                |i| &ds[i * valid..(i + 1) * valid],
+                s_q,
+                packed,
+                None,
+                dq,
+                d,
+                offset,
+                a_pack,
+            );
+            // dk = dSᵀ·q.
+            transpose_into(ds, s_q, valid, transposed);
+            packed.pack_rows(
+                (0..s_q).map(|i| head_slice(q, i, d, offset, head_dim)),
+                head_dim,
+            );
+            let dst: &[f32] = transposed;
+            gemm_rows(
+                |j| &dst[j * s_q..(j + 1) * s_q],
+                valid,
+                packed,
+                None,
+                compact,
+                head_dim,
+                0,
+                a_pack,
+            );
+            scatter(compact, dk, offset);
+        }
+    }
+}
+
+/// A CPU f32 tensor's contiguous values (the arguments of [`TrainingAttention`] are
+/// made contiguous before the op, the output gradient here).
+fn tensor_values<'a>(
+    storage: &'a candle_core::StorageRef<'_>,
+    layout: &Layout,
+    what: &str,
+) -> Result<&'a [f32]> {
+    match &**storage {
+        Storage::Cpu(cpu) => contiguous_f32(cpu, layout, what),
+        _ => candle_core::bail!("{what}: the fused attention backward runs on the CPU only"),
+    }
+}
+
+impl CustomOp3 for TrainingAttention {
+    fn name(&self) -> &'static str {
+        "train-attention-core"
+    }
+
+    fn cpu_fwd(
+        &self,
+        q_storage: &CpuStorage,
+        q_layout: &Layout,
+        k_storage: &CpuStorage,
+        k_layout: &Layout,
+        v_storage: &CpuStorage,
+        v_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (output, shape, saved) = self.core.run(
+            q_storage, q_layout, k_storage, k_layout, v_storage, v_layout, true,
+        )?;
+        if self.saved.set(saved).is_err() {
+            candle_core::bail!("train-attention-core: an op instance runs forward once");
+        }
+        Ok((output, shape))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let Some(saved) = self.saved.get() else {
+            candle_core::bail!("train-attention-core: backward before forward")
+        };
+        crate::cpu::count_fast_kernel_call();
+        let grad = grad.contiguous()?;
+        let (n, s_q, d) = q.dims3()?;
+        let (_n, s_k, _d) = self.core.check(q.shape(), k.shape(), v.shape())?;
+        if grad.dims() != q.dims() || saved.len() != n {
+            candle_core::bail!(
+                "train-attention-core backward: gradient {:?} for queries {:?}",
+                grad.shape(),
+                q.shape()
+            );
+        }
+        let (q_ref, q_layout) = q.storage_and_layout();
+        let (k_ref, k_layout) = k.storage_and_layout();
+        let (v_ref, v_layout) = v.storage_and_layout();
+        let (g_ref, g_layout) = grad.storage_and_layout();
+        let q_values = tensor_values(&q_ref, q_layout, "attention queries")?;
+        let k_values = tensor_values(&k_ref, k_layout, "attention keys")?;
+        let v_values = tensor_values(&v_ref, v_layout, "attention values")?;
+        let g_values = tensor_values(&g_ref, g_layout, "attention output gradient")?;
+        let mut dq = vec![0f32; n * s_q * d];
+        let mut dk = vec![0f32; n * s_k * d];
+        let mut dv = vec![0f32; n * s_k * d];
+        dq.par_chunks_mut(s_q * d)
+            .zip(dk.par_chunks_mut(s_k * d))
+            .zip(dv.par_chunks_mut(s_k * d))
             .enumerate()
-            .for_each(|(agent, out)| {
+            .for_each(|(agent, ((dq, dk), dv))| {
                 with_simd(
                     #[inline(always)]
                     || {
-                        let mut scratch = Scratch::default();
-                        self.agent(
-                            &q[agent * s_q * d..(agent + 1) * s_q * d],
-                            &k[agent * s_k * d..(agent + 1) * s_k * d],
-                            &v[agent * s_k * d..(agent + 1) * s_k * d],
-                            self.key_mask
-                                .as_deref()
-                                .map(|mask| &mask[agent * s_k..(agent + 1) * s_k]),
+                        let mut scratch = BackwardScratch::default();
+                        let rows_q = agent * s_q * d..(agent + 1) * s_q * d;
+                        let rows_k = agent * s_k * d..(agent + 1) * s_k * d;
+                        self.agent_backward(
+                            (
+                                &q_values[rows_q.clone()],
+                                &k_values[rows_k.clone()],
+                                &v_values[rows_k],
+                            ),
+                            &g_values[rows_q],
+                            &saved[agent],
                             d,
                             &mut scratch,
-                            out,
+                            (dq, dk, dv),
                         );
                     },
                 )
             });
-        Ok((CpuStorage::F32(output), Shape::from((n, s_q, d))))
+        drop((q_ref, k_ref, v_ref, g_ref));
+        let device = q.device();
+        Ok((
+            Some(Tensor::from_vec(dq, q.shape(), device)?),
+            Some(Tensor::from_vec(dk, k.shape(), device)?),
+            Some(Tensor::from_vec(dv, v.shape(), device)?),
+        ))
     }
 }
 
+/// The key mask as host values for the kernels.
+fn host_mask(key_mask: Option<&Tensor>) -> Result<Option<Vec<f32>>> {
+    key_mask
+        .map(|mask| mask.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>())
+        .transpose()
+}
+
 /// softmax(q·kᵀ/√(D/H) over valid keys)·v per head, heads merged: `q`: (N, S_q, D),
-/// `k`, `v`: (N, S_k, D), `key_mask`: (N, S_k) of 1/0 → (N, S_q, D).
+/// `k`, `v`: (N, S_k, D), `key_mask`: (N, S_k) of 1/0 → (N, S_q, D). No gradient
+/// (evaluation).
 pub fn attention_core(
     q: &Tensor,
     k: &Tensor,
@@ -238,14 +569,32 @@ pub fn attention_core(
     heads: usize,
 ) -> Result<Tensor> {
     let (_n, _s_q, _d) = q.dims3()?;
-    let key_mask = match key_mask {
-        Some(mask) => Some(mask.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?),
-        None => None,
-    };
+    let key_mask = host_mask(key_mask)?;
     q.contiguous()?.apply_op3_no_bwd(
         &k.contiguous()?,
         &v.contiguous()?,
         &AttentionCore { heads, key_mask },
+    )
+}
+
+/// [`attention_core`] with gradients for q, k and v (one graph node; the backward
+/// reuses the forward's softmax weights). Same shapes.
+pub fn attention_core_train(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    key_mask: Option<&Tensor>,
+    heads: usize,
+) -> Result<Tensor> {
+    let (_n, _s_q, _d) = q.dims3()?;
+    let key_mask = host_mask(key_mask)?;
+    q.contiguous()?.apply_op3(
+        &k.contiguous()?,
+        &v.contiguous()?,
+        TrainingAttention {
+            core: AttentionCore { heads, key_mask },
+            saved: OnceLock::new(),
+        },
     )
 }
 

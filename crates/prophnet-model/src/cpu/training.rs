@@ -11,9 +11,12 @@
 //! - [`gelu_backward`]: grad ⊙ GELU′(x) (the derivative of [`crate::cpu::activation::gelu`]);
 //! - [`linear`]: x·Wᵀ + b (a dense layer) as one node; backward: dx, dW (candle's
 //!   GEMM) and db (one column-sum pass);
-//! - [`masked_softmax`]: the attention softmax over valid keys (padded keys get weight
-//!   0, a row without valid keys uniform weights, as the reference); backward:
-//!   y ⊙ (g − Σ y·g) on valid keys, 0 elsewhere.
+//! - [`dropout`]: inverted dropout whose backward regenerates the mask from a seed;
+//! - [`spatial_gate`] / [`spatial_gate_at`]: the whole gMLP spatial gating unit;
+//! - [`masked_max_pool`]: the polyline max-pool (backward through the kept argmax);
+//! - [`adam_step`]: the Adam update in one pass.
+//!
+//! The attention core with its backward is [`crate::cpu::attention::attention_core_train`].
 //!
 //! Rows are split over rayon tasks and compiled for the CPU's widest SIMD through
 //! `pulp`. The composed candle ops stay the reference (`Kernels::NONE`); the tests
@@ -24,7 +27,9 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
-use super::{contiguous_f32, count_fast_kernel_call, lane_sum_by, with_simd, Kernel};
+use super::{
+    contiguous_f32, count_fast_kernel_call, lane_sum_by, lane_sum_by_pair, with_simd, Kernel,
+};
 
 /// Whether the training kernels run on `x` ([`super::runs`] with [`Kernel::Training`]).
 pub fn applies(x: &Tensor) -> bool {
@@ -321,6 +326,102 @@ pub fn gelu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
         .apply_op2_no_bwd(&grad.contiguous()?, &GeluBackward)
 }
 
+/// Inverted dropout as one node: element i is kept when a hash of (seed, i) clears the
+/// drop probability, and scaled by 1/(1 − p). The backward pass regenerates the same
+/// mask from the seed (no mask tensor is stored), so forward and backward are one pass
+/// each. (candle's `ops::dropout` draws a float tensor, compares, converts and
+/// multiplies twice, and stores the mask.)
+struct Dropout {
+    /// Elements are dropped when their 32 hash bits are below this.
+    threshold: u32,
+    scale: f32,
+    seed: u64,
+}
+
+impl Dropout {
+    /// Whether element `index` is kept: SplitMix64's finaliser of seed + index.
+    #[inline(always)]
+    fn keeps(&self, index: usize) -> bool {
+        let mut z = self
+            .seed
+            .wrapping_add((index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        (z >> 32) as u32 >= self.threshold
+    }
+
+    /// out = x ⊙ mask · scale, chunk by chunk.
+    fn apply(&self, x: &[f32]) -> Vec<f32> {
+        const CHUNK: usize = 1 << 14;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks(CHUNK))
+            .enumerate()
+            .for_each(|(chunk, (out, x))| {
+                let start = chunk * CHUNK;
+                for (i, (o, &v)) in out.iter_mut().zip(x).enumerate() {
+                    *o = if self.keeps(start + i) {
+                        v * self.scale
+                    } else {
+                        0.0
+                    };
+                }
+            });
+        out
+    }
+}
+
+impl CustomOp1 for Dropout {
+    fn name(&self) -> &'static str {
+        "train-dropout"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let x = contiguous_f32(storage, layout, "dropout")?;
+        Ok((CpuStorage::F32(self.apply(x)), layout.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let mask = DropoutMask(self);
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&mask)?))
+    }
+}
+
+/// The backward of [`Dropout`]: the same mask and scale on the gradient.
+struct DropoutMask<'a>(&'a Dropout);
+
+impl CustomOp1 for DropoutMask<'_> {
+    fn name(&self) -> &'static str {
+        "train-dropout-backward"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let grad = contiguous_f32(storage, layout, "dropout backward")?;
+        Ok((CpuStorage::F32(self.0.apply(grad)), layout.shape().clone()))
+    }
+}
+
+/// Inverted dropout with probability `p` in [0, 1) and a fresh random mask.
+pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
+    dropout_seeded(x, p, rand::random())
+}
+
+/// [`dropout`] with the mask given by `seed` (the same seed, the same mask).
+pub fn dropout_seeded(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
+    if !(0.0..1.0).contains(&p) {
+        candle_core::bail!("dropout probability has to be in [0, 1), got {p}")
+    }
+    let op = Dropout {
+        threshold: (f64::from(p) * 4_294_967_296.0).min(4_294_967_295.0) as u32,
+        scale: 1.0 / (1.0 - p),
+        seed,
+    };
+    x.contiguous()?.apply_op1(op)
+}
+
 /// `y = x·Wᵀ + b` for `x` (…, in), `W` (out, in), `b` (out) as one graph node:
 /// forward on the tiled GEMM of [`crate::cpu::matmul`] over rayon row blocks; backward
 /// dx = g·W and dW = gᵀ·x on candle's GEMM and db = Σ_rows g in one pass. (As
@@ -452,164 +553,6 @@ impl CustomOp1 for ColumnSums {
 pub fn linear(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
     x.contiguous()?
         .apply_op3(&weight.contiguous()?, &bias.contiguous()?, Linear)
-}
-
-/// Which mask row governs score row `row` when `rows` score rows share `mask_rows`.
-fn mask_layout(scores: &Layout, mask: &Layout) -> Result<(usize, usize, usize)> {
-    let keys = scores.dims().last().copied().unwrap_or(0);
-    let mask_dims = mask.dims();
-    if mask_dims.len() != 2 || mask_dims[1] != keys || keys == 0 {
-        candle_core::bail!(
-            "masked softmax: mask {mask_dims:?} does not match scores {:?}",
-            scores.dims()
-        );
-    }
-    let rows = scores.shape().elem_count() / keys;
-    let mask_rows = mask_dims[0];
-    if mask_rows == 0 || !rows.is_multiple_of(mask_rows) {
-        candle_core::bail!("masked softmax: {rows} score rows cannot share {mask_rows} mask rows");
-    }
-    Ok((keys, rows, rows / mask_rows))
-}
-
-struct MaskedSoftmax;
-
-impl CustomOp2 for MaskedSoftmax {
-    fn name(&self) -> &'static str {
-        "train-masked-softmax"
-    }
-
-    fn cpu_fwd(
-        &self,
-        ss: &CpuStorage,
-        sl: &Layout,
-        ms: &CpuStorage,
-        ml: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        count_fast_kernel_call();
-        let scores = contiguous_f32(ss, sl, "masked softmax")?;
-        let mask = contiguous_f32(ms, ml, "masked softmax mask")?;
-        let (keys, _rows, rows_per_mask) = mask_layout(sl, ml)?;
-        let mut out = vec![0f32; scores.len()];
-        let chunk = rows_per_mask * keys;
-        out.par_chunks_mut(chunk)
-            .zip(scores.par_chunks(chunk))
-            .zip(mask.par_chunks(keys))
-            .for_each(|((out, scores), mask)| {
-                let valid = |j: usize| crate::cpu::attention::key_is_valid(mask[j]);
-                let any_valid = (0..keys).any(valid);
-                for (out, scores) in out.chunks_exact_mut(keys).zip(scores.chunks_exact(keys)) {
-                    if !any_valid {
-                        out.fill(1.0 / keys as f32);
-                        continue;
-                    }
-                    let max = (0..keys)
-                        .filter(|&j| valid(j))
-                        .map(|j| scores[j])
-                        .fold(f32::NEG_INFINITY, f32::max);
-                    let mut total = 0f32;
-                    for j in 0..keys {
-                        let e = if valid(j) {
-                            (scores[j] - max).exp()
-                        } else {
-                            0.0
-                        };
-                        out[j] = e;
-                        total += e;
-                    }
-                    let inv = 1.0 / total;
-                    for o in out.iter_mut() {
-                        *o *= inv;
-                    }
-                }
-            });
-        Ok((CpuStorage::F32(out), sl.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        _scores: &Tensor,
-        mask: &Tensor,
-        res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad_scores = res.contiguous()?.apply_op3_no_bwd(
-            &grad.contiguous()?,
-            &mask.contiguous()?,
-            &MaskedSoftmaxBackward,
-        )?;
-        Ok((Some(grad_scores), None))
-    }
-}
-
-/// (weights y, grad g, mask) → y ⊙ (g − Σ y·g) over valid keys; 0 for padded keys
-/// and for rows without valid keys (their scores were replaced by a constant).
-struct MaskedSoftmaxBackward;
-
-impl CustomOp3 for MaskedSoftmaxBackward {
-    fn name(&self) -> &'static str {
-        "train-masked-softmax-backward"
-    }
-
-    fn cpu_fwd(
-        &self,
-        ys: &CpuStorage,
-        yl: &Layout,
-        gs: &CpuStorage,
-        gl: &Layout,
-        ms: &CpuStorage,
-        ml: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        count_fast_kernel_call();
-        let weights = contiguous_f32(ys, yl, "masked softmax backward")?;
-        let grad = contiguous_f32(gs, gl, "masked softmax backward gradient")?;
-        let mask = contiguous_f32(ms, ml, "masked softmax backward mask")?;
-        let (keys, _rows, rows_per_mask) = mask_layout(yl, ml)?;
-        if grad.len() != weights.len() {
-            candle_core::bail!(
-                "masked softmax backward: gradient of {} values for {}",
-                grad.len(),
-                weights.len()
-            );
-        }
-        let mut out = vec![0f32; weights.len()];
-        let chunk = rows_per_mask * keys;
-        out.par_chunks_mut(chunk)
-            .zip(weights.par_chunks(chunk))
-            .zip(grad.par_chunks(chunk))
-            .zip(mask.par_chunks(keys))
-            .for_each(|(((out, weights), grad), mask)| {
-                let valid: Vec<bool> = mask
-                    .iter()
-                    .map(|&m| crate::cpu::attention::key_is_valid(m))
-                    .collect();
-                if !valid.iter().any(|&v| v) {
-                    return;
-                }
-                for ((out, y), g) in out
-                    .chunks_exact_mut(keys)
-                    .zip(weights.chunks_exact(keys))
-                    .zip(grad.chunks_exact(keys))
-                {
-                    let dot: f32 = (0..keys).filter(|&j| valid[j]).map(|j| y[j] * g[j]).sum();
-                    for j in 0..keys {
-                        out[j] = if valid[j] { y[j] * (g[j] - dot) } else { 0.0 };
-                    }
-                }
-            });
-        Ok((CpuStorage::F32(out), yl.shape().clone()))
-    }
-}
-
-/// Softmax over the last dimension of `scores` (…, S_k) restricted to valid keys
-/// (`key_mask` ≥ 0.5; (M, S_k), every block of rows/M consecutive score rows shares
-/// one mask row — (N, S_k) for (N, H, S_q, S_k) scores). Padded keys get weight 0;
-/// a row without valid keys gets uniform weights and no gradient, as
-/// [`crate::attention::mask_scores`] + softmax does.
-pub fn masked_softmax(scores: &Tensor, key_mask: &Tensor) -> Result<Tensor> {
-    scores
-        .contiguous()?
-        .apply_op2(&key_mask.to_dtype(DType::F32)?.contiguous()?, MaskedSoftmax)
 }
 
 /// The gMLP spatial gating unit in one op: u ⊙ (W_masked · LN(v) + b) at every
@@ -1167,26 +1110,6 @@ impl CustomOp3 for SpatialGateBackward<'_> {
     }
 }
 
-/// Σ a_i·b_i in 16 lanes (vectorises).
-#[inline(always)]
-fn lane_sum_by_pair(a: &[f32], b: &[f32]) -> f32 {
-    let mut lanes = [0f32; 16];
-    let mut chunks_a = a.chunks_exact(16);
-    let mut chunks_b = b.chunks_exact(16);
-    for (ca, cb) in (&mut chunks_a).zip(&mut chunks_b) {
-        for ((lane, &x), &y) in lanes.iter_mut().zip(ca).zip(cb) {
-            *lane = x.mul_add(y, *lane);
-        }
-    }
-    let tail: f32 = chunks_a
-        .remainder()
-        .iter()
-        .zip(chunks_b.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    lanes.iter().sum::<f32>() + tail
-}
-
 /// The whole spatial gating unit as one op with a fused backward: `z` (N, S, 2F)
 /// = [u | v], `mask` (N, S), the unit's parameters → u ⊙ (W_masked·LN(v) + b):
 /// (N, S, F), or (N, F) at position `at` only.
@@ -1613,53 +1536,164 @@ mod tests {
     }
 
     #[test]
-    fn masked_softmax_matches_the_reference_and_finite_differences() {
-        if skip_without_fma("masked_softmax_matches_the_reference_and_finite_differences") {
-            return;
-        }
+    fn dropout_keeps_the_expected_share_and_its_gradient_is_the_mask() {
         let device = Device::Cpu;
-        let (n, heads, queries, keys) = (4, 2, 3, 5);
-        let scores = Tensor::randn(0f32, 2.0, (n, heads, queries, keys), &device).unwrap();
-        // Agent 1 has a single valid key, agent 2 none (uniform weights, no gradient),
-        // agent 3 a key at 0.7 (valid) and one at 0.3 (padded).
-        let mask = Tensor::new(
-            &[
-                [1f32, 1., 0., 1., 1.],
-                [0., 0., 1., 0., 0.],
-                [0., 0., 0., 0., 0.],
-                [1., 0.7, 0.3, 1., 0.],
-            ],
-            &device,
-        )
-        .unwrap();
-        let probe = Tensor::randn(0f32, 1.0, (n, heads, queries, keys), &device).unwrap();
-        let fused = masked_softmax(&scores, &mask).unwrap();
-        let reference = crate::cpu::with_reference_path(|| {
-            candle_nn::ops::softmax(
-                &crate::attention::mask_scores(&scores, &mask).unwrap(),
-                candle_core::D::Minus1,
-            )
-            .unwrap()
-        });
-        assert!(crate::compare::max_abs_diff(&fused, &reference).unwrap() < 1e-6);
-        let var = Var::from_tensor(&scores).unwrap();
-        let grads = (masked_softmax(var.as_tensor(), &mask).unwrap() * &probe)
+        let x = Tensor::randn(0f32, 1.0, (64, 1000), &device).unwrap();
+        let p = 0.25f32;
+        let y = dropout_seeded(&x, p, 7).unwrap();
+        let (xs, ys) = (values(&x), values(&y));
+        let kept = ys.iter().filter(|&&v| v != 0.0).count() as f64 / ys.len() as f64;
+        assert!((kept - 0.75).abs() < 0.01, "kept {kept}");
+        for (&a, &b) in xs.iter().zip(&ys) {
+            assert!(b == 0.0 || (b - a / (1.0 - p)).abs() <= 1e-6 * a.abs().max(1.0));
+        }
+        // The same seed gives the same mask, another seed another one.
+        assert_eq!(values(&dropout_seeded(&x, p, 7).unwrap()), ys);
+        assert_ne!(values(&dropout_seeded(&x, p, 8).unwrap()), ys);
+        // No dropout at p = 0; the gradient is the mask times 1/(1 − p) (finite
+        // differences of a fixed mask are exact up to rounding).
+        assert_eq!(values(&dropout_seeded(&x, 0.0, 7).unwrap()), xs);
+        let small = Tensor::randn(0f32, 1.0, (3, 7), &device).unwrap();
+        let probe = Tensor::randn(0f32, 1.0, (3, 7), &device).unwrap();
+        let var = Var::from_tensor(&small).unwrap();
+        let grads = (dropout_seeded(var.as_tensor(), 0.5, 3).unwrap() * &probe)
             .unwrap()
             .sum_all()
             .unwrap()
             .backward()
             .unwrap();
         let analytic = values(grads.get(var.as_tensor()).unwrap());
-        let numeric = finite_difference(&values(&scores), &[n, heads, queries, keys], &|s| {
-            weighted_sum(&masked_softmax(s, &mask).unwrap(), &probe)
+        let numeric = finite_difference(&values(&small), &[3, 7], &|x| {
+            weighted_sum(&dropout_seeded(x, 0.5, 3).unwrap(), &probe)
         });
-        assert_close("dscores", &analytic, &numeric, 1e-2);
-        // Without any mask row (one row shared by all): plain softmax.
-        let all = Tensor::ones((1, keys), DType::F32, &device).unwrap();
-        let plain = candle_nn::ops::softmax(&scores, candle_core::D::Minus1).unwrap();
-        let fused = masked_softmax(&scores, &all).unwrap();
-        assert!(crate::compare::max_abs_diff(&fused, &plain).unwrap() < 1e-6);
+        assert_close("dx", &analytic, &numeric, 1e-3);
+        assert!(dropout_seeded(&small, 1.0, 3).is_err());
     }
+
+    /// The composed attention core the fused training op replaces: heads split,
+    /// scaled scores, −1e9 on padded keys, softmax, weighted values, heads merged.
+    fn reference_attention(
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        mask: Option<&Tensor>,
+        heads: usize,
+    ) -> Tensor {
+        let (n, s_q, d) = q.dims3().unwrap();
+        let head_dim = d / heads;
+        let split = |x: &Tensor| {
+            let s = x.dim(1).unwrap();
+            x.reshape((n, s, heads, head_dim))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        let q = (split(q) / (head_dim as f64).sqrt()).unwrap();
+        let mut scores = q.matmul(&split(k).t().unwrap()).unwrap();
+        if let Some(mask) = mask {
+            scores = crate::attention::mask_scores(&scores, mask).unwrap();
+        }
+        candle_nn::ops::softmax(&scores, candle_core::D::Minus1)
+            .unwrap()
+            .matmul(&split(v))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((n, s_q, d))
+            .unwrap()
+    }
+
+    /// Gradients of Σ probe ⊙ attention(q, k, v) with respect to q, k and v.
+    fn attention_grads(
+        attention: &dyn Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
+        inputs: [&Tensor; 3],
+        probe: &Tensor,
+    ) -> Vec<Vec<f32>> {
+        let vars = inputs.map(|x| Var::from_tensor(x).unwrap());
+        let out = attention(
+            vars[0].as_tensor(),
+            vars[1].as_tensor(),
+            vars[2].as_tensor(),
+        );
+        let grads = (out * probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        vars.iter()
+            .map(|var| values(grads.get(var.as_tensor()).unwrap()))
+            .collect()
+    }
+
+    #[test]
+    fn attention_core_matches_the_reference_and_finite_differences() {
+        if skip_without_fma("attention_core_matches_the_reference_and_finite_differences") {
+            return;
+        }
+        let device = Device::Cpu;
+        // Agent 1 has one valid key, agent 2 none (uniform weights: no gradient for q
+        // and k), agent 3 keys at 0.7 (valid) and 0.3 (padded). The large case spans
+        // several GEMM tiles (12 rows × 32 columns).
+        for (n, s_q, s_k, d, heads) in [(4, 3, 5, 8, 2), (4, 1, 5, 8, 2), (4, 30, 40, 32, 4)] {
+            let pattern = [
+                vec![1f32; s_k],
+                (0..s_k).map(|j| f32::from(j == 2)).collect::<Vec<_>>(),
+                vec![0f32; s_k],
+                (0..s_k)
+                    .map(|j| [1., 0.7, 0.3, 1., 0.][j % 5])
+                    .collect::<Vec<_>>(),
+            ];
+            let mask = Tensor::new(pattern.concat(), &device)
+                .unwrap()
+                .reshape((n, s_k))
+                .unwrap();
+            let q = Tensor::randn(0f32, 1.0, (n, s_q, d), &device).unwrap();
+            let k = Tensor::randn(0f32, 1.0, (n, s_k, d), &device).unwrap();
+            let v = Tensor::randn(0f32, 1.0, (n, s_k, d), &device).unwrap();
+            let probe = Tensor::randn(0f32, 1.0, (n, s_q, d), &device).unwrap();
+            for mask in [Some(&mask), None] {
+                let fused = |q: &Tensor, k: &Tensor, v: &Tensor| {
+                    crate::cpu::attention::attention_core_train(q, k, v, mask, heads).unwrap()
+                };
+                let reference = |q: &Tensor, k: &Tensor, v: &Tensor| {
+                    crate::cpu::with_reference_path(|| reference_attention(q, k, v, mask, heads))
+                };
+                let diff = crate::compare::max_abs_diff(&fused(&q, &k, &v), &reference(&q, &k, &v))
+                    .unwrap();
+                assert!(
+                    diff < 1e-5,
+                    "({n}, {s_q}, {s_k}, {d}): values differ by {diff}"
+                );
+                let ours = attention_grads(&fused, [&q, &k, &v], &probe);
+                let theirs = attention_grads(&reference, [&q, &k, &v], &probe);
+                for (name, (a, b)) in ["dq", "dk", "dv"].iter().zip(ours.iter().zip(&theirs)) {
+                    let scale = b.iter().fold(1f32, |m, x| m.max(x.abs()));
+                    let worst = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+                    assert!(
+                        worst <= 1e-5 * scale,
+                        "({n}, {s_q}, {s_k}, {d}) {name}: off by {worst} (scale {scale})"
+                    );
+                }
+                if d == 8 {
+                    // Finite differences of the fused op itself, for each input.
+                    let inputs = [&q, &k, &v];
+                    for (which, name) in ["dq", "dk", "dv"].iter().enumerate() {
+                        let numeric =
+                            finite_difference(&values(inputs[which]), inputs[which].dims(), &|x| {
+                                let mut args = inputs.map(Tensor::clone);
+                                args[which] = x.clone();
+                                weighted_sum(&fused(&args[0], &args[1], &args[2]), &probe)
+                            });
+                        assert_close(name, &ours[which], &numeric, 1e-2);
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn spatial_gate_matches_the_reference_and_finite_differences() {
         if skip_without_fma("spatial_gate_matches_the_reference_and_finite_differences") {
