@@ -65,6 +65,10 @@ pub struct BenchArgs {
     /// outputs, as the PyTorch peer computes; the small preset uses 6 control points).
     #[arg(long)]
     trajectory_basis: Option<usize>,
+    /// Override the preset's dropout probability (the PyTorch peer trains with 0; the
+    /// paper preset has 0.1).
+    #[arg(long)]
+    dropout: Option<f32>,
 }
 
 /// Random samples at the given shapes with realistic masks: some history steps
@@ -158,6 +162,12 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     cfg.features.segments_per_polyline = args.segments;
     if let Some(basis) = args.trajectory_basis {
         cfg.trajectory_basis = basis;
+    }
+    if let Some(dropout) = args.dropout {
+        if !(0.0..1.0).contains(&dropout) {
+            bail!("--dropout {dropout}: the probability has to be in [0, 1)");
+        }
+        cfg.dropout = dropout;
     }
     match args.stage.as_str() {
         "model" => bench_model(&args, &cfg, &device, threads),

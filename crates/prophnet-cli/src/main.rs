@@ -15,6 +15,12 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+/// mimalloc keeps freed pages for reuse: a training step allocates and frees hundreds
+/// of tensors of 100 kB–10 MB, which glibc's malloc hands back to the OS and
+/// page-faults in again (≈ 7 % of a small-preset step; docs/dependencies.md).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(
     name = "prophnet-cli",
