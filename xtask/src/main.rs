@@ -423,6 +423,21 @@ fn train_task(args: Task) -> Result<()> {
             std::fs::copy(out.join(file), target.join(file))
                 .with_context(|| format!("cannot copy {file}"))?;
         }
+        let mut c = cli();
+        c.arg("coverage")
+            .arg("--data")
+            .arg(data.join("train"))
+            .arg("--model")
+            .arg(&target)
+            .args([
+                "--source",
+                if av1 {
+                    "real Argoverse 1 training sequences"
+                } else {
+                    "synthetic AV2-format scenes"
+                },
+            ]);
+        run(c)?;
         println!("updated the default model in {}", target.display());
     }
     Ok(())

@@ -2,6 +2,7 @@
 //! pictures, training and benchmarks for ProphNet-rs.
 
 mod bench;
+mod coverage;
 mod memory;
 mod models;
 mod picture;
@@ -48,6 +49,8 @@ enum Command {
     Train(train::TrainArgs),
     /// Measure latency, featurization or training throughput.
     Bench(bench::BenchArgs),
+    /// Summarise a model's training targets into training_coverage.json (read by predict).
+    Coverage(coverage::CoverageArgs),
 }
 
 fn main() -> ExitCode {
@@ -77,6 +80,7 @@ fn main() -> ExitCode {
         Command::Plot(args) => predict::plot(args),
         Command::Train(args) => train::train(args),
         Command::Bench(args) => bench::bench(args),
+        Command::Coverage(args) => coverage::coverage(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use prophnet_data::dataset::SplitDataset;
-use prophnet_data::{AgentSample, Dataset, FeatureConfig, TargetSelection};
+use prophnet_data::{AgentSample, Dataset, FeatureConfig, TargetSelection, TrainingCoverage};
 use prophnet_model::baselines::{constant_velocity, lane_following, NearestNeighbors};
 use prophnet_model::checkpoint::{config_from_json, load_model, model_from_bytes};
 use prophnet_model::{AgentPrediction, ProphNet};
@@ -28,6 +28,28 @@ const DEFAULT_AV1: Option<(&str, &[u8])> = Some((
 ));
 #[cfg(not(default_model_av1))]
 const DEFAULT_AV1: Option<(&str, &[u8])> = None;
+/// Their training coverage (`training_coverage.json`), when it existed at build time.
+#[cfg(default_model_coverage)]
+const DEFAULT_AV2_COVERAGE: Option<&str> = Some(include_str!(
+    "../../../fixtures/model/training_coverage.json"
+));
+#[cfg(not(default_model_coverage))]
+const DEFAULT_AV2_COVERAGE: Option<&str> = None;
+#[cfg(default_model_av1_coverage)]
+const DEFAULT_AV1_COVERAGE: Option<&str> = Some(include_str!(
+    "../../../fixtures/model-av1/training_coverage.json"
+));
+#[cfg(not(default_model_av1_coverage))]
+const DEFAULT_AV1_COVERAGE: Option<&str> = None;
+
+/// The file beside a model's `config.json` that says what its training targets covered.
+pub const COVERAGE_FILE: &str = "training_coverage.json";
+
+/// Parses a training coverage file; errors name it.
+fn parse_coverage(text: &str, what: &str) -> Result<TrainingCoverage> {
+    serde_json::from_str(text)
+        .with_context(|| format!("{what} is not a valid training coverage file"))
+}
 
 /// What the embedded default models were trained on (shown by `predict`).
 pub const DEFAULT_AV2_ORIGIN: &str = "the default AV2 model shipped in fixtures/model (small preset, trained on synthetic AV2-format scenes by `cargo xtask train`)";
@@ -38,6 +60,8 @@ pub enum Forecaster {
     ProphNet {
         model: Box<ProphNet>,
         source: String,
+        /// What its training targets covered, when the model has a coverage file.
+        coverage: Option<TrainingCoverage>,
     },
     ConstantVelocity {
         features: FeatureConfig,
@@ -140,23 +164,40 @@ impl Forecaster {
         let features = FeatureConfig::for_dataset(dataset);
         match kind {
             "prophnet" => {
-                let (model, source) = match checkpoint {
+                let (model, source, coverage) = match checkpoint {
                     Some(dir) => {
                         let dir = resolve_checkpoint(dir)?;
                         let model = load_model(&dir, device).with_context(|| {
                             format!("cannot load the checkpoint {}", dir.display())
                         })?;
-                        (model, format!("checkpoint {}", dir.display()))
+                        let path = dir.join(COVERAGE_FILE);
+                        let coverage = match std::fs::read_to_string(&path) {
+                            Ok(text) => Some(parse_coverage(&text, &path.display().to_string())?),
+                            Err(error) if error.kind() == std::io::ErrorKind::NotFound => None,
+                            Err(error) => {
+                                return Err(error)
+                                    .with_context(|| format!("cannot read {}", path.display()))
+                            }
+                        };
+                        (model, format!("checkpoint {}", dir.display()), coverage)
                     }
                     None => {
                         let (model, origin) = default_model_for(dataset, device)?;
-                        (model, origin.to_string())
+                        let embedded = match dataset {
+                            Dataset::Av2 => DEFAULT_AV2_COVERAGE,
+                            Dataset::Av1 => DEFAULT_AV1_COVERAGE,
+                        };
+                        let coverage = embedded
+                            .map(|text| parse_coverage(text, "the embedded training coverage"))
+                            .transpose()?;
+                        (model, origin.to_string(), coverage)
                     }
                 };
                 check_model_fits(&model, dataset, &source)?;
                 Ok(Forecaster::ProphNet {
                     model: Box::new(model),
                     source,
+                    coverage,
                 })
             }
             "constant-velocity" => Ok(Forecaster::ConstantVelocity { features }),
@@ -180,12 +221,32 @@ impl Forecaster {
 
     pub fn describe(&self) -> String {
         match self {
-            Forecaster::ProphNet { model, source } => format!(
-                "ProphNet ({source}; D={}, K={}, M={}, N={})",
+            Forecaster::ProphNet {
+                model,
+                source,
+                coverage,
+            } => format!(
+                "ProphNet ({source}; D={}, K={}, M={}, N={}){}",
                 model.config.d_model,
                 model.config.num_proposals,
                 model.config.num_modes,
-                model.config.num_hydra_heads
+                model.config.num_hydra_heads,
+                match coverage {
+                    Some(c) => format!(
+                        "; trained on {} targets from {} ({}, up to {:.1} m/s at t0)",
+                        c.samples,
+                        c.source,
+                        c.target_types
+                            .iter()
+                            .map(|(kind, count)| format!("{count} {kind}"))
+                            .collect::<Vec<_>>()
+                            .join(", "),
+                        c.max_speed
+                    ),
+                    None => format!(
+                        "; no {COVERAGE_FILE}: inputs are not checked against its training data"
+                    ),
+                }
             ),
             Forecaster::ConstantVelocity { .. } => "constant-velocity baseline".into(),
             Forecaster::LaneFollowing { .. } => "lane-following baseline".into(),
@@ -193,6 +254,14 @@ impl Forecaster {
                 "nearest-neighbour baseline ({} training trajectories of {source})",
                 index.len()
             ),
+        }
+    }
+
+    /// What the model's training targets covered (ProphNet with a coverage file).
+    pub fn coverage(&self) -> Option<&TrainingCoverage> {
+        match self {
+            Forecaster::ProphNet { coverage, .. } => coverage.as_ref(),
+            _ => None,
         }
     }
 

@@ -255,6 +255,9 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     let unpaired = skips.len();
     let mut accumulator = MetricsAccumulator::new(&[1, 6]);
     let (mut agents, mut agents_without_future, mut tracks) = (0usize, 0usize, 0usize);
+    // Targets outside what the model was trained on: (scenario, track, why).
+    let mut outside: Vec<(String, String, String)> = Vec::new();
+    let mut outside_count = 0usize;
     // Scenes go through in chunks (featurized in parallel, then one model pass): memory
     // holds one chunk, however large the split.
     let chunk = args.batch_size.max(1) * 4;
@@ -283,6 +286,20 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             .iter()
             .flat_map(|s| s.samples.iter().cloned())
             .collect();
+        if let Some(coverage) = forecaster.coverage() {
+            for sample in &chunk_samples {
+                if let Some(why) = coverage.outside(sample) {
+                    outside_count += 1;
+                    if outside.len() < 5 {
+                        outside.push((
+                            sample.meta.scenario_id.clone(),
+                            sample.meta.track_id.clone(),
+                            why,
+                        ));
+                    }
+                }
+            }
+        }
         let predictions = forecaster.predict(&chunk_samples, args.batch_size, &device)?;
         let mut next = predictions.iter();
         for scene in &featurized {
@@ -399,6 +416,17 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     }
     if let Some(plot) = &args.plot {
         eprintln!("wrote {}", plot.display());
+    }
+    if outside_count > 0 {
+        eprintln!(
+            "warning: {outside_count} of {agents} targets are outside what the model was trained on; expect worse forecasts for them:"
+        );
+        for (scenario, track, why) in &outside {
+            eprintln!("  scenario {scenario}, track {track}: {why}");
+        }
+        if outside_count > outside.len() {
+            eprintln!("  … and {} more", outside_count - outside.len());
+        }
     }
     let metrics = accumulator.compute();
     if metrics.count > 0 && (many || args.quiet) {

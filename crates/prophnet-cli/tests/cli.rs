@@ -724,3 +724,83 @@ fn bad_scenes_are_skipped_and_reported() {
     let listed = std::fs::read_to_string(run_dir.join("skipped_scenes.jsonl")).unwrap();
     assert_eq!(listed.lines().count(), 3);
 }
+
+/// `coverage` records what a model's training targets were; `predict` names it and warns
+/// about targets outside it; a broken coverage file is an error naming it.
+#[test]
+fn predict_warns_about_targets_outside_the_training_coverage() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("syn");
+    ok(&[
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--scenes",
+        "4",
+        "--seed",
+        "5",
+        "--split-val",
+        "1",
+    ]);
+    let train = data.join("train");
+    let model = dir.path().join("model");
+    std::fs::create_dir_all(&model).unwrap();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/model");
+    for file in ["config.json", "model.safetensors"] {
+        std::fs::copy(shipped.join(file), model.join(file)).unwrap();
+    }
+    let (_, stderr) = common::ok_with_stderr(&[
+        "coverage",
+        "--data",
+        train.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+        "--source",
+        "four test scenes",
+    ]);
+    assert!(stderr.contains("training_coverage.json"), "{stderr}");
+    let predict = |out: &Path| {
+        run(&[
+            "predict",
+            train.to_str().unwrap(),
+            "--checkpoint",
+            model.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ])
+    };
+    // The model's own training scenes: named, nothing outside.
+    let output = predict(&dir.path().join("a.parquet"));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert!(stderr.contains("from four test scenes"), "{stderr}");
+    assert!(!stderr.contains("outside"), "{stderr}");
+    // A model whose training targets were pedestrians only: every vehicle is flagged.
+    let path = model.join("training_coverage.json");
+    let mut coverage: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    coverage["target_types"] = serde_json::json!({ "pedestrian": 10 });
+    std::fs::write(&path, coverage.to_string()).unwrap();
+    let output = predict(&dir.path().join("b.parquet"));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("warning: 4 of 4 targets are outside")
+            && stderr.contains("a vehicle target; the model's training targets were pedestrian"),
+        "{stderr}"
+    );
+    // A broken coverage file: a clear error naming it, no output file.
+    std::fs::write(&path, "{ not json").unwrap();
+    let out = dir.path().join("c.parquet");
+    let err = fails(&[
+        "predict",
+        train.to_str().unwrap(),
+        "--checkpoint",
+        model.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(err.contains("training_coverage.json"), "{err}");
+    assert!(!out.exists());
+}

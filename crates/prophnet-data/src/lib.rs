@@ -11,6 +11,7 @@ pub mod batch;
 pub mod cache;
 pub mod config;
 pub mod corrupt;
+pub mod coverage;
 pub mod error;
 pub mod features;
 pub mod geometry;
@@ -30,6 +31,7 @@ pub mod synth;
 
 pub use batch::Batch;
 pub use config::{Dataset, FeatureConfig};
+pub use coverage::TrainingCoverage;
 pub use error::{DataError, Result};
 pub use features::{featurize_scenario, AgentSample, SampleMeta, TargetSelection};
 pub use map::ArgoverseMap;
