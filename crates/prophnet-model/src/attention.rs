@@ -9,6 +9,9 @@ use crate::cpu::attention::{attention_core, attention_core_train};
 use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, softmax_last, LayerNorm};
 
+/// A fused attention core: (q, k, v, key mask, heads) → context.
+type AttentionCore = fn(&Tensor, &Tensor, &Tensor, Option<&Tensor>, usize) -> Result<Tensor>;
+
 /// Multi-head scaled dot-product attention.
 #[derive(Debug, Clone)]
 pub struct MultiHeadAttention {
@@ -65,19 +68,16 @@ impl MultiHeadAttention {
     ) -> Result<Tensor> {
         let (n, s_q, d) = queries.dims3()?;
         let (_n, _s_k, _d) = keys.dims3()?;
-        if !train && crate::cpu::runs(crate::cpu::Kernel::Attention, queries) {
-            let context = attention_core(
-                &self.query.forward(queries)?,
-                &self.key.forward(keys)?,
-                &self.value.forward(keys)?,
-                key_mask,
-                self.heads,
-            )?;
-            return self.output.forward(&context);
-        }
-        if train && crate::cpu::training::applies(queries) {
-            // One node with a fused backward (crate::cpu::attention::attention_core_train).
-            let context = attention_core_train(
+        // The fused core: without gradients in evaluation, with its fused backward
+        // (crate::cpu::attention::attention_core_train) in training.
+        let fused_core = if train {
+            crate::cpu::training::applies(queries).then_some(attention_core_train as AttentionCore)
+        } else {
+            crate::cpu::runs(crate::cpu::Kernel::Attention, queries)
+                .then_some(attention_core as AttentionCore)
+        };
+        if let Some(core) = fused_core {
+            let context = core(
                 &self.query.forward(queries)?,
                 &self.key.forward(keys)?,
                 &self.value.forward(keys)?,

@@ -301,14 +301,61 @@ struct TrainingAttention {
 /// Scratch of one agent's backward pass.
 #[derive(Default)]
 struct BackwardScratch {
-    packed: PackedB,
     /// (S_q × keys): dP, then dS.
     score_grad: Vec<f32>,
-    /// A transposed (keys × S_q) matrix: Pᵀ, then dSᵀ.
+    products: ProductScratch,
+}
+
+/// Scratch of the backward pass's products.
+#[derive(Default)]
+struct ProductScratch {
+    packed: PackedB,
+    /// A transposed (keys × S_q) matrix: Pᵀ or dSᵀ.
     transposed: Vec<f32>,
     /// (keys × head_dim): dv or dk of the valid keys, before the scatter.
     compact: Vec<f32>,
     a_pack: Vec<f32>,
+}
+
+impl ProductScratch {
+    /// The gradient of the valid keys' rows in one head: `target[keys[c]]`'s head
+    /// columns = (matrixᵀ · x_head)[c], with `matrix` (S_q × keys) and `x` (S_q × D)
+    /// — dv from P and dO, dk from dS and q.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn key_rows(
+        &mut self,
+        matrix: &[f32],
+        x: &[f32],
+        keys: &[usize],
+        d: usize,
+        offset: usize,
+        head_dim: usize,
+        target: &mut [f32],
+    ) {
+        let s_q = x.len() / d;
+        let valid = keys.len();
+        transpose_into(matrix, s_q, valid, &mut self.transposed);
+        self.packed.pack_rows(
+            (0..s_q).map(|i| head_slice(x, i, d, offset, head_dim)),
+            head_dim,
+        );
+        self.compact.resize(valid * head_dim, 0.0);
+        let transposed: &[f32] = &self.transposed;
+        gemm_rows(
+            |j| &transposed[j * s_q..(j + 1) * s_q],
+            valid,
+            &self.packed,
+            None,
+            &mut self.compact,
+            head_dim,
+            0,
+            &mut self.a_pack,
+        );
+        for (row, &j) in self.compact.chunks_exact(head_dim).zip(keys) {
+            target[j * d + offset..j * d + offset + head_dim].copy_from_slice(row);
+        }
+    }
 }
 
 /// `out` (cols × rows) = `matrix` (rows × cols)ᵀ.
@@ -345,45 +392,20 @@ impl TrainingAttention {
         let keys = &saved.keys;
         let valid = keys.len();
         let BackwardScratch {
-            packed,
             score_grad,
-            transposed,
-            compact,
-            a_pack,
+            products,
         } = scratch;
-        compact.resize(valid * head_dim, 0.0);
-        let scatter = |compact: &[f32], target: &mut [f32], offset: usize| {
-            for (row, &j) in compact.chunks_exact(head_dim).zip(keys) {
-                target[j * d + offset..j * d + offset + head_dim].copy_from_slice(row);
-            }
-        };
         for head in 0..heads {
             let offset = head * head_dim;
             let weights = &saved.weights[head * s_q * valid..(head + 1) * s_q * valid];
             // dv = Pᵀ·dO.
-            transpose_into(weights, s_q, valid, transposed);
-            packed.pack_rows(
-                (0..s_q).map(|i| head_slice(grad_out, i, d, offset, head_dim)),
-                head_dim,
-            );
-            let pt: &[f32] = transposed;
-            gemm_rows(
-                |j| &pt[j * s_q..(j + 1) * s_q],
-                valid,
-                packed,
-                None,
-                compact,
-                head_dim,
-                0,
-                a_pack,
-            );
-            scatter(compact, dv, offset);
+            products.key_rows(weights, grad_out, keys, d, offset, head_dim, dv);
             if saved.uniform {
                 // Constant scores: q and k get no gradient.
                 continue;
             }
             // dP = dO·vᵀ over the valid keys.
-            packed.pack_transposed(
+            products.packed.pack_transposed(
                 keys.iter().map(|&j| head_slice(v, j, d, offset, head_dim)),
                 head_dim,
             );
@@ -391,12 +413,12 @@ impl TrainingAttention {
             gemm_rows(
                 |i| head_slice(grad_out, i, d, offset, head_dim),
                 s_q,
-                packed,
+                &products.packed,
                 None,
                 score_grad,
                 valid,
                 0,
-                a_pack,
+                &mut products.a_pack,
             );
             // dS = P ⊙ (dP − Σ P·dP), times the score scale.
             for (ds_row, p_row) in score_grad
@@ -409,7 +431,7 @@ impl TrainingAttention {
                 }
             }
             // dq = dS·k (this head's columns of dq).
-            packed.pack_rows(
+            products.packed.pack_rows(
                 keys.iter().map(|&j| head_slice(k, j, d, offset, head_dim)),
                 head_dim,
             );
@@ -417,31 +439,15 @@ impl TrainingAttention {
             gemm_rows(
                 |i| &ds[i * valid..(i + 1) * valid],
                 s_q,
-                packed,
+                &products.packed,
                 None,
                 dq,
                 d,
                 offset,
-                a_pack,
+                &mut products.a_pack,
             );
             // dk = dSᵀ·q.
-            transpose_into(ds, s_q, valid, transposed);
-            packed.pack_rows(
-                (0..s_q).map(|i| head_slice(q, i, d, offset, head_dim)),
-                head_dim,
-            );
-            let dst: &[f32] = transposed;
-            gemm_rows(
-                |j| &dst[j * s_q..(j + 1) * s_q],
-                valid,
-                packed,
-                None,
-                compact,
-                head_dim,
-                0,
-                a_pack,
-            );
-            scatter(compact, dk, offset);
+            products.key_rows(ds, q, keys, d, offset, head_dim, dk);
         }
     }
 }
