@@ -42,8 +42,7 @@ const DEFAULT_AV1_COVERAGE: Option<&str> = Some(include_str!(
 #[cfg(not(default_model_av1_coverage))]
 const DEFAULT_AV1_COVERAGE: Option<&str> = None;
 
-/// The file beside a model's `config.json` that says what its training targets covered.
-pub const COVERAGE_FILE: &str = "training_coverage.json";
+pub use prophnet_data::coverage::COVERAGE_FILE;
 
 /// Parses a training coverage file; errors name it.
 fn parse_coverage(text: &str, what: &str) -> Result<TrainingCoverage> {

@@ -8,6 +8,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::AgentSample;
 
+/// The file beside a model's `config.json` that holds its [`TrainingCoverage`].
+pub const COVERAGE_FILE: &str = "training_coverage.json";
+
 /// Width of one speed bin, m/s.
 const SPEED_BIN: f32 = 1.0;
 /// Speed bins; the last one is open-ended.

@@ -6,6 +6,8 @@
 //! - `optimizer.safetensors`, `trainer_state.json`: what resume needs;
 //! - `train_config.json`: the training settings;
 //! - `best/`: the checkpoint with the lowest validation brier-minFDE_6;
+//! - `training_coverage.json` (here and in `best/`): the training targets' object types
+//!   and speeds at t0, which `prophnet-cli predict` checks its input against;
 //! - `train_log.jsonl` (one line per step) and `val_log.jsonl` (one per validation).
 //!
 //! Every file is written to a temporary name and renamed, so a crash never leaves a
@@ -20,6 +22,7 @@ use candle_core::Device;
 use candle_nn::VarMap;
 use indicatif::{ProgressBar, ProgressStyle};
 use prophnet_data::dataset::SplitDataset;
+use prophnet_data::coverage::{TrainingCoverage, COVERAGE_FILE};
 use prophnet_metrics::DatasetMetrics;
 use prophnet_model::checkpoint::{load_config, load_into_varmap, save_model, write_atomic};
 use prophnet_model::{ModelConfig, ProphNet};
@@ -147,6 +150,24 @@ pub fn metrics_json(metrics: &DatasetMetrics) -> serde_json::Value {
     serde_json::to_value(metrics.to_flat()).expect("metrics serialize")
 }
 
+/// Summarises the training split's targets (one pass over its cache) into `path`.
+fn write_coverage(train: &SplitDataset, path: &Path) -> Result<(), TrainError> {
+    let mut coverage = TrainingCoverage::new(format!(
+        "the training split {} ({} scenes)",
+        train.root.display(),
+        train.len()
+    ));
+    train.for_each_chunk::<TrainError>(64, &mut |_, loaded| {
+        for sample in loaded.iter().flatten() {
+            coverage.add(sample);
+        }
+        Ok(())
+    })?;
+    let json = serde_json::to_vec_pretty(&coverage).expect("coverage serializes");
+    write_atomic(path, &json)?;
+    Ok(())
+}
+
 /// Trains (or resumes when `run_dir` holds a trainer state and `resume` is set).
 pub fn train(
     data: &TrainData,
@@ -168,6 +189,10 @@ pub fn train(
     std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
     remove_stale_temp_files(run_dir);
     remove_stale_temp_files(&run_dir.join("best"));
+    let coverage_path = run_dir.join(COVERAGE_FILE);
+    if !coverage_path.is_file() {
+        write_coverage(&data.train, &coverage_path)?;
+    }
     let state_path = run_dir.join(STATE_FILE);
     let varmap = VarMap::new();
     let mut model = ProphNet::new_trainable(model_config, &varmap, device)?;
@@ -275,6 +300,9 @@ pub fn train(
                     varmap,
                     model.hydra_subsets(),
                 )?;
+                let best_coverage = run_dir.join("best").join(COVERAGE_FILE);
+                let coverage = std::fs::read(&coverage_path).map_err(io(&coverage_path))?;
+                write_atomic(&best_coverage, &coverage)?;
             }
         }
         Ok(Some(metrics))

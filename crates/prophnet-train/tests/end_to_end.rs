@@ -105,10 +105,19 @@ fn train_checkpoint_resume() {
         "trainer_state.json",
         "best/model.safetensors",
         "val_log.jsonl",
+        "training_coverage.json",
+        "best/training_coverage.json",
     ] {
         assert!(full.join(file).is_file(), "{file} missing");
     }
     load_model(&full, &Device::Cpu).unwrap();
+    // What predict checks its input against: every training target counted.
+    let coverage: prophnet_data::TrainingCoverage = serde_json::from_str(
+        &std::fs::read_to_string(full.join("training_coverage.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(coverage.samples > 0 && coverage.max_speed > 0.0, "{coverage:?}");
+    assert_eq!(coverage.target_types.values().sum::<u64>(), coverage.samples);
 
     // "Kill" after 10 steps (the last checkpoint is at step 8), then resume.
     let split = dir.path().join("split");
