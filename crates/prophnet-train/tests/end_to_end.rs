@@ -116,8 +116,14 @@ fn train_checkpoint_resume() {
         &std::fs::read_to_string(full.join("training_coverage.json")).unwrap(),
     )
     .unwrap();
-    assert!(coverage.samples > 0 && coverage.max_speed > 0.0, "{coverage:?}");
-    assert_eq!(coverage.target_types.values().sum::<u64>(), coverage.samples);
+    assert!(
+        coverage.samples > 0 && coverage.max_speed > 0.0,
+        "{coverage:?}"
+    );
+    assert_eq!(
+        coverage.target_types.values().sum::<u64>(),
+        coverage.samples
+    );
 
     // "Kill" after 10 steps (the last checkpoint is at step 8), then resume.
     let split = dir.path().join("split");
