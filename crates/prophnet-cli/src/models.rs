@@ -42,7 +42,7 @@ const DEFAULT_AV1_COVERAGE: Option<&str> = Some(include_str!(
 #[cfg(not(default_model_av1_coverage))]
 const DEFAULT_AV1_COVERAGE: Option<&str> = None;
 
-pub use prophnet_data::coverage::COVERAGE_FILE;
+use prophnet_data::coverage::COVERAGE_FILE;
 
 /// Parses a training coverage file; errors name it.
 fn parse_coverage(text: &str, what: &str) -> Result<TrainingCoverage> {

@@ -78,10 +78,11 @@ impl TrainingCoverage {
         for (bin, &count) in self.speed_histogram.iter().enumerate() {
             seen += count;
             if total > 0 && seen as f64 >= q * total as f64 {
+                // The open-ended last bin has no upper edge.
                 return if bin + 1 == self.speed_histogram.len() {
                     self.max_speed
                 } else {
-                    ((bin + 1) as f32 * SPEED_BIN).min(self.max_speed.max(SPEED_BIN))
+                    ((bin + 1) as f32 * SPEED_BIN).min(self.max_speed)
                 };
             }
         }

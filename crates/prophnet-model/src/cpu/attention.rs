@@ -557,11 +557,18 @@ impl CustomOp3 for TrainingAttention {
     }
 }
 
-/// The key mask as host values for the kernels.
-fn host_mask(key_mask: Option<&Tensor>) -> Result<Option<Vec<f32>>> {
-    key_mask
+/// What both ops take: q, k, v contiguous and the key mask as host values.
+fn core_inputs(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    key_mask: Option<&Tensor>,
+) -> Result<(Tensor, Tensor, Tensor, Option<Vec<f32>>)> {
+    let (_n, _s_q, _d) = q.dims3()?;
+    let key_mask = key_mask
         .map(|mask| mask.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>())
-        .transpose()
+        .transpose()?;
+    Ok((q.contiguous()?, k.contiguous()?, v.contiguous()?, key_mask))
 }
 
 /// softmax(q·kᵀ/√(D/H) over valid keys)·v per head, heads merged: `q`: (N, S_q, D),
@@ -574,13 +581,8 @@ pub fn attention_core(
     key_mask: Option<&Tensor>,
     heads: usize,
 ) -> Result<Tensor> {
-    let (_n, _s_q, _d) = q.dims3()?;
-    let key_mask = host_mask(key_mask)?;
-    q.contiguous()?.apply_op3_no_bwd(
-        &k.contiguous()?,
-        &v.contiguous()?,
-        &AttentionCore { heads, key_mask },
-    )
+    let (q, k, v, key_mask) = core_inputs(q, k, v, key_mask)?;
+    q.apply_op3_no_bwd(&k, &v, &AttentionCore { heads, key_mask })
 }
 
 /// [`attention_core`] with gradients for q, k and v (one graph node; the backward
@@ -592,16 +594,12 @@ pub fn attention_core_train(
     key_mask: Option<&Tensor>,
     heads: usize,
 ) -> Result<Tensor> {
-    let (_n, _s_q, _d) = q.dims3()?;
-    let key_mask = host_mask(key_mask)?;
-    q.contiguous()?.apply_op3(
-        &k.contiguous()?,
-        &v.contiguous()?,
-        TrainingAttention {
-            core: AttentionCore { heads, key_mask },
-            saved: OnceLock::new(),
-        },
-    )
+    let (q, k, v, key_mask) = core_inputs(q, k, v, key_mask)?;
+    let op = TrainingAttention {
+        core: AttentionCore { heads, key_mask },
+        saved: OnceLock::new(),
+    };
+    q.apply_op3(&k, &v, op)
 }
 
 #[cfg(test)]
