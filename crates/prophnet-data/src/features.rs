@@ -188,6 +188,60 @@ impl AgentSample {
             };
         }
     }
+    /// Rotates everything in the sample by `angle` radians about the target's t0
+    /// position (training augmentation: the frame's x axis off the estimated heading by
+    /// −`angle`, as a noisy heading estimate puts it): positions, velocities and the
+    /// future turn, headings and segment angles gain `angle`, distances stay. The
+    /// target no longer faces exactly +x; its t0 state says where it faces.
+    pub fn rotate(&mut self, angle: f32) {
+        let (sin, cos) = angle.sin_cos();
+        let turn = |x: f32, y: f32| (cos * x - sin * y, sin * x + cos * y);
+        for state in self
+            .history
+            .chunks_mut(AGENT_FEATURES)
+            .chain(self.neighbors.chunks_mut(AGENT_FEATURES))
+        {
+            (state[0], state[1]) = turn(state[0], state[1]);
+            (state[2], state[3]) = turn(state[2], state[3]);
+            // (sin θ, cos θ) → (sin(θ + angle), cos(θ + angle)); zeros (padding) stay.
+            let (s, c) = (state[4], state[5]);
+            state[4] = s * cos + c * sin;
+            state[5] = c * cos - s * sin;
+        }
+        for point in self
+            .future
+            .chunks_mut(2)
+            .chain(self.polyline_points.chunks_mut(2))
+        {
+            (point[0], point[1]) = turn(point[0], point[1]);
+        }
+        let width = if self.polyline_kinds.is_empty() {
+            0
+        } else {
+            self.polylines.len() / self.polyline_kinds.len() / self.segments_per_polyline()
+        };
+        if width >= 7 {
+            use std::f32::consts::PI;
+            for segment in self.polylines.chunks_mut(width) {
+                // (a−b)/‖a−b‖ and c/‖c‖ turn; α gains the angle (kept in (−π, π]).
+                (segment[0], segment[1]) = turn(segment[0], segment[1]);
+                (segment[3], segment[4]) = turn(segment[3], segment[4]);
+                let mut alpha = segment[6] + angle;
+                while alpha > PI {
+                    alpha -= 2.0 * PI;
+                }
+                while alpha <= -PI {
+                    alpha += 2.0 * PI;
+                }
+                segment[6] = alpha;
+                if width >= 9 {
+                    let (s, c) = (segment[7], segment[8]);
+                    segment[7] = s * cos + c * sin;
+                    segment[8] = c * cos - s * sin;
+                }
+            }
+        }
+    }
     /// Segments per polyline P (from the stored points: P + 1 per polyline).
     fn segments_per_polyline(&self) -> usize {
         let l = self.polyline_kinds.len().max(1);

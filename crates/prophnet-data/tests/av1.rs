@@ -288,3 +288,82 @@ fn mirroring_a_sample_is_featurizing_the_mirrored_scene() {
     mirrored.mirror();
     assert_eq!(mirrored, sample);
 }
+
+/// The rotation augmentation equals featurizing with the frame's x axis turned by
+/// −angle (the target's t0 heading lowered by the angle): every position, velocity,
+/// heading, future point and segment feature agrees, except the target's own t0
+/// heading (0 in the turned frame, `angle` in the rotated sample by construction);
+/// rotating back gives the sample again.
+#[test]
+fn rotating_a_sample_is_featurizing_in_a_turned_frame() {
+    let angle = 0.3f32;
+    let scene = generate_scene(4, &SynthConfig::default());
+    let features = FeatureConfig::default();
+    let t0 = features.history_steps - 1;
+    let mut turned = scene.scenario.clone();
+    let focal = turned.focal_track_id.clone();
+    let track = turned
+        .tracks
+        .iter_mut()
+        .find(|t| t.track_id == focal)
+        .unwrap();
+    let state = track.states.iter_mut().find(|s| s.timestep == t0).unwrap();
+    state.heading -= f64::from(angle);
+    let featurize = |scenario| {
+        featurize_scenario(scenario, &scene.map, &TargetSelection::Focal, &features)
+            .unwrap()
+            .remove(0)
+    };
+    let sample = featurize(&scene.scenario);
+    let expected = featurize(&turned);
+    assert!(sample.num_polylines() > 0 && sample.num_neighbors() > 0);
+    assert_eq!(sample.polyline_kinds, expected.polyline_kinds);
+    let mut rotated = sample.clone();
+    rotated.rotate(angle);
+    let close = |what: &str, a: &[f32], b: &[f32], skip: &dyn Fn(usize) -> bool| {
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            if skip(i) {
+                continue;
+            }
+            let angle_wrap = (x - y).abs() - 2.0 * std::f32::consts::PI;
+            assert!(
+                (x - y).abs() < 2e-3 || angle_wrap.abs() < 2e-3,
+                "{what}[{i}]: {x} vs {y}"
+            );
+        }
+    };
+    let t0_heading = |i: usize| i / 6 == t0 && i % 6 >= 4;
+    close("history", &rotated.history, &expected.history, &t0_heading);
+    close(
+        "neighbors",
+        &rotated.neighbors,
+        &expected.neighbors,
+        &|_| false,
+    );
+    close("future", &rotated.future, &expected.future, &|_| false);
+    close(
+        "polylines",
+        &rotated.polylines,
+        &expected.polylines,
+        &|_| false,
+    );
+    close(
+        "polyline points",
+        &rotated.polyline_points,
+        &expected.polyline_points,
+        &|_| false,
+    );
+    let t0_state = &rotated.history[t0 * 6..t0 * 6 + 6];
+    assert!((t0_state[4] - angle.sin()).abs() < 1e-5 && (t0_state[5] - angle.cos()).abs() < 1e-5);
+    rotated.rotate(-angle);
+    close("rotated back", &rotated.history, &sample.history, &|_| {
+        false
+    });
+    close(
+        "rotated back",
+        &rotated.polylines,
+        &sample.polylines,
+        &|_| false,
+    );
+}

@@ -35,6 +35,15 @@ pub struct TrainConfig {
     /// Share of static extra targets (not focal, moving < 1 m over T + H) kept each
     /// epoch; 1 = all (they are easy and, on AV1, about half of the extra targets).
     pub static_target_keep: f64,
+    /// Rotation augmentation: each sample is turned about the target by an angle drawn
+    /// uniformly from ±this many degrees (a heading estimated from positions is off by
+    /// a few degrees; see `AgentSample::rotate`). 0 = off.
+    pub rotation_jitter_deg: f64,
+    /// Exponential moving average of the weights (Polyak averaging): after every step
+    /// `ema = d·ema + (1 − d)·weights`, with d = min(decay, (1 + step)/(10 + step)).
+    /// Validation, `best/` and the returned metrics use the averaged weights; the run
+    /// folder's checkpoint keeps the live ones (and the average, for resume). 0 = off.
+    pub ema_decay: f64,
     /// Seed of shuffling and augmentation.
     pub seed: u64,
     /// Fine-tuning: a new run starts from the weights of this model folder (its
@@ -71,6 +80,8 @@ impl Default for TrainConfig {
             element_drop_prob: 0.1,
             mirror_prob: 0.0,
             static_target_keep: 1.0,
+            rotation_jitter_deg: 0.0,
+            ema_decay: 0.0,
             seed: 0,
             init_from: None,
             max_steps: None,

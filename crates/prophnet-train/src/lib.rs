@@ -1,8 +1,9 @@
 //! Training ProphNet: Adam with the paper's step schedule (or warm-up + cosine),
 //! gradient-norm clipping, random dropping of relation and road elements, data
-//! loading overlapped with compute, per-epoch validation with prophnet-metrics,
+//! loading overlapped with compute, an optional weight average, per-epoch validation with prophnet-metrics,
 //! JSONL logs, atomic checkpoints and exact resume.
 
+pub mod average;
 pub mod config;
 pub mod error;
 pub mod loader;

@@ -1,6 +1,6 @@
 //! Data loading overlapped with compute: a loader thread reads scenes (from the
 //! sample cache, featurizing on a miss) in parallel chunks, applies the element
-//! dropping and mirroring augmentations, batches, and hands batches over a bounded queue.
+//! dropping, mirroring and rotation augmentations, batches, and hands batches over a bounded queue.
 
 use std::sync::mpsc::{sync_channel, Receiver};
 use std::sync::Arc;
@@ -26,6 +26,8 @@ pub struct EpochPlan {
     pub mirror_prob: f64,
     /// Share of static non-focal targets kept (see [`is_static_extra_target`]).
     pub static_target_keep: f64,
+    /// Largest rotation of a sample, degrees (uniform in ±; 0 = off).
+    pub rotation_jitter_deg: f64,
     pub seed: u64,
     /// Batches to skip at the start (resume in the middle of an epoch).
     pub skip_batches: usize,
@@ -119,6 +121,10 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
                 drop_elements(s, plan.drop_prob, &mut rng);
                 if plan.mirror_prob > 0.0 && rng.random_bool(plan.mirror_prob.min(1.0)) {
                     s.mirror();
+                }
+                if plan.rotation_jitter_deg > 0.0 {
+                    let max = plan.rotation_jitter_deg.to_radians();
+                    s.rotate(rng.random_range(-max..=max) as f32);
                 }
             }
             let batch = Batch::collate(&samples, &features, &Device::Cpu).map_err(TrainError::from);

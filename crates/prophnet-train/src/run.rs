@@ -28,6 +28,7 @@ use prophnet_model::checkpoint::{load_config, load_into_varmap, save_model, writ
 use prophnet_model::{ModelConfig, ProphNet};
 use serde::{Deserialize, Serialize};
 
+use crate::average::WeightAverage;
 use crate::config::TrainConfig;
 use crate::error::{io, TrainError};
 use crate::loader::{spawn_epoch, EpochPlan};
@@ -37,6 +38,8 @@ use crate::validate::evaluate_dataset;
 
 pub const STATE_FILE: &str = "trainer_state.json";
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+/// The weight average (`ema_decay` > 0), for resume.
+pub const AVERAGE_FILE: &str = "weight_average.safetensors";
 pub const TRAIN_CONFIG_FILE: &str = "train_config.json";
 pub const TRAIN_LOG: &str = "train_log.jsonl";
 pub const VAL_LOG: &str = "val_log.jsonl";
@@ -87,6 +90,7 @@ fn save_checkpoint(
     varmap: &VarMap,
     model: &ProphNet,
     optimizer: &Adam,
+    average: Option<&WeightAverage>,
     state: &TrainerState,
 ) -> Result<(), TrainError> {
     save_model(run_dir, config, varmap, model.hydra_subsets())?;
@@ -94,6 +98,12 @@ fn save_checkpoint(
     optimizer.save(&temp)?;
     prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(OPTIMIZER_FILE))
         .map_err(io(run_dir))?;
+    if let Some(average) = average {
+        let temp = prophnet_data::atomic::temp_path(&run_dir.join(AVERAGE_FILE));
+        average.save(&temp)?;
+        prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(AVERAGE_FILE))
+            .map_err(io(run_dir))?;
+    }
     // The state goes last: it only ever points at files that are complete.
     let json = serde_json::to_string_pretty(state).expect("state serializes");
     write_atomic(&run_dir.join(STATE_FILE), json.as_bytes())?;
@@ -202,6 +212,11 @@ pub fn train(
         train_config.adam_beta2,
         train_config.adam_eps,
     )?;
+    let mut average = if train_config.ema_decay > 0.0 {
+        Some(WeightAverage::new(&varmap, train_config.ema_decay)?)
+    } else {
+        None
+    };
     let mut state = TrainerState::default();
     if resume && state_path.is_file() {
         let saved = load_config(run_dir)?;
@@ -230,6 +245,15 @@ pub fn train(
                 message: e.to_string(),
             })?;
         optimizer.step = state.global_step;
+        let average_path = run_dir.join(AVERAGE_FILE);
+        if let (Some(average), true) = (&mut average, average_path.is_file()) {
+            average
+                .load(&average_path, device)
+                .map_err(|e| TrainError::Run {
+                    path: average_path.clone(),
+                    message: e.to_string(),
+                })?;
+        }
         truncate_log(&run_dir.join(TRAIN_LOG), state.global_step)?;
         truncate_log(&run_dir.join(VAL_LOG), state.global_step)?;
     } else if state_path.is_file() {
@@ -307,6 +331,17 @@ pub fn train(
         }
         Ok(Some(metrics))
     };
+    // Validation (and `best/`) with the averaged weights when there are any.
+    let validate = |model: &ProphNet,
+                    state: &mut TrainerState,
+                    varmap: &VarMap,
+                    average: &mut Option<WeightAverage>|
+     -> Result<Option<DatasetMetrics>, TrainError> {
+        match average {
+            Some(average) => average.with_average(|| validate(model, state, varmap)),
+            None => validate(model, state, varmap),
+        }
+    };
 
     'epochs: while state.epoch < train_config.epochs {
         let plan = EpochPlan {
@@ -315,6 +350,7 @@ pub fn train(
             drop_prob: train_config.element_drop_prob,
             mirror_prob: train_config.mirror_prob,
             static_target_keep: train_config.static_target_keep,
+            rotation_jitter_deg: train_config.rotation_jitter_deg,
             seed: train_config.seed,
             skip_batches: state.batch_in_epoch,
             chunk: train_config.loader_chunk,
@@ -334,6 +370,9 @@ pub fn train(
             let steps_per_epoch = state.steps_per_epoch.unwrap_or(estimate);
             let lr = train_config.lr_at(state.global_step, state.epoch, steps_per_epoch);
             let stats = train_step(&model, &mut optimizer, &batch, lr, train_config.grad_clip)?;
+            if let Some(average) = &mut average {
+                average.update()?;
+            }
             state.global_step += 1;
             state.batch_in_epoch = index + 1;
             state.samples_seen += batch.num_agents();
@@ -363,7 +402,15 @@ pub fn train(
             if train_config.checkpoint_every > 0
                 && state.global_step % train_config.checkpoint_every == 0
             {
-                save_checkpoint(run_dir, model_config, &varmap, &model, &optimizer, &state)?;
+                save_checkpoint(
+                    run_dir,
+                    model_config,
+                    &varmap,
+                    &model,
+                    &optimizer,
+                    average.as_ref(),
+                    &state,
+                )?;
             }
             let out_of_steps = train_config
                 .max_steps
@@ -379,8 +426,16 @@ pub fn train(
                 }
                 .to_string();
                 drop(loader);
-                final_val = validate(&model, &mut state, &varmap)?;
-                save_checkpoint(run_dir, model_config, &varmap, &model, &optimizer, &state)?;
+                final_val = validate(&model, &mut state, &varmap, &mut average)?;
+                save_checkpoint(
+                    run_dir,
+                    model_config,
+                    &varmap,
+                    &model,
+                    &optimizer,
+                    average.as_ref(),
+                    &state,
+                )?;
                 break 'epochs;
             }
         }
@@ -389,7 +444,7 @@ pub fn train(
             state.steps_per_epoch = Some(state.batch_in_epoch);
             bar.set_length((state.batch_in_epoch * train_config.epochs) as u64);
         }
-        let val = validate(&model, &mut state, &varmap)?;
+        let val = validate(&model, &mut state, &varmap, &mut average)?;
         let val_text = val
             .as_ref()
             .and_then(|m| {
@@ -418,7 +473,15 @@ pub fn train(
         final_val = val;
         state.epoch += 1;
         state.batch_in_epoch = 0;
-        save_checkpoint(run_dir, model_config, &varmap, &model, &optimizer, &state)?;
+        save_checkpoint(
+            run_dir,
+            model_config,
+            &varmap,
+            &model,
+            &optimizer,
+            average.as_ref(),
+            &state,
+        )?;
     }
     bar.finish_and_clear();
     let session_seconds = session_start.elapsed().as_secs_f64();

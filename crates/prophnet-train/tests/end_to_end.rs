@@ -206,6 +206,7 @@ fn the_loader_skips_a_scene_that_breaks_mid_run() {
     let plan = EpochPlan {
         mirror_prob: 0.0,
         static_target_keep: 1.0,
+        rotation_jitter_deg: 0.0,
         epoch: 0,
         batch_size: 2,
         drop_prob: 0.0,
