@@ -337,3 +337,46 @@ fn scored_targets_and_track_selection() {
     .unwrap();
     assert_eq!(one[0], all[1]);
 }
+
+/// Mean |second difference| of consecutive positions (m per step²) over the vehicle
+/// tracks of some scenarios: the tracking jitter plus real changes of motion.
+fn vehicle_jitter(scenarios: &[prophnet_data::Scenario]) -> f64 {
+    let (mut total, mut count) = (0f64, 0usize);
+    for scenario in scenarios {
+        for track in scenario
+            .tracks
+            .iter()
+            .filter(|t| t.object_type == prophnet_data::ObjectType::Vehicle)
+        {
+            for w in track.states.windows(3) {
+                if w[2].timestep != w[0].timestep + 2 {
+                    continue;
+                }
+                let d = |k: usize| w[2].position[k] - 2.0 * w[1].position[k] + w[0].position[k];
+                total += d(0).hypot(d(1));
+                count += 1;
+            }
+        }
+    }
+    total / count.max(1) as f64
+}
+
+/// The synthetic world's tracking noise is like the real files': the vehicles' mean
+/// |second difference| of position is within a factor of 2 of the real scenes'.
+#[test]
+fn synthetic_tracks_are_as_smooth_as_real_ones() {
+    let Some(scenes) = real_av2_scenes_or_skip("synthetic_tracks_are_as_smooth_as_real_ones")
+    else {
+        return;
+    };
+    let real: Vec<_> = scenes.iter().map(|s| load_scene(s).unwrap().0).collect();
+    let synthetic: Vec<_> = (0..40)
+        .map(|seed| generate_scene(seed, &SynthConfig::default()).scenario)
+        .collect();
+    let (real, synthetic) = (vehicle_jitter(&real), vehicle_jitter(&synthetic));
+    eprintln!("mean |second difference| of vehicle positions: real {real:.4}, synthetic {synthetic:.4} m/step²");
+    assert!(
+        synthetic > 0.5 * real && synthetic < 2.0 * real,
+        "real {real:.4} vs synthetic {synthetic:.4}"
+    );
+}
