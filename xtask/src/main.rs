@@ -23,7 +23,7 @@ enum Task {
     /// Train and evaluate (defaults: synthetic data, small preset, ~13 min on 2 cores).
     Train {
         /// Dataset root with train/ and val/: AV2 scenes or AV1 CSVs (default: AV2
-        /// scenes generated under data/synthetic). On AV1 the baselines are constant
+        /// scenes generated under data/synthetic-v2). On AV1 the baselines are constant
         /// velocity and nearest neighbour, and --update-default-model writes
         /// fixtures/model-av1.
         #[arg(long)]
@@ -251,7 +251,9 @@ fn train_task(args: Task) -> Result<()> {
     let data = match data {
         Some(d) => d,
         None => {
-            let d = root().join("data/synthetic");
+            // The generator's world version is in the folder name: a folder written
+            // by an older generator (data/synthetic) is left as it is, not reused.
+            let d = root().join("data/synthetic-v2");
             if !d.join("train").is_dir() || !d.join("val").is_dir() {
                 println!(
                     "[2/4] generating the synthetic dataset ({train_scenes} train + {val_scenes} val scenes) under {} ...",

@@ -18,15 +18,8 @@ pub struct WeightAverage {
 
 impl WeightAverage {
     pub fn new(varmap: &VarMap, decay: f64) -> Result<Self> {
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
-        let mut vars: Vec<(String, Var)> =
-            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
         Ok(Self {
-            vars,
+            vars: crate::optimizer::sorted_vars(varmap)?,
             average: None,
             decay,
             updates: 0,

@@ -18,15 +18,21 @@ pub struct Adam {
     pub eps: f64,
 }
 
+/// The variables of a var map with their names, sorted by name (a stable order for
+/// per-variable state).
+pub(crate) fn sorted_vars(varmap: &VarMap) -> Result<Vec<(String, Var)>> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
+    let mut vars: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(vars)
+}
+
 impl Adam {
     pub fn new(varmap: &VarMap, beta1: f64, beta2: f64, eps: f64) -> Result<Self> {
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
-        let mut vars: Vec<(String, Var)> =
-            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let vars = sorted_vars(varmap)?;
         let first_moment = vars
             .iter()
             .map(|(_, v)| v.zeros_like())

@@ -343,6 +343,18 @@ pub fn train(
         }
     };
 
+    let checkpoint = |optimizer: &Adam, average: &Option<WeightAverage>, state: &TrainerState| {
+        save_checkpoint(
+            run_dir,
+            model_config,
+            &varmap,
+            &model,
+            optimizer,
+            average.as_ref(),
+            state,
+        )
+    };
+
     'epochs: while state.epoch < train_config.epochs {
         let plan = EpochPlan {
             epoch: state.epoch,
@@ -402,15 +414,7 @@ pub fn train(
             if train_config.checkpoint_every > 0
                 && state.global_step % train_config.checkpoint_every == 0
             {
-                save_checkpoint(
-                    run_dir,
-                    model_config,
-                    &varmap,
-                    &model,
-                    &optimizer,
-                    average.as_ref(),
-                    &state,
-                )?;
+                checkpoint(&optimizer, &average, &state)?;
             }
             let out_of_steps = train_config
                 .max_steps
@@ -427,15 +431,7 @@ pub fn train(
                 .to_string();
                 drop(loader);
                 final_val = validate(&model, &mut state, &varmap, &mut average)?;
-                save_checkpoint(
-                    run_dir,
-                    model_config,
-                    &varmap,
-                    &model,
-                    &optimizer,
-                    average.as_ref(),
-                    &state,
-                )?;
+                checkpoint(&optimizer, &average, &state)?;
                 break 'epochs;
             }
         }
@@ -473,15 +469,7 @@ pub fn train(
         final_val = val;
         state.epoch += 1;
         state.batch_in_epoch = 0;
-        save_checkpoint(
-            run_dir,
-            model_config,
-            &varmap,
-            &model,
-            &optimizer,
-            average.as_ref(),
-            &state,
-        )?;
+        checkpoint(&optimizer, &average, &state)?;
     }
     bar.finish_and_clear();
     let session_seconds = session_start.elapsed().as_secs_f64();

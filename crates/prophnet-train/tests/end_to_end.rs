@@ -155,6 +155,62 @@ fn train_checkpoint_resume() {
     }
 }
 
+/// With the weight average and the rotation augmentation on: validation reports the
+/// averaged weights, `weight_average.safetensors` is written, and a run stopped after
+/// 10 steps and resumed ends exactly where the uninterrupted run ends (losses,
+/// validation metrics, average).
+#[test]
+fn the_weight_average_and_rotation_resume_exactly() {
+    let (dir, data, model, mut config) = setup();
+    config.ema_decay = 0.9;
+    config.rotation_jitter_deg = 10.0;
+    config.max_steps = Some(16);
+    let full = dir.path().join("full");
+    train(&data, &model, &config, &full, false, &Device::Cpu, false).unwrap();
+    assert!(full.join("weight_average.safetensors").is_file());
+    let split = dir.path().join("split");
+    let mut first = config.clone();
+    first.max_steps = Some(10);
+    train(&data, &model, &first, &split, false, &Device::Cpu, false).unwrap();
+    train(&data, &model, &config, &split, true, &Device::Cpu, false).unwrap();
+    assert_eq!(
+        losses(&full),
+        losses(&split),
+        "the resumed run's losses differ"
+    );
+    let last_val = |run: &std::path::Path| {
+        let text = std::fs::read_to_string(run.join("val_log.jsonl")).unwrap();
+        let line = text.lines().last().unwrap().to_string();
+        serde_json::from_str::<serde_json::Value>(&line).unwrap()
+    };
+    let (a, b) = (last_val(&full), last_val(&split));
+    assert_eq!(a["step"], 16);
+    let close = |key: &str| (a[key].as_f64().unwrap() - b[key].as_f64().unwrap()).abs() < 1e-3;
+    assert!(close("minFDE_6") && close("brier_minFDE_6"), "{a} vs {b}");
+    let average = |run: &std::path::Path| {
+        candle_core::safetensors::load(run.join("weight_average.safetensors"), &Device::Cpu)
+            .unwrap()
+    };
+    let (ta, tb) = (average(&full), average(&split));
+    let updates = |t: &std::collections::HashMap<String, candle_core::Tensor>| {
+        t["updates"].to_vec1::<u32>().unwrap()
+    };
+    assert_eq!(updates(&ta), [16]);
+    assert_eq!(updates(&ta), updates(&tb));
+    for (name, x) in ta.iter().filter(|(name, _)| name.starts_with("avg.")) {
+        let diff = prophnet_model::compare::max_abs_diff(x, &tb[name]).unwrap();
+        assert!(diff < 1e-4, "{name} differs by {diff} after resume");
+    }
+    // The live weights (run folder) are not the averaged ones (what best/ holds).
+    let live =
+        candle_core::safetensors::load(full.join("model.safetensors"), &Device::Cpu).unwrap();
+    let moved = ta
+        .iter()
+        .filter_map(|(name, avg)| name.strip_prefix("avg.").map(|n| (n, avg)))
+        .any(|(name, avg)| prophnet_model::compare::max_abs_diff(avg, &live[name]).unwrap() > 1e-6);
+    assert!(moved, "the average equals the live weights");
+}
+
 #[test]
 fn non_finite_gradients_never_reach_the_weights() {
     use candle_nn::VarMap;
