@@ -104,7 +104,7 @@ struct Lane {
 }
 
 /// The procedural map before conversion to the AV2 layout.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 struct SynthMap {
     lanes: BTreeMap<i64, Lane>,
     /// Crosswalks: two edges across the road, [edge1 a, edge1 b, edge2 a, edge2 b].
@@ -120,6 +120,25 @@ struct SynthMap {
     kerbs: Vec<Vec<[f64; 2]>>,
     /// Whether the intersections are all-way stops (vehicles stop at the line).
     stop_controlled: bool,
+    /// Speeds of the focal and scored vehicles at the start (m/s): faster on roads
+    /// between intersections.
+    speed_range: (f64, f64),
+}
+
+impl Default for SynthMap {
+    fn default() -> Self {
+        Self {
+            lanes: BTreeMap::new(),
+            crossings: Vec::new(),
+            areas: Vec::new(),
+            entry_lanes: Vec::new(),
+            bike_entry_lanes: Vec::new(),
+            sidewalks: Vec::new(),
+            kerbs: Vec::new(),
+            stop_controlled: false,
+            speed_range: (5.0, 12.0),
+        }
+    }
 }
 
 /// How one road is painted and divided.
@@ -131,6 +150,11 @@ struct RoadStyle {
     bike_lane: bool,
     /// The outer vehicle lane is a bus lane (multi-lane roads only).
     bus_lane: bool,
+    /// Half the width of a median between the two directions (0 = undivided).
+    median: f64,
+    /// The piece after which the outer vehicle lane ends, merging into its left
+    /// neighbour (a lane drop; multi-lane roads without a bike lane only).
+    merge_piece: Option<usize>,
 }
 
 impl RoadStyle {
@@ -147,6 +171,12 @@ impl RoadStyle {
             center_mark,
             bike_lane: rng.random_bool(0.5),
             bus_lane: lanes >= 2 && rng.random_bool(0.25),
+            median: if rng.random_bool(0.3) {
+                rng.random_range(1.0..3.0)
+            } else {
+                0.0
+            },
+            merge_piece: None,
         }
     }
     /// The same road seen from the other direction: one-sided marks swap sides.
@@ -163,7 +193,7 @@ impl RoadStyle {
     }
     /// Width from the centre line to the outer edge of the kerb-side lane.
     fn half_width(&self, lanes: usize) -> f64 {
-        lanes as f64 * LANE_WIDTH + if self.bike_lane { BIKE_LANE_WIDTH } else { 0.0 }
+        self.median + lanes as f64 * LANE_WIDTH + if self.bike_lane { BIKE_LANE_WIDTH } else { 0.0 }
     }
 }
 
@@ -333,17 +363,23 @@ impl SynthMap {
         let mut bike = Vec::new();
         let n = center.len();
         let total = lanes + usize::from(style.bike_lane);
+        let merge_piece = style
+            .merge_piece
+            .filter(|m| lanes >= 2 && !style.bike_lane && m + 1 < pieces);
         for lane in 0..total {
             let is_bike = lane == lanes;
             let (offset, width) = if is_bike {
                 (
-                    lanes as f64 * LANE_WIDTH + BIKE_LANE_WIDTH / 2.0,
+                    style.median + lanes as f64 * LANE_WIDTH + BIKE_LANE_WIDTH / 2.0,
                     BIKE_LANE_WIDTH,
                 )
             } else {
-                ((lane as f64 + 0.5) * LANE_WIDTH, LANE_WIDTH)
+                (style.median + (lane as f64 + 0.5) * LANE_WIDTH, LANE_WIDTH)
             };
             let centerline = offset_polyline(center, offset);
+            // A dropped outer lane: its last piece tapers onto the left neighbour.
+            let merge = merge_piece.filter(|_| !is_bike && lane + 1 == lanes);
+            let neighbour_line = offset_polyline(center, offset - LANE_WIDTH);
             let lane_type = if is_bike {
                 "BIKE"
             } else if style.bus_lane && lane + 1 == lanes {
@@ -367,17 +403,24 @@ impl SynthMap {
             };
             let mut previous: Option<i64> = None;
             for (piece, row) in vehicle.iter_mut().enumerate() {
+                if merge.is_some_and(|m| piece > m) {
+                    break;
+                }
                 let start = piece * (n - 1) / pieces;
                 let end = (piece + 1) * (n - 1) / pieces;
-                let id = self.new_lane(
-                    ids,
-                    centerline[start..=end].to_vec(),
-                    width,
-                    lane_type,
-                    left_mark,
-                    right_mark,
-                    false,
-                );
+                let points = if merge == Some(piece) {
+                    (start..=end)
+                        .map(|i| {
+                            let t = (i - start) as f64 / (end - start).max(1) as f64;
+                            let w = 3.0 * t * t - 2.0 * t * t * t;
+                            let (a, b) = (centerline[i], neighbour_line[i]);
+                            [a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1])]
+                        })
+                        .collect()
+                } else {
+                    centerline[start..=end].to_vec()
+                };
+                let id = self.new_lane(ids, points, width, lane_type, left_mark, right_mark, false);
                 if let Some(p) = previous {
                     self.link(p, id);
                 }
@@ -393,6 +436,11 @@ impl SynthMap {
             for pair in row.windows(2) {
                 self.neighbors(pair[0], pair[1]);
             }
+        }
+        // The merge: the tapered piece continues as the neighbour's next piece.
+        if let Some(m) = merge_piece {
+            let (from, to) = (vehicle[m][lanes - 1], vehicle[m + 1][lanes - 2]);
+            self.link(from, to);
         }
         DirectionalRoad { vehicle, bike }
     }
@@ -616,8 +664,14 @@ impl SynthMap {
             heading += curvature * length / n as f64;
         }
         let reverse: Vec<[f64; 2]> = center.iter().rev().copied().collect();
-        let forward = map.directional_road(ids, &center, lanes, 5, style);
+        // A lane drop in one direction on some multi-lane roads.
+        let dropped = RoadStyle {
+            merge_piece: (!style.bike_lane && rng.random_bool(0.35)).then_some(2),
+            ..style
+        };
+        let forward = map.directional_road(ids, &center, lanes, 5, dropped);
         let backward = map.directional_road(ids, &reverse, lanes, 5, style.reversed());
+        map.speed_range = (8.0, 18.0);
         for road in [&forward, &backward] {
             map.entry_lanes
                 .extend(road.vehicle.iter().take(3).flatten().copied());
@@ -1165,9 +1219,9 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
         let start = entries[rng.random_range(0..entries.len())];
         let speed: f64 = match object_type {
             ObjectType::Cyclist => rng.random_range(3.0..7.0),
-            ObjectType::Motorcyclist => rng.random_range(6.0..14.0),
-            _ if important => rng.random_range(5.0..12.0),
-            _ => rng.random_range(2.0..13.0),
+            ObjectType::Motorcyclist => rng.random_range(6.0..map.speed_range.1 + 2.0),
+            _ if important => rng.random_range(map.speed_range.0..map.speed_range.1),
+            _ => rng.random_range(2.0..map.speed_range.1 + 1.0),
         };
         let route = random_route(&map, start, 40.0 + speed * 12.0, &mut rng);
         let first_len = crate::geometry::polyline_length(&map.lanes[&start].points);
@@ -1361,7 +1415,7 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
     }
     // Parked vehicles at the kerb and static objects, present at t0: most over the
     // whole scene, some leaving the sensor's view after t0.
-    for k in 0..rng.random_range(1..5) {
+    for k in 0..rng.random_range(2..9) {
         let kerb = Route::new(map.kerbs[rng.random_range(0..map.kerbs.len())].clone());
         let (p, h) = kerb.pose(rng.random_range(0.1..0.9) * kerb.length());
         let object_type = match k % 3 {
@@ -1628,7 +1682,7 @@ mod tests {
         let mut focal_types = std::collections::BTreeSet::new();
         let mut lane_types = std::collections::BTreeSet::new();
         let mut marks = std::collections::BTreeSet::new();
-        let (mut gaps, mut parked_at_t0, mut chained) = (0, 0, 0);
+        let (mut gaps, mut parked_at_t0, mut chained, mut merges) = (0, 0, 0, 0);
         let (mut velocity_error, mut heading_error, mut moving) = (0f64, 0f64, 0usize);
         for seed in 0..300 {
             let scene = generate_scene(seed, &config);
@@ -1645,6 +1699,14 @@ mod tests {
                 marks.insert(lane.right_lane_mark_type.clone());
             }
             chained += usize::from(scene.map.pedestrian_crossings.len() >= 6);
+            // A lane drop: a lane outside intersections that two lanes lead into.
+            merges += usize::from(
+                scene
+                    .map
+                    .lane_segments
+                    .values()
+                    .any(|l| !l.is_intersection && l.predecessors.len() == 2),
+            );
             for track in &scene.scenario.tracks {
                 gaps += usize::from(
                     track
@@ -1702,6 +1764,7 @@ mod tests {
         assert!(gaps > 50, "{gaps} tracks with gaps");
         assert!(parked_at_t0 > 150, "{parked_at_t0} parked objects at t0");
         assert!(chained > 20, "{chained} chained intersections");
+        assert!(merges > 5, "{merges} scenes with a lane drop");
         let (velocity_error, heading_error) = (
             velocity_error / moving as f64,
             heading_error / moving as f64,
