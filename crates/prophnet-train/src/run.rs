@@ -302,9 +302,10 @@ pub fn train(
     let session_samples_start = state.samples_seen;
     let mut stop_reason = "epochs".to_string();
     let mut final_val = None;
-    let validate = |model: &ProphNet,
-                    state: &mut TrainerState,
-                    varmap: &VarMap|
+    // Validation of the weights the model holds now (and `best/` when they are the best).
+    let validate_weights_in_model = |model: &ProphNet,
+                                     state: &mut TrainerState,
+                                     varmap: &VarMap|
      -> Result<Option<DatasetMetrics>, TrainError> {
         let Some(val) = data.val.as_deref() else {
             return Ok(None);
@@ -338,8 +339,10 @@ pub fn train(
                     average: &mut Option<WeightAverage>|
      -> Result<Option<DatasetMetrics>, TrainError> {
         match average {
-            Some(average) => average.with_average(|| validate(model, state, varmap)),
-            None => validate(model, state, varmap),
+            Some(average) => {
+                average.with_average(|| validate_weights_in_model(model, state, varmap))
+            }
+            None => validate_weights_in_model(model, state, varmap),
         }
     };
 
