@@ -264,16 +264,12 @@ fn offset_polyline(points: &[[f64; 2]], offset: f64) -> Vec<[f64; 2]> {
         .collect()
 }
 
-/// Distance from `p` to the segment a–b.
+/// Distance from `p` to the segment a–b (the segment seen from `p`:
+/// [`crate::geometry::closest_point_to_origin`]).
 fn distance_to_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
-    let ab = [b[0] - a[0], b[1] - a[1]];
-    let len2 = ab[0] * ab[0] + ab[1] * ab[1];
-    let t = if len2 > 1e-12 {
-        (((p[0] - a[0]) * ab[0] + (p[1] - a[1]) * ab[1]) / len2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    crate::geometry::distance(p, [a[0] + t * ab[0], a[1] + t * ab[1]])
+    let relative = |q: [f64; 2]| [q[0] - p[0], q[1] - p[1]];
+    let c = crate::geometry::closest_point_to_origin(relative(a), relative(b));
+    c[0].hypot(c[1])
 }
 
 /// The walking line of a crosswalk (between the middles of its two edges' ends).
