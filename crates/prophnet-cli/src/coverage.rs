@@ -11,6 +11,7 @@ use prophnet_data::dataset::SplitDataset;
 use prophnet_data::TargetSelection;
 use prophnet_model::checkpoint::load_config;
 
+use crate::models::{ensemble_members, ENSEMBLE_FILE};
 use crate::scene::progress_bar;
 
 #[derive(clap::Args)]
@@ -18,8 +19,8 @@ pub struct CoverageArgs {
     /// The training split the model was trained on (a folder of scenes or sequences).
     #[arg(long)]
     data: PathBuf,
-    /// The model folder (its config.json gives the featurization); the coverage file
-    /// is written there.
+    /// The model folder (its config.json gives the featurization; for an ensemble
+    /// folder, its first member's); the coverage file is written there.
     #[arg(long)]
     model: PathBuf,
     /// What the training data was, in words (e.g. "synthetic AV2-format scenes").
@@ -28,8 +29,14 @@ pub struct CoverageArgs {
 }
 
 pub fn coverage(args: CoverageArgs) -> Result<()> {
-    let config = load_config(&args.model)
-        .with_context(|| format!("cannot read the model config in {}", args.model.display()))?;
+    // An ensemble folder's members share their featurization: the first one's config.
+    let config_dir = if args.model.join(ENSEMBLE_FILE).is_file() {
+        ensemble_members(&args.model)?.remove(0)
+    } else {
+        args.model.clone()
+    };
+    let config = load_config(&config_dir)
+        .with_context(|| format!("cannot read the model config in {}", config_dir.display()))?;
     let features = config.features;
     let selection = TargetSelection::for_training(&features);
     let dataset = SplitDataset::open(&args.data, features, selection, None)

@@ -31,9 +31,15 @@ use crate::{check_output_path, write_text_atomic};
 pub struct PredictArgs {
     /// A scenario parquet, a scenario folder, or a split folder of scenarios.
     input: PathBuf,
-    /// A model folder (config.json + model.safetensors), e.g. a training run folder.
+    /// A model folder (config.json + model.safetensors), e.g. a training run folder, or
+    /// an ensemble folder (ensemble.json + members/*/). Repeat it for an ensemble of
+    /// several models: their forecasts are pooled and clustered into 6 modes.
     #[arg(long)]
-    checkpoint: Option<PathBuf>,
+    checkpoint: Vec<PathBuf>,
+    /// Also forecast every input mirrored left-right and pool the mirrored-back
+    /// forecasts with the others (test-time augmentation).
+    #[arg(long)]
+    test_time_mirror: bool,
     /// prophnet | constant-velocity | lane-following | nearest-neighbor
     #[arg(long, default_value = "prophnet")]
     model: String,
@@ -203,7 +209,8 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     let dataset = dataset_of(&scenes);
     let forecaster = Forecaster::open(
         &args.model,
-        args.checkpoint.as_deref(),
+        &args.checkpoint,
+        args.test_time_mirror,
         dataset,
         args.train_data.as_deref(),
         &device,

@@ -110,6 +110,111 @@ fn av1_train_predict_evaluate_with_baselines() {
     ]);
     assert!(err.contains("model.safetensors"), "{err}");
 
+    // Two checkpoints are an ensemble; an ensemble folder (ensemble.json + members/)
+    // with the default aggregation gives the same forecasts.
+    let pair = dir.path().join("pair.json");
+    let (_, stderr) = ok(&[
+        "predict",
+        val.to_str().unwrap(),
+        "--checkpoint",
+        run_dir.to_str().unwrap(),
+        "--checkpoint",
+        ft.to_str().unwrap(),
+        "--out",
+        pair.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(stderr.contains("ensemble of 2 model(s)"), "{stderr}");
+    let m = metrics(&val, &pair);
+    assert_eq!(m["count"], 6);
+    let ensemble = dir.path().join("ensemble");
+    for (name, source) in [("a", &run_dir), ("b", &ft)] {
+        let member = ensemble.join("members").join(name);
+        std::fs::create_dir_all(&member).unwrap();
+        for file in ["config.json", "model.safetensors"] {
+            std::fs::copy(source.join(file), member.join(file)).unwrap();
+        }
+    }
+    std::fs::write(ensemble.join("ensemble.json"), "{}").unwrap();
+    let folder = dir.path().join("folder.json");
+    ok(&[
+        "predict",
+        val.to_str().unwrap(),
+        "--checkpoint",
+        ensemble.to_str().unwrap(),
+        "--out",
+        folder.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert_eq!(
+        std::fs::read(&pair).unwrap(),
+        std::fs::read(&folder).unwrap()
+    );
+    // With the mirrored view every forecast still has six modes.
+    let mirrored = dir.path().join("mirrored.json");
+    let (_, stderr) = ok(&[
+        "predict",
+        val.to_str().unwrap(),
+        "--checkpoint",
+        ensemble.to_str().unwrap(),
+        "--test-time-mirror",
+        "--out",
+        mirrored.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(stderr.contains("× 2 views (mirrored)"), "{stderr}");
+    let submission: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&mirrored).unwrap()).unwrap();
+    for tracks in submission.as_object().unwrap().values() {
+        for track in tracks.as_object().unwrap().values() {
+            assert_eq!(track["trajectories"].as_array().unwrap().len(), 6);
+        }
+    }
+    // Bad ensembles: a typo in ensemble.json, an ensemble folder among other
+    // checkpoints, members that featurize differently — each refused, no output.
+    std::fs::write(ensemble.join("ensemble.json"), r#"{"mode": 6}"#).unwrap();
+    let out = dir.path().join("bad.json");
+    let err = fails(&[
+        "predict",
+        val.to_str().unwrap(),
+        "--checkpoint",
+        ensemble.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("ensemble.json") && err.contains("mode"),
+        "{err}"
+    );
+    let err = fails(&[
+        "predict",
+        val.to_str().unwrap(),
+        "--checkpoint",
+        ensemble.to_str().unwrap(),
+        "--checkpoint",
+        ft.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(err.contains("is an ensemble folder"), "{err}");
+    let av2_model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/model");
+    if av2_model.join("config.json").is_file() {
+        let err = fails(&[
+            "predict",
+            val.to_str().unwrap(),
+            "--checkpoint",
+            ft.to_str().unwrap(),
+            "--checkpoint",
+            av2_model.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(err.contains("featurizes differently"), "{err}");
+    } else {
+        eprintln!("SKIPPED: no fixtures/model to check an ensemble of mismatched models");
+    }
+    assert!(!out.exists());
+
     let mut scores = Vec::new();
     for (model, extra) in [
         ("prophnet", vec!["--checkpoint", run_dir.to_str().unwrap()]),

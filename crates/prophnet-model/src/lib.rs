@@ -10,6 +10,7 @@
 //! - [`aip`]: E_AiP = E_prop + E_anch;
 //! - [`hydra`]: hydra prediction heads with fixed seeded subsets;
 //! - [`nms`]: NMS ensembling down to M trajectories;
+//! - [`ensemble`]: several models' forecasts clustered into M (weighted k-means);
 //! - [`loss`]: hard-assigned NLL + mode CE + anchor smooth-L1.
 //!
 //! CPU speed: [`cpu`] holds every fast kernel (inference and training, with their
@@ -27,6 +28,7 @@ pub mod cpu;
 pub mod dense;
 pub mod device;
 pub mod encoder;
+pub mod ensemble;
 pub mod flops;
 pub mod gmlp;
 pub mod hydra;
