@@ -44,9 +44,9 @@ fn distance2(a: [f32; 2], b: [f32; 2]) -> f32 {
 }
 
 /// One target's forecasts (one per model or view, each M_i modes with probabilities)
-/// combined into `config.modes` modes, most probable first, probabilities summing to
-/// 1. Each forecast counts equally whatever its mode count. A single forecast with
-/// `iterations = 0` and at most M modes comes back as it was (sorted).
+/// combined into `config.modes` modes, most probable first, with probabilities that
+/// sum to one. Each forecast counts equally whatever its mode count. A single forecast
+/// whose modes are further apart than the seed threshold comes back as it was.
 pub fn combine(forecasts: &[AgentPrediction], config: &EnsembleConfig) -> AgentPrediction {
     let mut probabilities: Vec<f32> = Vec::new();
     let mut trajectories: Vec<&Vec<[f32; 2]>> = Vec::new();
