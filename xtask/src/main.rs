@@ -416,6 +416,14 @@ fn train_task(args: Task) -> Result<()> {
         } else {
             "fixtures/model"
         });
+        if target.join("ensemble.json").is_file() {
+            bail!(
+                "{} is an ensemble (ensemble.json + members/): add this run as a member by hand (copy {}/config.json and model.safetensors into {}/members/NAME/, then rerun `prophnet-cli coverage`), or remove the folder to ship this single model",
+                target.display(),
+                checkpoint.display(),
+                target.display()
+            );
+        }
         std::fs::create_dir_all(&target)?;
         for file in ["config.json", "model.safetensors"] {
             std::fs::copy(checkpoint.join(file), target.join(file))

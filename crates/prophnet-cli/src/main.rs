@@ -7,6 +7,7 @@ mod memory;
 mod models;
 mod picture;
 mod predict;
+mod reverse;
 mod scene;
 mod svg;
 mod train;
@@ -51,6 +52,8 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Summarise a model's training targets into training_coverage.json (read by predict).
     Coverage(coverage::CoverageArgs),
+    /// Write time-reversed copies of AV1 training sequences (map-free augmentation).
+    ReverseAv1(reverse::ReverseArgs),
 }
 
 fn main() -> ExitCode {
@@ -81,6 +84,7 @@ fn main() -> ExitCode {
         Command::Train(args) => train::train(args),
         Command::Bench(args) => bench::bench(args),
         Command::Coverage(args) => coverage::coverage(args),
+        Command::ReverseAv1(args) => reverse::reverse_av1(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

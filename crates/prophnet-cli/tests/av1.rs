@@ -326,3 +326,74 @@ fn real_av1_samples_with_baselines() {
     assert_eq!(m["p_minFDE_6"], m["minFDE_6"]);
     assert!(m["minFDE_6"].as_f64().unwrap() > 0.1);
 }
+
+#[test]
+fn reverse_av1_writes_backward_copies_and_never_overwrites() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("av1");
+    ok(&[
+        "synth",
+        "--format",
+        "av1",
+        "--out",
+        data.to_str().unwrap(),
+        "--scenes",
+        "5",
+        "--seed",
+        "5",
+        "--split-val",
+        "1",
+    ]);
+    let train = data.join("train");
+    let originals: Vec<_> = std::fs::read_dir(&train).unwrap().collect();
+    let out = dir.path().join("reversed");
+    let (_, stderr) = ok(&[
+        "reverse-av1",
+        train.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let expected = format!("wrote {} time-reversed sequences", originals.len());
+    assert!(stderr.contains(&expected), "{stderr}");
+    assert_eq!(std::fs::read_dir(&out).unwrap().count(), originals.len());
+    // The copies are AV1 sequences: inspect reads one, with its new id.
+    let first = std::fs::read_dir(&out)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let stem: u64 = first
+        .file_stem()
+        .unwrap()
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(stem >= 1_000_000, "{first:?}");
+    ok(&["inspect", first.to_str().unwrap()]);
+    // Again into the same folder: refused before anything is written.
+    let before = std::fs::read(&first).unwrap();
+    let err = fails(&[
+        "reverse-av1",
+        train.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(err.contains("already exists"), "{err}");
+    assert_eq!(std::fs::read(&first).unwrap(), before);
+    // A bad file among good ones: the error names it, and no copy is left behind.
+    std::fs::write(train.join("77.csv"), "TIMESTAMP,TRACK_ID,X,Y\n1,a,2,3\n").unwrap();
+    let out2 = dir.path().join("reversed2");
+    let err = fails(&[
+        "reverse-av1",
+        train.to_str().unwrap(),
+        "--out",
+        out2.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("77.csv") && err.contains("OBJECT_TYPE"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read_dir(&out2).unwrap().count(), 0);
+}

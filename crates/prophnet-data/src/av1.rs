@@ -314,10 +314,7 @@ pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
                 ),
             ));
         }
-        let split = track_states.partition_point(|s| s.timestep <= AV1_CURRENT_STEP);
-        let (history, future) = track_states.split_at_mut(split);
-        derive_kinematics(history);
-        derive_kinematics(future);
+        derive_history_and_future(&mut track_states);
         let full = track_states.len() == steps;
         let (object_type, category) = match track_types[index] {
             "AGENT" => (ObjectType::Others, ObjectCategory::Focal),
@@ -421,6 +418,52 @@ pub fn derive_kinematics(states: &mut [TrackState]) {
         }
         state.heading = held;
     }
+}
+
+/// Velocity and heading of a track's states (sorted by step), derived inside the
+/// history (steps ≤ t0) and inside the future separately: no input sees a position
+/// after t0.
+fn derive_history_and_future(states: &mut [TrackState]) {
+    let split = states.partition_point(|s| s.timestep <= AV1_CURRENT_STEP);
+    let (history, future) = states.split_at_mut(split);
+    derive_kinematics(history);
+    derive_kinematics(future);
+}
+
+/// The sequence played backwards, as sequence `sequence_id`: step t becomes step
+/// 49 − t of every track (positions only; velocity and heading are derived again when
+/// the written file is read). A reversed drive is a plausible drive along the same path
+/// the other way — a map-free training augmentation that doubles the trajectories.
+/// Velocity and heading are derived as the reader derives them (history and future
+/// apart), so writing the result and reading it back gives the same scenario.
+/// The focal agent must be observed at all 50 steps (a test-split file has no future to
+/// turn into a history); other tracks keep whatever steps they had, reversed.
+pub fn time_reversed(scenario: &Scenario, sequence_id: u64, path: &Path) -> Result<Scenario> {
+    let last = AV1_SEQUENCE_STEPS - 1;
+    let focal_steps = scenario.focal_track().map_or(0, |t| {
+        t.states.iter().filter(|s| s.timestep <= last).count()
+    });
+    if focal_steps != AV1_SEQUENCE_STEPS {
+        return Err(DataError::invalid(
+            path,
+            format!(
+                "the AGENT is observed at {focal_steps} of the {AV1_SEQUENCE_STEPS} steps; only a complete sequence can be reversed"
+            ),
+        ));
+    }
+    let mut reversed = scenario.clone();
+    reversed.scenario_id = sequence_id.to_string();
+    for track in &mut reversed.tracks {
+        track.states.retain(|s| s.timestep <= last);
+        for state in &mut track.states {
+            state.timestep = last - state.timestep;
+            state.observed = state.timestep <= AV1_CURRENT_STEP;
+        }
+        track.states.reverse();
+        derive_history_and_future(&mut track.states);
+    }
+    reversed.warnings.clear();
+    Ok(reversed)
 }
 
 /// Writes a scenario in the AV1 CSV format: steps `first_step..first_step + steps`

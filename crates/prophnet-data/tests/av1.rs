@@ -3,7 +3,9 @@
 
 use std::path::Path;
 
-use prophnet_data::av1::{load_av1_csv, AV1_CURRENT_STEP, AV1_SEQUENCE_STEPS};
+use prophnet_data::av1::{
+    load_av1_csv, time_reversed, write_av1_csv, AV1_CURRENT_STEP, AV1_SEQUENCE_STEPS,
+};
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::real_data::real_av1_sequences_or_skip;
 use prophnet_data::synth::{generate_scene, write_av1_split, SynthConfig};
@@ -365,5 +367,91 @@ fn rotating_a_sample_is_featurizing_in_a_turned_frame() {
         &rotated.polylines,
         &sample.polylines,
         &|_| false,
+    );
+}
+
+#[test]
+fn a_time_reversed_sequence_is_the_drive_backwards_and_reads_back_the_same() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut files = write_av1_split(dir.path(), 2, 11, 1, &SynthConfig::default(), &|| {}).unwrap();
+    match real_av1_sequences_or_skip("a_time_reversed_sequence_is_the_drive_backwards") {
+        Some(real) => files.extend(real),
+        None => eprintln!("SKIPPED the real AV1 samples: synthetic sequences only"),
+    }
+    for path in &files {
+        let scenario = load_av1_csv(path).unwrap();
+        let reversed = time_reversed(&scenario, 1_000_000, path).unwrap();
+        assert_eq!(reversed.scenario_id, "1000000");
+        for (track, back) in scenario.tracks.iter().zip(&reversed.tracks) {
+            assert_eq!(track.track_id, back.track_id);
+            assert_eq!(track.category, back.category, "full tracks stay targets");
+            assert_eq!(track.states.len(), back.states.len());
+            for state in &back.states {
+                let source = track
+                    .state_at(AV1_SEQUENCE_STEPS - 1 - state.timestep)
+                    .unwrap();
+                assert_eq!(state.position, source.position);
+                assert_eq!(state.observed, state.timestep <= AV1_CURRENT_STEP);
+            }
+        }
+        // The AGENT now drives the other way: at the new t0 (old step 30) its velocity
+        // is about the negated velocity there.
+        let old = scenario.focal_track().unwrap().state_at(30).unwrap();
+        let new = reversed.focal_track().unwrap().state_at(19).unwrap();
+        let speed = old.velocity[0].hypot(old.velocity[1]);
+        let sum = (old.velocity[0] + new.velocity[0]).hypot(old.velocity[1] + new.velocity[1]);
+        assert!(sum <= 0.5 * speed + 0.5, "{path:?}: {old:?} vs {new:?}");
+        // Written and read back: the same scenario (kinematics derived as the reader
+        // does); reversed twice: the original positions.
+        let out = dir.path().join("1000000.csv");
+        write_av1_csv(&reversed, 0, AV1_SEQUENCE_STEPS, &out).unwrap();
+        let read = load_av1_csv(&out).unwrap();
+        assert_eq!(read.tracks.len(), reversed.tracks.len());
+        for a in &read.tracks {
+            let b = reversed.track(&a.track_id).unwrap();
+            assert_eq!(a.states.len(), b.states.len());
+            for (x, y) in a.states.iter().zip(&b.states) {
+                assert_eq!(
+                    (x.timestep, x.position, x.observed),
+                    (y.timestep, y.position, y.observed)
+                );
+                assert!((x.velocity[0] - y.velocity[0]).abs() < 1e-6);
+                assert!((x.heading - y.heading).abs() < 1e-6);
+            }
+        }
+        let twice = time_reversed(&reversed, 7, path).unwrap();
+        for (a, b) in twice.tracks.iter().zip(&scenario.tracks) {
+            let positions = |t: &prophnet_data::Track| {
+                t.states
+                    .iter()
+                    .map(|s| (s.timestep, s.position))
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(positions(a), positions(b));
+        }
+    }
+    // A test-split file (20 steps) has nothing to reverse: refused, naming the file.
+    let text = std::fs::read_to_string(&files[0]).unwrap();
+    let mut lines = text.lines();
+    let header = lines.next().unwrap();
+    let mut stamps: Vec<f64> = lines
+        .clone()
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    stamps.sort_by(f64::total_cmp);
+    stamps.dedup();
+    let cut = stamps[19];
+    let short: Vec<&str> = std::iter::once(header)
+        .chain(lines.filter(|l| l.split(',').next().unwrap().parse::<f64>().unwrap() <= cut))
+        .collect();
+    let test_file = dir.path().join("5.csv");
+    std::fs::write(&test_file, short.join("\n")).unwrap();
+    let scenario = load_av1_csv(&test_file).unwrap();
+    let err = time_reversed(&scenario, 9, &test_file)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("5.csv") && err.contains("20 of the 50"),
+        "{err}"
     );
 }
