@@ -22,6 +22,22 @@ fn metrics(data: &Path, submission: &Path) -> serde_json::Value {
     serde_json::from_str(stdout.lines().last().unwrap()).unwrap()
 }
 
+/// `predict VAL --checkpoint C … EXTRA … --out OUT --quiet`.
+fn predict_args<'a>(
+    val: &'a Path,
+    checkpoints: &[&'a Path],
+    extra: &[&'a str],
+    out: &'a Path,
+) -> Vec<&'a str> {
+    let mut args = vec!["predict", val.to_str().unwrap()];
+    for checkpoint in checkpoints {
+        args.extend(["--checkpoint", checkpoint.to_str().unwrap()]);
+    }
+    args.extend_from_slice(extra);
+    args.extend(["--out", out.to_str().unwrap(), "--quiet"]);
+    args
+}
+
 #[test]
 fn av1_train_predict_evaluate_with_baselines() {
     let dir = tempfile::tempdir().unwrap();
@@ -113,17 +129,7 @@ fn av1_train_predict_evaluate_with_baselines() {
     // Two checkpoints are an ensemble; an ensemble folder (ensemble.json + members/)
     // with the default aggregation gives the same forecasts.
     let pair = dir.path().join("pair.json");
-    let (_, stderr) = ok(&[
-        "predict",
-        val.to_str().unwrap(),
-        "--checkpoint",
-        run_dir.to_str().unwrap(),
-        "--checkpoint",
-        ft.to_str().unwrap(),
-        "--out",
-        pair.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let (_, stderr) = ok(&predict_args(&val, &[&run_dir, &ft], &[], &pair));
     assert!(stderr.contains("ensemble of 2 model(s)"), "{stderr}");
     let m = metrics(&val, &pair);
     assert_eq!(m["count"], 6);
@@ -137,31 +143,15 @@ fn av1_train_predict_evaluate_with_baselines() {
     }
     std::fs::write(ensemble.join("ensemble.json"), "{}").unwrap();
     let folder = dir.path().join("folder.json");
-    ok(&[
-        "predict",
-        val.to_str().unwrap(),
-        "--checkpoint",
-        ensemble.to_str().unwrap(),
-        "--out",
-        folder.to_str().unwrap(),
-        "--quiet",
-    ]);
+    ok(&predict_args(&val, &[&ensemble], &[], &folder));
     assert_eq!(
         std::fs::read(&pair).unwrap(),
         std::fs::read(&folder).unwrap()
     );
     // With the mirrored view every forecast still has six modes.
     let mirrored = dir.path().join("mirrored.json");
-    let (_, stderr) = ok(&[
-        "predict",
-        val.to_str().unwrap(),
-        "--checkpoint",
-        ensemble.to_str().unwrap(),
-        "--test-time-mirror",
-        "--out",
-        mirrored.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let mirror = ["--test-time-mirror"];
+    let (_, stderr) = ok(&predict_args(&val, &[&ensemble], &mirror, &mirrored));
     assert!(stderr.contains("× 2 views (mirrored)"), "{stderr}");
     let submission: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&mirrored).unwrap()).unwrap();
@@ -174,41 +164,16 @@ fn av1_train_predict_evaluate_with_baselines() {
     // checkpoints, members that featurize differently — each refused, no output.
     std::fs::write(ensemble.join("ensemble.json"), r#"{"mode": 6}"#).unwrap();
     let out = dir.path().join("bad.json");
-    let err = fails(&[
-        "predict",
-        val.to_str().unwrap(),
-        "--checkpoint",
-        ensemble.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let err = fails(&predict_args(&val, &[&ensemble], &[], &out));
     assert!(
         err.contains("ensemble.json") && err.contains("mode"),
         "{err}"
     );
-    let err = fails(&[
-        "predict",
-        val.to_str().unwrap(),
-        "--checkpoint",
-        ensemble.to_str().unwrap(),
-        "--checkpoint",
-        ft.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let err = fails(&predict_args(&val, &[&ensemble, &ft], &[], &out));
     assert!(err.contains("is an ensemble folder"), "{err}");
     let av2_model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/model");
     if av2_model.join("config.json").is_file() {
-        let err = fails(&[
-            "predict",
-            val.to_str().unwrap(),
-            "--checkpoint",
-            ft.to_str().unwrap(),
-            "--checkpoint",
-            av2_model.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+        let err = fails(&predict_args(&val, &[&ft, &av2_model], &[], &out));
         assert!(err.contains("featurizes differently"), "{err}");
     } else {
         eprintln!("SKIPPED: no fixtures/model to check an ensemble of mismatched models");
