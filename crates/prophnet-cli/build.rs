@@ -42,7 +42,15 @@ fn main() {
             let mut found: Vec<PathBuf> = std::fs::read_dir(&members_dir)
                 .map(|entries| entries.filter_map(|e| e.ok()).map(|e| e.path()).collect())
                 .unwrap_or_default();
-            found.retain(|member| is_model(member));
+            found.retain(|member| member.is_dir());
+            // As `predict --checkpoint` would, refuse a member that is not a model
+            // (rather than embed an ensemble without it).
+            if let Some(broken) = found.iter().find(|member| !is_model(member)) {
+                panic!(
+                    "{}: an ensemble member needs config.json and model.safetensors",
+                    broken.display()
+                );
+            }
             found.sort();
             found
         } else if is_model(&dir) {

@@ -182,7 +182,7 @@ pub fn load_checkpoints(dirs: &[PathBuf], device: &Device) -> Result<LoadedModel
             coverage = read_coverage(dir)?;
             folders.extend(ensemble_members(dir)?);
         } else {
-            folders.push(resolve_checkpoint(dir)?);
+            folders.push(dir.clone());
         }
     }
     let mut members = Vec::with_capacity(folders.len());
@@ -272,8 +272,9 @@ impl Forecaster {
     /// `kind`: prophnet | constant-velocity | lane-following | nearest-neighbor, for
     /// data of `dataset`. Without a checkpoint ProphNet is the dataset's default
     /// model; several checkpoints (or an ensemble folder) are an ensemble, and
-    /// `test_time_mirror` adds the mirrored view of every input; a checkpoint made for another dataset is refused (a T or H the data
-    /// cannot hold is refused per scene by featurization).
+    /// `test_time_mirror` adds the mirrored view of every input; a checkpoint made for
+    /// another dataset is refused (a T or H the data cannot hold is refused per scene
+    /// by featurization).
     /// `train_data` is the training split the nearest-neighbour baseline looks up.
     pub fn open(
         kind: &str,
