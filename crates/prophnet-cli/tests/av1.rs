@@ -22,6 +22,24 @@ fn metrics(data: &Path, submission: &Path) -> serde_json::Value {
     serde_json::from_str(stdout.lines().last().unwrap()).unwrap()
 }
 
+/// Synthetic AV1 sequences in `out/train` and `out/val` (the last `val` of `scenes`).
+fn synth_av1(out: &Path, scenes: &str, seed: &str, val: &str) {
+    let out = out.to_str().unwrap();
+    ok(&[
+        "synth",
+        "--format",
+        "av1",
+        "--out",
+        out,
+        "--scenes",
+        scenes,
+        "--seed",
+        seed,
+        "--split-val",
+        val,
+    ]);
+}
+
 /// `predict VAL --checkpoint C … EXTRA … --out OUT --quiet`.
 fn predict_args<'a>(
     val: &'a Path,
@@ -42,19 +60,7 @@ fn predict_args<'a>(
 fn av1_train_predict_evaluate_with_baselines() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("av1");
-    ok(&[
-        "synth",
-        "--format",
-        "av1",
-        "--out",
-        data.to_str().unwrap(),
-        "--scenes",
-        "24",
-        "--seed",
-        "3",
-        "--split-val",
-        "6",
-    ]);
+    synth_av1(&data, "24", "3", "6");
     assert!(data.join("train/1.csv").is_file() && data.join("val/1000001.csv").is_file());
     let val = data.join("val");
     let run_dir = dir.path().join("run");
@@ -296,19 +302,7 @@ fn real_av1_samples_with_baselines() {
 fn reverse_av1_writes_backward_copies_and_never_overwrites() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("av1");
-    ok(&[
-        "synth",
-        "--format",
-        "av1",
-        "--out",
-        data.to_str().unwrap(),
-        "--scenes",
-        "5",
-        "--seed",
-        "5",
-        "--split-val",
-        "1",
-    ]);
+    synth_av1(&data, "5", "5", "1");
     let train = data.join("train");
     let originals: Vec<_> = std::fs::read_dir(&train).unwrap().collect();
     let out = dir.path().join("reversed");
