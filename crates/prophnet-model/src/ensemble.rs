@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 use crate::nms::{nms_select, renormalize};
 use crate::AgentPrediction;
 
-/// How pooled forecasts become M modes (`ensemble.json`'s `aggregation`).
+/// How pooled forecasts become M modes: the contents of an ensemble folder's
+/// `ensemble.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EnsembleConfig {
@@ -69,6 +70,15 @@ pub fn combine(forecasts: &[AgentPrediction], config: &EnsembleConfig) -> AgentP
         config.modes,
         config.seed_threshold,
     );
+    if config.iterations == 0 {
+        // NMS pooling: the seeds themselves.
+        let mut chosen: Vec<f32> = seeds.iter().map(|&i| probabilities[i]).collect();
+        renormalize(&mut chosen);
+        return AgentPrediction {
+            trajectories: seeds.iter().map(|&i| trajectories[i].clone()).collect(),
+            probabilities: chosen,
+        };
+    }
     let mut centers: Vec<[f32; 2]> = seeds.iter().map(|&i| endpoints[i]).collect();
     // Every candidate starts in its seed's cluster when it is one (a seed belongs to
     // its own cluster even when another seed is as close), the nearest otherwise.
@@ -83,15 +93,6 @@ pub fn combine(forecasts: &[AgentPrediction], config: &EnsembleConfig) -> AgentP
             None => nearest(&centers, endpoints[i]),
         })
         .collect();
-    if config.iterations == 0 {
-        // NMS pooling: the seeds themselves.
-        let mut chosen: Vec<f32> = seeds.iter().map(|&i| probabilities[i]).collect();
-        renormalize(&mut chosen);
-        return AgentPrediction {
-            trajectories: seeds.iter().map(|&i| trajectories[i].clone()).collect(),
-            probabilities: chosen,
-        };
-    }
     for iteration in 0..config.iterations {
         if iteration > 0 {
             for (i, cluster) in assignment.iter_mut().enumerate() {
