@@ -6,15 +6,16 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use clap::Args;
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::features::{AgentSample, SampleMeta};
 use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::{Batch, ObjectCategory, ObjectType, TargetSelection};
+use prophnet_model::checkpoint::convert_model;
 use prophnet_model::cpu::{with_kernels, with_reference_path, Kernels};
-use prophnet_model::device::{device_from_name, device_name};
+use prophnet_model::device::{device_description, device_from_name, device_name, gpu_memory};
 use prophnet_model::flops::{executed_macs_per_agent, flops_per_agent, parameter_count, Shapes};
 use prophnet_model::{ModelConfig, ProphNet, StageTimes};
 use rand::rngs::StdRng;
@@ -38,8 +39,15 @@ pub struct BenchArgs {
     /// CPU threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// cpu | cuda | cuda:N | auto. On a GPU, `--stage model` also runs the same
+    /// network on the CPU (f32) in the same run and reports the largest output
+    /// difference.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Precision of `--stage model`: f32, bf16 or f16 (weights and inputs converted
+    /// from the f32 model; NMS and decoding in f32).
+    #[arg(long, default_value = "f32")]
+    dtype: String,
     #[arg(long, default_value = "paper")]
     preset: String,
     /// A split folder for --stage data.
@@ -135,12 +143,12 @@ fn median(values: &mut [f64]) -> f64 {
     values[values.len() / 2]
 }
 
-/// Achieved GFLOP/s of candle's f32 matmul (the linear layers' product) for a
-/// square n = 1024 product on `device`, same run.
-fn matmul_gflops(device: &Device) -> Result<f64> {
+/// Achieved GFLOP/s of candle's matmul in `dtype` (the linear layers' product) for
+/// a square n = 1024 product on `device`, same run.
+fn matmul_gflops(device: &Device, dtype: DType) -> Result<f64> {
     let n = 1024;
-    let a = Tensor::randn(0f32, 1.0, (n, n), device)?;
-    let b = Tensor::randn(0f32, 1.0, (n, n), device)?;
+    let a = Tensor::randn(0f32, 1.0, (n, n), device)?.to_dtype(dtype)?;
+    let b = Tensor::randn(0f32, 1.0, (n, n), device)?.to_dtype(dtype)?;
     let _ = a.matmul(&b)?;
     let mut times = Vec::new();
     for _ in 0..10 {
@@ -315,15 +323,52 @@ fn time_model(model: &ProphNet, batch: &Batch, runs: usize) -> Result<Timing> {
 fn reference_difference(model: &ProphNet, batch: &Batch) -> Result<f32> {
     let fused = model.forward_t(batch, false)?;
     let reference = with_reference_path(|| model.forward_t(batch, false))?;
+    Ok(output_difference(&fused, &reference)?.0)
+}
+
+/// Largest absolute difference of two forward passes' means, logits and anchor
+/// endpoints (compared on the CPU, in f32: the outputs may live on two devices), and
+/// the largest |value| of `b`'s (the difference's scale).
+fn output_difference(
+    a: &prophnet_model::ModelOutput,
+    b: &prophnet_model::ModelOutput,
+) -> Result<(f32, f32)> {
     let mut worst = 0f32;
-    for (a, b) in [
-        (&fused.means, &reference.means),
-        (&fused.logits, &reference.logits),
-        (&fused.anchor_endpoints, &reference.anchor_endpoints),
+    let mut scale = 0f32;
+    for (x, y) in [
+        (&a.means, &b.means),
+        (&a.logits, &b.logits),
+        (&a.anchor_endpoints, &b.anchor_endpoints),
     ] {
-        worst = worst.max(prophnet_model::compare::max_abs_diff(a, b)?);
+        let x = x.to_device(&Device::Cpu)?;
+        let y = y.to_device(&Device::Cpu)?;
+        worst = worst.max(prophnet_model::compare::max_abs_diff(&x, &y)?);
+        scale = scale.max(
+            y.to_dtype(DType::F32)?
+                .abs()?
+                .max_all()?
+                .to_scalar::<f32>()?,
+        );
     }
-    Ok(worst)
+    Ok((worst, scale))
+}
+
+/// The precision named by `--dtype`.
+fn dtype_from_name(name: &str) -> Result<DType> {
+    Ok(match name {
+        "f32" => DType::F32,
+        "bf16" => DType::BF16,
+        "f16" => DType::F16,
+        other => bail!("unknown --dtype `{other}` (f32, bf16, f16)"),
+    })
+}
+
+/// Bytes of GPU memory in use now (all processes) and the card's total, for reports.
+fn gpu_memory_json(device: &Device) -> serde_json::Value {
+    match gpu_memory(device) {
+        Some((used, total)) => serde_json::json!({"used_bytes": used, "total_bytes": total}),
+        None => serde_json::Value::Null,
+    }
 }
 
 const STAGES: [&str; 5] = [
@@ -335,16 +380,46 @@ const STAGES: [&str; 5] = [
 ];
 
 fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: usize) -> Result<()> {
+    let dtype = dtype_from_name(&args.dtype)?;
+    // The network is built on the CPU in f32 (its seeded initialisation is the same
+    // everywhere) and copied to the device and precision benchmarked.
     let varmap = VarMap::new();
-    let model = ProphNet::new_trainable(cfg, &varmap, device)?;
+    let cpu_model = ProphNet::new_trainable(cfg, &varmap, &Device::Cpu)?;
     let samples = random_samples(cfg, args.agents, args.neighbors, args.polylines, 7);
-    let batch = Batch::collate(&samples, &cfg.features, device)?;
+    let cpu_batch = Batch::collate(&samples, &cfg.features, &Device::Cpu)?;
+    let on_cpu_in_f32 = device.is_cpu() && dtype == DType::F32;
+    let (model, batch) = if on_cpu_in_f32 {
+        (cpu_model.clone(), cpu_batch.clone())
+    } else {
+        (
+            convert_model(&cpu_model, &varmap, dtype, device)?,
+            cpu_batch.to_device(device)?.to_dtype(dtype)?,
+        )
+    };
     let fused = time_model(&model, &batch, args.runs)?;
+    let gpu_memory_after = gpu_memory_json(device);
+    // The baseline of the same run: on the CPU in f32, candle's composed ops (the
+    // fast kernels' reference); anywhere else, the same network on the CPU in f32
+    // with the fast kernels (the device check's max |Δ|).
+    let reference_kind = if on_cpu_in_f32 {
+        "reference path (candle's composed ops)"
+    } else {
+        "cpu f32 (fast kernels)"
+    };
+    let mut output_scale = None;
     let reference = if args.no_reference {
         None
-    } else {
+    } else if on_cpu_in_f32 {
         let difference = reference_difference(&model, &batch)?;
         let timing = with_reference_path(|| time_model(&model, &batch, args.runs))?;
+        Some((timing, difference))
+    } else {
+        let (difference, scale) = output_difference(
+            &model.forward_t(&batch, false)?,
+            &cpu_model.forward_t(&cpu_batch, false)?,
+        )?;
+        output_scale = Some(scale);
+        let timing = time_model(&cpu_model, &cpu_batch, args.runs)?;
         Some((timing, difference))
     };
     // Cumulative kernel sets, each timed in this run: the reference, then one fast
@@ -405,11 +480,12 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     .map(|macs| 2.0 * macs as f64);
     let achieved = flops * args.agents as f64 / (fused.median_ms / 1e3) / 1e9;
     let executed_rate = executed.map(|e| e * args.agents as f64 / (fused.median_ms / 1e3) / 1e9);
-    let matmul_rate = matmul_gflops(device)?;
+    let matmul_rate = matmul_gflops(device, dtype)?;
     let params = parameter_count(&varmap);
     let mut value = serde_json::json!({
         "median_ms": fused.median_ms, "min_ms": fused.min_ms, "gflops_per_agent": flops / 1e9, "params": params, "threads": threads,
-        "device": device_name(device), "agents": args.agents, "neighbors": args.neighbors, "polylines": args.polylines, "segments": args.segments,
+        "device": device_name(device), "device_description": device_description(device), "dtype": args.dtype,
+        "gpu_memory_after_timing": gpu_memory_after, "agents": args.agents, "neighbors": args.neighbors, "polylines": args.polylines, "segments": args.segments,
         "preset": args.preset, "flop_convention": "multiply-add = 2 FLOPs", "runs": fused.runs,
         "stages_ms": fused.stages_ms,
         "executed_gflops_per_agent": executed.map(|e| e / 1e9),
@@ -419,8 +495,9 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     });
     if let Some((timing, difference)) = &reference {
         value["reference"] = serde_json::json!({
-            "median_ms": timing.median_ms, "min_ms": timing.min_ms, "stages_ms": timing.stages_ms,
+            "kind": reference_kind, "median_ms": timing.median_ms, "min_ms": timing.min_ms, "stages_ms": timing.stages_ms,
             "speedup": timing.median_ms / fused.median_ms, "max_abs_output_difference": difference,
+            "output_scale": output_scale,
         });
     }
     if !ablation.is_empty() {
@@ -434,19 +511,27 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         return Ok(());
     }
     println!(
-        "ProphNet ({}) forward, {} agents × (B={}, L={}×{}), {} on {threads} threads, {} runs",
+        "ProphNet ({}) forward, {} agents × (B={}, L={}×{}), {} {} ({threads} CPU threads), {} runs",
         args.preset,
         args.agents,
         args.neighbors,
         args.polylines,
         args.segments,
-        device_name(device),
+        device_description(device),
+        args.dtype,
         fused.runs
     );
     let ms = |v: &serde_json::Value, key: &str| v[key].as_f64().unwrap_or(0.0);
     match &reference {
         Some((timing, difference)) => {
-            println!("  stage                      fast ms  reference ms  speed-up");
+            if on_cpu_in_f32 {
+                println!("  stage                      fast ms  reference ms  speed-up");
+            } else {
+                println!(
+                    "  stage                  {:>8} ms  cpu f32 ms  speed-up",
+                    device_name(device)
+                );
+            }
             for key in STAGES {
                 let (f, r) = (ms(&fused.stages_ms, key), ms(&timing.stages_ms, key));
                 println!("  {key:<24} {f:>9.2}  {r:>12.2}  {:>7.2}×", r / f.max(1e-9));
@@ -459,7 +544,7 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
                 fused.min_ms,
                 timing.min_ms
             );
-            println!("  fast vs reference outputs: max |Δ| = {difference:.2e} (reference: candle's composed ops)");
+            println!("  outputs vs the {reference_kind}: max |Δ| = {difference:.2e}");
         }
         None => {
             println!("  stage                     median ms");
@@ -497,13 +582,26 @@ fn bench_model(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         );
     }
     println!(
-        "  1024³ matmul (candle) in this run: {matmul_rate:.1} GFLOP/s; executed rate = {:.0} % of it",
+        "  1024³ {} matmul (candle) in this run: {matmul_rate:.1} GFLOP/s; executed rate = {:.0} % of it",
+        args.dtype,
         100.0 * executed_rate.unwrap_or(achieved) / matmul_rate
     );
+    if let Some((used, total)) = gpu_memory(device) {
+        println!(
+            "  GPU memory in use after timing (all processes): {:.2} GiB of {:.1} GiB",
+            used as f64 / (1u64 << 30) as f64,
+            total as f64 / (1u64 << 30) as f64
+        );
+    }
     Ok(())
 }
 
 fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: usize) -> Result<()> {
+    if args.dtype != "f32" {
+        bail!(
+            "--stage train runs in f32 (mixed-precision training is not implemented); drop --dtype"
+        );
+    }
     let varmap = VarMap::new();
     let model = ProphNet::new_trainable(cfg, &varmap, device)?;
     let mut optimizer = prophnet_train::optimizer::Adam::new(&varmap, 0.9, 0.999, 1e-8)?;
@@ -517,6 +615,8 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
         for _ in 0..args.runs.clamp(1, 10) {
             let start = Instant::now();
             let stats = prophnet_train::train_step(&model, &mut optimizer, &batch, 1e-4, 5.0)?;
+            // The update's kernels are queued, not done, on a GPU.
+            device.synchronize()?;
             times.push(start.elapsed().as_secs_f64());
             stages[0].push(stats.times.forward);
             stages[1].push(stats.times.backward);
@@ -528,7 +628,7 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     let (fast, [forward_ms, backward_ms, optimizer_ms]) = step_ms()?;
     // Training runs the composed ops either way (the fast kernels are for
     // inference); timed twice as a check that nothing changed there.
-    let reference = if args.no_reference {
+    let reference = if args.no_reference || !device.is_cpu() {
         None
     } else {
         Some(with_reference_path(&mut step_ms)?.0)
@@ -537,7 +637,8 @@ fn bench_train(args: &BenchArgs, cfg: &ModelConfig, device: &Device, threads: us
     let value = serde_json::json!({"stage": "train", "batch_size": args.batch_size, "median_step_ms": fast, "samples_per_s": per_s(fast),
         "forward_ms": forward_ms, "backward_ms": backward_ms, "optimizer_ms": optimizer_ms, "peak_rss_bytes": crate::memory::peak_rss_bytes(),
         "reference_median_step_ms": reference, "reference_samples_per_s": reference.map(per_s),
-        "threads": threads, "device": device_name(device), "preset": args.preset, "neighbors": args.neighbors, "polylines": args.polylines});
+        "threads": threads, "device": device_name(device), "device_description": device_description(device),
+        "gpu_memory_after_timing": gpu_memory_json(device), "preset": args.preset, "neighbors": args.neighbors, "polylines": args.polylines});
     if args.json {
         println!("{value}")
     } else {

@@ -1,5 +1,6 @@
 //! `train`: ProphNet training on a dataset root with train/ and val/ splits (AV2
-//! scenes or AV1 sequences, detected or given by `--dataset`).
+//! scenes or AV1 sequences, detected or given by `--dataset`); `--gpus N` trains
+//! data-parallel on N GPUs, one process per GPU (docs/design.md, "Several GPUs").
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -12,7 +13,9 @@ use prophnet_data::{detect_dataset, Dataset, TargetSelection};
 use prophnet_model::checkpoint::load_config;
 use prophnet_model::device::device_from_name;
 use prophnet_model::ModelConfig;
-use prophnet_train::{train as run_training, TrainConfig, TrainData};
+use prophnet_train::parallel::Collective;
+use prophnet_train::run::train_replica;
+use prophnet_train::{TrainConfig, TrainData};
 
 use crate::scene::progress_bar;
 
@@ -48,9 +51,14 @@ pub struct TrainArgs {
     max_seconds: Option<f64>,
     #[arg(long)]
     max_steps: Option<usize>,
-    /// cpu | cuda | auto
+    /// cpu | cuda | cuda:N | auto
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Data-parallel training on GPUs 0..N (cuda builds): one process per GPU, the
+    /// gradients summed over NCCL; --batch-size is per GPU (global batch N ×). With
+    /// 1 the same NCCL path runs in this process.
+    #[arg(long, conflicts_with = "device")]
+    gpus: Option<usize>,
     /// Continue the run in --out where it stopped.
     #[arg(long)]
     resume: bool,
@@ -74,7 +82,49 @@ pub struct TrainArgs {
     strict: bool,
 }
 
+/// Where this process stands in a `--gpus` run: the environment the launcher gives
+/// each of its per-GPU processes.
+const RANK_VAR: &str = "PROPHNET_RANK";
+const WORLD_VAR: &str = "PROPHNET_WORLD_SIZE";
+const NCCL_ID_VAR: &str = "PROPHNET_NCCL_ID_FILE";
+
+/// A per-GPU process's rank, world size and NCCL id file (set by the launcher).
+fn replica_from_env() -> Result<Option<(usize, usize, PathBuf)>> {
+    let Ok(rank) = std::env::var(RANK_VAR) else {
+        return Ok(None);
+    };
+    let parse = |name: &str, value: &str| -> Result<usize> {
+        value
+            .parse()
+            .with_context(|| format!("{name}={value}: not a number"))
+    };
+    let rank = parse(RANK_VAR, &rank)?;
+    let world = parse(WORLD_VAR, &std::env::var(WORLD_VAR).unwrap_or_default())?;
+    let id_file = std::env::var_os(NCCL_ID_VAR)
+        .map(PathBuf::from)
+        .with_context(|| format!("{RANK_VAR} is set but {NCCL_ID_VAR} is not"))?;
+    Ok(Some((rank, world, id_file)))
+}
+
 pub fn train(args: TrainArgs) -> Result<()> {
+    let replica = replica_from_env()?;
+    if let (Some(gpus), None) = (args.gpus, &replica) {
+        if gpus == 0 {
+            bail!("--gpus 0: give the number of GPUs to train on (or --device cpu)");
+        }
+        if !prophnet_model::device::cuda_built() {
+            bail!("--gpus needs a CUDA build: this binary was built without the `cuda` feature (docs/gpu.md)");
+        }
+    }
+    let leader = replica.as_ref().is_none_or(|(rank, _, _)| *rank == 0);
+    // Per-GPU processes start after the launcher has featurized and cached the data;
+    // they re-open it quietly (cache hits) and rank 0 reports the training.
+    let quiet = replica.is_some();
+    let say = |line: String| {
+        if !quiet {
+            println!("{line}");
+        }
+    };
     let train_dir = args.data.join("train");
     let val_dir = args.data.join("val");
     if !train_dir.is_dir() {
@@ -109,7 +159,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             dataset.name().to_uppercase()
         );
     }
-    println!(
+    say(format!(
         "dataset: {} (T = {}, H = {}, {})",
         dataset.name().to_uppercase(),
         model_config.features.history_steps,
@@ -119,7 +169,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         } else {
             format!("{} polylines", model_config.features.max_polylines)
         }
-    );
+    ));
     let mut train_config = match &args.train_config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -170,7 +220,13 @@ pub fn train(args: TrainArgs) -> Result<()> {
         .cache
         .clone()
         .unwrap_or_else(|| args.data.join(".prophnet-cache"));
-    let device = device_from_name(&args.device)?;
+    let device = match (&replica, args.gpus) {
+        (Some((rank, _, _)), _) => device_from_name(&format!("cuda:{rank}"))?,
+        // The launcher of several processes trains nothing itself.
+        (None, Some(gpus)) if gpus > 1 => candle_core::Device::Cpu,
+        (None, Some(_)) => device_from_name("cuda:0")?,
+        (None, None) => device_from_name(&args.device)?,
+    };
     let selection = TargetSelection::for_training(&model_config.features);
     let mut train_set = SplitDataset::open(
         &train_dir,
@@ -181,15 +237,19 @@ pub fn train(args: TrainArgs) -> Result<()> {
     .with_context(|| format!("cannot index {}", train_dir.display()))?;
     // Featurize what the cache lacks into its shards (resumes an interrupted build);
     // epochs then read the shards.
-    let bar = progress_bar(train_set.len(), "featurize train");
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        progress_bar(train_set.len(), "featurize train")
+    };
     let on_bad = OnBadScene::strict(args.strict);
     let mut skips = SkipLog::default();
     let stats = train_set.build_cache(&|done| bar.set_position(done as u64), on_bad, &mut skips)?;
     bar.finish_and_clear();
-    println!(
+    say(format!(
         "train: {} scenes, {} samples ({} with a future; {} scenes from the cache) in {:.1}s",
         stats.scenes, stats.samples, stats.samples_with_future, stats.cache_hits, stats.seconds
-    );
+    ));
     let val = if val_dir.is_dir() {
         let mut val_set = SplitDataset::open(
             &val_dir,
@@ -201,34 +261,38 @@ pub fn train(args: TrainArgs) -> Result<()> {
         if let Some(limit) = args.val_scenes {
             val_set.truncate(limit);
         }
-        let bar = progress_bar(val_set.len(), "featurize val");
+        let bar = if quiet {
+            indicatif::ProgressBar::hidden()
+        } else {
+            progress_bar(val_set.len(), "featurize val")
+        };
         let stats =
             val_set.build_cache(&|done| bar.set_position(done as u64), on_bad, &mut skips)?;
         bar.finish_and_clear();
-        println!(
+        say(format!(
             "val: {} scenes, {} focal samples in {:.1}s",
             stats.scenes, stats.samples, stats.seconds
-        );
+        ));
         Some(Arc::new(val_set))
     } else {
-        println!(
+        say(format!(
             "val: no val/ split under {}; validation skipped",
             args.data.display()
-        );
+        ));
         None
     };
-    if !skips.is_empty() {
+    if !skips.is_empty() && leader {
         std::fs::create_dir_all(&args.out)
             .with_context(|| format!("cannot create {}", args.out.display()))?;
         let list = args.out.join("skipped_scenes.jsonl");
         skips
             .write(&list)
             .with_context(|| format!("cannot write {}", list.display()))?;
-        println!(
+        say(format!(
             "data: {}; the list is in {}",
             skips.summary(),
             list.display()
-        );
+        ));
     }
     let caching_peak = crate::memory::peak_rss_bytes();
     crate::memory::reset_peak_rss();
@@ -237,7 +301,25 @@ pub fn train(args: TrainArgs) -> Result<()> {
         val,
         train_samples: Some(stats.samples_with_future),
     };
-    let summary = run_training(
+    if let (Some(gpus), None) = (args.gpus, &replica) {
+        if gpus > 1 {
+            return launch_replicas(gpus, &args.out);
+        }
+    }
+    let collective = match (&replica, args.gpus) {
+        (Some((rank, world, id_file)), _) => Some(join_group(&device, *rank, *world, id_file)?),
+        (None, Some(_)) => {
+            // --gpus 1: the NCCL path in this process (a group of one).
+            std::fs::create_dir_all(&args.out)
+                .with_context(|| format!("cannot create {}", args.out.display()))?;
+            let id_file = args.out.join(format!(".nccl-id-{}", std::process::id()));
+            let joined = join_group(&device, 0, 1, &id_file);
+            let _ = std::fs::remove_file(&id_file);
+            Some(joined?)
+        }
+        (None, None) => None,
+    };
+    let summary = train_replica(
         &data,
         &model_config,
         &train_config,
@@ -245,10 +327,20 @@ pub fn train(args: TrainArgs) -> Result<()> {
         args.resume,
         &device,
         true,
+        collective.as_deref(),
     )?;
+    if !leader {
+        return Ok(());
+    }
     let training_peak = crate::memory::peak_rss_bytes();
+    let gpus = collective.as_ref().map_or(0, |c| c.world_size());
+    let on = if gpus > 0 {
+        format!(" on {gpus} GPU(s)")
+    } else {
+        String::new()
+    };
     println!(
-        "stopped ({}) at epoch {}, step {}: {:.1} samples/s, {:.0}s of training in total, {} parameters",
+        "stopped ({}) at epoch {}, step {}: {:.1} samples/s{on}, {:.0}s of training in total, {} parameters",
         summary.stop_reason, summary.state.epoch, summary.state.global_step, summary.samples_per_second, summary.state.elapsed_seconds, summary.parameters
     );
     println!(
@@ -267,6 +359,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         "samples_per_second": summary.samples_per_second, "training_seconds": summary.state.elapsed_seconds,
         "parameters": summary.parameters, "best_brier_minFDE_6": summary.state.best_brier_min_fde_6,
         "peak_rss_bytes_caching": caching_peak, "peak_rss_bytes_training": training_peak,
+        "gpus": gpus, "device": prophnet_model::device::device_description(&device),
     });
     crate::write_text_atomic(
         &args.out.join("summary.json"),
@@ -274,4 +367,87 @@ pub fn train(args: TrainArgs) -> Result<()> {
     )?;
     println!("run folder: {}", args.out.display());
     Ok(())
+}
+
+/// This process's place in the NCCL group of a `--gpus` run.
+#[cfg(feature = "cuda")]
+fn join_group(
+    device: &candle_core::Device,
+    rank: usize,
+    world: usize,
+    id_file: &std::path::Path,
+) -> Result<Box<dyn Collective>> {
+    let joined = prophnet_train::parallel::nccl::NcclCollective::join(device, rank, world, id_file)
+        .with_context(|| format!("rank {rank} of {world}: cannot join the NCCL group"))?;
+    Ok(Box::new(joined))
+}
+
+#[cfg(not(feature = "cuda"))]
+fn join_group(
+    _device: &candle_core::Device,
+    _rank: usize,
+    _world: usize,
+    _id_file: &std::path::Path,
+) -> Result<Box<dyn Collective>> {
+    bail!(
+        "--gpus needs a CUDA build: this binary was built without the `cuda` feature (docs/gpu.md)"
+    )
+}
+
+/// Runs this command again once per GPU (ranks 0..gpus, GPU r for rank r), with the
+/// data already cached; waits for all of them. When one fails the others are
+/// stopped (they would wait for it forever inside NCCL).
+fn launch_replicas(gpus: usize, out: &std::path::Path) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let id_file = out.join(format!(".nccl-id-{}", std::process::id()));
+    let _ = std::fs::remove_file(&id_file);
+    let exe = std::env::current_exe().context("cannot find this program's path")?;
+    let args: Vec<_> = std::env::args_os().skip(1).collect();
+    println!("launching {gpus} training processes, one per GPU (rank 0 reports)");
+    let mut children = Vec::with_capacity(gpus);
+    for rank in 0..gpus {
+        let child = std::process::Command::new(&exe)
+            .args(&args)
+            .env(RANK_VAR, rank.to_string())
+            .env(WORLD_VAR, gpus.to_string())
+            .env(NCCL_ID_VAR, &id_file)
+            .spawn()
+            .with_context(|| format!("cannot start the process of rank {rank}"));
+        match child {
+            Ok(child) => children.push(child),
+            Err(error) => {
+                children.iter_mut().for_each(|c| {
+                    let _ = c.kill();
+                });
+                let _ = std::fs::remove_file(&id_file);
+                return Err(error);
+            }
+        }
+    }
+    let mut failure = None;
+    let mut running: Vec<usize> = (0..gpus).collect();
+    while !running.is_empty() && failure.is_none() {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        let mut still = Vec::with_capacity(running.len());
+        for rank in running {
+            match children[rank].try_wait() {
+                Ok(Some(status)) if status.success() => {}
+                Ok(Some(status)) => failure = Some(format!("rank {rank} failed ({status})")),
+                Ok(None) => still.push(rank),
+                Err(error) => failure = Some(format!("rank {rank}: {error}")),
+            }
+        }
+        running = still;
+    }
+    if failure.is_some() {
+        for child in &mut children {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+    let _ = std::fs::remove_file(&id_file);
+    match failure {
+        Some(reason) => bail!("data-parallel training stopped: {reason}; the others were stopped (the run folder keeps the last checkpoint: --resume continues it)"),
+        None => Ok(()),
+    }
 }

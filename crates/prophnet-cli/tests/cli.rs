@@ -804,3 +804,41 @@ fn predict_warns_about_targets_outside_the_training_coverage() {
     assert!(err.contains("training_coverage.json"), "{err}");
     assert!(!out.exists());
 }
+
+/// The GPU flags on a CPU build: clear errors, no panic, nothing written.
+#[test]
+fn gpu_flags_are_clear_errors_on_a_cpu_build() {
+    if prophnet_model::device::cuda_built() {
+        eprintln!("SKIPPED gpu_flags_are_clear_errors_on_a_cpu_build: this is a CUDA build");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let data = dir.path().join("data");
+    let train = |extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        fails(&args)
+    };
+    let err = train(&["--gpus", "1"]);
+    assert!(err.contains("--gpus needs a CUDA build"), "{err}");
+    let err = train(&["--gpus", "2", "--device", "cuda"]);
+    assert!(err.contains("cannot be used with"), "{err}");
+    let err = train(&["--gpus", "0"]);
+    assert!(err.contains("--gpus 0"), "{err}");
+    assert!(!out.exists(), "nothing written");
+    let err = fails(&["bench", "--device", "cuda:1", "--runs", "1"]);
+    assert!(err.contains("without the `cuda` feature"), "{err}");
+    let err = fails(&["bench", "--dtype", "f8", "--runs", "1"]);
+    assert!(err.contains("unknown --dtype `f8`"), "{err}");
+    let err = fails(&[
+        "bench", "--stage", "train", "--dtype", "bf16", "--runs", "1",
+    ]);
+    assert!(err.contains("runs in f32"), "{err}");
+}

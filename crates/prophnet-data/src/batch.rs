@@ -182,6 +182,29 @@ impl Batch {
         })
     }
 
+    /// The float fields (features, masks, future) in `dtype` (half-precision
+    /// inference); the index fields stay u32.
+    pub fn to_dtype(&self, dtype: DType) -> Result<Self> {
+        Ok(Self {
+            history: self.history.to_dtype(dtype)?,
+            history_mask: self.history_mask.to_dtype(dtype)?,
+            neighbors: self.neighbors.to_dtype(dtype)?,
+            neighbor_mask: self.neighbor_mask.to_dtype(dtype)?,
+            neighbor_valid: self.neighbor_valid.to_dtype(dtype)?,
+            neighbor_types: self.neighbor_types.clone(),
+            polylines: self.polylines.to_dtype(dtype)?,
+            polyline_valid: self.polyline_valid.to_dtype(dtype)?,
+            polyline_kinds: self.polyline_kinds.clone(),
+            polyline_lane_types: self.polyline_lane_types.clone(),
+            polyline_marks: self.polyline_marks.clone(),
+            polyline_intersections: self.polyline_intersections.clone(),
+            future: self.future.to_dtype(dtype)?,
+            future_mask: self.future_mask.to_dtype(dtype)?,
+            target_types: self.target_types.clone(),
+            meta: self.meta.clone(),
+        })
+    }
+
     /// Dtype of the float fields.
     pub fn dtype(&self) -> DType {
         self.history.dtype()

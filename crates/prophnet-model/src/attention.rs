@@ -26,15 +26,21 @@ pub struct MultiHeadAttention {
 /// Masks attention scores (N, H, S_q, S_k) with a key mask (N, S_k): scores of
 /// padded keys (mask < 0.5, the rule of [`crate::cpu::attention::key_is_valid`])
 /// become −1e9 exactly, so a row with no real key has equal scores and uniform
-/// weights — the same as the fast path, whatever the scores' size.
+/// weights — the same as the fast path, whatever the scores' size. In f16, whose
+/// range ends at ±65504, they become −65504 (−1e9 would be −∞, and a row of −∞ NaN).
 pub fn mask_scores(scores: &Tensor, key_mask: &Tensor) -> Result<Tensor> {
     let (n, s) = key_mask.dims2()?;
     let valid = key_mask
         .ge(0.5)?
         .reshape((n, 1, 1, s))?
         .broadcast_as(scores.shape())?;
+    let masked_score = if scores.dtype() == candle_core::DType::F16 {
+        -65504f32
+    } else {
+        -1e9f32
+    };
     let padded =
-        Tensor::full(-1e9f32, scores.shape(), scores.device())?.to_dtype(scores.dtype())?;
+        Tensor::full(masked_score, scores.shape(), scores.device())?.to_dtype(scores.dtype())?;
     valid.where_cond(scores, &padded)
 }
 

@@ -151,6 +151,25 @@ pub fn model_from_bytes(
     ProphNet::new(config, Some(subsets), vb).map_err(|e| bad(e.to_string()))
 }
 
+/// The same network with its parameters copied to `device` in `dtype`: a CUDA twin
+/// of a CPU model (the device check compares their outputs), or a half-precision
+/// copy for inference (`bench --dtype bf16`). `varmap` holds `model`'s parameters.
+pub fn convert_model(
+    model: &ProphNet,
+    varmap: &VarMap,
+    dtype: DType,
+    device: &Device,
+) -> candle_core::Result<ProphNet> {
+    let mut tensors = named_tensors(varmap, model.hydra_subsets())?;
+    tensors.remove(SUBSETS_KEY);
+    let converted = tensors
+        .into_iter()
+        .map(|(name, tensor)| Ok((name, tensor.to_device(device)?.to_dtype(dtype)?)))
+        .collect::<candle_core::Result<HashMap<_, _>>>()?;
+    let vb = VarBuilder::from_tensors(converted, dtype, device);
+    ProphNet::new(&model.config, Some(model.hydra_subsets().to_vec()), vb)
+}
+
 /// Loads a model folder (`config.json` + `model.safetensors`) for inference.
 pub fn load_model(dir: &Path, device: &Device) -> Result<ProphNet, CheckpointError> {
     let config = load_config(dir)?;

@@ -114,11 +114,10 @@ impl HydraHeads {
         let basis = if c == 0 {
             None
         } else {
-            Some(Tensor::from_vec(
-                bernstein_basis(h, c),
-                (h, c),
-                vb.device(),
-            )?)
+            Some(
+                Tensor::from_vec(bernstein_basis(h, c), (h, c), vb.device())?
+                    .to_dtype(vb.dtype())?,
+            )
         };
         let heads = subsets
             .iter()

@@ -98,7 +98,7 @@ impl RoadEncoding {
     fn forward(&self, batch: &Batch, d: usize, train: bool) -> Result<Tensor> {
         let (a, l, p, f) = batch.polylines.dims4()?;
         let polylines = batch.polylines.reshape((a * l, p, f))?;
-        let segment_mask = Tensor::ones((a * l, p), DType::F32, polylines.device())?;
+        let segment_mask = Tensor::ones((a * l, p), polylines.dtype(), polylines.device())?;
         let road_compact = self
             .road_encoder
             .forward_max_pool(&polylines, &segment_mask, train)?
@@ -241,7 +241,11 @@ impl ProphNet {
                 .forward_at(&neighbors, &neighbor_mask, t - 1, train)?;
         let relation_compact = (relation.reshape((a, b, d))?
             + self.object_type_embedding.forward(&batch.neighbor_types)?)?;
-        let target_valid = Tensor::ones((a, 1), DType::F32, history_compact.device())?;
+        let target_valid = Tensor::ones(
+            (a, 1),
+            batch.neighbor_valid.dtype(),
+            history_compact.device(),
+        )?;
         let (scene, scene_mask) = match &self.road {
             // G_road over all polylines as one batch; compact = max-pool over segments.
             Some(road) => {
@@ -330,6 +334,7 @@ impl ProphNet {
                 let h = self.config.features.future_steps;
                 let velocity = batch.history.narrow(1, t - 1, 1)?.narrow(2, 2, 2)?; // (A, 1, 2)
                 let times = (Tensor::arange(1f32, h as f32 + 1.0, velocity.device())? * 0.1)?
+                    .to_dtype(velocity.dtype())?
                     .reshape((1, h, 1))?;
                 let prior = velocity.broadcast_mul(&times)?; // (A, H, 2)
                 let means = means.broadcast_add(&prior.reshape((a, 1, 1, h, 2))?)?;

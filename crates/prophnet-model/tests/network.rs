@@ -737,3 +737,52 @@ fn map_free_smooth_model_learns_and_is_polynomial() {
     let predictions = model.predict(&batch).unwrap();
     assert!((predictions[0].probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-5);
 }
+
+/// `convert_model`: an f32 copy is the same network (its outputs equal the
+/// original's reference path exactly — what a CUDA twin is compared with in
+/// `scripts/device-check.sh`), and half-precision copies (`bench --dtype`) run the
+/// whole network, NMS included, within their precision of the f32 outputs.
+#[test]
+fn converted_models_match_in_f32_and_run_in_half_precision() {
+    use prophnet_model::checkpoint::convert_model;
+    use prophnet_model::cpu::with_reference_path;
+    let (_config, varmap, model, batch) = random_small_model();
+    let reference = with_reference_path(|| model.forward_t(&batch, false).unwrap());
+    let copy = convert_model(&model, &varmap, DType::F32, &Device::Cpu).unwrap();
+    let copied = with_reference_path(|| copy.forward_t(&batch, false).unwrap());
+    assert_eq!(outputs_of(&copied), outputs_of(&reference));
+    for (dtype, tolerance) in [(DType::F16, 2e-2), (DType::BF16, 1e-1)] {
+        let half = convert_model(&model, &varmap, dtype, &Device::Cpu).unwrap();
+        let half_batch = batch.to_dtype(dtype).unwrap();
+        let output = half.forward_t(&half_batch, false).unwrap();
+        assert_eq!(output.means.dtype(), dtype);
+        for (name, x, y) in [
+            ("means", &output.means, &reference.means),
+            ("logits", &output.logits, &reference.logits),
+        ] {
+            let scale = y.abs().unwrap().max_all().unwrap();
+            let scale = scale.to_scalar::<f32>().unwrap().max(1.0);
+            let diff = prophnet_model::compare::max_abs_diff(x, y).unwrap() / scale;
+            assert!(
+                diff < tolerance,
+                "{dtype:?} {name}: relative max |Δ| = {diff}"
+            );
+        }
+        let predictions = half.decode(&output).unwrap();
+        assert_eq!(predictions.len(), batch.num_agents());
+        for p in &predictions {
+            let total: f32 = p.probabilities.iter().sum();
+            assert!(
+                (total - 1.0).abs() < 1e-3,
+                "{dtype:?}: probabilities sum to {total}"
+            );
+        }
+    }
+}
+
+fn outputs_of(output: &prophnet_model::model::ModelOutput) -> Vec<f32> {
+    [&output.means, &output.logits, &output.anchor_endpoints]
+        .iter()
+        .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+        .collect()
+}

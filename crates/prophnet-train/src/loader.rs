@@ -15,6 +15,7 @@ use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 
 use crate::error::TrainError;
+use crate::parallel::shard_range;
 
 /// Settings of one epoch's loader.
 #[derive(Debug, Clone)]
@@ -33,6 +34,20 @@ pub struct EpochPlan {
     pub skip_batches: usize,
     pub chunk: usize,
     pub queue_depth: usize,
+    /// Data-parallel replicas: (rank, world size). `batch_size` is then the global
+    /// batch; this loader collates rank's share of each ([`shard_range`]), after the
+    /// augmentations, which every rank applies alike to the whole global batch. A
+    /// global batch smaller than the world size is skipped by every rank.
+    pub shard: Option<(usize, usize)>,
+}
+
+/// One batch from the loader: its index in the epoch, the samples this replica
+/// trains on, and the size of the global batch they are part of (= the batch's own
+/// size without data parallelism).
+pub struct LoadedBatch {
+    pub index: usize,
+    pub batch: Batch,
+    pub global_samples: usize,
 }
 
 /// The scene order of an epoch: a permutation seeded by (seed, epoch).
@@ -85,7 +100,7 @@ pub fn is_static_extra_target(sample: &AgentSample) -> bool {
 
 /// A running epoch loader.
 pub struct EpochLoader {
-    pub batches: Receiver<Result<(usize, Batch), TrainError>>,
+    pub batches: Receiver<Result<LoadedBatch, TrainError>>,
     handle: Option<JoinHandle<()>>,
 }
 
@@ -100,8 +115,8 @@ impl Drop for EpochLoader {
     }
 }
 
-/// Starts the loader thread for one epoch. Batches arrive as (batch index, batch),
-/// in order; the last batch of an epoch may be smaller.
+/// Starts the loader thread for one epoch. Batches arrive in order; the last batch
+/// of an epoch may be smaller.
 pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
     let (sender, receiver) = sync_channel(plan.queue_depth.max(1));
     let handle = std::thread::spawn(move || {
@@ -127,8 +142,19 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
                     s.rotate(rng.random_range(-max..=max) as f32);
                 }
             }
-            let batch = Batch::collate(&samples, &features, &Device::Cpu).map_err(TrainError::from);
-            sender.send(batch.map(|b| (index, b))).is_ok()
+            let global_samples = samples.len();
+            let mine = match plan.shard {
+                Some((_, world)) if global_samples < world => return true,
+                Some((rank, world)) => &samples[shard_range(global_samples, rank, world)],
+                None => &samples[..],
+            };
+            let batch = Batch::collate(mine, &features, &Device::Cpu).map_err(TrainError::from);
+            let loaded = batch.map(|batch| LoadedBatch {
+                index,
+                batch,
+                global_samples,
+            });
+            sender.send(loaded).is_ok()
         };
         for chunk in order.chunks(plan.chunk.max(1)) {
             // A scene that fails now (its cache entry corrupt and its file gone or

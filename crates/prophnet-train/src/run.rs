@@ -31,9 +31,10 @@ use serde::{Deserialize, Serialize};
 use crate::average::WeightAverage;
 use crate::config::TrainConfig;
 use crate::error::{io, TrainError};
-use crate::loader::{spawn_epoch, EpochPlan};
+use crate::loader::{spawn_epoch, EpochPlan, LoadedBatch};
 use crate::optimizer::Adam;
-use crate::step::train_step;
+use crate::parallel::{any_rank, broadcast_parameters, Collective};
+use crate::step::{train_step_synced, GradientSync};
 use crate::validate::evaluate_dataset;
 
 pub const STATE_FILE: &str = "trainer_state.json";
@@ -188,6 +189,35 @@ pub fn train(
     device: &Device,
     show_progress: bool,
 ) -> Result<RunSummary, TrainError> {
+    train_replica(
+        data,
+        model_config,
+        train_config,
+        run_dir,
+        resume,
+        device,
+        show_progress,
+        None,
+    )
+}
+
+/// [`train`] as one replica of a data-parallel group (`replica`; `None` = alone):
+/// `train_config.batch_size` samples per replica, a global batch of world size ×
+/// that; rank 0 alone writes the run folder, validates and shows progress, and the
+/// other ranks only read it (to resume). Every rank must call this with the same
+/// arguments.
+pub fn train_replica(
+    data: &TrainData,
+    model_config: &ModelConfig,
+    train_config: &TrainConfig,
+    run_dir: &Path,
+    resume: bool,
+    device: &Device,
+    show_progress: bool,
+    replica: Option<&dyn Collective>,
+) -> Result<RunSummary, TrainError> {
+    let leader = replica.is_none_or(|c| c.rank() == 0);
+    let world = replica.map_or(1, |c| c.world_size());
     if data.train.is_empty() {
         return Err(TrainError::Config("the training split is empty".into()));
     }
@@ -197,11 +227,13 @@ pub fn train(
         ));
     }
     std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
-    remove_stale_temp_files(run_dir);
-    remove_stale_temp_files(&run_dir.join("best"));
     let coverage_path = run_dir.join(COVERAGE_FILE);
-    if !coverage_path.is_file() {
-        write_coverage(&data.train, &coverage_path)?;
+    if leader {
+        remove_stale_temp_files(run_dir);
+        remove_stale_temp_files(&run_dir.join("best"));
+        if !coverage_path.is_file() {
+            write_coverage(&data.train, &coverage_path)?;
+        }
     }
     let state_path = run_dir.join(STATE_FILE);
     let varmap = VarMap::new();
@@ -254,8 +286,10 @@ pub fn train(
                     message: e.to_string(),
                 })?;
         }
-        truncate_log(&run_dir.join(TRAIN_LOG), state.global_step)?;
-        truncate_log(&run_dir.join(VAL_LOG), state.global_step)?;
+        if leader {
+            truncate_log(&run_dir.join(TRAIN_LOG), state.global_step)?;
+            truncate_log(&run_dir.join(VAL_LOG), state.global_step)?;
+        }
     } else if state_path.is_file() {
         return Err(TrainError::Run {
             path: run_dir.to_path_buf(),
@@ -263,8 +297,10 @@ pub fn train(
                 .into(),
         });
     } else {
-        let _ = std::fs::remove_file(run_dir.join(TRAIN_LOG));
-        let _ = std::fs::remove_file(run_dir.join(VAL_LOG));
+        if leader {
+            let _ = std::fs::remove_file(run_dir.join(TRAIN_LOG));
+            let _ = std::fs::remove_file(run_dir.join(VAL_LOG));
+        }
         if let Some(init) = &train_config.init_from {
             let subsets = load_into_varmap(init, model_config, &varmap, device)?;
             if subsets != model.hydra_subsets() {
@@ -274,17 +310,26 @@ pub fn train(
             }
         }
     }
-    let json = serde_json::to_string_pretty(train_config).expect("config serializes");
-    write_atomic(&run_dir.join(TRAIN_CONFIG_FILE), json.as_bytes())?;
+    if leader {
+        let json = serde_json::to_string_pretty(train_config).expect("config serializes");
+        write_atomic(&run_dir.join(TRAIN_CONFIG_FILE), json.as_bytes())?;
+    }
     let parameters = prophnet_model::flops::parameter_count(&varmap);
+    if let Some(group) = replica {
+        // Replicas start from rank 0's weights, and draw different dropout masks.
+        broadcast_parameters(group, optimizer.vars())?;
+        if device.is_cuda() {
+            device.set_seed(train_config.seed.wrapping_add(group.rank() as u64))?;
+        }
+    }
 
     let estimate = state.steps_per_epoch.unwrap_or_else(|| {
         data.train_samples
             .unwrap_or(data.train.len())
-            .div_ceil(train_config.batch_size)
+            .div_ceil(train_config.batch_size * world)
             .max(1)
     });
-    let bar = if show_progress {
+    let bar = if show_progress && leader {
         ProgressBar::new((estimate * train_config.epochs) as u64)
     } else {
         ProgressBar::hidden()
@@ -307,7 +352,7 @@ pub fn train(
                                      state: &mut TrainerState,
                                      varmap: &VarMap|
      -> Result<Option<DatasetMetrics>, TrainError> {
-        let Some(val) = data.val.as_deref() else {
+        let Some(val) = data.val.as_deref().filter(|_| leader) else {
             return Ok(None);
         };
         let metrics = evaluate_dataset(model, val, train_config.batch_size, device)?;
@@ -347,6 +392,9 @@ pub fn train(
     };
 
     let checkpoint = |optimizer: &Adam, average: &Option<WeightAverage>, state: &TrainerState| {
+        if !leader {
+            return Ok(());
+        }
         save_checkpoint(
             run_dir,
             model_config,
@@ -361,7 +409,7 @@ pub fn train(
     'epochs: while state.epoch < train_config.epochs {
         let plan = EpochPlan {
             epoch: state.epoch,
-            batch_size: train_config.batch_size,
+            batch_size: train_config.batch_size * world,
             drop_prob: train_config.element_drop_prob,
             mirror_prob: train_config.mirror_prob,
             static_target_keep: train_config.static_target_keep,
@@ -370,13 +418,18 @@ pub fn train(
             skip_batches: state.batch_in_epoch,
             chunk: train_config.loader_chunk,
             queue_depth: train_config.queue_depth,
+            shard: replica.map(|group| (group.rank(), world)),
         };
         let loader = spawn_epoch(data.train.clone(), plan);
         let epoch_start = Instant::now();
         let mut epoch_loss = 0f64;
         let mut epoch_batches = 0usize;
         for item in loader.batches.iter() {
-            let (index, batch) = item?;
+            let LoadedBatch {
+                index,
+                batch,
+                global_samples,
+            } = item?;
             let batch = if device.is_cpu() {
                 batch
             } else {
@@ -384,27 +437,40 @@ pub fn train(
             };
             let steps_per_epoch = state.steps_per_epoch.unwrap_or(estimate);
             let lr = train_config.lr_at(state.global_step, state.epoch, steps_per_epoch);
-            let stats = train_step(&model, &mut optimizer, &batch, lr, train_config.grad_clip)?;
+            let sync = replica.map(|collective| GradientSync {
+                collective,
+                weight: batch.num_agents() as f64 / global_samples as f64,
+            });
+            let stats = train_step_synced(
+                &model,
+                &mut optimizer,
+                &batch,
+                lr,
+                train_config.grad_clip,
+                sync,
+            )?;
             if let Some(average) = &mut average {
                 average.update()?;
             }
             state.global_step += 1;
             state.batch_in_epoch = index + 1;
-            state.samples_seen += batch.num_agents();
+            state.samples_seen += global_samples;
             epoch_loss += f64::from(stats.loss);
             epoch_batches += 1;
             let elapsed = elapsed_before + session_start.elapsed().as_secs_f64();
             let rate = (state.samples_seen - session_samples_start) as f64
                 / session_start.elapsed().as_secs_f64().max(1e-9);
-            append_line(
-                &run_dir.join(TRAIN_LOG),
-                &serde_json::json!({
-                    "step": state.global_step, "epoch": state.epoch, "loss": stats.loss,
-                    "regression": stats.regression, "classification": stats.classification,
-                    "endpoint": stats.endpoint, "lr": lr, "grad_norm": stats.grad_norm,
-                    "samples_per_s": rate, "elapsed_s": elapsed,
-                }),
-            )?;
+            if leader {
+                append_line(
+                    &run_dir.join(TRAIN_LOG),
+                    &serde_json::json!({
+                        "step": state.global_step, "epoch": state.epoch, "loss": stats.loss,
+                        "regression": stats.regression, "classification": stats.classification,
+                        "endpoint": stats.endpoint, "lr": lr, "grad_norm": stats.grad_norm,
+                        "samples_per_s": rate, "elapsed_s": elapsed,
+                    }),
+                )?;
+            }
             bar.set_position(state.global_step as u64);
             bar.set_message(format!(
                 "epoch {} loss {:.3} lr {:.1e} {:.1} samples/s",
@@ -422,9 +488,13 @@ pub fn train(
             let out_of_steps = train_config
                 .max_steps
                 .is_some_and(|m| state.global_step >= m);
-            let out_of_time = train_config
+            let mut out_of_time = train_config
                 .max_seconds
                 .is_some_and(|m| session_start.elapsed().as_secs_f64() >= m);
+            if let (Some(group), Some(_)) = (replica, train_config.max_seconds) {
+                // Rank 0's clock decides for all: replicas must stop at the same step.
+                out_of_time = any_rank(group, leader && out_of_time, device)?;
+            }
             if out_of_steps || out_of_time {
                 stop_reason = if out_of_steps {
                     "max_steps"
@@ -464,9 +534,9 @@ pub fn train(
             epoch_start.elapsed().as_secs_f64(),
             val_text
         );
-        if bar.is_hidden() {
+        if leader && bar.is_hidden() {
             eprintln!("{line}");
-        } else {
+        } else if leader {
             bar.println(line);
         }
         final_val = val;

@@ -1,5 +1,5 @@
 //! One training step, free of global state: forward, loss, backward, clip, Adam.
-//! A data-parallel wrapper can call it per replica and all-reduce the gradients.
+//! As a replica of a data-parallel group it all-reduces the gradients first.
 
 use candle_core::Result;
 use prophnet_data::Batch;
@@ -31,6 +31,14 @@ pub struct StepTimes {
     pub optimizer: f64,
 }
 
+/// A data-parallel replica's part in a step: the gradients are summed over the
+/// group, weighted by `weight` = this replica's share of the global batch's samples.
+#[derive(Clone, Copy)]
+pub struct GradientSync<'a> {
+    pub collective: &'a dyn crate::parallel::Collective,
+    pub weight: f64,
+}
+
 /// Runs one optimizer step on `batch`.
 pub fn train_step(
     model: &ProphNet,
@@ -39,11 +47,36 @@ pub fn train_step(
     lr: f64,
     grad_clip: f64,
 ) -> Result<StepStats> {
+    train_step_synced(model, optimizer, batch, lr, grad_clip, None)
+}
+
+/// [`train_step`] as one replica of a data-parallel group (`sync`), or alone
+/// (`None`). In a group, the loss values reported are the global batch's, and every
+/// replica applies the same update.
+pub fn train_step_synced(
+    model: &ProphNet,
+    optimizer: &mut Adam,
+    batch: &Batch,
+    lr: f64,
+    grad_clip: f64,
+    sync: Option<GradientSync>,
+) -> Result<StepStats> {
     let clock = std::time::Instant::now();
     let output = model.forward_t(batch, true)?;
     let loss = prophnet_loss(&output, batch, &model.config)?;
     let forward = clock.elapsed().as_secs_f64();
-    let grads = loss.total.backward()?;
+    let mut grads = loss.total.backward()?;
+    let mut values = loss.values()?;
+    if let Some(sync) = sync {
+        let reduced = crate::parallel::all_reduce_gradients(
+            sync.collective,
+            optimizer.vars(),
+            &mut grads,
+            sync.weight,
+            &values,
+        )?;
+        values.copy_from_slice(&reduced);
+    }
     let grad_norm = optimizer.grad_norm(&grads)?;
     let backward = clock.elapsed().as_secs_f64() - forward;
     let scale = if grad_clip > 0.0 && grad_norm > grad_clip {
@@ -51,7 +84,7 @@ pub fn train_step(
     } else {
         1.0
     };
-    let [total, regression, classification, endpoint] = loss.values()?;
+    let [total, regression, classification, endpoint] = values;
     // Nothing non-finite reaches the weights: neither the loss nor any gradient.
     if !total.is_finite() {
         candle_core::bail!("the loss became {total}");

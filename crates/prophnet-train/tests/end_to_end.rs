@@ -270,11 +270,12 @@ fn the_loader_skips_a_scene_that_breaks_mid_run() {
         skip_batches: 0,
         chunk: 3,
         queue_depth: 2,
+        shard: None,
     };
     let loader = spawn_epoch(Arc::new(dataset), plan);
     let mut agents = 0;
     for item in loader.batches.iter() {
-        agents += item.unwrap().1.num_agents();
+        agents += item.unwrap().batch.num_agents();
     }
     assert_eq!(agents, 5, "five of the six focal samples");
 }
