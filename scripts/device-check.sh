@@ -11,7 +11,8 @@
 #   6. peak GPU memory (nvidia-smi, sampled every 100 ms) per step.
 # Results: $OUT (or /tmp/device-check): device-check.log, results.jsonl, summary.md,
 # gpu-memory.csv, train_log-gpus1.jsonl. Exit status 1 when a check fails.
-# DEVICE=cpu PRESET=tiny RUNS=2 TRAIN_RUNS=2 TRAIN_STEPS=60 BIN=path: a dry run of the script itself
+# Steps 2–4 run ROUNDS times (default 2: the run and its rerun in one call).
+# DEVICE=cpu PRESET=tiny RUNS=2 TRAIN_RUNS=2 TRAIN_STEPS=60 ROUNDS=1 BIN=path: a dry run of the script itself
 # on a CPU machine (no GPU figures; the NCCL run is skipped).
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -27,6 +28,7 @@ device=${DEVICE:-cuda}
 runs=${RUNS:-50}
 train_runs=${TRAIN_RUNS:-10}
 train_steps=${TRAIN_STEPS:-300}
+rounds=${ROUNDS:-2}
 if [[ -n ${BIN:-} ]]; then
     bin=$BIN
 else
@@ -92,20 +94,26 @@ PY
 }
 
 shapes=(--preset "${PRESET:-paper}" --agents 64 --neighbors 32 --polylines 128 --segments 10)
-step latency-f32 "$bin" bench --device "$device" "${shapes[@]}" --runs "$runs" --json
-step latency-bf16 "$bin" bench --device "$device" "${shapes[@]}" --runs "$runs" --dtype bf16 --json
-step latency-f16 "$bin" bench --device "$device" "${shapes[@]}" --runs "$runs" --dtype f16 --json
-step train-32 "$bin" bench --device "$device" --stage train --preset "${PRESET:-paper}" --batch-size 32 --runs "$train_runs" --json
-step train-64 "$bin" bench --device "$device" --stage train --preset "${PRESET:-paper}" --batch-size 64 --runs "$train_runs" --json
-if [[ -f .device/torch_prophnet.py ]]; then
-    peer=(python3 scripts/torch_peer_device.py --peer .device/torch_prophnet.py --device "$device")
-    step torch-latency-f32 "${peer[@]}" --runs "$runs"
-    step torch-latency-bf16 "${peer[@]}" --runs "$runs" --dtype bf16
-    step torch-train-32 "${peer[@]}" --train --batch 32 --runs "$train_runs"
-    step torch-train-64 "${peer[@]}" --train --batch 64 --runs "$train_runs"
-else
-    echo "!! SKIPPED the PyTorch comparison: no .device/torch_prophnet.py (scripts/device-prepare.sh copies it)"
-fi
+train_shapes=(--stage train --preset "${PRESET:-paper}" --dropout 0)
+# Every timing twice (the run and its rerun, in one call: one machine start), PyTorch
+# interleaved with ours so that each pair is timed close together.
+for round in $(seq 1 "$rounds"); do
+    r=r$round
+    step "latency-f32-$r" "$bin" bench --device "$device" "${shapes[@]}" --runs "$runs" --json
+    step "latency-bf16-$r" "$bin" bench --device "$device" "${shapes[@]}" --runs "$runs" --dtype bf16 --json
+    step "latency-f16-$r" "$bin" bench --device "$device" "${shapes[@]}" --runs "$runs" --dtype f16 --json
+    step "train-32-$r" "$bin" bench --device "$device" "${train_shapes[@]}" --batch-size 32 --runs "$train_runs" --json
+    step "train-64-$r" "$bin" bench --device "$device" "${train_shapes[@]}" --batch-size 64 --runs "$train_runs" --json
+    if [[ -f .device/torch_prophnet.py ]]; then
+        peer=(python3 scripts/torch_peer_device.py --peer .device/torch_prophnet.py --device "$device")
+        step "torch-latency-f32-$r" "${peer[@]}" --runs "$runs"
+        step "torch-latency-bf16-$r" "${peer[@]}" --runs "$runs" --dtype bf16
+        step "torch-train-32-$r" "${peer[@]}" --train --batch 32 --runs "$train_runs"
+        step "torch-train-64-$r" "${peer[@]}" --train --batch 64 --runs "$train_runs"
+    else
+        echo "!! SKIPPED the PyTorch comparison: no .device/torch_prophnet.py (scripts/device-prepare.sh copies it)"
+    fi
+done
 
 echo "== synthetic data (300 train + 30 val scenes)"
 "$bin" synth --out "$work/synth" --scenes 300 --seed 0 --split-val 30 > /dev/null || failed=1

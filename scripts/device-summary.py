@@ -29,36 +29,44 @@ def fmt(x, digits=2):
     return "—" if x is None else f"{x:.{digits}f}"
 
 
-device = get("latency-f32", "device_description") or "?"
+rounds = sorted({step.rsplit("-r", 1)[1] for step in results if step.startswith("latency-f32-r")})
+first = f"latency-f32-r{rounds[0]}" if rounds else "latency-f32-r1"
+device = get(first, "device_description") or "?"
 print(f"# Device check: {device}\n")
-print("| precision | ProphNet-rs ms | PyTorch eager ms | PyTorch / ours | CPU f32 ms (same run) | max abs diff vs CPU f32 | output scale | GPU memory peak MiB |")
-print("|---|---:|---:|---:|---:|---:|---:|---:|")
-for dtype in ["f32", "bf16", "f16"]:
-    ours = get(f"latency-{dtype}", "median_ms")
-    torch = get(f"torch-latency-{dtype}", "median_ms")
-    ratio = torch / ours if ours and torch else None
-    diff = get(f"latency-{dtype}", "reference", "max_abs_output_difference")
-    print(f"| {dtype} | {fmt(ours)} | {fmt(torch)} | {fmt(ratio)}× | {fmt(get(f'latency-{dtype}', 'reference', 'median_ms'))} "
-          f"| {'—' if diff is None else f'{diff:.2e}'} | {fmt(get(f'latency-{dtype}', 'reference', 'output_scale'))} "
-          f"| {fmt(get(f'latency-{dtype}', 'gpu_memory_peak_mib'), 0)} |")
-    if get(f"latency-{dtype}", "failed"):
-        failures.append(f"latency in {dtype} failed to run")
-diff = get("latency-f32", "reference", "max_abs_output_difference")
-if diff is None or diff > 1e-3:
-    failures.append(f"CUDA vs CPU f32 max |Δ| = {diff} (goal ≤ 1e-3)")
-ours_ms = get("latency-f32", "median_ms")
-print(f"\nf32 latency per {get('latency-f32', 'agents')} agents ({get('latency-f32', 'preset')} preset): {fmt(ours_ms)} ms (goal ≤ 5 ms on an H100).\n")
+print(f"Rounds (run and rerun, same call): {len(rounds)}.\n")
+print("| round | precision | ProphNet-rs ms | PyTorch eager ms | PyTorch / ours | CPU f32 ms (same run) | max abs diff vs CPU f32 | output scale | GPU memory peak MiB |")
+print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+for r in rounds:
+    for dtype in ["f32", "bf16", "f16"]:
+        name = f"latency-{dtype}-r{r}"
+        ours = get(name, "median_ms")
+        torch = get(f"torch-latency-{dtype}-r{r}", "median_ms")
+        ratio = torch / ours if ours and torch else None
+        diff = get(name, "reference", "max_abs_output_difference")
+        print(f"| {r} | {dtype} | {fmt(ours)} | {fmt(torch)} | {fmt(ratio)}× | {fmt(get(name, 'reference', 'median_ms'))} "
+              f"| {'—' if diff is None else f'{diff:.2e}'} | {fmt(get(name, 'reference', 'output_scale'))} "
+              f"| {fmt(get(name, 'gpu_memory_peak_mib'), 0)} |")
+        if get(name, "failed") or ours is None:
+            failures.append(f"{name} did not run")
+    diff = get(f"latency-f32-r{r}", "reference", "max_abs_output_difference")
+    if diff is None or diff > 1e-3:
+        failures.append(f"round {r}: CUDA vs CPU f32 max |Δ| = {diff} (goal ≤ 1e-3)")
+latencies = [get(f"latency-f32-r{r}", "median_ms") for r in rounds]
+print(f"\nf32 latency per {get(first, 'agents')} agents ({get(first, 'preset')} preset), each round: "
+      + ", ".join(fmt(x) for x in latencies) + " ms (goal ≤ 5 ms on an H100).\n")
 
-print(f"| training ({get('train-32', 'preset') or '?'} preset) | ProphNet-rs samples/s | PyTorch eager samples/s | ours / PyTorch | step ms | GPU memory peak MiB |")
-print("|---|---:|---:|---:|---:|---:|")
-for batch in [32, 64]:
-    ours = get(f"train-{batch}", "samples_per_s")
-    torch = get(f"torch-train-{batch}", "samples_per_s")
-    ratio = ours / torch if ours and torch else None
-    print(f"| batch {batch} | {fmt(ours, 1)} | {fmt(torch, 1)} | {fmt(ratio)}× | {fmt(get(f'train-{batch}', 'median_step_ms'))} "
-          f"| {fmt(get(f'train-{batch}', 'gpu_memory_peak_mib'), 0)} |")
-    if ours is None:
-        failures.append(f"training throughput at batch {batch} did not run")
+print(f"| round | training ({get('train-32-r1', 'preset') or '?'} preset) | ProphNet-rs samples/s | PyTorch eager samples/s | ours / PyTorch | step ms | GPU memory peak MiB |")
+print("|---|---|---:|---:|---:|---:|---:|")
+for r in rounds:
+    for batch in [32, 64]:
+        name = f"train-{batch}-r{r}"
+        ours = get(name, "samples_per_s")
+        torch = get(f"torch-train-{batch}-r{r}", "samples_per_s")
+        ratio = ours / torch if ours and torch else None
+        print(f"| {r} | batch {batch} | {fmt(ours, 1)} | {fmt(torch, 1)} | {fmt(ratio)}× | {fmt(get(name, 'median_step_ms'))} "
+              f"| {fmt(get(name, 'gpu_memory_peak_mib'), 0)} |")
+        if ours is None:
+            failures.append(f"{name} did not run")
 
 print("\n| short training run (small preset, batch 32) | loss, first 20 steps | loss, last 20 steps | samples/s | best val brier-minFDE_6 |")
 print("|---|---:|---:|---:|---:|")

@@ -343,12 +343,7 @@ fn output_difference(
         let x = x.to_device(&Device::Cpu)?;
         let y = y.to_device(&Device::Cpu)?;
         worst = worst.max(prophnet_model::compare::max_abs_diff(&x, &y)?);
-        scale = scale.max(
-            y.to_dtype(DType::F32)?
-                .abs()?
-                .max_all()?
-                .to_scalar::<f32>()?,
-        );
+        scale = scale.max(prophnet_model::compare::max_abs(&y)?);
     }
     Ok((worst, scale))
 }

@@ -409,14 +409,7 @@ fn assert_outputs_close(
         ("logits", &a.logits, &b.logits),
         ("anchor endpoints", &a.anchor_endpoints, &b.anchor_endpoints),
     ] {
-        let scale = y
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-            .max(1.0);
+        let scale = prophnet_model::compare::max_abs(y).unwrap().max(1.0);
         let diff = prophnet_model::compare::max_abs_diff(x, y).unwrap() / scale;
         assert!(diff < 1e-4, "{label}, {name}: relative max |Δ| = {diff}");
     }
@@ -760,8 +753,7 @@ fn converted_models_match_in_f32_and_run_in_half_precision() {
             ("means", &output.means, &reference.means),
             ("logits", &output.logits, &reference.logits),
         ] {
-            let scale = y.abs().unwrap().max_all().unwrap();
-            let scale = scale.to_scalar::<f32>().unwrap().max(1.0);
+            let scale = prophnet_model::compare::max_abs(y).unwrap().max(1.0);
             let diff = prophnet_model::compare::max_abs_diff(x, y).unwrap() / scale;
             assert!(
                 diff < tolerance,

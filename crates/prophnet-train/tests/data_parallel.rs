@@ -82,13 +82,7 @@ fn gradient_difference(
         let (Some(x), Some(y)) = (a.get(var.as_tensor()), b.get(var.as_tensor())) else {
             continue;
         };
-        let scale = y
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let scale = prophnet_model::compare::max_abs(y).unwrap();
         let diff = prophnet_model::compare::max_abs_diff(x, y).unwrap() / scale.max(1e-12);
         if diff > worst.1 {
             worst = (name.clone(), diff);

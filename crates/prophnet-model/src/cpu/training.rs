@@ -1875,13 +1875,7 @@ mod tests {
             ("v", &v, &v_ref),
             ("update", &update, &update_ref),
         ] {
-            let scale = b
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let scale = crate::compare::max_abs(b).unwrap();
             let diff = crate::compare::max_abs_diff(a, b).unwrap();
             assert!(diff <= 1e-5 * scale, "{name}: {diff} of {scale}");
         }
