@@ -18,7 +18,7 @@ root=$cuda_home/root/nvidia/cu13
 # nvcc and ptxas, nvvm (cicc), cudart + headers, CCCL (cub, thrust, nv/target), crt headers.
 wheels=(nvidia-cuda-nvcc nvidia-nvvm nvidia-cuda-runtime nvidia-cuda-cccl nvidia-cuda-crt)
 
-if [[ ! -x $root/bin/nvcc || ! -e $root/include/cub/cub.cuh ]]; then
+if [[ ! -x $root/bin/nvcc || ! -e $root/include/cccl/cub/cub.cuh ]]; then
     echo "== fetching the CUDA $version toolkit wheels into $cuda_home"
     mkdir -p "$cuda_home/wheels" "$cuda_home/root"
     specs=()

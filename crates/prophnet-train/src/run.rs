@@ -60,6 +60,15 @@ pub struct TrainerState {
     /// Training seconds so far (over all sessions of the run).
     pub elapsed_seconds: f64,
     pub samples_seen: usize,
+    /// Data-parallel replicas the run trains with (1 = one device): a batch index of
+    /// an epoch counts global batches of `world_size` × batch_size samples, so a run
+    /// resumes with the same number.
+    #[serde(default = "one")]
+    pub world_size: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// The data of a run.
@@ -249,7 +258,10 @@ pub fn train_replica(
     } else {
         None
     };
-    let mut state = TrainerState::default();
+    let mut state = TrainerState {
+        world_size: world,
+        ..TrainerState::default()
+    };
     if resume && state_path.is_file() {
         let saved = load_config(run_dir)?;
         if &saved != model_config {
@@ -263,6 +275,15 @@ pub fn train_replica(
             path: state_path.clone(),
             message: e.to_string(),
         })?;
+        if state.world_size != world {
+            return Err(TrainError::Run {
+                path: state_path.clone(),
+                message: format!(
+                    "the run was trained on {} replica(s) (--gpus); resume it with the same number, not {world}",
+                    state.world_size
+                ),
+            });
+        }
         let subsets = load_into_varmap(run_dir, model_config, &varmap, device)?;
         if subsets != model.hydra_subsets() {
             // A run started by older code keeps the subsets it was trained with (they
@@ -481,7 +502,7 @@ pub fn train_replica(
             ));
             state.elapsed_seconds = elapsed;
             if train_config.checkpoint_every > 0
-                && state.global_step % train_config.checkpoint_every == 0
+                && state.global_step.is_multiple_of(train_config.checkpoint_every)
             {
                 checkpoint(&optimizer, &average, &state)?;
             }

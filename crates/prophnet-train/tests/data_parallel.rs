@@ -293,4 +293,17 @@ fn a_replicated_run_trains_as_one_process_with_the_whole_batch() {
         single.state.global_step,
         "one log line per step, from rank 0 only"
     );
+    // A batch index counts global batches: the run resumes on 2 replicas only.
+    let err = train(
+        &data,
+        &config,
+        &train_config,
+        &parallel_dir,
+        true,
+        &Device::Cpu,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("trained on 2 replica(s)"), "{err}");
 }
