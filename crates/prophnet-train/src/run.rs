@@ -502,7 +502,9 @@ pub fn train_replica(
             ));
             state.elapsed_seconds = elapsed;
             if train_config.checkpoint_every > 0
-                && state.global_step.is_multiple_of(train_config.checkpoint_every)
+                && state
+                    .global_step
+                    .is_multiple_of(train_config.checkpoint_every)
             {
                 checkpoint(&optimizer, &average, &state)?;
             }
