@@ -125,6 +125,13 @@ pub fn train(args: TrainArgs) -> Result<()> {
             println!("{line}");
         }
     };
+    let featurize_bar = |len: usize, label: &str| {
+        if quiet {
+            indicatif::ProgressBar::hidden()
+        } else {
+            progress_bar(len, label)
+        }
+    };
     let train_dir = args.data.join("train");
     let val_dir = args.data.join("val");
     if !train_dir.is_dir() {
@@ -237,11 +244,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     .with_context(|| format!("cannot index {}", train_dir.display()))?;
     // Featurize what the cache lacks into its shards (resumes an interrupted build);
     // epochs then read the shards.
-    let bar = if quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        progress_bar(train_set.len(), "featurize train")
-    };
+    let bar = featurize_bar(train_set.len(), "featurize train");
     let on_bad = OnBadScene::strict(args.strict);
     let mut skips = SkipLog::default();
     let stats = train_set.build_cache(&|done| bar.set_position(done as u64), on_bad, &mut skips)?;
@@ -261,11 +264,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         if let Some(limit) = args.val_scenes {
             val_set.truncate(limit);
         }
-        let bar = if quiet {
-            indicatif::ProgressBar::hidden()
-        } else {
-            progress_bar(val_set.len(), "featurize val")
-        };
+        let bar = featurize_bar(val_set.len(), "featurize val");
         let stats =
             val_set.build_cache(&|done| bar.set_position(done as u64), on_bad, &mut skips)?;
         bar.finish_and_clear();

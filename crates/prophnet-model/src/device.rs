@@ -32,7 +32,9 @@ pub fn cuda_device(ordinal: usize) -> Result<Device> {
 }
 
 /// Runs `f`, turning a panic (cudarc's run-time loader panics when a CUDA library
-/// is missing) into an error with the panic's message and a hint.
+/// is missing) into an error with the panic's message and a hint. The panic hook is
+/// silenced meanwhile (for the whole process: call it where no other thread works,
+/// as device set-up does).
 pub fn catch_library_panic<T>(f: impl FnOnce() -> Result<T>) -> Result<T> {
     let hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(|_| {}));
