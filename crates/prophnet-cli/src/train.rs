@@ -397,6 +397,7 @@ fn join_group(
 /// data already cached; waits for all of them. When one fails the others are
 /// stopped (they would wait for it forever inside NCCL).
 fn launch_replicas(gpus: usize, out: &std::path::Path) -> Result<()> {
+    let created = !out.exists();
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let id_file = out.join(format!(".nccl-id-{}", std::process::id()));
     let _ = std::fs::remove_file(&id_file);
@@ -419,6 +420,9 @@ fn launch_replicas(gpus: usize, out: &std::path::Path) -> Result<()> {
                     let _ = c.kill();
                 });
                 let _ = std::fs::remove_file(&id_file);
+                if created {
+                    let _ = std::fs::remove_dir(out);
+                }
                 return Err(error);
             }
         }
@@ -445,8 +449,16 @@ fn launch_replicas(gpus: usize, out: &std::path::Path) -> Result<()> {
         }
     }
     let _ = std::fs::remove_file(&id_file);
-    match failure {
-        Some(reason) => bail!("data-parallel training stopped: {reason}; the others were stopped (the run folder keeps the last checkpoint: --resume continues it)"),
-        None => Ok(()),
+    let Some(reason) = failure else {
+        return Ok(());
+    };
+    if out.join(prophnet_train::run::STATE_FILE).is_file() {
+        bail!("data-parallel training stopped: {reason}; the others were stopped (the run folder keeps the last checkpoint: --resume continues it)")
     }
+    if created {
+        // Nothing was trained: leave no empty run folder behind (a folder the ranks
+        // wrote into is not empty and stays).
+        let _ = std::fs::remove_dir(out);
+    }
+    bail!("data-parallel training stopped before the first checkpoint: {reason}; the others were stopped")
 }
