@@ -14,7 +14,7 @@ use prophnet_data::synth::{write_split, SynthConfig};
 use prophnet_data::{Batch, TargetSelection};
 use prophnet_model::{ModelConfig, ProphNet};
 use prophnet_train::optimizer::Adam;
-use prophnet_train::parallel::{shard_range, Collective, ThreadGroup};
+use prophnet_train::parallel::{shard_range, Collective, ThreadGroup, ThreadRank};
 use prophnet_train::run::train_replica;
 use prophnet_train::{train, train_step, train_step_synced, GradientSync, TrainConfig, TrainData};
 
@@ -39,6 +39,33 @@ fn split(dir: &Path, model: &ModelConfig) -> TrainData {
         val: None,
         train_samples: None,
     }
+}
+
+/// The first 7 samples with a future, over the split's scenes (7 over 3 ranks:
+/// uneven shares).
+fn seven_samples(data: &TrainData) -> Vec<prophnet_data::AgentSample> {
+    let mut samples = Vec::new();
+    for scene in 0..data.train.len() {
+        samples.extend(data.train.load_scene(scene).unwrap().0);
+    }
+    samples.retain(|s| s.has_future());
+    samples.truncate(7);
+    assert_eq!(samples.len(), 7);
+    samples
+}
+
+/// Runs `replica` on `world` threads, one [`ThreadGroup`] rank each; results in rank
+/// order.
+fn on_ranks<T: Send>(world: usize, replica: impl Fn(&ThreadRank) -> T + Sync) -> Vec<T> {
+    let ranks = ThreadGroup::ranks(world);
+    let replica = &replica;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = ranks
+            .iter()
+            .map(|rank| scope.spawn(move || replica(rank)))
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    })
 }
 
 fn parameters(varmap: &VarMap) -> HashMap<String, Vec<f32>> {
@@ -99,12 +126,7 @@ fn reduced_gradients_are_the_whole_batch_gradients() {
     let config = tiny_without_dropout();
     let dir = tempfile::tempdir().unwrap();
     let data = split(dir.path(), &config);
-    let mut samples = Vec::new();
-    for scene in 0..data.train.len() {
-        samples.extend(data.train.load_scene(scene).unwrap().0);
-    }
-    samples.retain(|s| s.has_future());
-    samples.truncate(7);
+    let samples = seven_samples(&data);
     let varmap = VarMap::new();
     let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
     let vars = Adam::new(&varmap, 0.9, 0.999, 1e-8)
@@ -121,23 +143,13 @@ fn reduced_gradients_are_the_whole_batch_gradients() {
     };
     let whole = grads_of(&Batch::collate(&samples, &config.features, &Device::Cpu).unwrap());
     let world = 3;
-    let ranks = ThreadGroup::ranks(world);
-    let reduced: Vec<_> = std::thread::scope(|scope| {
-        let handles: Vec<_> = ranks
-            .iter()
-            .map(|rank| {
-                let (samples, vars, grads_of, config) = (&samples, &vars, &grads_of, &config);
-                scope.spawn(move || {
-                    let mine = &samples[shard_range(samples.len(), rank.rank(), world)];
-                    let batch = Batch::collate(mine, &config.features, &Device::Cpu).unwrap();
-                    let mut grads = grads_of(&batch);
-                    let weight = mine.len() as f64 / samples.len() as f64;
-                    all_reduce_gradients(rank, vars, &mut grads, weight, &[]).unwrap();
-                    grads
-                })
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    let reduced = on_ranks(world, |rank| {
+        let mine = &samples[shard_range(samples.len(), rank.rank(), world)];
+        let batch = Batch::collate(mine, &config.features, &Device::Cpu).unwrap();
+        let mut grads = grads_of(&batch);
+        let weight = mine.len() as f64 / samples.len() as f64;
+        all_reduce_gradients(rank, &vars, &mut grads, weight, &[]).unwrap();
+        grads
     });
     for (rank, grads) in reduced.iter().enumerate() {
         let (name, diff) = gradient_difference(&vars, grads, &whole);
@@ -155,14 +167,7 @@ fn replicas_apply_the_update_of_the_whole_batch() {
     let config = tiny_without_dropout();
     let dir = tempfile::tempdir().unwrap();
     let data = split(dir.path(), &config);
-    let (samples, _) = data.train.load_scene(0).unwrap();
-    let mut samples = samples;
-    for scene in 1..data.train.len() {
-        samples.extend(data.train.load_scene(scene).unwrap().0);
-    }
-    samples.retain(|s| s.has_future());
-    samples.truncate(7);
-    assert_eq!(samples.len(), 7);
+    let samples = seven_samples(&data);
 
     let varmap = VarMap::new();
     let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
@@ -172,30 +177,19 @@ fn replicas_apply_the_update_of_the_whole_batch() {
     let expected = parameters(&varmap);
 
     let world = 3;
-    let ranks = ThreadGroup::ranks(world);
-    let results: Vec<_> = std::thread::scope(|scope| {
-        let handles: Vec<_> = ranks
-            .iter()
-            .map(|rank| {
-                let (config, samples) = (&config, &samples);
-                scope.spawn(move || {
-                    let varmap = VarMap::new();
-                    let model = ProphNet::new_trainable(config, &varmap, &Device::Cpu).unwrap();
-                    let mut optimizer = Adam::new(&varmap, 0.9, 0.999, 1e-8).unwrap();
-                    let mine = &samples[shard_range(samples.len(), rank.rank(), world)];
-                    let batch = Batch::collate(mine, &config.features, &Device::Cpu).unwrap();
-                    let sync = GradientSync {
-                        collective: rank,
-                        weight: mine.len() as f64 / samples.len() as f64,
-                    };
-                    let stats =
-                        train_step_synced(&model, &mut optimizer, &batch, 1e-3, 5.0, Some(sync))
-                            .unwrap();
-                    (stats, parameters(&varmap))
-                })
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    let results = on_ranks(world, |rank| {
+        let varmap = VarMap::new();
+        let model = ProphNet::new_trainable(&config, &varmap, &Device::Cpu).unwrap();
+        let mut optimizer = Adam::new(&varmap, 0.9, 0.999, 1e-8).unwrap();
+        let mine = &samples[shard_range(samples.len(), rank.rank(), world)];
+        let batch = Batch::collate(mine, &config.features, &Device::Cpu).unwrap();
+        let sync = GradientSync {
+            collective: rank,
+            weight: mine.len() as f64 / samples.len() as f64,
+        };
+        let stats =
+            train_step_synced(&model, &mut optimizer, &batch, 1e-3, 5.0, Some(sync)).unwrap();
+        (stats, parameters(&varmap))
     });
     for (rank, (stats, params)) in results.iter().enumerate() {
         assert!(
@@ -245,29 +239,18 @@ fn a_replicated_run_trains_as_one_process_with_the_whole_batch() {
     train_config.batch_size = 4;
     let parallel_dir = dir.path().join("parallel");
     let world = 2;
-    let ranks = ThreadGroup::ranks(world);
-    let summaries: Vec<_> = std::thread::scope(|scope| {
-        let handles: Vec<_> = ranks
-            .iter()
-            .map(|rank| {
-                let (data, config, train_config, run_dir) =
-                    (&data, &config, &train_config, &parallel_dir);
-                scope.spawn(move || {
-                    train_replica(
-                        data,
-                        config,
-                        train_config,
-                        run_dir,
-                        false,
-                        &Device::Cpu,
-                        false,
-                        Some(rank as &dyn Collective),
-                    )
-                    .unwrap()
-                })
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    let summaries = on_ranks(world, |rank| {
+        train_replica(
+            &data,
+            &config,
+            &train_config,
+            &parallel_dir,
+            false,
+            &Device::Cpu,
+            false,
+            Some(rank as &dyn Collective),
+        )
+        .unwrap()
     });
     for summary in &summaries {
         assert_eq!(summary.state.global_step, single.state.global_step);
