@@ -162,45 +162,39 @@ impl Batch {
 
     /// Moves every tensor to `device`.
     pub fn to_device(&self, device: &Device) -> Result<Self> {
-        Ok(Self {
-            history: self.history.to_device(device)?,
-            history_mask: self.history_mask.to_device(device)?,
-            neighbors: self.neighbors.to_device(device)?,
-            neighbor_mask: self.neighbor_mask.to_device(device)?,
-            neighbor_valid: self.neighbor_valid.to_device(device)?,
-            neighbor_types: self.neighbor_types.to_device(device)?,
-            polylines: self.polylines.to_device(device)?,
-            polyline_valid: self.polyline_valid.to_device(device)?,
-            polyline_kinds: self.polyline_kinds.to_device(device)?,
-            polyline_lane_types: self.polyline_lane_types.to_device(device)?,
-            polyline_marks: self.polyline_marks.to_device(device)?,
-            polyline_intersections: self.polyline_intersections.to_device(device)?,
-            future: self.future.to_device(device)?,
-            future_mask: self.future_mask.to_device(device)?,
-            target_types: self.target_types.to_device(device)?,
-            meta: self.meta.clone(),
-        })
+        let move_to = |t: &Tensor| t.to_device(device);
+        self.map_tensors(&move_to, &move_to)
     }
 
     /// The float fields (features, masks, future) in `dtype` (half-precision
     /// inference); the index fields stay u32.
     pub fn to_dtype(&self, dtype: DType) -> Result<Self> {
+        self.map_tensors(&|t| t.to_dtype(dtype), &|t| Ok(t.clone()))
+    }
+
+    /// A batch of the same samples with `float` applied to every float field and
+    /// `index` to every index field.
+    fn map_tensors(
+        &self,
+        float: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>,
+        index: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>,
+    ) -> Result<Self> {
         Ok(Self {
-            history: self.history.to_dtype(dtype)?,
-            history_mask: self.history_mask.to_dtype(dtype)?,
-            neighbors: self.neighbors.to_dtype(dtype)?,
-            neighbor_mask: self.neighbor_mask.to_dtype(dtype)?,
-            neighbor_valid: self.neighbor_valid.to_dtype(dtype)?,
-            neighbor_types: self.neighbor_types.clone(),
-            polylines: self.polylines.to_dtype(dtype)?,
-            polyline_valid: self.polyline_valid.to_dtype(dtype)?,
-            polyline_kinds: self.polyline_kinds.clone(),
-            polyline_lane_types: self.polyline_lane_types.clone(),
-            polyline_marks: self.polyline_marks.clone(),
-            polyline_intersections: self.polyline_intersections.clone(),
-            future: self.future.to_dtype(dtype)?,
-            future_mask: self.future_mask.to_dtype(dtype)?,
-            target_types: self.target_types.clone(),
+            history: float(&self.history)?,
+            history_mask: float(&self.history_mask)?,
+            neighbors: float(&self.neighbors)?,
+            neighbor_mask: float(&self.neighbor_mask)?,
+            neighbor_valid: float(&self.neighbor_valid)?,
+            neighbor_types: index(&self.neighbor_types)?,
+            polylines: float(&self.polylines)?,
+            polyline_valid: float(&self.polyline_valid)?,
+            polyline_kinds: index(&self.polyline_kinds)?,
+            polyline_lane_types: index(&self.polyline_lane_types)?,
+            polyline_marks: index(&self.polyline_marks)?,
+            polyline_intersections: index(&self.polyline_intersections)?,
+            future: float(&self.future)?,
+            future_mask: float(&self.future_mask)?,
+            target_types: index(&self.target_types)?,
             meta: self.meta.clone(),
         })
     }

@@ -57,30 +57,22 @@ impl Adam {
         &self.vars
     }
 
-    /// Global L2 norm of the gradients. On a GPU the per-variable sums stay on the
-    /// device and are read back once (one synchronisation instead of one per variable).
+    /// Global L2 norm of the gradients. The per-variable sums stay on the device and
+    /// are read back once (on a GPU, one synchronisation instead of one per variable).
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
-        let present = self
+        let sums = self
             .vars
             .iter()
-            .filter_map(|(_, var)| grads.get(var.as_tensor()));
-        if self.vars.first().is_some_and(|(_, v)| !v.device().is_cpu()) {
-            let sums = present
-                .map(|g| g.sqr()?.sum_all())
-                .collect::<Result<Vec<_>>>()?;
-            if sums.is_empty() {
-                return Ok(0.0);
-            }
-            let total = Tensor::stack(&sums, 0)?
-                .to_dtype(candle_core::DType::F64)?
-                .sum_all()?
-                .to_scalar::<f64>()?;
-            return Ok(total.sqrt());
+            .filter_map(|(_, var)| grads.get(var.as_tensor()))
+            .map(|g| g.sqr()?.sum_all())
+            .collect::<Result<Vec<_>>>()?;
+        if sums.is_empty() {
+            return Ok(0.0);
         }
-        let mut total = 0f64;
-        for g in present {
-            total += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
-        }
+        let total = Tensor::stack(&sums, 0)?
+            .to_dtype(candle_core::DType::F64)?
+            .sum_all()?
+            .to_scalar::<f64>()?;
         Ok(total.sqrt())
     }
 
