@@ -11,7 +11,7 @@ use prophnet_data::dataset::SplitDataset;
 use prophnet_data::TargetSelection;
 use prophnet_model::checkpoint::load_config;
 
-use crate::models::{ensemble_members, ENSEMBLE_FILE};
+use prophnet_forecast::layout::{ensemble_members, is_ensemble_folder};
 use crate::scene::progress_bar;
 
 #[derive(clap::Args)]
@@ -30,8 +30,10 @@ pub struct CoverageArgs {
 
 pub fn coverage(args: CoverageArgs) -> Result<()> {
     // An ensemble folder's members share their featurization: the first one's config.
-    let config_dir = if args.model.join(ENSEMBLE_FILE).is_file() {
-        ensemble_members(&args.model)?.remove(0)
+    let config_dir = if is_ensemble_folder(&args.model) {
+        ensemble_members(&args.model)
+            .map_err(anyhow::Error::msg)?
+            .remove(0)
     } else {
         args.model.clone()
     };

@@ -3,9 +3,11 @@
 
 mod bench;
 mod coverage;
+mod evaluate;
+mod input;
 mod memory;
-mod models;
 mod picture;
+mod plot;
 mod predict;
 mod reverse;
 mod scene;
@@ -43,9 +45,9 @@ enum Command {
     /// Forecast the focal (or every scored) agent of scenes; write submissions and pictures.
     Predict(predict::PredictArgs),
     /// Score a submission file against the ground truth in a folder of scenarios.
-    Evaluate(predict::EvaluateArgs),
+    Evaluate(evaluate::EvaluateArgs),
     /// Draw a submission file over its scenes, one SVG per scenario.
-    Plot(predict::PlotArgs),
+    Plot(plot::PlotArgs),
     /// Train ProphNet on an AV2 root with train/ and val/ splits.
     Train(train::TrainArgs),
     /// Measure latency, featurization or training throughput.
@@ -79,8 +81,8 @@ fn main() -> ExitCode {
         Command::Synth(args) => scene::synth(args),
         Command::Inspect(args) => scene::inspect(args),
         Command::Predict(args) => predict::predict(args),
-        Command::Evaluate(args) => predict::evaluate(args),
-        Command::Plot(args) => predict::plot(args),
+        Command::Evaluate(args) => evaluate::evaluate(args),
+        Command::Plot(args) => plot::plot(args),
         Command::Train(args) => train::train(args),
         Command::Bench(args) => bench::bench(args),
         Command::Coverage(args) => coverage::coverage(args),

@@ -6,6 +6,12 @@ pub enum MetricsError {
     Invalid { context: String, message: String },
     #[error("{path}: {message}")]
     File { path: String, message: String },
+    /// Scenarios without a prediction, or predictions without a scenario.
+    #[error("{message}")]
+    Incomplete { message: String },
+    /// No scenario could be scored (none has ground truth over the horizon).
+    #[error("{message}")]
+    NothingScored { message: String },
 }
 
 impl MetricsError {

@@ -71,6 +71,7 @@ pub mod accumulate;
 pub mod agent;
 pub mod error;
 pub mod joint;
+pub mod score;
 pub mod submission;
 
 #[cfg(feature = "arrow")]

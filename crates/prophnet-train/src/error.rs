@@ -12,6 +12,8 @@ pub enum TrainError {
     Tensor(#[from] candle_core::Error),
     #[error(transparent)]
     Metrics(#[from] prophnet_metrics::MetricsError),
+    #[error(transparent)]
+    Forecast(#[from] prophnet_forecast::ForecastError),
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,

@@ -1,6 +1,6 @@
 //! Training ProphNet: Adam with the paper's step schedule (or warm-up + cosine),
 //! gradient-norm clipping, random dropping of relation and road elements, data
-//! loading overlapped with compute, an optional weight average, per-epoch validation with prophnet-metrics,
+//! loading overlapped with compute, an optional weight average, per-epoch validation through prophnet-forecast,
 //! JSONL logs, atomic checkpoints and exact resume.
 
 pub mod average;
@@ -11,10 +11,8 @@ pub mod optimizer;
 pub mod parallel;
 pub mod run;
 pub mod step;
-pub mod validate;
 
 pub use config::{LrSchedule, TrainConfig};
 pub use error::TrainError;
 pub use run::{train, RunSummary, TrainData};
 pub use step::{train_step, train_step_synced, GradientSync, StepStats, StepTimes};
-pub use validate::{evaluate_dataset, evaluate_samples, predictions_for_samples};

@@ -35,7 +35,6 @@ use crate::loader::{spawn_epoch, EpochPlan, LoadedBatch};
 use crate::optimizer::Adam;
 use crate::parallel::{any_rank, broadcast_parameters, Collective};
 use crate::step::{train_step_synced, GradientSync};
-use crate::validate::evaluate_dataset;
 
 pub const STATE_FILE: &str = "trainer_state.json";
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
@@ -376,7 +375,8 @@ pub fn train_replica(
         let Some(val) = data.val.as_deref().filter(|_| leader) else {
             return Ok(None);
         };
-        let metrics = evaluate_dataset(model, val, train_config.batch_size, device)?;
+        let metrics = prophnet_forecast::Forecaster::from_model(model.clone(), device)
+            .evaluate_split(val, train_config.batch_size)?;
         let brier = metrics.by_k.get(&6).map(|m| m.brier_min_fde);
         let mut line = metrics_json(&metrics);
         line["epoch"] = serde_json::json!(state.epoch);

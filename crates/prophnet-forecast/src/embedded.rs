@@ -1,0 +1,62 @@
+//! The default models embedded at build time (`build.rs`): AV2 `fixtures/model`,
+//! AV1 `fixtures/model-av1` (an ensemble), each with its training coverage.
+
+use std::path::PathBuf;
+
+use candle_core::Device;
+use prophnet_data::Dataset;
+use prophnet_model::checkpoint::{config_from_json, model_from_bytes};
+
+use crate::error::{ForecastError, Result};
+use crate::forecaster::{parse_coverage, parse_ensemble, Forecaster};
+
+/// An embedded model: its members' config JSON and weights (one for a single
+/// model), its `ensemble.json` and `training_coverage.json`.
+struct EmbeddedModel {
+    members: &'static [(&'static str, &'static [u8])],
+    ensemble: Option<&'static str>,
+    coverage: Option<&'static str>,
+}
+
+// const DEFAULT_AV2 / DEFAULT_AV1: Option<EmbeddedModel>.
+include!(concat!(env!("OUT_DIR"), "/embedded_models.rs"));
+
+/// What the embedded default models were trained on (shown by `predict`).
+pub const DEFAULT_AV2_ORIGIN: &str = "the default AV2 model shipped in fixtures/model (small preset, trained on synthetic AV2-format scenes by `cargo xtask train`)";
+pub const DEFAULT_AV1_ORIGIN: &str = "the default AV1 model shipped in fixtures/model-av1 (av1-small preset, map-free, trained on 2,888 real Argoverse 1 sequences)";
+
+/// Whether this build embeds a default model for `dataset`.
+pub fn has_default_model(dataset: Dataset) -> bool {
+    match dataset {
+        Dataset::Av2 => DEFAULT_AV2.is_some(),
+        Dataset::Av1 => DEFAULT_AV1.is_some(),
+    }
+}
+
+/// The embedded default model of `dataset`.
+pub fn default_model(dataset: Dataset, device: &Device) -> Result<Forecaster> {
+    let (embedded, folder, origin) = match dataset {
+        Dataset::Av2 => (DEFAULT_AV2, "fixtures/model", DEFAULT_AV2_ORIGIN),
+        Dataset::Av1 => (DEFAULT_AV1, "fixtures/model-av1", DEFAULT_AV1_ORIGIN),
+    };
+    let Some(embedded) = embedded else {
+        return Err(ForecastError::Request(format!(
+            "this build has no default model for this dataset ({folder}/ was missing at build time); pass --checkpoint RUN_DIR"
+        )));
+    };
+    let mut members = Vec::with_capacity(embedded.members.len());
+    for (i, (config, weights)) in embedded.members.iter().enumerate() {
+        let origin = PathBuf::from(format!("<embedded {folder} member {i}>"));
+        let config = config_from_json(config, &origin)?;
+        members.push(model_from_bytes(&config, weights, device, &origin)?);
+    }
+    let ensemble = embedded
+        .ensemble
+        .map(|text| parse_ensemble(text, &PathBuf::from(format!("<embedded {folder}/ensemble.json>"))))
+        .transpose()?;
+    let coverage = embedded
+        .coverage
+        .map(|text| parse_coverage(text, &PathBuf::from("<embedded training coverage>")))
+        .transpose()?;
+    Forecaster::from_models(members, ensemble, coverage, origin, device)
+}
