@@ -31,7 +31,10 @@ fn main() {
         for file in [WEIGHTS_FILE, CONFIG_FILE, ENSEMBLE_FILE, COVERAGE_FILE] {
             println!("cargo::rerun-if-changed={}", dir.join(file).display());
         }
-        println!("cargo::rerun-if-changed={}", dir.join(MEMBERS_DIR).display());
+        println!(
+            "cargo::rerun-if-changed={}",
+            dir.join(MEMBERS_DIR).display()
+        );
         let (members, ensemble): (Vec<PathBuf>, Option<PathBuf>) = if !dir.exists() {
             (Vec::new(), None)
         } else {

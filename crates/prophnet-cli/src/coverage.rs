@@ -11,8 +11,8 @@ use prophnet_data::dataset::SplitDataset;
 use prophnet_data::TargetSelection;
 use prophnet_model::checkpoint::load_config;
 
-use prophnet_forecast::layout::{ensemble_members, is_ensemble_folder};
 use crate::scene::progress_bar;
+use prophnet_forecast::layout::{ensemble_members, is_ensemble_folder};
 
 #[derive(clap::Args)]
 pub struct CoverageArgs {

@@ -213,7 +213,10 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             );
         }
         if report.outside_count > report.outside.len() {
-            eprintln!("  … and {} more", report.outside_count - report.outside.len());
+            eprintln!(
+                "  … and {} more",
+                report.outside_count - report.outside.len()
+            );
         }
     }
     let metrics = &report.metrics;

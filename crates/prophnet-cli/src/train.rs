@@ -219,9 +219,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
         train_config.seed = v;
     }
     if let Some(dir) = &args.init_from {
-        train_config.init_from = Some(
-            prophnet_forecast::layout::single_model_folder(dir).map_err(anyhow::Error::msg)?,
-        );
+        train_config.init_from =
+            Some(prophnet_forecast::layout::single_model_folder(dir).map_err(anyhow::Error::msg)?);
     }
     train_config.max_seconds = args.max_seconds.or(train_config.max_seconds);
     train_config.max_steps = args.max_steps.or(train_config.max_steps);

@@ -21,7 +21,10 @@ use std::process::Command;
 
 use serde_json::{json, Value};
 
-const GOLDEN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../fixtures/golden/cli.json");
+const GOLDEN: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../fixtures/golden/cli.json"
+);
 const THREADS: &str = "2";
 
 /// FNV-1a, 64 bits, as hex.
@@ -295,7 +298,11 @@ fn the_default_path_computes_what_it_computed_when_blessed() {
         document["about"] = json!("Fingerprints of the default path (crates/prophnet-cli/tests/golden.rs), one blessing per CPU feature set; re-bless with PROPHNET_BLESS_GOLDEN=1 only for a deliberate numerical change, and say why in the commit");
         document["threads"] = json!(THREADS);
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-        std::fs::write(path, serde_json::to_string_pretty(&document).unwrap() + "\n").unwrap();
+        std::fs::write(
+            path,
+            serde_json::to_string_pretty(&document).unwrap() + "\n",
+        )
+        .unwrap();
         eprintln!("blessed {} for the CPU {features}", path.display());
         return;
     }

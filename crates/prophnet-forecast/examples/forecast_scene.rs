@@ -8,7 +8,9 @@
 use prophnet_forecast::Forecaster;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let scene = std::env::args().nth(1).ok_or("usage: forecast_scene SCENE")?;
+    let scene = std::env::args()
+        .nth(1)
+        .ok_or("usage: forecast_scene SCENE")?;
     let scene = std::path::Path::new(&scene);
     let dataset = prophnet_data::detect_dataset(scene)?;
     let forecaster = Forecaster::default_model(dataset, &candle_core::Device::Cpu)?;
@@ -16,10 +18,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("scenario {}", forecast.scenario_id);
     for track in &forecast.tracks {
         println!("track {} ({})", track.track_id, track.object_type.as_str());
-        let modes = track.map_frame.trajectories.iter().zip(&track.map_frame.probabilities);
+        let modes = track
+            .map_frame
+            .trajectories
+            .iter()
+            .zip(&track.map_frame.probabilities);
         for (mode, (trajectory, probability)) in modes.enumerate() {
             let [x, y] = trajectory.last().copied().unwrap_or_default();
-            println!("  mode {}: p = {probability:.3}, ends at ({x:.2}, {y:.2}) m", mode + 1);
+            println!(
+                "  mode {}: p = {probability:.3}, ends at ({x:.2}, {y:.2}) m",
+                mode + 1
+            );
         }
     }
     Ok(())

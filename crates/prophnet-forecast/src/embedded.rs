@@ -52,7 +52,12 @@ pub fn default_model(dataset: Dataset, device: &Device) -> Result<Forecaster> {
     }
     let ensemble = embedded
         .ensemble
-        .map(|text| parse_ensemble(text, &PathBuf::from(format!("<embedded {folder}/ensemble.json>"))))
+        .map(|text| {
+            parse_ensemble(
+                text,
+                &PathBuf::from(format!("<embedded {folder}/ensemble.json>")),
+            )
+        })
         .transpose()?;
     let coverage = embedded
         .coverage

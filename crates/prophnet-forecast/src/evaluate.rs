@@ -25,7 +25,11 @@ impl Forecaster {
 
     /// The same metrics over a whole split, streamed: scenes are read (from the
     /// cache) a few batches at a time, so memory does not grow with the split.
-    pub fn evaluate_split(&self, split: &SplitDataset, batch_size: usize) -> Result<DatasetMetrics> {
+    pub fn evaluate_split(
+        &self,
+        split: &SplitDataset,
+        batch_size: usize,
+    ) -> Result<DatasetMetrics> {
         let mut accumulator = MetricsAccumulator::new(&[1, 6]);
         let chunk = batch_size.max(1) * 4;
         split.for_each_chunk::<ForecastError>(chunk, &mut |_, loaded| {

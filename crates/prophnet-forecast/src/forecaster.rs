@@ -127,12 +127,8 @@ fn read_coverage(dir: &Path) -> Result<Option<TrainingCoverage>> {
 
 /// Loads one model folder; errors name it.
 fn load_member(dir: &Path, device: &Device) -> Result<ProphNet> {
-    load_model(dir, device).map_err(|error| {
-        invalid(
-            dir,
-            format!("cannot load the checkpoint: {error}"),
-        )
-    })
+    load_model(dir, device)
+        .map_err(|error| invalid(dir, format!("cannot load the checkpoint: {error}")))
 }
 
 impl Forecaster {
@@ -147,7 +143,9 @@ impl Forecaster {
     ) -> Result<Self> {
         let source = source.into();
         let Some(first) = members.first() else {
-            return Err(ForecastError::Request(format!("{source}: no model to forecast with")));
+            return Err(ForecastError::Request(format!(
+                "{source}: no model to forecast with"
+            )));
         };
         let features = first.config.features.clone();
         check_members_agree(&members, &source)?;
@@ -439,7 +437,8 @@ impl Forecaster {
                 for member in members {
                     views.push(predict_samples(member, samples, batch_size, &self.device)?);
                     if ensemble.test_time_mirror {
-                        let mut back = predict_samples(member, &mirrored, batch_size, &self.device)?;
+                        let mut back =
+                            predict_samples(member, &mirrored, batch_size, &self.device)?;
                         back.iter_mut().for_each(mirror_back);
                         views.push(back);
                     }

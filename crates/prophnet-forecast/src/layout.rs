@@ -61,7 +61,10 @@ pub fn ensemble_members(dir: &Path) -> Result<Vec<PathBuf>, String> {
         .collect();
     members.sort();
     if members.is_empty() {
-        return Err(format!("{}: an ensemble with no members", members_dir.display()));
+        return Err(format!(
+            "{}: an ensemble with no members",
+            members_dir.display()
+        ));
     }
     if let Some(broken) = members.iter().find(|member| !is_model_folder(member)) {
         return Err(format!(

@@ -7,8 +7,8 @@ use std::path::Path;
 
 use prophnet_data::dataset::featurize_files;
 use prophnet_data::{
-    featurize_scenario, AgentSample, ArgoverseMap, ObjectCategory, ObjectType,
-    Scenario, SceneFiles, TargetSelection,
+    featurize_scenario, AgentSample, ArgoverseMap, ObjectCategory, ObjectType, Scenario,
+    SceneFiles, TargetSelection,
 };
 use prophnet_metrics::{AgentMetrics, MetricsAccumulator, ScenarioPrediction, TrackPrediction};
 use prophnet_model::AgentPrediction;
@@ -59,15 +59,22 @@ impl ScenarioForecast {
     /// Adds the tracks with a complete future to `accumulator` (agent frame, which
     /// leaves every metric unchanged); returns each track's metrics per k (`None`
     /// without a future), in track order.
-    pub fn score(&self, accumulator: &mut MetricsAccumulator) -> Result<Vec<Option<Vec<AgentMetrics>>>> {
+    pub fn score(
+        &self,
+        accumulator: &mut MetricsAccumulator,
+    ) -> Result<Vec<Option<Vec<AgentMetrics>>>> {
         self.tracks
             .iter()
             .map(|track| {
                 let Some(truth) = &track.ground_truth else {
                     return Ok(None);
                 };
-                let trajectories: Vec<Vec<[f64; 2]>> =
-                    track.agent_frame.trajectories.iter().map(|t| to_f64(t)).collect();
+                let trajectories: Vec<Vec<[f64; 2]>> = track
+                    .agent_frame
+                    .trajectories
+                    .iter()
+                    .map(|t| to_f64(t))
+                    .collect();
                 let probabilities: Vec<f64> = track
                     .agent_frame
                     .probabilities

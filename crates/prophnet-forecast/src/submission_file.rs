@@ -44,7 +44,9 @@ impl SubmissionSink {
             SubmissionFormat::Parquet => {
                 Self::Parquet(Box::new(SubmissionWriter::create(path, horizon)?))
             }
-            SubmissionFormat::Json => Self::Json(path.to_path_buf(), Submission::default(), horizon),
+            SubmissionFormat::Json => {
+                Self::Json(path.to_path_buf(), Submission::default(), horizon)
+            }
         })
     }
 

@@ -37,11 +37,18 @@ fn the_example_forecasts_a_synthetic_scene_and_prints_six_modes() {
         "the example failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(stdout.contains(&format!("scenario {}", scene.scenario.scenario_id)), "{stdout}");
-    let modes = stdout.lines().filter(|l| l.trim_start().starts_with("mode ")).count();
+    assert!(
+        stdout.contains(&format!("scenario {}", scene.scenario.scenario_id)),
+        "{stdout}"
+    );
+    let modes = stdout
+        .lines()
+        .filter(|l| l.trim_start().starts_with("mode "))
+        .count();
     assert_eq!(modes, 6, "{stdout}");
     // The same forecast through the library: six modes summing to one.
-    let forecaster = Forecaster::default_model(prophnet_data::Dataset::Av2, &candle_core::Device::Cpu).unwrap();
+    let forecaster =
+        Forecaster::default_model(prophnet_data::Dataset::Av2, &candle_core::Device::Cpu).unwrap();
     let forecast = forecaster.forecast_scene(&folder).unwrap();
     let focal = &forecast.tracks[0];
     assert_eq!(focal.track_id, scene.scenario.focal_track_id);

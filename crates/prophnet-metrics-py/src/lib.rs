@@ -165,12 +165,8 @@ fn read_submission(path: PathBuf, horizon: usize) -> PyResult<PySubmission> {
         .collect())
 }
 
-/// Validates and writes an AV2 submission parquet from {scenario_id: {track_id:
-/// (trajectories (K, H, 2), probabilities (K,))}} (map frame); nothing is written
-/// when it is invalid.
-#[pyfunction]
-#[pyo3(signature = (submission, path, horizon = 60))]
-fn write_submission(submission: &Bound<'_, PyDict>, path: PathBuf, horizon: usize) -> PyResult<()> {
+/// The submission dict of `write_submission` as the library's type.
+fn submission_from_dict(submission: &Bound<'_, PyDict>) -> PyResult<metrics::Submission> {
     let mut out = metrics::Submission::default();
     for (scenario_id, tracks) in submission.iter() {
         let scenario_id: String = scenario_id.extract()?;
@@ -189,6 +185,89 @@ fn write_submission(submission: &Bound<'_, PyDict>, path: PathBuf, horizon: usiz
             );
         }
     }
+    Ok(out)
+}
+
+/// Scores a whole submission against the ground truth with the library's scoring
+/// loop (`prophnet_metrics::score`, what `prophnet-cli evaluate` runs).
+/// `submission`: {scenario_id: {track_id: (trajectories (K, H, 2), probabilities (K,))}}
+/// as `read_submission` returns it; `ground_truth`: {scenario_id: {"focal_track_id":
+/// str, "tracks": {track_id: (H, 2) future, or None where the scene lacks it}}} with the
+/// focal and scored tracks. → the single-agent means keyed like `evaluate --json`
+/// (`minFDE_6`, …, `count`), or with `multi_agent` the joint ones (`avgMinFDE_6`, …),
+/// plus `scenes_without_ground_truth`.
+#[pyfunction]
+#[pyo3(signature = (submission, ground_truth, multi_agent = false, allow_missing = false))]
+fn score_submission(
+    submission: &Bound<'_, PyDict>,
+    ground_truth: &Bound<'_, PyDict>,
+    multi_agent: bool,
+    allow_missing: bool,
+) -> PyResult<BTreeMap<String, f64>> {
+    use metrics::score::{ScenarioTruth, ScoreOptions, SubmissionScorer};
+    let submission = submission_from_dict(submission)?;
+    let options = ScoreOptions {
+        multi_agent,
+        allow_missing,
+    };
+    let mut scorer = SubmissionScorer::new(&submission, options);
+    for (scenario_id, scenario) in ground_truth.iter() {
+        let scenario_id: String = scenario_id.extract()?;
+        let scenario = scenario.cast::<PyDict>()?;
+        let focal_track_id: String = scenario
+            .get_item("focal_track_id")?
+            .ok_or_else(|| PyValueError::new_err(format!("scenario {scenario_id}: no focal_track_id")))?
+            .extract()?;
+        let tracks_value = scenario
+            .get_item("tracks")?
+            .ok_or_else(|| PyValueError::new_err(format!("scenario {scenario_id}: no tracks")))?;
+        let mut tracks = Vec::new();
+        for (track_id, future) in tracks_value.cast::<PyDict>()?.iter() {
+            let track_id: String = track_id.extract()?;
+            let future = if future.is_none() {
+                None
+            } else {
+                Some(points(future.extract()?)?)
+            };
+            tracks.push((track_id, future));
+        }
+        scorer
+            .add(&ScenarioTruth {
+                scenario_id,
+                focal_track_id,
+                tracks,
+            })
+            .map_err(to_py_err)?;
+    }
+    let score = scorer.finish().map_err(to_py_err)?;
+    let mut flat = BTreeMap::new();
+    if let Some(single) = &score.single {
+        flat = single.to_flat();
+        flat.insert("count".into(), single.count as f64);
+    }
+    if let Some(joint) = &score.joint {
+        for (k, m) in [(1, joint.at_1), (6, joint.at_6)] {
+            flat.insert(format!("avgMinADE_{k}"), m.avg_min_ade);
+            flat.insert(format!("avgMinFDE_{k}"), m.avg_min_fde);
+            flat.insert(format!("actorMR_{k}"), m.actor_miss_rate);
+            flat.insert(format!("avgBrierMinFDE_{k}"), m.avg_brier_min_fde);
+        }
+        flat.insert("count".into(), joint.count as f64);
+    }
+    flat.insert(
+        "scenes_without_ground_truth".into(),
+        score.without_truth.len() as f64,
+    );
+    Ok(flat)
+}
+
+/// Validates and writes an AV2 submission parquet from {scenario_id: {track_id:
+/// (trajectories (K, H, 2), probabilities (K,))}} (map frame); nothing is written
+/// when it is invalid.
+#[pyfunction]
+#[pyo3(signature = (submission, path, horizon = 60))]
+fn write_submission(submission: &Bound<'_, PyDict>, path: PathBuf, horizon: usize) -> PyResult<()> {
+    let out = submission_from_dict(submission)?;
     metrics::columnar::write_parquet(&out, &path, horizon).map_err(to_py_err)
 }
 
@@ -198,6 +277,7 @@ fn prophnet_metrics(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add_function(wrap_pyfunction!(joint_metrics, module)?)?;
     module.add_function(wrap_pyfunction!(read_submission, module)?)?;
     module.add_function(wrap_pyfunction!(write_submission, module)?)?;
+    module.add_function(wrap_pyfunction!(score_submission, module)?)?;
     module.add_class::<MetricsAccumulator>()?;
     module.add("MISS_THRESHOLD_M", metrics::MISS_THRESHOLD_M)?;
     Ok(())

@@ -127,3 +127,33 @@ def test_bad_inputs_are_value_errors():
         pm.agent_metrics([[[0.0, 0.0]]], [1.5], [[0.0, 0.0]])
     with pytest.raises(ValueError):
         pm.agent_metrics([[[0.0, 0.0, 1.0]]], [1.0], [[0.0, 0.0]])
+
+
+def test_score_submission_is_the_library_loop_single_and_multi_agent():
+    rng = np.random.default_rng(3)
+    submission, truth, accumulator = {}, {}, pm.MetricsAccumulator()
+    for s in range(5):
+        trajectories, probabilities, future = random_case(rng)
+        other_trajectories, _, other_future = random_case(rng)
+        sid = f"scene-{s}"
+        submission[sid] = {
+            "focal": (trajectories, probabilities),
+            "other": (other_trajectories, probabilities),
+        }
+        truth[sid] = {"focal_track_id": "focal", "tracks": {"focal": future, "other": other_future}}
+        accumulator.update(trajectories, probabilities, future)
+    # A test-split scene: no future, not scored.
+    submission["test"] = {"focal": (trajectories, probabilities)}
+    truth["test"] = {"focal_track_id": "focal", "tracks": {"focal": None}}
+    single = pm.score_submission(submission, truth)
+    expected = accumulator.compute()
+    for key, value in expected.items():
+        assert single[key] == pytest.approx(value, abs=1e-12), key
+    assert single["scenes_without_ground_truth"] == 1
+    multi = pm.score_submission(submission, truth, multi_agent=True)
+    assert multi["count"] == 5 and multi["avgMinFDE_6"] > 0
+    # A scenario without a prediction is an error unless allowed.
+    truth["unpredicted"] = {"focal_track_id": "focal", "tracks": {"focal": future}}
+    with pytest.raises(ValueError, match="no prediction"):
+        pm.score_submission(submission, truth)
+    assert pm.score_submission(submission, truth, allow_missing=True)["count"] == 5

@@ -304,7 +304,10 @@ mod tests {
         let mut scorer = SubmissionScorer::new(&submission, ScoreOptions::default());
         scorer.add(&truth("a", &[("f", Some(0.0))])).unwrap();
         let error = scorer.finish().unwrap_err().to_string();
-        assert!(error.contains("1 predicted scenario(s) are not in the data (e.g. b)"), "{error}");
+        assert!(
+            error.contains("1 predicted scenario(s) are not in the data (e.g. b)"),
+            "{error}"
+        );
         let multi = ScoreOptions {
             multi_agent: true,
             allow_missing: false,
@@ -314,6 +317,9 @@ mod tests {
             .add(&truth("b", &[("f", Some(0.0)), ("x", Some(0.0))]))
             .unwrap_err()
             .to_string();
-        assert!(error.contains("scenario b: track x has no prediction"), "{error}");
+        assert!(
+            error.contains("scenario b: track x has no prediction"),
+            "{error}"
+        );
     }
 }

@@ -5,7 +5,7 @@
 
 use std::time::Instant;
 
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use prophnet_model::attention::AttentionLayer;
 use prophnet_model::cpu::with_reference_path;
@@ -41,29 +41,31 @@ fn main() -> candle_core::Result<()> {
     let norm = layer_norm(d, 1e-5, vb.pp("norm"))?;
     let runs = 5;
     println!("G_rela shapes: ({n}, {s}, {d})");
-    time("gMLP block forward (eval)", runs, || {
+    time("gMLP block forward (eval, fused gating)", runs, || {
         block.forward(&x, &mask, false)
     });
-    time("gMLP block forward_at t0 (eval)", runs, || {
-        block.forward_at(&x, &mask, s - 1, false)
+    time(
+        "gMLP block forward_at t0 (eval, fused gating)",
+        runs,
+        || block.forward_at(&x, &mask, s - 1, false),
+    );
+    time("gMLP block forward (eval, reference path)", runs, || {
+        with_reference_path(|| block.forward(&x, &mask, false))
     });
-    time("gMLP block forward_fused (fused gating)", runs, || {
-        block.forward_fused(&x, &mask)
-    });
-    time("gMLP block forward_at_fused t0", runs, || {
-        block.forward_at_fused(&x, &mask, s - 1)
-    });
+    time(
+        "gMLP block forward_at t0 (eval, reference path)",
+        runs,
+        || with_reference_path(|| block.forward_at(&x, &mask, s - 1, false)),
+    );
     time("channel projection D → 2·D_ffn", runs, || {
-        proj.forward(&x)
+        proj.forward_t(&x, false)
     });
     time("GELU on (N, S, 2·D_ffn), candle", runs, || z.gelu());
     time("GELU on (N, S, 2·D_ffn), parallel", runs, || {
-        prophnet_model::cpu::activation::gelu(&z)
+        prophnet_model::cpu::gelu::parallel_gelu(&z)
     });
     time("LayerNorm fused (eval)", runs, || norm.forward_t(&x, false));
-    time("LayerNorm composed (train)", runs, || {
-        norm.forward_t(&x, true)
-    });
+    time("LayerNorm fused (train)", runs, || norm.forward_t(&x, true));
     time("transpose(1, 2).contiguous()", runs, || {
         x.transpose(1, 2)?.contiguous()
     });

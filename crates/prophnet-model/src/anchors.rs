@@ -1,10 +1,9 @@
 //! Anchor learning: self-attention over AcSR; the target token R_1 → an MLP → K
 //! anchor embeddings E_anch, and a linear head predicting one endpoint per anchor.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::cpu::activation::FastGelu;
 use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 
@@ -89,15 +88,18 @@ impl AnchorLearner {
         }
         let first = last.forward_first(&x, Some(scene_mask), train)?;
         let target_token = self.norm.forward_t(&first.squeeze(1)?, train)?;
-        let hidden = self.anchor_hidden.forward(&target_token)?.fast_gelu()?;
-        let embeddings = self.anchor_out.forward(&hidden)?.reshape((a, self.k, d))?;
-        let endpoints = (self.endpoint_head.forward(&embeddings)? * self.output_scale)?;
+        let hidden = crate::cpu::gelu(&self.anchor_hidden.forward_t(&target_token, train)?)?;
+        let embeddings = self
+            .anchor_out
+            .forward_t(&hidden, train)?
+            .reshape((a, self.k, d))?;
+        let endpoints = (self.endpoint_head.forward_t(&embeddings, train)? * self.output_scale)?;
         let embeddings = match &self.point_embed {
             None => embeddings,
-            Some((fc1, fc2)) => fc2.forward(
-                &fc1.forward(&(&endpoints / self.output_scale)?)?
-                    .fast_gelu()?,
-            )?,
+            Some((fc1, fc2)) => {
+                let hidden = fc1.forward_t(&(&endpoints / self.output_scale)?, train)?;
+                fc2.forward_t(&crate::cpu::gelu(&hidden)?, train)?
+            }
         };
         Ok(AnchorOutput {
             embeddings,

@@ -1,16 +1,11 @@
 //! Multi-head attention with a key-padding mask, and the pre-norm transformer
 //! layers built on it (self-attention over AcSR, cross-attention for proposals).
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::cpu::activation::FastGelu;
-use crate::cpu::attention::{attention_core, attention_core_train};
 use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, softmax_last, LayerNorm};
-
-/// A fused attention core: (q, k, v, key mask, heads) → context.
-type AttentionCore = fn(&Tensor, &Tensor, &Tensor, Option<&Tensor>, usize) -> Result<Tensor>;
 
 /// Multi-head scaled dot-product attention.
 #[derive(Debug, Clone)]
@@ -72,36 +67,37 @@ impl MultiHeadAttention {
         key_mask: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
-        let (n, s_q, d) = queries.dims3()?;
+        let (_n, _s_q, _d) = queries.dims3()?;
         let (_n, _s_k, _d) = keys.dims3()?;
-        // The fused core: without gradients in evaluation, with its fused backward
-        // (crate::cpu::attention::attention_core_train) in training.
-        let fused_core = if train {
-            crate::cpu::training::applies(queries).then_some(attention_core_train as AttentionCore)
-        } else {
-            crate::cpu::runs(crate::cpu::Kernel::Attention, queries)
-                .then_some(attention_core as AttentionCore)
-        };
-        if let Some(core) = fused_core {
-            let context = core(
-                &self.query.forward(queries)?,
-                &self.key.forward(keys)?,
-                &self.value.forward(keys)?,
-                key_mask,
-                self.heads,
-            )?;
-            return self.output.forward(&context);
-        }
-        let q = (self.split_heads(&self.query.forward(queries)?)? / (self.head_dim as f64).sqrt())?;
-        let k = self.split_heads(&self.key.forward(keys)?)?;
-        let v = self.split_heads(&self.value.forward(keys)?)?;
+        let q = self.query.forward_t(queries, train)?;
+        let k = self.key.forward_t(keys, train)?;
+        let v = self.value.forward_t(keys, train)?;
+        let context = crate::cpu::attention(&q, &k, &v, key_mask, self.heads, train, || {
+            self.reference_context(&q, &k, &v, key_mask, train)
+        })?;
+        self.output.forward_t(&context, train)
+    }
+
+    /// Scaled dot-product attention of projected queries, keys and values, heads
+    /// split and merged (the composed reference of [`crate::cpu::attention`]).
+    fn reference_context(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        key_mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let (n, s_q, d) = q.dims3()?;
+        let q = (self.split_heads(q)? / (self.head_dim as f64).sqrt())?;
+        let k = self.split_heads(k)?;
+        let v = self.split_heads(v)?;
         let mut scores = q.matmul(&k.t()?)?;
         if let Some(mask) = key_mask {
             scores = mask_scores(&scores, mask)?;
         }
         let weights = softmax_last(&scores, train)?;
-        let context = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, s_q, d))?;
-        self.output.forward(&context)
+        weights.matmul(&v)?.transpose(1, 2)?.reshape((n, s_q, d))
     }
 }
 
@@ -121,15 +117,15 @@ impl FeedForward {
     }
 }
 
-impl Module for FeedForward {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.fast_gelu()?)
+impl FeedForward {
+    /// `x`: (…, D) → (…, D).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let hidden = crate::cpu::gelu(&self.fc1.forward_t(x, train)?)?;
+        self.fc2.forward_t(&hidden, train)
     }
 }
 
-/// Inverted dropout on the residual branches: the identity in evaluation and at
-/// p = 0 (candle's `Dropout` draws and applies a mask even then); in training on the
-/// CPU one fused node ([`crate::cpu::training::dropout`]), elsewhere candle's op.
+/// Inverted dropout on the residual branches ([`crate::cpu::dropout`]).
 #[derive(Debug, Clone)]
 pub struct Dropout {
     probability: f32,
@@ -141,13 +137,7 @@ impl Dropout {
     }
 
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        if !train || self.probability == 0.0 {
-            Ok(x.clone())
-        } else if crate::cpu::training::applies(x) {
-            crate::cpu::training::dropout(x, self.probability)
-        } else {
-            candle_nn::ops::dropout(x, self.probability)
-        }
+        crate::cpu::dropout(x, self.probability, train)
     }
 }
 
@@ -206,7 +196,9 @@ impl AttentionLayer {
             (None, _) => self.attention.forward(&q, &q, key_mask, train)?,
         };
         let x = (x + self.dropout.forward(&attended, train)?)?;
-        let h = self.ffn.forward(&self.ffn_norm.forward_t(&x, train)?)?;
+        let h = self
+            .ffn
+            .forward_t(&self.ffn_norm.forward_t(&x, train)?, train)?;
         x + self.dropout.forward(&h, train)?
     }
 }
@@ -225,7 +217,9 @@ impl AttentionLayer {
         let query = normed.narrow(1, 0, 1)?;
         let attended = self.attention.forward(&query, &normed, key_mask, train)?;
         let first = (x.narrow(1, 0, 1)? + self.dropout.forward(&attended, train)?)?;
-        let h = self.ffn.forward(&self.ffn_norm.forward_t(&first, train)?)?;
+        let h = self
+            .ffn
+            .forward_t(&self.ffn_norm.forward_t(&first, train)?, train)?;
         first + self.dropout.forward(&h, train)?
     }
 }

@@ -1,9 +1,8 @@
-//! A linear layer that multiplies all leading dimensions as one matrix product.
-//! candle's `Linear` on a rank-3/4 input broadcasts the weight and runs one small
-//! GEMM per batch row; flattening to (rows, in) gives one large GEMM instead, which
-//! is several times faster for the encoders' (A·B·T, D) activations.
+//! A linear layer over the last dimension (keys `weight`, `bias`, as candle-nn's);
+//! its forward is [`crate::cpu::linear`] (all leading dimensions as one matrix
+//! product; one fused node in training).
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 #[derive(Debug, Clone)]
@@ -45,41 +44,8 @@ impl Dense {
         }
     }
 
-    /// The layer restricted to outputs `start..start + len` (shares the weights).
-    pub fn outputs(&self, start: usize, len: usize) -> Result<Self> {
-        Ok(Self {
-            inner: Linear::new(
-                self.inner.weight().narrow(0, start, len)?,
-                self.inner
-                    .bias()
-                    .map(|b| b.narrow(0, start, len))
-                    .transpose()?,
-            ),
-        })
-    }
-}
-
-impl Module for Dense {
-    /// `x`: (…, in) → (…, out).
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(bias) = self.inner.bias() {
-            if crate::cpu::in_training_scope() && crate::cpu::training::applies(x) {
-                // One op with a fused backward (crate::cpu::training::linear).
-                return crate::cpu::training::linear(x, self.inner.weight(), bias);
-            }
-        }
-        if x.rank() < 2 {
-            return self.inner.forward(x);
-        }
-        let dims = x.dims().to_vec();
-        let in_dim = dims[dims.len() - 1];
-        let rows: usize = dims[..dims.len() - 1].iter().product();
-        let out = self
-            .inner
-            .forward(&x.contiguous()?.reshape((rows, in_dim))?)?;
-        let mut shape = dims;
-        let last = shape.len() - 1;
-        shape[last] = out.dim(1)?;
-        out.reshape(shape)
+    /// `x`: (…, in) → (…, out) ([`crate::cpu::linear`]).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        crate::cpu::linear(x, self.weights(), train)
     }
 }

@@ -5,8 +5,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{conv1d, Conv1d, Conv1dConfig, VarBuilder};
 
 use crate::config::{EncoderKind, ModelConfig};
-use crate::cpu::activation::FastGelu;
-use crate::cpu::encoder::{EncoderOutput, FusedEncoder};
+use crate::cpu::{EncoderOutput, FoldedEncoderWeights};
 use crate::dense::{dense, Dense};
 use crate::gmlp::GmlpBlock;
 use crate::norm::{layer_norm, LayerNorm};
@@ -31,7 +30,8 @@ impl AblationBlock {
         let (n, s, _d) = x.dims3()?;
         match self {
             AblationBlock::Mlp { norm, fc1, fc2 } => {
-                x + fc2.forward(&fc1.forward(&norm.forward_t(x, train)?)?.fast_gelu()?)?
+                let hidden = crate::cpu::gelu(&fc1.forward_t(&norm.forward_t(x, train)?, train)?)?;
+                x + fc2.forward_t(&hidden, train)?
             }
             AblationBlock::Cnn { norm, conv, fc } => {
                 // Padded steps are zeroed before the convolution so they don't leak.
@@ -41,7 +41,7 @@ impl AblationBlock {
                 let h = conv
                     .forward(&h.transpose(1, 2)?.contiguous()?)?
                     .transpose(1, 2)?;
-                x + fc.forward(&h.fast_gelu()?)?
+                x + fc.forward_t(&crate::cpu::gelu(&h)?, train)?
             }
         }
     }
@@ -62,7 +62,7 @@ pub struct SequenceEncoder {
 }
 
 /// Max over positions of `h` (N, S, D) where `mask` (N, S) ≥ 0.5; 0 for a sequence
-/// without a valid position.
+/// without a valid position (the composed reference of [`crate::cpu::masked_max_pool`]).
 pub fn masked_max_pool(h: &Tensor, mask: &Tensor) -> Result<Tensor> {
     let (n, s, d) = h.dims3()?;
     let valid = mask.ge(0.5)?;
@@ -125,79 +125,54 @@ impl SequenceEncoder {
         })
     }
 
-    /// The gMLP blocks when the fused evaluation path applies: evaluation, CPU, f32,
-    /// a gMLP encoder, fused encoder kernels enabled.
-    fn fused_blocks(&self, x: &Tensor, train: bool) -> Option<&[GmlpBlock]> {
+    /// The parameters of a one-block gMLP encoder as the folded kernel takes them
+    /// (`None` for any other encoder).
+    fn folded_weights(&self) -> Option<FoldedEncoderWeights<'_>> {
         match &self.blocks {
-            Blocks::Gmlp(blocks)
-                if !train
-                    && !blocks.is_empty()
-                    && crate::cpu::runs(crate::cpu::Kernel::Encoders, x) =>
-            {
-                Some(blocks)
-            }
+            Blocks::Gmlp(blocks) if blocks.len() == 1 => Some(FoldedEncoderWeights {
+                input: self.input.weights(),
+                block: blocks[0].weights(),
+                norm: self.norm.weights(),
+            }),
             _ => None,
         }
     }
 
-    /// The fused evaluation path (see [`crate::cpu::encoder`]): a one-block encoder as one
-    /// [`FusedEncoder`] (input projection folded in), otherwise block by block with
-    /// fused gating units.
-    fn forward_fused(
+    /// The encoding at `output` ([`crate::cpu::folded_encoder`], with the layers
+    /// below as its reference).
+    fn encode(
         &self,
-        blocks: &[GmlpBlock],
         x: &Tensor,
         mask: &Tensor,
         output: EncoderOutput,
+        train: bool,
     ) -> Result<Tensor> {
-        if let [block] = blocks {
-            if crate::cpu::runs(crate::cpu::Kernel::FoldedEncoder, x) {
-                return FusedEncoder::new(
-                    self.input.weights(),
-                    block.weights(),
-                    self.norm.weights(),
-                )?
-                .forward(x, mask, output);
+        let (_n, _s, _f) = x.dims3()?;
+        crate::cpu::folded_encoder(self.folded_weights(), x, mask, output, train, || {
+            self.encode_layers(x, mask, output, train)
+        })
+    }
+
+    /// Input projection, blocks, final norm; at one position the last gMLP block
+    /// computes its output (channel projection, mixing, norm) for that position only.
+    fn encode_layers(
+        &self,
+        x: &Tensor,
+        mask: &Tensor,
+        output: EncoderOutput,
+        train: bool,
+    ) -> Result<Tensor> {
+        let mut h = self.input.forward_t(x, train)?;
+        if let (Blocks::Gmlp(blocks), EncoderOutput::At(at)) = (&self.blocks, output) {
+            if let Some((last, rest)) = blocks.split_last() {
+                for block in rest {
+                    h = block.forward(&h, mask, train)?;
+                }
+                return self
+                    .norm
+                    .forward_t(&last.forward_at(&h, mask, at, train)?, train);
             }
         }
-        let mut h = self.input.forward(x)?;
-        let (last, rest) = blocks.split_last().expect("non-empty");
-        for block in rest {
-            h = block.forward_fused(&h, mask)?;
-        }
-        match output {
-            EncoderOutput::At(at) => self
-                .norm
-                .forward_t(&last.forward_at_fused(&h, mask, at)?, false),
-            EncoderOutput::All => self.norm.forward_t(&last.forward_fused(&h, mask)?, false),
-            EncoderOutput::MaxPool => masked_max_pool(
-                &self.norm.forward_t(&last.forward_fused(&h, mask)?, false)?,
-                mask,
-            ),
-        }
-    }
-
-    /// The max over the valid positions (mask ≥ 0.5) of [`SequenceEncoder::forward`]:
-    /// `x`: (N, S, F_in), `mask`: (N, S) → (N, D) (the compact polyline encoding); 0
-    /// for a sequence with no valid position.
-    pub fn forward_max_pool(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
-        if let Some(blocks) = self.fused_blocks(x, train) {
-            return self.forward_fused(blocks, x, mask, EncoderOutput::MaxPool);
-        }
-        let h = self.forward(x, mask, train)?;
-        if crate::cpu::training::applies(&h) {
-            return crate::cpu::training::masked_max_pool(&h, mask);
-        }
-        masked_max_pool(&h, mask)
-    }
-
-    /// `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D).
-    pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
-        let (_n, _s, _f) = x.dims3()?;
-        if let Some(blocks) = self.fused_blocks(x, train) {
-            return self.forward_fused(blocks, x, mask, EncoderOutput::All);
-        }
-        let mut h = self.input.forward(x)?;
         match &self.blocks {
             Blocks::Gmlp(blocks) => {
                 for block in blocks {
@@ -210,30 +185,32 @@ impl SequenceEncoder {
                 }
             }
         }
-        self.norm.forward_t(&h, train)
+        let h = self.norm.forward_t(&h, train)?;
+        match output {
+            EncoderOutput::All => Ok(h),
+            EncoderOutput::At(at) => h.narrow(1, at, 1)?.squeeze(1),
+            EncoderOutput::MaxPool => {
+                crate::cpu::masked_max_pool(&h, mask, || masked_max_pool(&h, mask))
+            }
+        }
+    }
+
+    /// The max over the valid positions (mask ≥ 0.5) of [`SequenceEncoder::forward`]:
+    /// `x`: (N, S, F_in), `mask`: (N, S) → (N, D) (the compact polyline encoding); 0
+    /// for a sequence with no valid position.
+    pub fn forward_max_pool(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
+        self.encode(x, mask, EncoderOutput::MaxPool, train)
+    }
+
+    /// `x`: (N, S, F_in), `mask`: (N, S) → (N, S, D).
+    pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
+        self.encode(x, mask, EncoderOutput::All, train)
     }
 
     /// The encoding at position `at` only (the compact encoding at t0): `x`:
-    /// (N, S, F_in) → (N, D). Equal to `forward(..)` at `at`, but the last gMLP
-    /// block computes its output (channel projection, mixing, norm) for that one
-    /// position only.
+    /// (N, S, F_in) → (N, D). Equal to `forward(..)` at `at`, with less work.
     pub fn forward_at(&self, x: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
-        let (_n, _s, _f) = x.dims3()?;
-        if let Some(blocks) = self.fused_blocks(x, train) {
-            return self.forward_fused(blocks, x, mask, EncoderOutput::At(at));
-        }
-        match &self.blocks {
-            Blocks::Gmlp(blocks) if !blocks.is_empty() => {
-                let mut h = self.input.forward(x)?;
-                let (last, rest) = blocks.split_last().expect("non-empty");
-                for block in rest {
-                    h = block.forward(&h, mask, train)?;
-                }
-                self.norm
-                    .forward_t(&last.forward_at(&h, mask, at, train)?, train)
-            }
-            _ => self.forward(x, mask, train)?.narrow(1, at, 1)?.squeeze(1),
-        }
+        self.encode(x, mask, EncoderOutput::At(at), train)
     }
 }
 

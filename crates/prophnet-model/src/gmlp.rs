@@ -1,10 +1,9 @@
 //! gMLP (Liu et al. 2021, "Pay Attention to MLPs") with a masked spatial gating
 //! unit: the uniform encoder of ProphNet's three input sources.
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::cpu::activation::FastGelu;
 use crate::dense::{dense, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 
@@ -60,14 +59,12 @@ impl SpatialGatingUnit {
         }
     }
 
-    /// `z`: (N, S, 2·D_ffn), `mask`: (N, S) with 1 for valid steps → (N, S, D_ffn).
-    pub fn forward(&self, z: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
+    /// The composed unit (the reference the fast kernels are tested against):
+    /// `z`: (N, S, 2·D_ffn) after GELU, `mask`: (N, S) with 1 for valid steps → (N, S, D_ffn).
+    pub fn reference(&self, z: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (n, s, width) = z.dims3()?;
         if width != 2 * self.ffn {
             candle_core::bail!("spatial gating expects width {}, got {width}", 2 * self.ffn);
-        }
-        if crate::cpu::training::applies(z) {
-            return self.fused_training(z, mask, None);
         }
         let u = z.narrow(D::Minus1, 0, self.ffn)?;
         let v = self
@@ -84,31 +81,18 @@ impl SpatialGatingUnit {
             .broadcast_add(&self.spatial_bias.reshape((1, s, 1))?)?;
         u.mul(&mixed)
     }
-}
 
-impl SpatialGatingUnit {
-    /// The parameters as the CPU kernels take them.
-    pub fn weights(&self) -> crate::cpu::GatingWeights<'_> {
-        crate::cpu::GatingWeights {
-            norm: self.norm.weights(),
-            spatial_weight: &self.spatial_weight,
-            spatial_bias: &self.spatial_bias,
-        }
-    }
-
-    /// The unit as one op with a fused backward ([`crate::cpu::training::spatial_gate`]).
-    fn fused_training(&self, z: &Tensor, mask: &Tensor, at: Option<usize>) -> Result<Tensor> {
-        crate::cpu::training::spatial_gate(z, mask, self.weights(), at)
-    }
-
-    /// Like [`SpatialGatingUnit::forward`] but only for sequence position `at`:
+    /// Like [`SpatialGatingUnit::reference`] but only for sequence position `at`:
     /// `z`: (N, S, 2·D_ffn) → (N, D_ffn). One row of the spatial weight instead of
     /// the whole S × S mixing.
-    pub fn forward_at(&self, z: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
+    pub fn reference_at(
+        &self,
+        z: &Tensor,
+        mask: &Tensor,
+        at: usize,
+        train: bool,
+    ) -> Result<Tensor> {
         let (n, s, _width) = z.dims3()?;
-        if crate::cpu::training::applies(z) {
-            return self.fused_training(z, mask, Some(at));
-        }
         let u = z
             .narrow(1, at, 1)?
             .narrow(D::Minus1, 0, self.ffn)?
@@ -121,6 +105,15 @@ impl SpatialGatingUnit {
         let mixed = weights.matmul(&v.contiguous()?)?.squeeze(1)?; // (N, D_ffn)
         let mixed = mixed.broadcast_add(&self.spatial_bias.narrow(0, at, 1)?)?;
         u.mul(&mixed)
+    }
+
+    /// The parameters as the CPU kernels take them.
+    pub fn weights(&self) -> crate::cpu::GatingWeights<'_> {
+        crate::cpu::GatingWeights {
+            norm: self.norm.weights(),
+            spatial_weight: &self.spatial_weight,
+            spatial_bias: &self.spatial_bias,
+        }
     }
 }
 
@@ -148,44 +141,32 @@ impl GmlpBlock {
         let (_n, _s, _d) = x.dims3()?;
         let z = self
             .channel_in
-            .forward(&self.norm.forward_t(x, train)?)?
-            .fast_gelu()?;
-        let gated = self.gating.forward(&z, mask, train)?;
-        x + self.channel_out.forward(&gated)?
+            .forward_t(&self.norm.forward_t(x, train)?, train)?;
+        let gated = crate::cpu::gelu_gate(&z, mask, self.gating.weights(), train, |z| {
+            self.gating.reference(z, mask, train)
+        })?;
+        x + self.channel_out.forward_t(&gated, train)?
     }
 
     /// The block's output at position `at` only: `x`: (N, S, D) → (N, D).
     pub fn forward_at(&self, x: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
-        if crate::cpu::training::applies(x) {
-            // The u half of the channel projection only at `at` (the v half mixes
-            // every step), then the gating unit as one op with u apart.
-            let (n, _s, d) = x.dims3()?;
-            let ffn = self.gating.ffn;
-            let normed = self.norm.forward_t(x, train)?;
-            let v = self
-                .channel_in
-                .outputs(ffn, ffn)?
-                .forward(&normed)?
-                .fast_gelu()?;
-            let u = self
-                .channel_in
-                .outputs(0, ffn)?
-                .forward(&normed.narrow(1, at, 1)?.reshape((n, d))?)?
-                .fast_gelu()?;
-            let gated =
-                crate::cpu::training::spatial_gate_at(&u, &v, mask, self.gating.weights(), at)?;
-            return x.narrow(1, at, 1)?.reshape((n, d))? + self.channel_out.forward(&gated)?;
-        }
-        let z = self
-            .channel_in
-            .forward(&self.norm.forward_t(x, train)?)?
-            .fast_gelu()?;
-        let gated = self.gating.forward_at(&z, mask, at, train)?;
-        x.narrow(1, at, 1)?.squeeze(1)? + self.channel_out.forward(&gated)?
+        let (n, _s, d) = x.dims3()?;
+        let normed = self.norm.forward_t(x, train)?;
+        let gated = crate::cpu::gelu_gate_at(
+            &normed,
+            mask,
+            self.channel_in.weights(),
+            self.gating.weights(),
+            at,
+            train,
+            || {
+                let z = crate::cpu::gelu(&self.channel_in.forward_t(&normed, train)?)?;
+                self.gating.reference_at(&z, mask, at, train)
+            },
+        )?;
+        x.narrow(1, at, 1)?.reshape((n, d))? + self.channel_out.forward_t(&gated, train)?
     }
-}
 
-impl GmlpBlock {
     /// The parameters as the CPU kernels take them.
     pub fn weights(&self) -> crate::cpu::BlockWeights<'_> {
         crate::cpu::BlockWeights {
@@ -194,29 +175,5 @@ impl GmlpBlock {
             gating: self.gating.weights(),
             channel_out: self.channel_out.weights(),
         }
-    }
-
-    /// [`GmlpBlock::forward`] in evaluation on the CPU with the gating unit as one
-    /// fused pass ([`crate::cpu::encoder::gating`]); the channel projections are candle's.
-    pub fn forward_fused(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
-        let (_n, _s, _d) = x.dims3()?;
-        let z = self.channel_in.forward(&self.norm.forward_t(x, false)?)?;
-        let gated = crate::cpu::encoder::gating(self.gating.weights(), &z, mask)?;
-        x + self.channel_out.forward(&gated)?
-    }
-
-    /// [`GmlpBlock::forward_at`] in evaluation on the CPU, fused: the v half of the
-    /// channel projection everywhere, the u half at `at` only → (N, D).
-    pub fn forward_at_fused(&self, x: &Tensor, mask: &Tensor, at: usize) -> Result<Tensor> {
-        let (n, _s, d) = x.dims3()?;
-        let ffn = self.gating.ffn;
-        let normed = self.norm.forward_t(x, false)?;
-        let v = self.channel_in.outputs(ffn, ffn)?.forward(&normed)?;
-        let u = self
-            .channel_in
-            .outputs(0, ffn)?
-            .forward(&normed.narrow(1, at, 1)?.reshape((n, d))?)?;
-        let gated = crate::cpu::encoder::gating_at(self.gating.weights(), &u, &v, mask, at)?;
-        x.narrow(1, at, 1)?.reshape((n, d))? + self.channel_out.forward(&gated)?
     }
 }

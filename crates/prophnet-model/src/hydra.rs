@@ -2,10 +2,9 @@
 //! the K AiP rows (drawn once from a seed at model creation and saved with the
 //! weights), mapping each embedding to a trajectory distribution and a mode logit.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::cpu::activation::FastGelu;
 use crate::dense::{dense, dense_no_bias, Dense};
 use crate::norm::{layer_norm, LayerNorm};
 use rand::rngs::StdRng;
@@ -152,8 +151,8 @@ impl HydraHeads {
                 .norm
                 .forward_t(&aip.index_select(&head.subset, 1)?, train)?;
             let m = head.subset.dims1()?;
-            let hidden = head.hidden.forward(&rows)?.fast_gelu()?;
-            let out = head.trajectory.forward(&hidden)?;
+            let hidden = crate::cpu::gelu(&head.hidden.forward_t(&rows, train)?)?;
+            let out = head.trajectory.forward_t(&hidden, train)?;
             let scale_values = head.values_per_step - 2;
             match &head.basis {
                 None => {
@@ -178,9 +177,8 @@ impl HydraHeads {
                     );
                 }
             }
-            let logit = head
-                .logit
-                .forward(&head.logit_hidden.forward(&rows)?.fast_gelu()?)?;
+            let logit_hidden = crate::cpu::gelu(&head.logit_hidden.forward_t(&rows, train)?)?;
+            let logit = head.logit.forward_t(&logit_hidden, train)?;
             logits.push(logit.reshape((a, m))?);
         }
         Ok(HydraOutput {

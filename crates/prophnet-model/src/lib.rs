@@ -14,8 +14,10 @@
 //! - [`loss`]: hard-assigned NLL + mode CE + anchor smooth-L1.
 //!
 //! CPU speed: [`cpu`] holds every fast kernel (inference and training, with their
-//! backward passes) and the one dispatch point [`cpu::runs`]; the layers above call
-//! it and otherwise run candle's ops, the reference the kernels are tested against.
+//! backward passes), one file per op. Each layer calls one dispatch function of
+//! [`cpu`] per op (e.g. [`cpu::layer_norm`], [`cpu::gelu_gate`], [`cpu::attention`]),
+//! handing it candle's composed ops as the reference; whether a kernel runs is
+//! decided in one place, [`cpu::runs`].
 
 pub mod aip;
 pub mod anchors;

@@ -286,15 +286,6 @@ impl ProphNet {
         train: bool,
         stage_done: &mut dyn FnMut(&Tensor) -> Result<()>,
     ) -> Result<ModelOutput> {
-        crate::cpu::with_training_scope(train, || self.run_stages_inner(batch, train, stage_done))
-    }
-
-    fn run_stages_inner(
-        &self,
-        batch: &Batch,
-        train: bool,
-        stage_done: &mut dyn FnMut(&Tensor) -> Result<()>,
-    ) -> Result<ModelOutput> {
         let (history_encoding, scene, scene_mask) = self.encode(batch, train)?;
         stage_done(&scene)?;
         let proposals = self

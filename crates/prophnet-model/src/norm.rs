@@ -1,9 +1,10 @@
 //! LayerNorm and softmax with a train/eval switch. candle's fused
 //! `ops::layer_norm` / `ops::softmax_last_dim` kernels have no backward pass
-//! (gradients silently stop there), so training (`train = true`) composes
-//! primitive ops; evaluation uses the fused single-pass kernels. The choice depends
-//! only on the flag, so a model and its saved-and-reloaded copy give bit-identical
-//! outputs in either mode.
+//! (gradients silently stop there), so training (`train = true`) runs ops with a
+//! backward (our fused kernel, or composed primitives on the reference path);
+//! evaluation uses the fused single-pass kernels. The choice depends only on the
+//! flag and the kernel set, so a model and its saved-and-reloaded copy give
+//! bit-identical outputs in either mode.
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
@@ -35,16 +36,10 @@ impl LayerNorm {
         }
     }
 
-    /// `x`: (…, size).
+    /// `x`: (…, size) ([`crate::cpu::layer_norm`]; the composed ops of
+    /// [`Module::forward`] are its reference).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        if !train {
-            let x = x.contiguous()?;
-            return candle_nn::ops::layer_norm(&x, &self.weight, &self.bias, self.eps as f32);
-        }
-        if crate::cpu::training::applies(x) {
-            return crate::cpu::training::layer_norm(x, &self.weight, &self.bias, self.eps);
-        }
-        self.forward(x)
+        crate::cpu::layer_norm(x, self.weights(), train, || self.forward(x))
     }
 }
 

@@ -87,32 +87,21 @@ impl Adam {
             let Some(grad) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            if prophnet_model::cpu::runs(prophnet_model::cpu::Kernel::Training, grad) {
-                // Moments and update in one pass (prophnet_model::cpu::training::adam_step).
-                let (update, m, v) = prophnet_model::cpu::training::adam_step(
-                    grad,
-                    &self.first_moment[i],
-                    &self.second_moment[i],
-                    prophnet_model::cpu::training::AdamStep {
-                        beta1: self.beta1 as f32,
-                        beta2: self.beta2 as f32,
-                        eps: self.eps as f32,
-                        lr: lr as f32,
-                        grad_scale: grad_scale as f32,
-                        correction1: correction1 as f32,
-                        correction2: correction2 as f32,
-                    },
-                )?;
-                var.set(&var.as_tensor().sub(&update)?)?;
-                self.first_moment[i] = m;
-                self.second_moment[i] = v;
-                continue;
-            }
-            let grad = (grad * grad_scale)?;
-            let m = ((&self.first_moment[i] * self.beta1)? + (&grad * (1.0 - self.beta1))?)?;
-            let v = ((&self.second_moment[i] * self.beta2)? + (grad.sqr()? * (1.0 - self.beta2))?)?;
-            let update = ((&m / correction1)? / ((&v / correction2)?.sqrt()? + self.eps)?)?;
-            var.set(&var.as_tensor().sub(&(update * lr)?)?)?;
+            let (m, v) = prophnet_model::cpu::adam_update(
+                var,
+                grad,
+                &self.first_moment[i],
+                &self.second_moment[i],
+                prophnet_model::cpu::AdamHyper {
+                    beta1: self.beta1,
+                    beta2: self.beta2,
+                    eps: self.eps,
+                    lr,
+                    grad_scale,
+                    correction1,
+                    correction2,
+                },
+            )?;
             self.first_moment[i] = m;
             self.second_moment[i] = v;
         }

@@ -1,4 +1,6 @@
-//! Fused multi-head attention core for CPU inference: per agent, for every head,
+//! The multi-head attention core (scores, masked softmax, weighted values) from
+//! projected queries, keys and values: the dispatch every attention layer calls, and
+//! its fused CPU kernels. Per agent, for every head,
 //! scores = q·kᵀ/√d over the valid keys, softmax, and the weighted sum of values,
 //! read straight from the (N, S, D) projections (no head split or merge copies, no
 //! (N, H, S_q, S_k) score tensor, padded keys skipped). [`attention_core`] is the
@@ -13,7 +15,7 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, 
 use rayon::prelude::*;
 
 use super::matmul::{gemm_rows, PackedB};
-use super::{contiguous_f32, lane_sum_by, lane_sum_by_pair, with_simd};
+use super::{contiguous_f32, lane_sum_by, lane_sum_by_pair, runs, with_simd, Kernel};
 
 /// e^x for x ≤ 0 (about 2^−126 below −87.3) with about 2e-7 relative error: x = n·ln 2 + r
 /// (Cody–Waite split of ln 2, |r| ≤ ln 2 / 2), e^r by its degree-7 Taylor
@@ -602,9 +604,39 @@ pub fn attention_core_train(
     q.apply_op3(&k, &v, op)
 }
 
+/// The attention core: `q` (N, S_q, D), `k`, `v` (N, S_k, D), `key_mask` (N, S_k)
+/// of 1 for valid keys → the context (N, S_q, D), `heads` heads. In training the
+/// fused op with its backward ([`attention_core_train`]) where the training kernels
+/// run, in evaluation [`attention_core`] where the attention kernel runs; otherwise
+/// `reference` (the composed ops).
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    key_mask: Option<&Tensor>,
+    heads: usize,
+    train: bool,
+    reference: impl FnOnce() -> Result<Tensor>,
+) -> Result<Tensor> {
+    let kernel = if train {
+        Kernel::Training
+    } else {
+        Kernel::Attention
+    };
+    if !runs(kernel, q) {
+        return reference();
+    }
+    if train {
+        attention_core_train(q, k, v, key_mask, heads)
+    } else {
+        attention_core(q, k, v, key_mask, heads)
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::exp_nonpositive;
+    use super::*;
+    use candle_core::{Device, Var};
 
     #[test]
     fn exp_matches_std_on_the_softmax_range() {
@@ -617,5 +649,131 @@ mod tests {
         }
         assert!(worst < 5e-7, "relative error {worst}");
         assert!(exp_nonpositive(-1e9) < 2e-38);
+    }
+
+    use crate::cpu::test_support::*;
+
+    /// The composed attention core the fused training op replaces: heads split,
+    /// scaled scores, −1e9 on padded keys, softmax, weighted values, heads merged.
+    fn reference_attention(
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        mask: Option<&Tensor>,
+        heads: usize,
+    ) -> Tensor {
+        let (n, s_q, d) = q.dims3().unwrap();
+        let head_dim = d / heads;
+        let split = |x: &Tensor| {
+            let s = x.dim(1).unwrap();
+            x.reshape((n, s, heads, head_dim))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        let q = (split(q) / (head_dim as f64).sqrt()).unwrap();
+        let mut scores = q.matmul(&split(k).t().unwrap()).unwrap();
+        if let Some(mask) = mask {
+            scores = crate::attention::mask_scores(&scores, mask).unwrap();
+        }
+        candle_nn::ops::softmax(&scores, candle_core::D::Minus1)
+            .unwrap()
+            .matmul(&split(v))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((n, s_q, d))
+            .unwrap()
+    }
+
+    /// Gradients of Σ probe ⊙ attention(q, k, v) with respect to q, k and v.
+    fn attention_grads(
+        attention: &dyn Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
+        inputs: [&Tensor; 3],
+        probe: &Tensor,
+    ) -> Vec<Vec<f32>> {
+        let vars = inputs.map(|x| Var::from_tensor(x).unwrap());
+        let out = attention(
+            vars[0].as_tensor(),
+            vars[1].as_tensor(),
+            vars[2].as_tensor(),
+        );
+        let grads = (out * probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        vars.iter()
+            .map(|var| values(grads.get(var.as_tensor()).unwrap()))
+            .collect()
+    }
+
+    #[test]
+    fn attention_core_matches_the_reference_and_finite_differences() {
+        if skip_without_fma("attention_core_matches_the_reference_and_finite_differences") {
+            return;
+        }
+        let device = Device::Cpu;
+        // Agent 1 has one valid key, agent 2 none (uniform weights: no gradient for q
+        // and k), agent 3 keys at 0.7 (valid) and 0.3 (padded). The large case spans
+        // several GEMM tiles (12 rows × 32 columns).
+        for (n, s_q, s_k, d, heads) in [(4, 3, 5, 8, 2), (4, 1, 5, 8, 2), (4, 30, 40, 32, 4)] {
+            let pattern = [
+                vec![1f32; s_k],
+                (0..s_k).map(|j| f32::from(j == 2)).collect::<Vec<_>>(),
+                vec![0f32; s_k],
+                (0..s_k)
+                    .map(|j| [1., 0.7, 0.3, 1., 0.][j % 5])
+                    .collect::<Vec<_>>(),
+            ];
+            let mask = Tensor::new(pattern.concat(), &device)
+                .unwrap()
+                .reshape((n, s_k))
+                .unwrap();
+            let q = Tensor::randn(0f32, 1.0, (n, s_q, d), &device).unwrap();
+            let k = Tensor::randn(0f32, 1.0, (n, s_k, d), &device).unwrap();
+            let v = Tensor::randn(0f32, 1.0, (n, s_k, d), &device).unwrap();
+            let probe = Tensor::randn(0f32, 1.0, (n, s_q, d), &device).unwrap();
+            for mask in [Some(&mask), None] {
+                let fused = |q: &Tensor, k: &Tensor, v: &Tensor| {
+                    crate::cpu::attention::attention_core_train(q, k, v, mask, heads).unwrap()
+                };
+                let reference = |q: &Tensor, k: &Tensor, v: &Tensor| {
+                    crate::cpu::with_reference_path(|| reference_attention(q, k, v, mask, heads))
+                };
+                let diff = crate::compare::max_abs_diff(&fused(&q, &k, &v), &reference(&q, &k, &v))
+                    .unwrap();
+                assert!(
+                    diff < 1e-5,
+                    "({n}, {s_q}, {s_k}, {d}): values differ by {diff}"
+                );
+                let ours = attention_grads(&fused, [&q, &k, &v], &probe);
+                let theirs = attention_grads(&reference, [&q, &k, &v], &probe);
+                for (name, (a, b)) in ["dq", "dk", "dv"].iter().zip(ours.iter().zip(&theirs)) {
+                    let scale = b.iter().fold(1f32, |m, x| m.max(x.abs()));
+                    let worst = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+                    assert!(
+                        worst <= 1e-5 * scale,
+                        "({n}, {s_q}, {s_k}, {d}) {name}: off by {worst} (scale {scale})"
+                    );
+                }
+                if d == 8 {
+                    // Finite differences of the fused op itself, for each input.
+                    let inputs = [&q, &k, &v];
+                    for (which, name) in ["dq", "dk", "dv"].iter().enumerate() {
+                        let numeric =
+                            finite_difference(&values(inputs[which]), inputs[which].dims(), &|x| {
+                                let mut args = inputs.map(Tensor::clone);
+                                args[which] = x.clone();
+                                weighted_sum(&fused(&args[0], &args[1], &args[2]), &probe)
+                            });
+                        assert_close(name, &ours[which], &numeric, 1e-2);
+                    }
+                }
+            }
+        }
     }
 }

@@ -1,6 +1,5 @@
-//! Fused CPU inference kernels for the sequence encoders (evaluation; training uses
-//! [`super::training`], other devices the composed candle ops, which are also the
-//! reference the tests compare these kernels against).
+//! The folded one-block gMLP encoder for evaluation: the dispatch the sequence
+//! encoders call, and its kernel.
 //!
 //! The first gMLP block of an encoder sees `h = A·x + c`, the input projection of a
 //! narrow input (F_in = 6 for agents, 9 for polyline segments). Its pre-norm
@@ -23,104 +22,43 @@
 //! Intermediates stay in per-task buffers; tasks run in parallel (rayon) and are
 //! compiled for the CPU's widest SIMD through `pulp`'s runtime dispatch.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::activation::gelu_scalar;
+use super::gelu::gelu_scalar;
+use super::layer_norm::normalize_row;
 use super::matmul::{gemm_rows, PackedB};
+use super::spatial_gate::GatingParams;
 use super::{
-    contiguous_f32, count_fast_kernel_call, lane_sum_by, with_simd, BlockWeights, GatingWeights,
+    contiguous_f32, count_fast_kernel_call, f32_values, runs, with_simd, BlockWeights, Kernel,
     LinearWeights, NormWeights,
 };
 
-fn f32_values(tensor: &Tensor) -> Result<Vec<f32>> {
-    tensor.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+/// The parameters of a one-block gMLP encoder, as the folded kernel takes them: the
+/// input projection, the block, the final norm.
+#[derive(Debug, Clone, Copy)]
+pub struct FoldedEncoderWeights<'a> {
+    pub input: LinearWeights<'a>,
+    pub block: BlockWeights<'a>,
+    pub norm: NormWeights<'a>,
 }
 
-/// In-place LayerNorm of one row (mean, then variance of the centred row).
-#[inline(always)]
-fn normalize_row(row: &mut [f32], weight: &[f32], bias: &[f32], eps: f32) {
-    let n = row.len() as f32;
-    let mean = lane_sum_by(row, |v| v) / n;
-    for value in row.iter_mut() {
-        *value -= mean;
-    }
-    let variance = lane_sum_by(row, |v| v * v) / n;
-    let inv_std = 1.0 / (variance + eps).sqrt();
-    for ((value, w), b) in row.iter_mut().zip(weight).zip(bias) {
-        *value = (*value * inv_std).mul_add(*w, *b);
-    }
-}
-
-/// A spatial gating unit's parameters as plain values.
-#[derive(Debug, Clone)]
-struct GatingParams {
-    sequence: usize,
-    ffn: usize,
-    norm_weight: Vec<f32>,
-    norm_bias: Vec<f32>,
-    norm_eps: f32,
-    /// (S × S) and (S).
-    spatial_weight: Vec<f32>,
-    spatial_bias: Vec<f32>,
-}
-
-impl GatingParams {
-    fn new(gating: GatingWeights) -> Result<Self> {
-        let (sequence, _) = gating.spatial_weight.dims2()?;
-        let norm_weight = f32_values(gating.norm.weight)?;
-        Ok(Self {
-            sequence,
-            ffn: norm_weight.len(),
-            norm_weight,
-            norm_bias: f32_values(gating.norm.bias)?,
-            norm_eps: gating.norm.eps as f32,
-            spatial_weight: f32_values(gating.spatial_weight)?,
-            spatial_bias: f32_values(gating.spatial_bias)?,
-        })
-    }
-
-    /// One sequence's gated rows at the positions `outputs`: `v_row(s, row)` writes
-    /// GELU(v) of step s (called for valid steps only), `u_row(s, row)` GELU(u) of
-    /// an output position; `out` gets u ⊙ (W·(mask ⊙ LN(v)) + b), one row per output.
-    #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn gate(
-        &self,
-        mask: &[f32],
-        outputs: std::ops::Range<usize>,
-        normed: &mut [f32],
-        u: &mut [f32],
-        out: &mut [f32],
-        mut v_row: impl FnMut(usize, &mut [f32]),
-        mut u_row: impl FnMut(usize, &mut [f32]),
-    ) {
-        let (s_len, ffn) = (self.sequence, self.ffn);
-        for s in 0..s_len {
-            if mask[s] != 0.0 {
-                let row = &mut normed[s * ffn..(s + 1) * ffn];
-                v_row(s, row);
-                normalize_row(row, &self.norm_weight, &self.norm_bias, self.norm_eps);
-            }
+/// A sequence encoder's output at `output` (all positions, one, or the max-pool):
+/// in evaluation, for a one-block gMLP encoder (`weights`), the folded kernel
+/// ([`FusedEncoder`]) where it runs; otherwise `reference` (the encoder's layers).
+pub fn folded_encoder(
+    weights: Option<FoldedEncoderWeights>,
+    x: &Tensor,
+    mask: &Tensor,
+    output: EncoderOutput,
+    train: bool,
+    reference: impl FnOnce() -> Result<Tensor>,
+) -> Result<Tensor> {
+    match weights {
+        Some(weights) if !train && runs(Kernel::FoldedEncoder, x) => {
+            FusedEncoder::new(weights.input, weights.block, weights.norm)?.forward(x, mask, output)
         }
-        for (slot, s_out) in outputs.enumerate() {
-            let acc = &mut out[slot * ffn..(slot + 1) * ffn];
-            acc.fill(self.spatial_bias[s_out]);
-            let weights = &self.spatial_weight[s_out * s_len..(s_out + 1) * s_len];
-            for s in 0..s_len {
-                if mask[s] == 0.0 {
-                    continue;
-                }
-                let w = weights[s] * mask[s];
-                for (a, v) in acc.iter_mut().zip(&normed[s * ffn..(s + 1) * ffn]) {
-                    *a = w.mul_add(*v, *a);
-                }
-            }
-            u_row(s_out, u);
-            for (a, g) in acc.iter_mut().zip(u.iter()) {
-                *a *= g;
-            }
-        }
+        _ => reference(),
     }
 }
 
@@ -311,145 +249,6 @@ struct Scratch {
     u: Vec<f32>,
     /// (S)
     inv_sigma: Vec<f32>,
-}
-
-/// The spatial gating unit from precomputed channel projections: `v_source` is
-/// either z = W_in·LN(h) + b_in (N, S, 2·D_ffn), holding u and v, or v alone
-/// (N, S, D_ffn) with `u_source` = u at the one output position (N, D_ffn).
-struct GatingOp<'a> {
-    params: &'a GatingParams,
-    at: Option<usize>,
-}
-
-impl CustomOp3 for GatingOp<'_> {
-    fn name(&self) -> &'static str {
-        "fused-gmlp-gating"
-    }
-
-    fn cpu_fwd(
-        &self,
-        v_storage: &CpuStorage,
-        v_layout: &Layout,
-        u_storage: &CpuStorage,
-        u_layout: &Layout,
-        mask_storage: &CpuStorage,
-        mask_layout: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        count_fast_kernel_call();
-        let params = self.params;
-        let v = contiguous_f32(v_storage, v_layout, "gating input")?;
-        let u = contiguous_f32(u_storage, u_layout, "gating input")?;
-        let mask = contiguous_f32(mask_storage, mask_layout, "gating mask")?;
-        let (n, s_len, width) = v_layout.shape().dims3()?;
-        let ffn = params.ffn;
-        let combined = width == 2 * ffn;
-        let valid_width = combined || (width == ffn && self.at.is_some() && u.len() == n * ffn);
-        if s_len != params.sequence || mask.len() != n * s_len || !valid_width {
-            candle_core::bail!(
-                "fused gating: input ({n}, {s_len}, {width}) does not match S = {}, D_ffn = {ffn}",
-                params.sequence
-            );
-        }
-        let positions = match self.at {
-            Some(at) if at < s_len => at..at + 1,
-            Some(at) => candle_core::bail!("position {at} outside the sequence of {s_len}"),
-            None => 0..s_len,
-        };
-        let (v_offset, u_stride) = if combined { (ffn, width) } else { (0, ffn) };
-        let per_sequence = positions.len() * ffn;
-        let mut output = vec![0f32; n * per_sequence];
-        const CHUNK: usize = 16;
-        output
-            .par_chunks_mut(CHUNK * per_sequence)
-            .enumerate()
-            .for_each(|(task, out_chunk)| {
-                with_simd(
-                    #[inline(always)]
-                    || {
-                        let mut normed = vec![0f32; s_len * ffn];
-                        let mut u_buffer = vec![0f32; ffn];
-                        for (i, out) in out_chunk.chunks_mut(per_sequence).enumerate() {
-                            let seq = task * CHUNK + i;
-                            let v_seq = &v[seq * s_len * width..(seq + 1) * s_len * width];
-
-                            params.gate(
-                                &mask[seq * s_len..(seq + 1) * s_len],
-                                positions.clone(),
-                                &mut normed,
-                                &mut u_buffer,
-                                out,
-                                #[inline(always)]
-                                |s, row| {
-                                    let start = s * width + v_offset;
-                                    gelu_into(&v_seq[start..start + ffn], row)
-                                },
-                                #[inline(always)]
-                                |s, row| {
-                                    let start = if combined {
-                                        seq * s_len * width + s * u_stride
-                                    } else {
-                                        seq * ffn
-                                    };
-                                    gelu_into(&u[start..start + ffn], row)
-                                },
-                            );
-                        }
-                    },
-                )
-            });
-        let shape = match self.at {
-            Some(_) => Shape::from((n, ffn)),
-            None => Shape::from((n, s_len, ffn)),
-        };
-        Ok((CpuStorage::F32(output), shape))
-    }
-}
-
-/// row = GELU(source), element-wise.
-#[inline(always)]
-fn gelu_into(source: &[f32], row: &mut [f32]) {
-    for (r, z) in row.iter_mut().zip(source) {
-        *r = gelu_scalar(*z);
-    }
-}
-
-/// SGU(GELU(z)) over every position: `z`: (N, S, 2·D_ffn) channel projections,
-/// `mask`: (N, S) → (N, S, D_ffn).
-pub fn gating(unit: GatingWeights, z: &Tensor, mask: &Tensor) -> Result<Tensor> {
-    let (_n, _s, _w) = z.dims3()?;
-    let params = GatingParams::new(unit)?;
-    let z = z.contiguous()?;
-    let mask = mask.to_dtype(DType::F32)?.contiguous()?;
-    z.apply_op3_no_bwd(
-        &z,
-        &mask,
-        &GatingOp {
-            params: &params,
-            at: None,
-        },
-    )
-}
-
-/// SGU(GELU(·)) at the one position `at`: `u`: (N, D_ffn) the u half of the
-/// channel projection there, `v`: (N, S, D_ffn) the v half everywhere → (N, D_ffn).
-pub fn gating_at(
-    unit: GatingWeights,
-    u: &Tensor,
-    v: &Tensor,
-    mask: &Tensor,
-    at: usize,
-) -> Result<Tensor> {
-    let (_n, _s, _f) = v.dims3()?;
-    let params = GatingParams::new(unit)?;
-    let mask = mask.to_dtype(DType::F32)?.contiguous()?;
-    v.contiguous()?.apply_op3_no_bwd(
-        &u.contiguous()?,
-        &mask,
-        &GatingOp {
-            params: &params,
-            at: Some(at),
-        },
-    )
 }
 
 /// The encoder's output after a single gMLP block: LN_final(A·x + c + y).

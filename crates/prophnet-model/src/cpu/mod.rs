@@ -1,18 +1,23 @@
-//! The CPU kernels, and the one place that decides whether they run.
+//! The CPU kernels, one file per op, and the one place that decides whether they
+//! run.
 //!
 //! A reader of the paper reads `src/` (encoders, gMLP, attention, proposals,
 //! anchors, AiP, hydra heads, NMS, loss): those layers are written with candle's
-//! ops, which are also the *reference path*. Where a fast CPU kernel exists, a layer
-//! asks [`runs`] — CPU, f32, a CPU with FMA, and the kernel family enabled on this
-//! thread ([`with_kernels`]) — and calls it instead:
+//! ops, which are also the *reference path*. Each op a layer uses is one call into
+//! this module — [`layer_norm`], [`linear`], [`gelu`], [`gelu_gate`] /
+//! [`gelu_gate_at`] (the gMLP gating unit), [`attention`], [`masked_max_pool`],
+//! [`dropout`], [`folded_encoder`], and [`adam_update`] for the optimizer — which
+//! runs the op's fast kernel where [`runs`] allows it (CPU, f32, a CPU with FMA, and
+//! the kernel family enabled on this thread, [`with_kernels`]) and otherwise the
+//! candle ops the layer hands it as its reference. One file per op holds its
+//! dispatch, its inference kernel, its training forward and backward, and its tests:
 //!
-//! - [`encoder`]: the one-block gMLP encoders with the input projection folded in,
-//!   and the fused gating unit (inference);
-//! - [`attention`]: the attention core over valid keys (inference);
-//! - [`training`]: ops with fused backward passes — LayerNorm, GELU′, dense layers,
-//!   masked softmax, the spatial gating unit, masked max-pool (training and any
-//!   other call that needs gradients);
-//! - [`activation`]: parallel GELU with a rational tanh;
+//! - [`layer_norm`], [`linear`], [`gelu`], [`dropout`], [`max_pool`], [`adam`];
+//! - [`spatial_gate`]: the gating unit (evaluation kernel; `training`: the op with
+//!   its fused backward);
+//! - [`attention`]: the attention core over valid keys (evaluation, and training
+//!   with its backward);
+//! - [`encoder`]: the one-block gMLP encoders with the input projection folded in;
 //! - [`matmul`]: the register-blocked single-threaded GEMM core inside the kernels.
 //!
 //! The kernels know no layer of the paper: they take parameters as plain tensor
@@ -21,46 +26,26 @@
 
 use candle_core::{CpuStorage, DType, Layout, Result, Tensor};
 
-pub mod activation;
+pub mod adam;
 pub mod attention;
+pub mod dropout;
 pub mod encoder;
+pub mod gelu;
+pub mod layer_norm;
+pub mod linear;
 pub mod matmul;
-pub mod training;
+pub mod max_pool;
+pub mod spatial_gate;
 
-thread_local! {
-    static TRAINING_SCOPE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// Runs `work` with this thread in (or out of) a training forward pass, like
-/// `torch.enable_grad()`: layers without a train flag of their own (dense layers) use
-/// the training kernels inside it — one graph node with a fused backward — and
-/// candle's matmul outside it, which is faster when no gradient is taken.
-/// [`crate::ProphNet::forward_t`] sets it from its `train` argument.
-pub fn with_training_scope<R>(training: bool, work: impl FnOnce() -> R) -> R {
-    with_thread_setting(&TRAINING_SCOPE, training, work)
-}
-
-/// Runs `work` with the thread-local `setting` set to `value`, restoring the previous
-/// value afterwards (also when `work` panics).
-fn with_thread_setting<T: Copy + 'static, R>(
-    setting: &'static std::thread::LocalKey<std::cell::Cell<T>>,
-    value: T,
-    work: impl FnOnce() -> R,
-) -> R {
-    struct Restore<T: Copy + 'static>(&'static std::thread::LocalKey<std::cell::Cell<T>>, T);
-    impl<T: Copy + 'static> Drop for Restore<T> {
-        fn drop(&mut self) {
-            self.0.with(|cell| cell.set(self.1));
-        }
-    }
-    let _restore = Restore(setting, setting.with(|cell| cell.replace(value)));
-    work()
-}
-
-/// Whether this thread is inside a training forward pass ([`with_training_scope`]).
-pub fn in_training_scope() -> bool {
-    TRAINING_SCOPE.with(std::cell::Cell::get)
-}
+pub use adam::{adam_update, AdamHyper};
+pub use attention::attention;
+pub use dropout::dropout;
+pub use encoder::{folded_encoder, EncoderOutput, FoldedEncoderWeights};
+pub use gelu::gelu;
+pub use layer_norm::layer_norm;
+pub use linear::linear;
+pub use max_pool::masked_max_pool;
+pub use spatial_gate::{gelu_gate, gelu_gate_at};
 
 /// A dense layer's parameters as the kernels read them (`weight`: (out, in)).
 #[derive(Debug, Clone, Copy)]
@@ -97,14 +82,17 @@ pub struct BlockWeights<'a> {
 /// A family of fast kernels, as [`runs`] checks it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernel {
-    /// [`encoder`]'s fused gMLP blocks (evaluation).
+    /// The fused gMLP gating unit in evaluation ([`spatial_gate::gating`]).
     Encoders,
     /// [`encoder::FusedEncoder`]: a one-block encoder with its input projection folded in.
     FoldedEncoder,
     /// [`attention::attention_core`] (evaluation).
     Attention,
-    /// [`training`]'s ops with fused backward passes.
+    /// The ops with fused backward passes (training; also the max-pool and the
+    /// gating unit wherever the evaluation kernels do not run).
     Training,
+    /// [`gelu::parallel_gelu`].
+    Activation,
 }
 
 /// The one dispatch point: whether the fast kernel family `kernel` runs on `x` —
@@ -119,6 +107,7 @@ pub fn runs(kernel: Kernel, x: &Tensor) -> bool {
         Kernel::FoldedEncoder => enabled.encoders && enabled.fold_input,
         Kernel::Attention => enabled.attention,
         Kernel::Training => enabled.training,
+        Kernel::Activation => enabled.activation,
     }
 }
 
@@ -127,19 +116,22 @@ pub fn runs(kernel: Kernel, x: &Tensor) -> bool {
 /// `prophnet-cli bench` use to compare against the reference path.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Kernels {
-    /// Fused gMLP blocks (this module): GELU, gating norm, masked mixing and gate
-    /// in one pass per sequence; off: composed candle ops.
+    /// Fused gMLP gating units in evaluation ([`spatial_gate::gating`]): GELU,
+    /// gating norm, masked mixing and gate in one pass per sequence; off: composed
+    /// candle ops.
     pub encoders: bool,
     /// With `encoders`: one-block encoders as a single [`FusedEncoder`] with the
     /// input projection folded into the block; off: block by block, op for op.
     pub fold_input: bool,
-    /// The fused attention core ([`crate::cpu::attention`]); off: composed ops.
+    /// The fused attention core in evaluation ([`attention::attention_core`]); off:
+    /// composed ops.
     pub attention: bool,
-    /// Ops with fused backward passes ([`crate::cpu::training`]: LayerNorm in
-    /// training, GELU′, dense layers in a training pass, the masked attention
-    /// softmax, the gating unit, the max-pool, Adam); off: candle's composed ops and
-    /// their autograd.
+    /// Ops with fused backward passes (LayerNorm in training, GELU′, dense layers in
+    /// a training pass, the attention core, the gating unit, the max-pool, dropout,
+    /// Adam); off: candle's composed ops and their autograd.
     pub training: bool,
+    /// The parallel GELU ([`gelu::parallel_gelu`]); off: candle's `gelu`.
+    pub activation: bool,
 }
 
 impl Kernels {
@@ -148,6 +140,7 @@ impl Kernels {
         fold_input: true,
         attention: true,
         training: true,
+        activation: true,
     };
     /// The reference path: candle's composed ops and matmul only.
     pub const NONE: Self = Self {
@@ -155,6 +148,7 @@ impl Kernels {
         fold_input: false,
         attention: false,
         training: false,
+        activation: false,
     };
 }
 
@@ -162,9 +156,17 @@ thread_local! {
     static KERNELS: std::cell::Cell<Kernels> = const { std::cell::Cell::new(Kernels::ALL) };
 }
 
-/// Runs `work` on this thread with only the fast kernels in `kernels` enabled.
+/// Runs `work` on this thread with only the fast kernels in `kernels` enabled,
+/// restoring the previous set afterwards (also when `work` panics).
 pub fn with_kernels<R>(kernels: Kernels, work: impl FnOnce() -> R) -> R {
-    with_thread_setting(&KERNELS, kernels, work)
+    struct Restore(Kernels);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            KERNELS.with(|cell| cell.set(self.0));
+        }
+    }
+    let _restore = Restore(KERNELS.with(|cell| cell.replace(kernels)));
+    work()
 }
 
 /// Runs `work` on this thread on the reference path ([`Kernels::NONE`]): every
@@ -265,4 +267,95 @@ pub(crate) fn lane_sum_by_pair(a: &[f32], b: &[f32]) -> f32 {
         .map(|(x, y)| x * y)
         .sum();
     lanes.iter().sum::<f32>() + tail
+}
+
+/// A tensor's values as f32 on the host.
+pub(crate) fn f32_values(tensor: &Tensor) -> Result<Vec<f32>> {
+    tensor.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+}
+
+/// Rows per rayon task: about 16k values, so that a task outweighs its scheduling.
+pub(crate) fn rows_per_task(width: usize) -> usize {
+    ((1 << 14) / width.max(1)).max(1)
+}
+
+/// Adds per-task partial sums into `sums` (in task order, so results are the same
+/// for the same split of the work).
+pub(crate) fn add_partials(partials: Vec<Vec<f32>>, sums: &mut [f32]) {
+    for partial in partials {
+        for (sum, value) in sums.iter_mut().zip(partial) {
+            *sum += value;
+        }
+    }
+}
+
+pub(crate) fn check_width(what: &str, layout: &Layout, width: usize) -> Result<usize> {
+    let dims = layout.dims();
+    let last = dims.last().copied().unwrap_or(0);
+    if last != width || width == 0 {
+        candle_core::bail!(
+            "{what}: last dimension {last} does not match the parameter width {width}"
+        );
+    }
+    Ok(layout.shape().elem_count() / width)
+}
+
+/// What the op files' tests share: finite differences, probes, tolerances.
+#[cfg(test)]
+pub(crate) mod test_support {
+    use candle_core::{DType, Device, Tensor};
+
+    /// Central finite differences of `loss(x)` along every coordinate of `x`
+    /// (f64 on the host, evaluated through `f32` tensors).
+    pub(crate) fn finite_difference(
+        x: &[f32],
+        shape: &[usize],
+        loss: &dyn Fn(&Tensor) -> f64,
+    ) -> Vec<f64> {
+        let h = 1e-2f32;
+        (0..x.len())
+            .map(|i| {
+                let mut plus = x.to_vec();
+                plus[i] += h;
+                let mut minus = x.to_vec();
+                minus[i] -= h;
+                let at = |v: Vec<f32>| loss(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap());
+                (at(plus) - at(minus)) / (2.0 * f64::from(h))
+            })
+            .collect()
+    }
+
+    pub(crate) fn weighted_sum(y: &Tensor, probe: &Tensor) -> f64 {
+        (y * probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    }
+
+    pub(crate) fn assert_close(what: &str, analytic: &[f32], numeric: &[f64], tolerance: f64) {
+        assert_eq!(analytic.len(), numeric.len(), "{what}: lengths");
+        for (i, (&a, &n)) in analytic.iter().zip(numeric).enumerate() {
+            let error = (f64::from(a) - n).abs();
+            assert!(
+                error <= tolerance * (1.0 + n.abs()),
+                "{what}[{i}]: analytic {a} vs finite difference {n}"
+            );
+        }
+    }
+
+    pub(crate) fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    pub(crate) fn skip_without_fma(name: &str) -> bool {
+        if !crate::cpu::fast_kernels_available() {
+            eprintln!("SKIPPED {name}: this CPU has no FMA, so the training kernels never run");
+            return true;
+        }
+        false
+    }
 }
