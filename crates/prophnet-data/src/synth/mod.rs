@@ -1,0 +1,198 @@
+//! Synthetic AV2 scenarios, written in the exact on-disk format of the dataset
+//! (`scenario_<id>.parquet` with the AV2 columns and dtypes, and
+//! `log_map_archive_<id>.json`), so the whole pipeline runs and is tested without
+//! the real dataset.
+//!
+//! Maps are procedural: 3- and 4-way intersections (alone or two chained along one
+//! road) with straight, left- and right-turn connector lanes, and multi-lane straight
+//! or curved roads. Lanes carry boundaries with the mark types of the real maps
+//! (yellow centre lines solid, dashed or one-sided, white lane lines), neighbours,
+//! successors and predecessors; roads may have a bike lane at the kerb (with its own
+//! intersection connectors) and a bus lane as the outer lane; crosswalks and drivable
+//! areas are included. Vehicles follow routes through the lane graph, pick a random
+//! successor at intersections, change lanes as real route switches (the path blends
+//! onto the neighbour lane's route and continues on its successors), and control
+//! their speed with the intelligent driver model: car following, stopping at the stop
+//! line of an all-way-stop intersection for a while, yielding to pedestrians on
+//! crosswalks, plus a random change of desired speed (speeding up / braking), so the
+//! future is genuinely multimodal. Headings and velocities are those of the path
+//! actually driven. Pedestrians (on sidewalks and crosswalks), cyclists (on bike
+//! lanes), motorcyclists, buses, parked vehicles and static objects present at t0,
+//! tracks that appear, disappear or have gaps, and tracking noise (white plus a
+//! slowly drifting part) are added. The focal track is usually a vehicle, sometimes a
+//! pedestrian, cyclist or motorcyclist. Every scene has one focal track and several
+//! scored tracks. Deterministic by seed.
+
+//!
+//! The generator is two steps: a map ([`roads`]: the procedural road network as a
+//! lane graph) and the traffic on it ([`populate`]: pedestrians and crosswalk
+//! occupancy, vehicles placed on routes and simulated ([`traffic`]), the tracks a
+//! tracker would report with their noise ([`actors`]), the scenario around them).
+//! [`write`] puts scenes on disk in the AV2 (or AV1) format.
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::Normal;
+
+use crate::map::ArgoverseMap;
+use crate::scenario::{Scenario, Track};
+
+mod actors;
+mod geometry;
+mod roads;
+mod traffic;
+mod write;
+
+use actors::*;
+use roads::*;
+use traffic::*;
+pub use write::{write_av1_split, write_scene, write_split};
+
+const LANE_WIDTH: f64 = 3.6;
+const BIKE_LANE_WIDTH: f64 = 1.8;
+const DT: f64 = 0.1;
+const STEPS: usize = 110;
+const OBSERVED_STEPS: usize = 50;
+/// Bumper-to-bumper length subtracted from a leader's centre distance (metres).
+const VEHICLE_LENGTH: f64 = 4.5;
+
+/// Settings of the generator.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SynthConfig {
+    /// Number of extra (unscored) vehicles besides the focal and scored ones.
+    pub background_vehicles: usize,
+    /// Scored tracks per scene (besides the focal track).
+    pub scored_tracks: usize,
+    pub pedestrians: usize,
+    /// Position noise (standard deviation, metres), independent per step.
+    pub position_noise: f64,
+    /// Slowly drifting position error of a track (standard deviation, metres; an
+    /// AR(1) process with correlation 0.98 per step, as a tracker's box drifts). With
+    /// the defaults the ground truth's mean |second difference| is close to the real
+    /// AV2 scenes' (see the test `tracks_are_as_smooth_as_real_ones`).
+    pub drift_noise: f64,
+    /// Velocity noise (standard deviation, m/s).
+    pub velocity_noise: f64,
+    /// Heading noise (standard deviation, radians).
+    pub heading_noise: f64,
+    /// Shares of focal agents that are pedestrians, cyclists and motorcyclists (the
+    /// rest are vehicles).
+    pub focal_pedestrian: f64,
+    pub focal_cyclist: f64,
+    pub focal_motorcyclist: f64,
+}
+
+impl Default for SynthConfig {
+    fn default() -> Self {
+        Self {
+            background_vehicles: 8,
+            scored_tracks: 3,
+            pedestrians: 4,
+            position_noise: 0.003,
+            drift_noise: 0.05,
+            velocity_noise: 0.05,
+            heading_noise: 0.02,
+            focal_pedestrian: 0.07,
+            focal_cyclist: 0.07,
+            focal_motorcyclist: 0.04,
+        }
+    }
+}
+
+/// One generated scene.
+pub struct SynthScene {
+    pub scenario: Scenario,
+    pub map: ArgoverseMap,
+}
+
+/// Generates the scene of a given seed: a procedural map and the traffic on it.
+pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
+    let mut rng = StdRng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5EED);
+    let map = SynthMap::procedural(&mut rng);
+    populate(map, config, &mut rng)
+}
+
+/// The sensor noise of reported headings and velocities.
+#[derive(Clone, Copy)]
+struct SensorNoise {
+    heading: Normal<f64>,
+    velocity: Normal<f64>,
+}
+
+/// Traffic on `map`: who is focal, pedestrians (first: vehicles yield to those on
+/// crosswalks), vehicles placed and simulated, then every track as a tracker
+/// reports it, and the scenario around them.
+fn populate(map: SynthMap, config: &SynthConfig, rng: &mut StdRng) -> SynthScene {
+    let noise = SensorNoise {
+        heading: Normal::new(0.0, config.heading_noise.max(1e-9)).expect("valid noise"),
+        velocity: Normal::new(0.0, config.velocity_noise.max(1e-9)).expect("valid noise"),
+    };
+    let focal_kind = FocalKind::draw(config, rng);
+    let walkers = place_pedestrians(&map, config, focal_kind, rng);
+    let occupied = crosswalk_occupancy(&map, &walkers);
+    let mut vehicles = place_vehicles(&map, config, focal_kind, rng);
+    simulate(&mut vehicles, &occupied);
+    let mut track_ids = TrackIds(rng.random_range(10_000..200_000));
+    let focal_id = track_ids.next();
+    let mut tracks = Vec::new();
+    vehicle_tracks(
+        &vehicles,
+        config,
+        focal_kind,
+        &focal_id,
+        &mut track_ids,
+        noise,
+        rng,
+        &mut tracks,
+    );
+    pedestrian_tracks(
+        &walkers,
+        config,
+        focal_kind,
+        &focal_id,
+        &mut track_ids,
+        noise,
+        rng,
+        &mut tracks,
+    );
+    parked_tracks(&map, config, &mut track_ids, noise, rng, &mut tracks);
+    scene(map, focal_id, tracks, rng)
+}
+
+/// The scenario record around the tracks (id, city, timestamps) and the map in the
+/// AV2 layout.
+fn scene(map: SynthMap, focal_id: String, tracks: Vec<Track>, rng: &mut StdRng) -> SynthScene {
+    let scenario_id = uuid_like(rng);
+    let start_timestamp =
+        315_970_000_000_000_000.0 + (rng.random_range(0..1_000_000_000u64) as f64) * 1e3;
+    let scenario = Scenario {
+        scenario_id,
+        city: Some(
+            [
+                "austin",
+                "miami",
+                "pittsburgh",
+                "dearborn",
+                "washington-dc",
+                "palo-alto",
+            ][rng.random_range(0..6)]
+            .to_string(),
+        ),
+        focal_track_id: focal_id,
+        // The dataset's own files carry neither (only the av2-api test file does).
+        map_id: None,
+        slice_id: None,
+        start_timestamp: Some(start_timestamp),
+        end_timestamp: Some(start_timestamp + 10.9e9),
+        num_timestamps: Some(STEPS),
+        warnings: Vec::new(),
+        tracks,
+    };
+    SynthScene {
+        scenario,
+        map: map.to_av2(),
+    }
+}
+
+#[cfg(test)]
+mod tests;
