@@ -8,7 +8,7 @@ mod common;
 
 use common::{fails, ok_with_stderr as ok};
 
-use prophnet_data::real_data::real_av1_sequences_or_skip;
+use prophnet_data::test_support::real_data::real_av1_sequences_or_skip;
 
 fn metrics(data: &Path, submission: &Path) -> serde_json::Value {
     let (stdout, _) = ok(&[

@@ -7,7 +7,7 @@ mod common;
 
 use common::{bin, fails, ok, run};
 
-use prophnet_data::real_data::real_av2_scenes_or_skip;
+use prophnet_data::test_support::real_data::real_av2_scenes_or_skip;
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
 
 /// A synthetic scene folder `<dir>/<id>/` (seed 11) and its id.
@@ -600,7 +600,7 @@ fn killed_training_resumes_without_lost_or_repeated_steps() {
 /// A NaN in one neighbour's row drops that row, not the scene.
 #[test]
 fn bad_scenes_are_skipped_and_reported() {
-    use prophnet_data::parquet_io::write_scenario_parquet;
+    use prophnet_data::av2_parquet::write_scenario_parquet;
     let dir = tempfile::tempdir().unwrap();
     let split = dir.path().join("split");
     let mut folders = Vec::new();

@@ -5,7 +5,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::{Duration, Instant};
 
-use prophnet_data::corrupt::{corrupt, Rng};
+use prophnet_data::test_support::corrupt::{corrupt, Rng};
 use prophnet_metrics::columnar::{read_parquet, write_parquet};
 use prophnet_metrics::{Submission, TrackPrediction};
 

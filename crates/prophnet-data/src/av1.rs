@@ -15,8 +15,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use crate::error::{DataError, Result};
-use crate::parquet_io::MAX_COORDINATE;
-use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
+use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState, MAX_COORDINATE};
 
 /// History steps T of AV1 (2 s at 10 Hz): t0 = step 19.
 pub const AV1_HISTORY_STEPS: usize = 20;

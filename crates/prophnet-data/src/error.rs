@@ -59,6 +59,7 @@ impl DataError {
             source,
         }
     }
+    #[cfg_attr(not(feature = "parquet"), allow(dead_code))]
     pub(crate) fn invalid(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
         DataError::InvalidScenario {
             path: path.into(),

@@ -10,35 +10,37 @@ pub mod atomic;
 pub mod batch;
 pub mod cache;
 pub mod config;
-pub mod corrupt;
-pub mod coverage;
 pub mod error;
 pub mod features;
 pub mod geometry;
 pub mod map;
-pub mod real_data;
 pub mod scenario;
 pub mod skip;
+pub mod test_support;
+pub mod training_coverage;
 
 #[cfg(feature = "parquet")]
 pub mod av1;
 #[cfg(feature = "parquet")]
+pub mod av2_parquet;
+#[cfg(feature = "parquet")]
 pub mod dataset;
 #[cfg(feature = "parquet")]
-pub mod parquet_io;
+pub mod discovery;
 #[cfg(feature = "parquet")]
 pub mod synth;
 
 pub use batch::Batch;
 pub use config::{Dataset, FeatureConfig};
-pub use coverage::TrainingCoverage;
+pub use training_coverage::TrainingCoverage;
 pub use error::{DataError, Result};
 pub use features::{featurize_scenario, AgentSample, SampleMeta, TargetSelection};
 pub use map::ArgoverseMap;
 pub use scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
 
 #[cfg(feature = "parquet")]
-pub use parquet_io::{
-    dataset_of, detect_dataset, discover_scenes, load_scenario_parquet, load_scene, scenario_files,
-    Discovery, SceneFiles,
+pub use av2_parquet::load_scenario_parquet;
+#[cfg(feature = "parquet")]
+pub use discovery::{
+    dataset_of, detect_dataset, discover_scenes, load_scene, scenario_files, Discovery, SceneFiles,
 };

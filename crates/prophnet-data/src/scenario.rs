@@ -3,6 +3,10 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Coordinates beyond this (metres, map frame) are corrupt, not a city: both
+/// datasets' readers refuse them.
+pub const MAX_COORDINATE: f64 = 1.0e6;
+
 /// Object types, in the order of their embedding index: the ten of AV2, then
 /// `others`, the one class AV1 gives every road user that is not the AV.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]

@@ -168,7 +168,7 @@ fn timesteps_outside_the_scenario_are_errors() {
     let mut scenario = load_scene(&folder).unwrap().0;
     scenario.tracks[1].states[0].timestep = 500;
     let path = dir.path().join("scenario_late.parquet");
-    prophnet_data::parquet_io::write_scenario_parquet(&scenario, &path).unwrap();
+    prophnet_data::av2_parquet::write_scenario_parquet(&scenario, &path).unwrap();
     let err = load_scenario_parquet(&path).unwrap_err().to_string();
     assert!(
         err.contains("timestep 500") && err.contains(&scenario.tracks[1].track_id),

@@ -1,13 +1,13 @@
 //! The real AV2 scenes (licensed, read in place from `PROPHNET_REAL_DATA`; see
-//! `prophnet_data::real_data`): every scene loads and featurizes, the synthetic files
+//! `prophnet_data::test_support::real_data`): every scene loads and featurizes, the synthetic files
 //! have the dataset's schema, and one scene's numbers and featurized focal sample are
 //! checked against values computed independently here.
 
 use std::path::{Path, PathBuf};
 
 use prophnet_data::dataset::SplitDataset;
-use prophnet_data::parquet_io::{av2_arrow_schema, AV2_COLUMNS};
-use prophnet_data::real_data::real_av2_scenes_or_skip;
+use prophnet_data::av2_parquet::{av2_arrow_schema, AV2_COLUMNS};
+use prophnet_data::test_support::real_data::real_av2_scenes_or_skip;
 use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
 use prophnet_data::{

@@ -90,7 +90,7 @@ fn values(shape: &Shape, init: ParamInit, seed: u64, path: &str) -> Vec<f32> {
         ParamInit::OrthogonalRows => {
             let dims = shape.dims();
             let (rows, cols) = (dims[0], count / dims[0].max(1));
-            crate::proposals::orthogonal_rows(rows, cols, seed)
+            orthogonal_rows(rows, cols, seed)
         }
     }
 }
@@ -126,4 +126,29 @@ pub fn linear(
 pub fn embedding(n: usize, d: usize, vb: VarBuilder) -> Result<candle_nn::Embedding> {
     let table = param(&vb, (n, d), "weight", ParamInit::Normal { std: 1.0 })?;
     Ok(candle_nn::Embedding::new(table, d))
+}
+
+/// K × D matrix with orthonormal rows (Gram–Schmidt on Gaussian rows); for K > D
+/// the rows are orthonormal in blocks of D.
+pub fn orthogonal_rows(rows: usize, cols: usize, seed: u64) -> Vec<f32> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut basis: Vec<Vec<f64>> = Vec::with_capacity(rows);
+    let mut out = Vec::with_capacity(rows * cols);
+    for r in 0..rows {
+        let block_start = (r / cols) * cols;
+        let mut v: Vec<f64> = (0..cols)
+            .map(|_| rng.sample::<f64, _>(StandardNormal))
+            .collect();
+        for _pass in 0..2 {
+            for b in &basis[block_start.min(basis.len())..] {
+                let dot: f64 = v.iter().zip(b).map(|(x, y)| x * y).sum();
+                v.iter_mut().zip(b).for_each(|(x, y)| *x -= dot * y);
+            }
+        }
+        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+        v.iter_mut().for_each(|x| *x /= norm);
+        out.extend(v.iter().map(|x| *x as f32));
+        basis.push(v);
+    }
+    out
 }

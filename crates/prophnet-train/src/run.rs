@@ -21,7 +21,7 @@ use std::time::Instant;
 use candle_core::Device;
 use candle_nn::VarMap;
 use indicatif::{ProgressBar, ProgressStyle};
-use prophnet_data::coverage::{TrainingCoverage, COVERAGE_FILE};
+use prophnet_data::training_coverage::{TrainingCoverage, COVERAGE_FILE};
 use prophnet_data::dataset::SplitDataset;
 use prophnet_metrics::DatasetMetrics;
 use prophnet_model::checkpoint::{load_config, load_into_varmap, save_model, write_atomic};

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use super::{generate_scene, SynthConfig, SynthScene};
 use crate::atomic::write_atomic;
 use crate::error::{DataError, Result};
-use crate::parquet_io::write_scenario_parquet;
+use crate::av2_parquet::write_scenario_parquet;
 
 /// Writes one scene as `<split>/<id>/scenario_<id>.parquet` + `log_map_archive_<id>.json`.
 pub fn write_scene(scene: &SynthScene, split: &Path) -> Result<PathBuf> {
