@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use prophnet_data::atomic::write_atomic;
-use prophnet_data::training_coverage::{TrainingCoverage, COVERAGE_FILE};
 use prophnet_data::dataset::SplitDataset;
+use prophnet_data::training_coverage::{TrainingCoverage, COVERAGE_FILE};
 use prophnet_data::TargetSelection;
 use prophnet_model::checkpoint::load_config;
 

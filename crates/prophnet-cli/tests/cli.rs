@@ -7,8 +7,8 @@ mod common;
 
 use common::{bin, fails, ok, run};
 
-use prophnet_data::test_support::real_data::real_av2_scenes_or_skip;
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
+use prophnet_data::test_support::real_data::real_av2_scenes_or_skip;
 
 /// A synthetic scene folder `<dir>/<id>/` (seed 11) and its id.
 fn fixture(dir: &Path) -> (PathBuf, String) {

@@ -10,9 +10,9 @@ use rayon::prelude::*;
 
 use crate::cache::ShardCache;
 use crate::config::{fnv1a, FeatureConfig};
+use crate::discovery::{discover_scenes, SceneFiles};
 use crate::error::{DataError, Result};
 use crate::features::{featurize_scenario, AgentSample, TargetSelection, FEATURIZER_VERSION};
-use crate::discovery::{discover_scenes, SceneFiles};
 use crate::skip::{OnBadScene, SkipLog};
 
 /// Scenes featurized together (in parallel) while building the cache: bounds the

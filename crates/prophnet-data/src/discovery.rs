@@ -229,4 +229,3 @@ pub fn dataset_of(scenes: &[SceneFiles]) -> Dataset {
 pub fn detect_dataset(root: &Path) -> Result<Dataset> {
     Ok(dataset_of(&discover_scenes(root)?.scenes))
 }
-

@@ -32,11 +32,11 @@ pub mod synth;
 
 pub use batch::Batch;
 pub use config::{Dataset, FeatureConfig};
-pub use training_coverage::TrainingCoverage;
 pub use error::{DataError, Result};
 pub use features::{featurize_scenario, AgentSample, SampleMeta, TargetSelection};
 pub use map::ArgoverseMap;
 pub use scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState};
+pub use training_coverage::TrainingCoverage;
 
 #[cfg(feature = "parquet")]
 pub use av2_parquet::load_scenario_parquet;

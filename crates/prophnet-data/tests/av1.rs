@@ -7,8 +7,8 @@ use prophnet_data::av1::{
     load_av1_csv, time_reversed, write_av1_csv, AV1_CURRENT_STEP, AV1_SEQUENCE_STEPS,
 };
 use prophnet_data::dataset::SplitDataset;
-use prophnet_data::test_support::real_data::real_av1_sequences_or_skip;
 use prophnet_data::synth::{generate_scene, write_av1_split, SynthConfig};
+use prophnet_data::test_support::real_data::real_av1_sequences_or_skip;
 use prophnet_data::{
     discover_scenes, featurize_scenario, load_scene, ArgoverseMap, Dataset, FeatureConfig,
     ObjectCategory, ObjectType, SceneFiles, TargetSelection,

@@ -14,8 +14,8 @@ mod common;
 
 use common::{read_batch, write_batch};
 use prophnet_data::cache::{decode_entry, encode_entry, ShardCache};
-use prophnet_data::test_support::corrupt::{corrupt, Rng};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
+use prophnet_data::test_support::corrupt::{corrupt, Rng};
 use prophnet_data::{
     featurize_scenario, load_scenario_parquet, ArgoverseMap, FeatureConfig, SceneFiles,
     TargetSelection,

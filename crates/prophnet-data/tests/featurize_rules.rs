@@ -6,8 +6,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use prophnet_data::map::{LaneSegment, MapPoint};
 use prophnet_data::av2_parquet::write_scenario_parquet;
+use prophnet_data::map::{LaneSegment, MapPoint};
 use prophnet_data::{
     featurize_scenario, load_scenario_parquet, ArgoverseMap, FeatureConfig, ObjectCategory,
     ObjectType, Scenario, TargetSelection, Track, TrackState,

@@ -5,11 +5,11 @@
 
 use std::path::{Path, PathBuf};
 
-use prophnet_data::dataset::SplitDataset;
 use prophnet_data::av2_parquet::{av2_arrow_schema, AV2_COLUMNS};
-use prophnet_data::test_support::real_data::real_av2_scenes_or_skip;
+use prophnet_data::dataset::SplitDataset;
 use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
+use prophnet_data::test_support::real_data::real_av2_scenes_or_skip;
 use prophnet_data::{
     featurize_scenario, load_scene, scenario_files, FeatureConfig, ObjectCategory, TargetSelection,
 };

@@ -4,8 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
-use prophnet_data::dataset::SplitDataset;
 use prophnet_data::av2_parquet::write_scenario_parquet;
+use prophnet_data::dataset::SplitDataset;
 use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::synth::{generate_scene, write_scene, write_split, SynthConfig};
 use prophnet_data::{

@@ -5,8 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
-use prophnet_data::training_coverage::TrainingCoverage;
 use prophnet_data::dataset::SplitDataset;
+use prophnet_data::training_coverage::TrainingCoverage;
 use prophnet_data::{AgentSample, Batch, Dataset, FeatureConfig, TargetSelection};
 use prophnet_model::baselines::{constant_velocity, lane_following, NearestNeighbors};
 use prophnet_model::checkpoint::load_model;

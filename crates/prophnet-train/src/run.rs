@@ -21,8 +21,8 @@ use std::time::Instant;
 use candle_core::Device;
 use candle_nn::VarMap;
 use indicatif::{ProgressBar, ProgressStyle};
-use prophnet_data::training_coverage::{TrainingCoverage, COVERAGE_FILE};
 use prophnet_data::dataset::SplitDataset;
+use prophnet_data::training_coverage::{TrainingCoverage, COVERAGE_FILE};
 use prophnet_metrics::DatasetMetrics;
 use prophnet_model::checkpoint::{load_config, load_into_varmap, save_model, write_atomic};
 use prophnet_model::{ModelConfig, ProphNet};
@@ -91,32 +91,6 @@ pub struct RunSummary {
     pub parameters: usize,
     /// Why training stopped: `epochs`, `max_steps` or `max_seconds`.
     pub stop_reason: String,
-}
-
-fn save_checkpoint(
-    run_dir: &Path,
-    config: &ModelConfig,
-    varmap: &VarMap,
-    model: &ProphNet,
-    optimizer: &Adam,
-    average: Option<&WeightAverage>,
-    state: &TrainerState,
-) -> Result<(), TrainError> {
-    save_model(run_dir, config, varmap, model.hydra_subsets())?;
-    let temp = prophnet_data::atomic::temp_path(&run_dir.join(OPTIMIZER_FILE));
-    optimizer.save(&temp)?;
-    prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(OPTIMIZER_FILE))
-        .map_err(io(run_dir))?;
-    if let Some(average) = average {
-        let temp = prophnet_data::atomic::temp_path(&run_dir.join(AVERAGE_FILE));
-        average.save(&temp)?;
-        prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(AVERAGE_FILE))
-            .map_err(io(run_dir))?;
-    }
-    // The state goes last: it only ever points at files that are complete.
-    let json = serde_json::to_string_pretty(state).expect("state serializes");
-    write_atomic(&run_dir.join(STATE_FILE), json.as_bytes())?;
-    Ok(())
 }
 
 fn append_line(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
@@ -224,81 +198,204 @@ pub fn train_replica(
     show_progress: bool,
     replica: Option<&dyn Collective>,
 ) -> Result<RunSummary, TrainError> {
-    let leader = replica.is_none_or(|c| c.rank() == 0);
-    let world = replica.map_or(1, |c| c.world_size());
-    if data.train.is_empty() {
-        return Err(TrainError::Config("the training split is empty".into()));
+    let run = Run {
+        data,
+        model_config,
+        config: train_config,
+        run_dir,
+        device,
+        replica,
+    };
+    Trainer::open(run, resume, show_progress)?.run()
+}
+
+/// What a run is asked to do: its data, configs, folder, device and group.
+#[derive(Clone, Copy)]
+pub struct Run<'a> {
+    pub data: &'a TrainData,
+    pub model_config: &'a ModelConfig,
+    pub config: &'a TrainConfig,
+    pub run_dir: &'a Path,
+    pub device: &'a Device,
+    /// The data-parallel group this process is a replica of (`None`: alone).
+    pub replica: Option<&'a dyn Collective>,
+}
+
+impl Run<'_> {
+    /// Rank 0 (or the only process): the one that writes the run folder.
+    fn leader(&self) -> bool {
+        self.replica.is_none_or(|c| c.rank() == 0)
     }
-    if data.train.config != model_config.features {
-        return Err(TrainError::Config(
-            "the dataset's feature config differs from the model's".into(),
-        ));
+
+    fn world(&self) -> usize {
+        self.replica.map_or(1, |c| c.world_size())
     }
-    std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
-    let coverage_path = run_dir.join(COVERAGE_FILE);
-    if leader {
-        remove_stale_temp_files(run_dir);
-        remove_stale_temp_files(&run_dir.join("best"));
-        if !coverage_path.is_file() {
-            write_coverage(&data.train, &coverage_path)?;
+}
+
+/// Why an epoch's loop ended.
+enum EpochEnd {
+    /// Every batch was trained on.
+    Complete,
+    /// `max_steps` or `max_seconds` was reached (the reason), mid-epoch or at its end.
+    Stopped(&'static str),
+}
+
+/// A training run in progress: the model, its optimizer (and weight average), where
+/// training stands, and the clock of this session.
+pub struct Trainer<'a> {
+    run: Run<'a>,
+    varmap: VarMap,
+    model: ProphNet,
+    optimizer: Adam,
+    average: Option<WeightAverage>,
+    state: TrainerState,
+    coverage_path: PathBuf,
+    /// Batches per epoch until the first epoch has counted them.
+    steps_estimate: usize,
+    bar: ProgressBar,
+    session_start: Instant,
+    elapsed_before: f64,
+    samples_before: usize,
+}
+
+impl<'a> Trainer<'a> {
+    /// Opens the run folder: a new run (refusing a folder that holds one unless
+    /// `resume`), or the saved run resumed exactly (weights, optimizer, average,
+    /// state, logs truncated to the checkpoint's step).
+    pub fn open(run: Run<'a>, resume: bool, show_progress: bool) -> Result<Self, TrainError> {
+        if run.data.train.is_empty() {
+            return Err(TrainError::Config("the training split is empty".into()));
         }
+        if run.data.train.config != run.model_config.features {
+            return Err(TrainError::Config(
+                "the dataset's feature config differs from the model's".into(),
+            ));
+        }
+        let run_dir = run.run_dir;
+        std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
+        let coverage_path = run_dir.join(COVERAGE_FILE);
+        if run.leader() {
+            remove_stale_temp_files(run_dir);
+            remove_stale_temp_files(&run_dir.join("best"));
+            if !coverage_path.is_file() {
+                write_coverage(&run.data.train, &coverage_path)?;
+            }
+        }
+        let varmap = VarMap::new();
+        let model = ProphNet::new_trainable(run.model_config, &varmap, run.device)?;
+        let config = run.config;
+        let optimizer = Adam::new(
+            &varmap,
+            config.adam_beta1,
+            config.adam_beta2,
+            config.adam_eps,
+        )?;
+        let average = if config.ema_decay > 0.0 {
+            Some(WeightAverage::new(&varmap, config.ema_decay)?)
+        } else {
+            None
+        };
+        let mut trainer = Self {
+            run,
+            varmap,
+            model,
+            optimizer,
+            average,
+            state: TrainerState {
+                world_size: run.world(),
+                ..TrainerState::default()
+            },
+            coverage_path,
+            steps_estimate: 1,
+            bar: ProgressBar::hidden(),
+            session_start: Instant::now(),
+            elapsed_before: 0.0,
+            samples_before: 0,
+        };
+        if run_dir.join(STATE_FILE).is_file() {
+            if !resume {
+                return Err(TrainError::Run {
+                    path: run_dir.to_path_buf(),
+                    message:
+                        "holds a previous run; pass --resume to continue it or choose another --out"
+                            .into(),
+                });
+            }
+            trainer.resume()?;
+        } else {
+            trainer.start_fresh()?;
+        }
+        if run.leader() {
+            let json = serde_json::to_string_pretty(config).expect("config serializes");
+            write_atomic(&run_dir.join(TRAIN_CONFIG_FILE), json.as_bytes())?;
+        }
+        if let Some(group) = run.replica {
+            // Replicas start from rank 0's weights, and draw different dropout masks.
+            broadcast_parameters(group, trainer.optimizer.vars())?;
+            if run.device.is_cuda() {
+                run.device
+                    .set_seed(config.seed.wrapping_add(group.rank() as u64))?;
+            }
+        }
+        trainer.steps_estimate = trainer.state.steps_per_epoch.unwrap_or_else(|| {
+            run.data
+                .train_samples
+                .unwrap_or(run.data.train.len())
+                .div_ceil(config.batch_size * run.world())
+                .max(1)
+        });
+        if show_progress && run.leader() {
+            trainer.bar = ProgressBar::new((trainer.steps_estimate * config.epochs) as u64);
+        }
+        trainer.bar.set_style(
+            ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]",
+            )
+            .expect("valid template"),
+        );
+        trainer.bar.set_position(trainer.state.global_step as u64);
+        trainer.session_start = Instant::now();
+        trainer.elapsed_before = trainer.state.elapsed_seconds;
+        trainer.samples_before = trainer.state.samples_seen;
+        Ok(trainer)
     }
-    let state_path = run_dir.join(STATE_FILE);
-    let varmap = VarMap::new();
-    let mut model = ProphNet::new_trainable(model_config, &varmap, device)?;
-    let mut optimizer = Adam::new(
-        &varmap,
-        train_config.adam_beta1,
-        train_config.adam_beta2,
-        train_config.adam_eps,
-    )?;
-    let mut average = if train_config.ema_decay > 0.0 {
-        Some(WeightAverage::new(&varmap, train_config.ema_decay)?)
-    } else {
-        None
-    };
-    let mut state = TrainerState {
-        world_size: world,
-        ..TrainerState::default()
-    };
-    if resume && state_path.is_file() {
+
+    /// Loads the saved run: its config must be this one, its world size this one.
+    fn resume(&mut self) -> Result<(), TrainError> {
+        let (run_dir, device) = (self.run.run_dir, self.run.device);
         let saved = load_config(run_dir)?;
-        if &saved != model_config {
+        if &saved != self.run.model_config {
             return Err(TrainError::Run {
                 path: run_dir.join("config.json"),
                 message: "the run was started with another model config".into(),
             });
         }
+        let state_path = run_dir.join(STATE_FILE);
         let text = std::fs::read_to_string(&state_path).map_err(io(&state_path))?;
-        state = serde_json::from_str(&text).map_err(|e| TrainError::Run {
+        self.state = serde_json::from_str(&text).map_err(|e| TrainError::Run {
             path: state_path.clone(),
             message: e.to_string(),
         })?;
-        if state.world_size != world {
+        let world = self.run.world();
+        if self.state.world_size != world {
             return Err(TrainError::Run {
                 path: state_path.clone(),
                 message: format!(
                     "the run was trained on {} replica(s) (--gpus); resume it with the same number, not {world}",
-                    state.world_size
+                    self.state.world_size
                 ),
             });
         }
-        let subsets = load_into_varmap(run_dir, model_config, &varmap, device)?;
-        if subsets != model.hydra_subsets() {
-            // A run started by older code keeps the subsets it was trained with (they
-            // are saved with its weights); the model shares the loaded variables.
-            let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
-            model = ProphNet::new(model_config, Some(subsets), vb)?;
-        }
-        optimizer
+        self.load_weights(run_dir)?;
+        self.optimizer
             .load(&run_dir.join(OPTIMIZER_FILE), device)
             .map_err(|e| TrainError::Run {
                 path: run_dir.join(OPTIMIZER_FILE),
                 message: e.to_string(),
             })?;
-        optimizer.step = state.global_step;
+        self.optimizer.step = self.state.global_step;
         let average_path = run_dir.join(AVERAGE_FILE);
-        if let (Some(average), true) = (&mut average, average_path.is_file()) {
+        if let (Some(average), true) = (&mut self.average, average_path.is_file()) {
             average
                 .load(&average_path, device)
                 .map_err(|e| TrainError::Run {
@@ -306,239 +403,212 @@ pub fn train_replica(
                     message: e.to_string(),
                 })?;
         }
-        if leader {
-            truncate_log(&run_dir.join(TRAIN_LOG), state.global_step)?;
-            truncate_log(&run_dir.join(VAL_LOG), state.global_step)?;
+        if self.run.leader() {
+            truncate_log(&run_dir.join(TRAIN_LOG), self.state.global_step)?;
+            truncate_log(&run_dir.join(VAL_LOG), self.state.global_step)?;
         }
-    } else if state_path.is_file() {
-        return Err(TrainError::Run {
-            path: run_dir.to_path_buf(),
-            message: "holds a previous run; pass --resume to continue it or choose another --out"
-                .into(),
-        });
-    } else {
-        if leader {
+        Ok(())
+    }
+
+    /// A new run: fresh logs, and the weights of `init_from` when fine-tuning.
+    fn start_fresh(&mut self) -> Result<(), TrainError> {
+        let run_dir = self.run.run_dir;
+        if self.run.leader() {
             let _ = std::fs::remove_file(run_dir.join(TRAIN_LOG));
             let _ = std::fs::remove_file(run_dir.join(VAL_LOG));
         }
-        if let Some(init) = &train_config.init_from {
-            let subsets = load_into_varmap(init, model_config, &varmap, device)?;
-            if subsets != model.hydra_subsets() {
-                let vb =
-                    candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
-                model = ProphNet::new(model_config, Some(subsets), vb)?;
-            }
+        if let Some(init) = &self.run.config.init_from {
+            self.load_weights(init)?;
         }
-    }
-    if leader {
-        let json = serde_json::to_string_pretty(train_config).expect("config serializes");
-        write_atomic(&run_dir.join(TRAIN_CONFIG_FILE), json.as_bytes())?;
-    }
-    let parameters = prophnet_model::flops::parameter_count(&varmap);
-    if let Some(group) = replica {
-        // Replicas start from rank 0's weights, and draw different dropout masks.
-        broadcast_parameters(group, optimizer.vars())?;
-        if device.is_cuda() {
-            device.set_seed(train_config.seed.wrapping_add(group.rank() as u64))?;
-        }
+        Ok(())
     }
 
-    let estimate = state.steps_per_epoch.unwrap_or_else(|| {
-        data.train_samples
-            .unwrap_or(data.train.len())
-            .div_ceil(train_config.batch_size * world)
-            .max(1)
-    });
-    let bar = if show_progress && leader {
-        ProgressBar::new((estimate * train_config.epochs) as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]",
-        )
-        .expect("valid template"),
-    );
-    bar.set_position(state.global_step as u64);
+    /// Loads a model folder's weights into the var map. A run started by older
+    /// code keeps the hydra subsets it was trained with (they are saved with its
+    /// weights); the model is rebuilt on the loaded variables then.
+    fn load_weights(&mut self, dir: &Path) -> Result<(), TrainError> {
+        let (config, device) = (self.run.model_config, self.run.device);
+        let subsets = load_into_varmap(dir, config, &self.varmap, device)?;
+        if subsets != self.model.hydra_subsets() {
+            let vb =
+                candle_nn::VarBuilder::from_varmap(&self.varmap, candle_core::DType::F32, device);
+            self.model = ProphNet::new(config, Some(subsets), vb)?;
+        }
+        Ok(())
+    }
 
-    let session_start = Instant::now();
-    let elapsed_before = state.elapsed_seconds;
-    let session_samples_start = state.samples_seen;
-    let mut stop_reason = "epochs".to_string();
-    let mut final_val = None;
-    // Validation of the weights the model holds now (and `best/` when they are the best).
-    let validate_weights_in_model = |model: &ProphNet,
-                                     state: &mut TrainerState,
-                                     varmap: &VarMap|
-     -> Result<Option<DatasetMetrics>, TrainError> {
-        let Some(val) = data.val.as_deref().filter(|_| leader) else {
-            return Ok(None);
-        };
-        let metrics = prophnet_forecast::Forecaster::from_model(model.clone(), device)
-            .evaluate_split(val, train_config.batch_size)?;
-        let brier = metrics.by_k.get(&6).map(|m| m.brier_min_fde);
-        let mut line = metrics_json(&metrics);
-        line["epoch"] = serde_json::json!(state.epoch);
-        line["step"] = serde_json::json!(state.global_step);
-        append_line(&run_dir.join(VAL_LOG), &line)?;
-        if let Some(b) = brier {
-            if state.best_brier_min_fde_6.is_none_or(|best| b < best) {
-                state.best_brier_min_fde_6 = Some(b);
-                save_model(
-                    &run_dir.join("best"),
-                    model_config,
-                    varmap,
-                    model.hydra_subsets(),
-                )?;
-                let best_coverage = run_dir.join("best").join(COVERAGE_FILE);
-                let coverage = std::fs::read(&coverage_path).map_err(io(&coverage_path))?;
-                write_atomic(&best_coverage, &coverage)?;
+    /// Trains until the epochs are done or a limit is reached; validates after every
+    /// epoch (and when stopping early), checkpoints every `checkpoint_every` steps,
+    /// at every epoch end and when stopping.
+    pub fn run(mut self) -> Result<RunSummary, TrainError> {
+        let mut stop_reason = "epochs";
+        let mut final_val = None;
+        while self.state.epoch < self.run.config.epochs {
+            let epoch_start = Instant::now();
+            let (end, epoch_loss, epoch_batches) = self.run_epoch()?;
+            if let EpochEnd::Stopped(reason) = end {
+                stop_reason = reason;
+                final_val = self.validate()?;
+                self.checkpoint()?;
+                break;
             }
-        }
-        Ok(Some(metrics))
-    };
-    // Validation (and `best/`) with the averaged weights when there are any.
-    let validate = |model: &ProphNet,
-                    state: &mut TrainerState,
-                    varmap: &VarMap,
-                    average: &mut Option<WeightAverage>|
-     -> Result<Option<DatasetMetrics>, TrainError> {
-        match average {
-            Some(average) => {
-                average.with_average(|| validate_weights_in_model(model, state, varmap))
+            if self.state.steps_per_epoch.is_none() && self.state.batch_in_epoch > 0 {
+                self.state.steps_per_epoch = Some(self.state.batch_in_epoch);
+                self.bar
+                    .set_length((self.state.batch_in_epoch * self.run.config.epochs) as u64);
             }
-            None => validate_weights_in_model(model, state, varmap),
+            let val = self.validate()?;
+            self.report_epoch(val.as_ref(), epoch_loss, epoch_batches, epoch_start);
+            final_val = val;
+            self.state.epoch += 1;
+            self.state.batch_in_epoch = 0;
+            self.checkpoint()?;
         }
-    };
+        self.bar.finish_and_clear();
+        let session_seconds = self.session_start.elapsed().as_secs_f64();
+        Ok(RunSummary {
+            samples_per_second: (self.state.samples_seen - self.samples_before) as f64
+                / session_seconds.max(1e-9),
+            parameters: prophnet_model::flops::parameter_count(&self.varmap),
+            state: self.state,
+            final_val,
+            run_dir: self.run.run_dir.to_path_buf(),
+            stop_reason: stop_reason.to_string(),
+        })
+    }
 
-    let checkpoint = |optimizer: &Adam, average: &Option<WeightAverage>, state: &TrainerState| {
-        if !leader {
-            return Ok(());
-        }
-        save_checkpoint(
-            run_dir,
-            model_config,
-            &varmap,
-            &model,
-            optimizer,
-            average.as_ref(),
-            state,
-        )
-    };
-
-    'epochs: while state.epoch < train_config.epochs {
+    /// One epoch's batches (from where a resumed run stopped); returns how it ended,
+    /// the summed loss and the number of batches trained.
+    fn run_epoch(&mut self) -> Result<(EpochEnd, f64, usize), TrainError> {
+        let (config, world) = (self.run.config, self.run.world());
         let plan = EpochPlan {
-            epoch: state.epoch,
-            batch_size: train_config.batch_size * world,
-            drop_prob: train_config.element_drop_prob,
-            mirror_prob: train_config.mirror_prob,
-            static_target_keep: train_config.static_target_keep,
-            rotation_jitter_deg: train_config.rotation_jitter_deg,
-            seed: train_config.seed,
-            skip_batches: state.batch_in_epoch,
-            chunk: train_config.loader_chunk,
-            queue_depth: train_config.queue_depth,
-            shard: replica.map(|group| (group.rank(), world)),
+            epoch: self.state.epoch,
+            batch_size: config.batch_size * world,
+            drop_prob: config.element_drop_prob,
+            mirror_prob: config.mirror_prob,
+            static_target_keep: config.static_target_keep,
+            rotation_jitter_deg: config.rotation_jitter_deg,
+            seed: config.seed,
+            skip_batches: self.state.batch_in_epoch,
+            chunk: config.loader_chunk,
+            queue_depth: config.queue_depth,
+            shard: self.run.replica.map(|group| (group.rank(), world)),
         };
-        let loader = spawn_epoch(data.train.clone(), plan);
-        let epoch_start = Instant::now();
-        let mut epoch_loss = 0f64;
-        let mut epoch_batches = 0usize;
+        let loader = spawn_epoch(self.run.data.train.clone(), plan);
+        let (mut epoch_loss, mut epoch_batches) = (0f64, 0usize);
         for item in loader.batches.iter() {
-            let LoadedBatch {
-                index,
-                batch,
-                global_samples,
-            } = item?;
-            let batch = if device.is_cpu() {
-                batch
-            } else {
-                batch.to_device(device)?
-            };
-            let steps_per_epoch = state.steps_per_epoch.unwrap_or(estimate);
-            let lr = train_config.lr_at(state.global_step, state.epoch, steps_per_epoch);
-            let sync = replica.map(|collective| GradientSync {
-                collective,
-                weight: batch.num_agents() as f64 / global_samples as f64,
-            });
-            let stats = train_step_synced(
-                &model,
-                &mut optimizer,
-                &batch,
-                lr,
-                train_config.grad_clip,
-                sync,
-            )?;
-            if let Some(average) = &mut average {
-                average.update()?;
-            }
-            state.global_step += 1;
-            state.batch_in_epoch = index + 1;
-            state.samples_seen += global_samples;
-            epoch_loss += f64::from(stats.loss);
+            let loss = self.train_batch(item?)?;
+            epoch_loss += f64::from(loss);
             epoch_batches += 1;
-            let elapsed = elapsed_before + session_start.elapsed().as_secs_f64();
-            let rate = (state.samples_seen - session_samples_start) as f64
-                / session_start.elapsed().as_secs_f64().max(1e-9);
-            if leader {
-                append_line(
-                    &run_dir.join(TRAIN_LOG),
-                    &serde_json::json!({
-                        "step": state.global_step, "epoch": state.epoch, "loss": stats.loss,
-                        "regression": stats.regression, "classification": stats.classification,
-                        "endpoint": stats.endpoint, "lr": lr, "grad_norm": stats.grad_norm,
-                        "samples_per_s": rate, "elapsed_s": elapsed,
-                    }),
-                )?;
-            }
-            bar.set_position(state.global_step as u64);
-            bar.set_message(format!(
-                "epoch {} loss {:.3} lr {:.1e} {:.1} samples/s",
-                state.epoch + 1,
-                stats.loss,
-                lr,
-                rate
-            ));
-            state.elapsed_seconds = elapsed;
-            if train_config.checkpoint_every > 0
-                && state
+            if config.checkpoint_every > 0
+                && self
+                    .state
                     .global_step
-                    .is_multiple_of(train_config.checkpoint_every)
+                    .is_multiple_of(config.checkpoint_every)
             {
-                checkpoint(&optimizer, &average, &state)?;
+                self.checkpoint()?;
             }
-            let out_of_steps = train_config
-                .max_steps
-                .is_some_and(|m| state.global_step >= m);
-            let mut out_of_time = train_config
-                .max_seconds
-                .is_some_and(|m| session_start.elapsed().as_secs_f64() >= m);
-            if let (Some(group), Some(_)) = (replica, train_config.max_seconds) {
-                // Rank 0's clock decides for all: replicas must stop at the same step.
-                out_of_time = any_rank(group, leader && out_of_time, device)?;
-            }
-            if out_of_steps || out_of_time {
-                stop_reason = if out_of_steps {
-                    "max_steps"
-                } else {
-                    "max_seconds"
-                }
-                .to_string();
-                drop(loader);
-                final_val = validate(&model, &mut state, &varmap, &mut average)?;
-                checkpoint(&optimizer, &average, &state)?;
-                break 'epochs;
+            if let Some(reason) = self.limit_reached()? {
+                return Ok((EpochEnd::Stopped(reason), epoch_loss, epoch_batches));
             }
         }
-        drop(loader);
-        if state.steps_per_epoch.is_none() && state.batch_in_epoch > 0 {
-            state.steps_per_epoch = Some(state.batch_in_epoch);
-            bar.set_length((state.batch_in_epoch * train_config.epochs) as u64);
+        Ok((EpochEnd::Complete, epoch_loss, epoch_batches))
+    }
+
+    /// One optimizer step on a loaded batch, logged; returns its loss.
+    fn train_batch(&mut self, loaded: LoadedBatch) -> Result<f32, TrainError> {
+        let (config, device) = (self.run.config, self.run.device);
+        let LoadedBatch {
+            index,
+            batch,
+            global_samples,
+        } = loaded;
+        let batch = if device.is_cpu() {
+            batch
+        } else {
+            batch.to_device(device)?
+        };
+        let steps_per_epoch = self.state.steps_per_epoch.unwrap_or(self.steps_estimate);
+        let lr = config.lr_at(self.state.global_step, self.state.epoch, steps_per_epoch);
+        let sync = self.run.replica.map(|collective| GradientSync {
+            collective,
+            weight: batch.num_agents() as f64 / global_samples as f64,
+        });
+        let stats = train_step_synced(
+            &self.model,
+            &mut self.optimizer,
+            &batch,
+            lr,
+            config.grad_clip,
+            sync,
+        )?;
+        if let Some(average) = &mut self.average {
+            average.update()?;
         }
-        let val = validate(&model, &mut state, &varmap, &mut average)?;
+        let state = &mut self.state;
+        state.global_step += 1;
+        state.batch_in_epoch = index + 1;
+        state.samples_seen += global_samples;
+        let elapsed = self.elapsed_before + self.session_start.elapsed().as_secs_f64();
+        let rate = (state.samples_seen - self.samples_before) as f64
+            / self.session_start.elapsed().as_secs_f64().max(1e-9);
+        if self.run.leader() {
+            append_line(
+                &self.run.run_dir.join(TRAIN_LOG),
+                &serde_json::json!({
+                    "step": state.global_step, "epoch": state.epoch, "loss": stats.loss,
+                    "regression": stats.regression, "classification": stats.classification,
+                    "endpoint": stats.endpoint, "lr": lr, "grad_norm": stats.grad_norm,
+                    "samples_per_s": rate, "elapsed_s": elapsed,
+                }),
+            )?;
+        }
+        self.bar.set_position(state.global_step as u64);
+        self.bar.set_message(format!(
+            "epoch {} loss {:.3} lr {:.1e} {:.1} samples/s",
+            state.epoch + 1,
+            stats.loss,
+            lr,
+            rate
+        ));
+        state.elapsed_seconds = elapsed;
+        Ok(stats.loss)
+    }
+
+    /// `max_steps` or `max_seconds` reached after this step (rank 0's clock decides
+    /// for every replica: they must stop at the same step).
+    fn limit_reached(&self) -> Result<Option<&'static str>, TrainError> {
+        let config = self.run.config;
+        let out_of_steps = config
+            .max_steps
+            .is_some_and(|m| self.state.global_step >= m);
+        let mut out_of_time = config
+            .max_seconds
+            .is_some_and(|m| self.session_start.elapsed().as_secs_f64() >= m);
+        if let (Some(group), Some(_)) = (self.run.replica, config.max_seconds) {
+            out_of_time = any_rank(group, self.run.leader() && out_of_time, self.run.device)?;
+        }
+        Ok(if out_of_steps {
+            Some("max_steps")
+        } else if out_of_time {
+            Some("max_seconds")
+        } else {
+            None
+        })
+    }
+
+    /// The epoch's line on the terminal (above the progress bar when there is one).
+    fn report_epoch(
+        &self,
+        val: Option<&DatasetMetrics>,
+        epoch_loss: f64,
+        epoch_batches: usize,
+        epoch_start: Instant,
+    ) {
+        if !self.run.leader() {
+            return;
+        }
         let val_text = val
-            .as_ref()
             .and_then(|m| {
                 m.by_k.get(&6).map(|v| {
                     format!(
@@ -550,32 +620,111 @@ pub fn train_replica(
             .unwrap_or_default();
         let line = format!(
             "epoch {}/{}: {} steps, mean loss {:.4}, {:.1}s{}",
-            state.epoch + 1,
-            train_config.epochs,
+            self.state.epoch + 1,
+            self.run.config.epochs,
             epoch_batches,
             epoch_loss / epoch_batches.max(1) as f64,
             epoch_start.elapsed().as_secs_f64(),
             val_text
         );
-        if leader && bar.is_hidden() {
+        if self.bar.is_hidden() {
             eprintln!("{line}");
-        } else if leader {
-            bar.println(line);
+        } else {
+            self.bar.println(line);
         }
-        final_val = val;
-        state.epoch += 1;
-        state.batch_in_epoch = 0;
-        checkpoint(&optimizer, &average, &state)?;
     }
-    bar.finish_and_clear();
-    let session_seconds = session_start.elapsed().as_secs_f64();
-    Ok(RunSummary {
-        samples_per_second: (state.samples_seen - session_samples_start) as f64
-            / session_seconds.max(1e-9),
-        state,
-        final_val,
-        run_dir: run_dir.to_path_buf(),
-        parameters,
-        stop_reason,
-    })
+
+    /// Validation (rank 0, with a validation split) of the averaged weights when
+    /// there are any, else the live ones; `best/` gets them when they are the best.
+    fn validate(&mut self) -> Result<Option<DatasetMetrics>, TrainError> {
+        let Some(val) = self.run.data.val.as_deref().filter(|_| self.run.leader()) else {
+            return Ok(None);
+        };
+        let Self {
+            run,
+            varmap,
+            model,
+            average,
+            state,
+            coverage_path,
+            ..
+        } = self;
+        let mut validate_model =
+            || validate_weights(*run, val, model, varmap, state, coverage_path);
+        match average {
+            Some(average) => average.with_average(validate_model),
+            None => validate_model(),
+        }
+    }
+
+    /// Saves the checkpoint (rank 0 only).
+    fn checkpoint(&self) -> Result<(), TrainError> {
+        if !self.run.leader() {
+            return Ok(());
+        }
+        save_checkpoint(
+            self.run.run_dir,
+            self.run.model_config,
+            &self.varmap,
+            &self.model,
+            &self.optimizer,
+            self.average.as_ref(),
+            &self.state,
+        )
+    }
+}
+
+/// Validates the weights `model` holds now on `val`, logs the metrics, and saves
+/// them as `best/` (with the coverage file) when their brier-minFDE_6 is the lowest.
+fn validate_weights(
+    run: Run<'_>,
+    val: &SplitDataset,
+    model: &ProphNet,
+    varmap: &VarMap,
+    state: &mut TrainerState,
+    coverage_path: &Path,
+) -> Result<Option<DatasetMetrics>, TrainError> {
+    let metrics = prophnet_forecast::Forecaster::from_model(model.clone(), run.device)
+        .evaluate_split(val, run.config.batch_size)?;
+    let brier = metrics.by_k.get(&6).map(|m| m.brier_min_fde);
+    let mut line = metrics_json(&metrics);
+    line["epoch"] = serde_json::json!(state.epoch);
+    line["step"] = serde_json::json!(state.global_step);
+    append_line(&run.run_dir.join(VAL_LOG), &line)?;
+    if let Some(b) = brier {
+        if state.best_brier_min_fde_6.is_none_or(|best| b < best) {
+            state.best_brier_min_fde_6 = Some(b);
+            let best = run.run_dir.join("best");
+            save_model(&best, run.model_config, varmap, model.hydra_subsets())?;
+            let coverage = std::fs::read(coverage_path).map_err(io(coverage_path))?;
+            write_atomic(&best.join(COVERAGE_FILE), &coverage)?;
+        }
+    }
+    Ok(Some(metrics))
+}
+
+fn save_checkpoint(
+    run_dir: &Path,
+    config: &ModelConfig,
+    varmap: &VarMap,
+    model: &ProphNet,
+    optimizer: &Adam,
+    average: Option<&WeightAverage>,
+    state: &TrainerState,
+) -> Result<(), TrainError> {
+    save_model(run_dir, config, varmap, model.hydra_subsets())?;
+    let temp = prophnet_data::atomic::temp_path(&run_dir.join(OPTIMIZER_FILE));
+    optimizer.save(&temp)?;
+    prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(OPTIMIZER_FILE))
+        .map_err(io(run_dir))?;
+    if let Some(average) = average {
+        let temp = prophnet_data::atomic::temp_path(&run_dir.join(AVERAGE_FILE));
+        average.save(&temp)?;
+        prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(AVERAGE_FILE))
+            .map_err(io(run_dir))?;
+    }
+    // The state goes last: it only ever points at files that are complete.
+    let json = serde_json::to_string_pretty(state).expect("state serializes");
+    write_atomic(&run_dir.join(STATE_FILE), json.as_bytes())?;
+    Ok(())
 }

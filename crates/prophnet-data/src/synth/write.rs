@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use super::{generate_scene, SynthConfig, SynthScene};
 use crate::atomic::write_atomic;
-use crate::error::{DataError, Result};
 use crate::av2_parquet::write_scenario_parquet;
+use crate::error::{DataError, Result};
 
 /// Writes one scene as `<split>/<id>/scenario_<id>.parquet` + `log_map_archive_<id>.json`.
 pub fn write_scene(scene: &SynthScene, split: &Path) -> Result<PathBuf> {
