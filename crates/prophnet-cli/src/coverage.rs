@@ -11,7 +11,7 @@ use prophnet_data::training_coverage::{TrainingCoverage, COVERAGE_FILE};
 use prophnet_data::TargetSelection;
 use prophnet_model::checkpoint::load_config;
 
-use crate::scene::progress_bar;
+use crate::progress::progress_bar;
 use prophnet_forecast::layout::{ensemble_members, is_ensemble_folder};
 
 #[derive(clap::Args)]

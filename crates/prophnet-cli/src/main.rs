@@ -5,13 +5,15 @@ mod bench;
 mod coverage;
 mod evaluate;
 mod input;
+mod inspect;
 mod memory;
 mod picture;
 mod plot;
 mod predict;
+mod progress;
 mod reverse;
-mod scene;
 mod svg;
+mod synth;
 mod train;
 
 use std::path::PathBuf;
@@ -39,9 +41,9 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Write synthetic scenarios in the AV2 on-disk format.
-    Synth(scene::SynthArgs),
+    Synth(synth::SynthArgs),
     /// Summarise a scenario (or show its featurized sample with --features).
-    Inspect(scene::InspectArgs),
+    Inspect(inspect::InspectArgs),
     /// Forecast the focal (or every scored) agent of scenes; write submissions and pictures.
     Predict(predict::PredictArgs),
     /// Score a submission file against the ground truth in a folder of scenarios.
@@ -78,8 +80,8 @@ fn main() -> ExitCode {
     }
     let _ = pool.build_global();
     let result = match cli.command {
-        Command::Synth(args) => scene::synth(args),
-        Command::Inspect(args) => scene::inspect(args),
+        Command::Synth(args) => synth::synth(args),
+        Command::Inspect(args) => inspect::inspect(args),
         Command::Predict(args) => predict::predict(args),
         Command::Evaluate(args) => evaluate::evaluate(args),
         Command::Plot(args) => plot::plot(args),

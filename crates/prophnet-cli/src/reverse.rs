@@ -11,7 +11,7 @@ use prophnet_data::av1::{
 };
 use rayon::prelude::*;
 
-use crate::scene::progress_bar;
+use crate::progress::progress_bar;
 
 #[derive(clap::Args)]
 pub struct ReverseArgs {

@@ -17,7 +17,7 @@ use prophnet_train::parallel::Collective;
 use prophnet_train::run::train_replica;
 use prophnet_train::{TrainConfig, TrainData};
 
-use crate::scene::progress_bar;
+use crate::progress::progress_bar;
 
 #[derive(Args)]
 pub struct TrainArgs {

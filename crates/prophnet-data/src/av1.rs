@@ -90,6 +90,27 @@ struct Row {
     position: [f64; 2],
 }
 
+/// The columns an AV1 CSV's header names (indices into each record).
+struct Columns {
+    width: usize,
+    timestamp: usize,
+    track_id: usize,
+    object_type: usize,
+    x: usize,
+    y: usize,
+    city: Option<usize>,
+}
+
+/// The rows of a sequence, parsed: track ids and kinds in order of appearance, one
+/// [`Row`] per line, the city of the first line that names one.
+#[derive(Default)]
+struct ParsedRows {
+    track_ids: Vec<String>,
+    track_types: Vec<&'static str>,
+    rows: Vec<Row>,
+    city: Option<String>,
+}
+
 /// Reads one AV1 sequence CSV. Errors name the file and, for a bad value, its line
 /// and column; a sequence without exactly one `AGENT`, with fewer than 20 or more
 /// than 50 steps, or whose `AGENT` is not observed at t0 is refused.
@@ -107,8 +128,42 @@ pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
         .lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty());
-    let headers: Vec<String> = match lines.next() {
-        Some((_, line)) => split_csv_line(line)
+    let columns = parse_header(path, lines.next().map(|(_, line)| line))?;
+    let parsed = parse_rows(path, &columns, lines)?;
+    let focal = the_agent(path, &parsed)?;
+    let (stamps, warnings) = timestamp_steps(path, &parsed.rows)?;
+    let tracks = build_tracks(path, &parsed, &stamps)?;
+    let ParsedRows {
+        track_ids, city, ..
+    } = parsed;
+    if tracks[focal].state_at(AV1_CURRENT_STEP).is_none() {
+        return Err(DataError::invalid(
+            path,
+            format!(
+                "the AGENT track {} has no row at t0 (step {AV1_CURRENT_STEP})",
+                track_ids[focal]
+            ),
+        ));
+    }
+    Ok(Scenario {
+        scenario_id: sequence_id.to_string(),
+        city,
+        focal_track_id: track_ids[focal].clone(),
+        map_id: None,
+        slice_id: None,
+        start_timestamp: stamps.first().copied(),
+        end_timestamp: stamps.last().copied(),
+        num_timestamps: Some(AV1_SEQUENCE_STEPS),
+        tracks,
+        warnings,
+    })
+}
+
+/// The header line's columns: the required ones must be there; `CITY_NAME` is read
+/// when present.
+fn parse_header(path: &Path, header: Option<&str>) -> Result<Columns> {
+    let headers: Vec<String> = match header {
+        Some(line) => split_csv_line(line)
             .map_err(|message| DataError::invalid(path, format!("line 1: {message}")))?,
         None => Vec::new(),
     };
@@ -129,25 +184,38 @@ pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
             ),
         })?;
     }
-    let [ts_col, id_col, type_col, x_col, y_col] = indices;
-    let city_col = column("CITY_NAME");
+    let [timestamp, track_id, object_type, x, y] = indices;
+    Ok(Columns {
+        width: headers.len(),
+        timestamp,
+        track_id,
+        object_type,
+        x,
+        y,
+        city: column("CITY_NAME"),
+    })
+}
 
-    let mut track_ids: Vec<String> = Vec::new();
-    let mut track_types: Vec<&'static str> = Vec::new();
+/// Every data line as a [`Row`]: numbers finite and within ±[`MAX_COORDINATE`], a
+/// known object type that a track keeps, a non-empty track id.
+fn parse_rows<'t>(
+    path: &Path,
+    columns: &Columns,
+    lines: impl Iterator<Item = (usize, &'t str)>,
+) -> Result<ParsedRows> {
+    let mut parsed = ParsedRows::default();
     let mut track_index: BTreeMap<String, usize> = BTreeMap::new();
-    let mut rows: Vec<Row> = Vec::new();
-    let mut city: Option<String> = None;
     for (line_index, text_line) in lines {
         let line = line_index + 1; // 1-based
         let record = split_csv_line(text_line)
             .map_err(|message| DataError::invalid(path, format!("line {line}: {message}")))?;
-        if record.len() != headers.len() {
+        if record.len() != columns.width {
             return Err(DataError::invalid(
                 path,
                 format!(
                     "line {line}: {} fields but the header has {}",
                     record.len(),
-                    headers.len()
+                    columns.width
                 ),
             ));
         }
@@ -168,9 +236,9 @@ pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
             }
             Ok(value)
         };
-        let timestamp = number(ts_col, "TIMESTAMP")?;
-        let x = number(x_col, "X")?;
-        let y = number(y_col, "Y")?;
+        let timestamp = number(columns.timestamp, "TIMESTAMP")?;
+        let x = number(columns.x, "X")?;
+        let y = number(columns.y, "Y")?;
         for (value, name) in [(x, "X"), (y, "Y")] {
             if value.abs() > MAX_COORDINATE {
                 return Err(DataError::Column {
@@ -180,7 +248,7 @@ pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
                 });
             }
         }
-        let kind = match field(type_col) {
+        let kind = match field(columns.object_type) {
             "AGENT" => "AGENT",
             "AV" => "AV",
             "OTHERS" => "OTHERS",
@@ -192,7 +260,7 @@ pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
                 })
             }
         };
-        let id = field(id_col);
+        let id = field(columns.track_id);
         if id.is_empty() {
             return Err(DataError::Column {
                 path: path.to_path_buf(),
@@ -202,61 +270,67 @@ pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
         }
         let track = match track_index.get(id) {
             Some(&index) => {
-                if track_types[index] != kind {
+                if parsed.track_types[index] != kind {
                     return Err(DataError::Column {
                         path: path.to_path_buf(),
                         column: "OBJECT_TYPE".into(),
                         message: format!(
                             "line {line}: track {id} is {kind} here but {} before",
-                            track_types[index]
+                            parsed.track_types[index]
                         ),
                     });
                 }
                 index
             }
             None => {
-                track_index.insert(id.to_owned(), track_ids.len());
-                track_ids.push(id.to_owned());
-                track_types.push(kind);
-                track_ids.len() - 1
+                track_index.insert(id.to_owned(), parsed.track_ids.len());
+                parsed.track_ids.push(id.to_owned());
+                parsed.track_types.push(kind);
+                parsed.track_ids.len() - 1
             }
         };
-        if city.is_none() {
-            city = city_col
+        if parsed.city.is_none() {
+            parsed.city = columns
+                .city
                 .map(|c| field(c).to_owned())
                 .filter(|c| !c.is_empty());
         }
-        rows.push(Row {
+        parsed.rows.push(Row {
             timestamp,
             track,
             position: [x, y],
         });
     }
+    Ok(parsed)
+}
 
+/// The one `AGENT` track (its index).
+fn the_agent(path: &Path, parsed: &ParsedRows) -> Result<usize> {
+    let track_ids = &parsed.track_ids;
     let agents: Vec<usize> = (0..track_ids.len())
-        .filter(|&i| track_types[i] == "AGENT")
+        .filter(|&i| parsed.track_types[i] == "AGENT")
         .collect();
-    let focal = match agents.as_slice() {
-        [one] => *one,
-        [] => {
-            return Err(DataError::invalid(
-                path,
-                "no AGENT track (AV1 sequences have exactly one)",
-            ))
-        }
-        several => {
-            return Err(DataError::invalid(
-                path,
-                format!(
-                    "{} AGENT tracks ({} and {}); AV1 sequences have exactly one",
-                    several.len(),
-                    track_ids[several[0]],
-                    track_ids[several[1]]
-                ),
-            ))
-        }
-    };
+    match agents.as_slice() {
+        [one] => Ok(*one),
+        [] => Err(DataError::invalid(
+            path,
+            "no AGENT track (AV1 sequences have exactly one)",
+        )),
+        several => Err(DataError::invalid(
+            path,
+            format!(
+                "{} AGENT tracks ({} and {}); AV1 sequences have exactly one",
+                several.len(),
+                track_ids[several[0]],
+                track_ids[several[1]]
+            ),
+        )),
+    }
+}
 
+/// The sequence's steps: the sorted unique timestamps (a step is a timestamp's rank),
+/// between 20 and 50 of them; a warning when there are neither 50 nor 20.
+fn timestamp_steps(path: &Path, rows: &[Row]) -> Result<(Vec<f64>, Vec<String>)> {
     // Steps = rank of the sorted unique timestamps.
     let mut stamps: Vec<f64> = rows.iter().map(|r| r.timestamp).collect();
     stamps.sort_by(f64::total_cmp);
@@ -281,14 +355,22 @@ pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
             steps - 1
         ));
     }
+    Ok((stamps, warnings))
+}
+
+/// Each track's states at its steps (rows sorted by step, two rows at one step
+/// refused), velocity and heading derived from the positions, the AGENT focal, full
+/// neighbours scored.
+fn build_tracks(path: &Path, parsed: &ParsedRows, stamps: &[f64]) -> Result<Vec<Track>> {
+    let (track_ids, track_types) = (&parsed.track_ids, &parsed.track_types);
+    let steps = stamps.len();
     let step_of = |timestamp: f64| {
         stamps
             .binary_search_by(|s| s.total_cmp(&timestamp))
             .expect("timestamp among the unique ones")
     };
-
     let mut states: Vec<Vec<TrackState>> = vec![Vec::new(); track_ids.len()];
-    for row in &rows {
+    for row in &parsed.rows {
         let timestep = step_of(row.timestamp);
         states[row.track].push(TrackState {
             timestep,
@@ -327,27 +409,7 @@ pub fn load_av1_csv(path: &Path) -> Result<Scenario> {
             states: track_states,
         });
     }
-    if tracks[focal].state_at(AV1_CURRENT_STEP).is_none() {
-        return Err(DataError::invalid(
-            path,
-            format!(
-                "the AGENT track {} has no row at t0 (step {AV1_CURRENT_STEP})",
-                track_ids[focal]
-            ),
-        ));
-    }
-    Ok(Scenario {
-        scenario_id: sequence_id.to_string(),
-        city,
-        focal_track_id: track_ids[focal].clone(),
-        map_id: None,
-        slice_id: None,
-        start_timestamp: stamps.first().copied(),
-        end_timestamp: stamps.last().copied(),
-        num_timestamps: Some(AV1_SEQUENCE_STEPS),
-        tracks,
-        warnings,
-    })
+    Ok(tracks)
 }
 
 /// A neighbour observed at every step of the sequence is a training target
