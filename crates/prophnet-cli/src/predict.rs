@@ -7,9 +7,11 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use prophnet_data::skip::{skip_list_beside, OnBadScene, SkipLog};
-use prophnet_data::{dataset_of, ObjectCategory, TargetSelection};
+use prophnet_data::{dataset_of, Dataset, ObjectCategory, TargetSelection};
 use prophnet_forecast::submission_file::SubmissionFormat;
-use prophnet_forecast::{Forecaster, SplitOptions, SubmissionSink, TrackForecast};
+use prophnet_forecast::{
+    Forecaster, SceneResult, SplitOptions, SplitReport, SubmissionSink, TrackForecast,
+};
 use prophnet_metrics::AgentMetrics;
 use prophnet_model::device::device_from_name;
 
@@ -83,30 +85,9 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             Format::of_path(plot)?;
         }
     }
-    let device = device_from_name(&args.device)?;
     let dataset = dataset_of(&scenes);
-    let forecaster = Forecaster::open(
-        &args.model,
-        &args.checkpoint,
-        dataset,
-        args.train_data.as_deref(),
-        &device,
-    )?
-    .with_test_time_mirror(args.test_time_mirror)?;
+    let forecaster = open_forecaster(&args, dataset)?;
     let features = forecaster.features().clone();
-    let (_, benchmark_horizon) = dataset.history_and_horizon();
-    if args
-        .out
-        .as_ref()
-        .is_some_and(|o| o.extension().is_some_and(|e| e == "parquet"))
-        && features.future_steps != benchmark_horizon
-    {
-        bail!(
-            "the model predicts {} steps but an {} submission needs {benchmark_horizon}; use a model trained with future_steps = {benchmark_horizon}",
-            features.future_steps,
-            dataset.name().to_uppercase()
-        );
-    }
     let description = forecaster.describe();
     eprintln!("model: {description}");
     eprintln!(
@@ -124,82 +105,150 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         batch_size: args.batch_size,
         on_bad_scene: on_bad,
     };
-    let mut sink = args
-        .out
-        .as_deref()
-        .map(|out| SubmissionSink::create(out, features.future_steps))
-        .transpose()?;
+    let mut output = SceneOutput {
+        args: &args,
+        many,
+        print_details: !args.quiet && scenes.len() <= 5,
+        title: description
+            .split(" (")
+            .next()
+            .unwrap_or(&description)
+            .to_string(),
+        sink: args
+            .out
+            .as_deref()
+            .map(|out| SubmissionSink::create(out, features.future_steps))
+            .transpose()?,
+        tracks: 0,
+        plot_seconds: 0.0,
+    };
     let start = std::time::Instant::now();
-    let mut plot_seconds = 0.0;
-    let print_details = !args.quiet && scenes.len() <= 5;
     let unpaired = skips.len();
-    let mut tracks = 0usize;
-    let short = description.split(" (").next().unwrap_or(&description);
-    let report = forecaster.forecast_split(&scenes, &options, skips, &mut |scene| {
-        if print_details {
+    let report =
+        forecaster.forecast_split(&scenes, &options, skips, &mut |scene| output.scene(scene))?;
+    let elapsed = start.elapsed().as_secs_f64() - output.plot_seconds;
+    if let Some(sink) = output.sink.take() {
+        sink.finish()?;
+    }
+    if let Some(out) = &args.out {
+        eprintln!("wrote {} ({} tracks)", out.display(), output.tracks);
+    }
+    report_skips(&args, &report.skipped, scenes.len() + unpaired)?;
+    if let Some(plot) = &args.plot {
+        eprintln!("wrote {}", plot.display());
+    }
+    print_summary(&args, &report, many, scenes.len(), elapsed);
+    Ok(())
+}
+
+/// The forecaster `--model`/`--checkpoint`/`--test-time-mirror` ask for, checked
+/// against the submission's horizon.
+fn open_forecaster(args: &PredictArgs, dataset: Dataset) -> Result<Forecaster> {
+    let device = device_from_name(&args.device)?;
+    let forecaster = Forecaster::open(
+        &args.model,
+        &args.checkpoint,
+        dataset,
+        args.train_data.as_deref(),
+        &device,
+    )?
+    .with_test_time_mirror(args.test_time_mirror)?;
+    let future_steps = forecaster.features().future_steps;
+    let (_, benchmark_horizon) = dataset.history_and_horizon();
+    if args
+        .out
+        .as_ref()
+        .is_some_and(|o| o.extension().is_some_and(|e| e == "parquet"))
+        && future_steps != benchmark_horizon
+    {
+        bail!(
+            "the model predicts {future_steps} steps but an {} submission needs {benchmark_horizon}; use a model trained with future_steps = {benchmark_horizon}",
+            dataset.name().to_uppercase()
+        );
+    }
+    Ok(forecaster)
+}
+
+/// Where each forecast scene goes: the terminal (few scenes), a picture, the
+/// submission.
+struct SceneOutput<'a> {
+    args: &'a PredictArgs,
+    many: bool,
+    print_details: bool,
+    /// The model's short description, in picture titles.
+    title: String,
+    sink: Option<SubmissionSink>,
+    tracks: usize,
+    plot_seconds: f64,
+}
+
+impl SceneOutput<'_> {
+    fn scene(&mut self, scene: SceneResult<'_>) -> Result<()> {
+        if self.print_details {
             for (track, metrics) in scene.forecast.tracks.iter().zip(&scene.metrics) {
                 print_track(&scene.forecast.scenario_id, track, metrics.as_deref());
             }
         }
-        let prediction = scene.forecast.to_prediction(args.multi_agent);
-        if let Some(plot) = &args.plot {
+        let prediction = scene.forecast.to_prediction(self.args.multi_agent);
+        if let Some(plot) = &self.args.plot {
             let drawing = std::time::Instant::now();
             let scenario = scene.files.load_scenario()?;
             let map = scene.files.load_map()?;
-            let (path, format) = if many {
-                let name = format!("{}.{}", scenario.scenario_id, args.plot_format.extension());
-                (plot.join(name), args.plot_format)
+            let (path, format) = if self.many {
+                let format = self.args.plot_format;
+                let name = format!("{}.{}", scenario.scenario_id, format.extension());
+                (plot.join(name), format)
             } else {
                 (plot.clone(), Format::of_path(plot)?)
             };
-            let title = format!("{} — {short}", scenario.scenario_id);
+            let title = format!("{} — {}", scenario.scenario_id, self.title);
             draw(&scenario, &map, Some(&prediction), &path, &title, format)?;
-            plot_seconds += drawing.elapsed().as_secs_f64();
+            self.plot_seconds += drawing.elapsed().as_secs_f64();
         }
-        tracks += prediction.tracks.len();
-        if let Some(sink) = &mut sink {
+        self.tracks += prediction.tracks.len();
+        if let Some(sink) = &mut self.sink {
             sink.add(&scene.forecast.scenario_id, prediction)?;
         }
-        Ok::<(), anyhow::Error>(())
-    })?;
-    let elapsed = start.elapsed().as_secs_f64() - plot_seconds;
-    if let Some(sink) = sink {
-        sink.finish()?;
+        Ok(())
     }
-    if let Some(out) = &args.out {
-        eprintln!("wrote {} ({tracks} tracks)", out.display());
+}
+
+/// The skipped scenes' summary, and their list beside the submission (or in the
+/// plot folder).
+fn report_skips(args: &PredictArgs, skips: &SkipLog, total: usize) -> Result<()> {
+    if skips.is_empty() {
+        return Ok(());
     }
-    let skips = &report.skipped;
-    if !skips.is_empty() {
-        let list = args
-            .out
-            .as_deref()
-            .map(skip_list_beside)
-            .or_else(|| args.plot.as_ref().map(|p| p.join("skipped.jsonl")));
-        match list {
-            Some(list) => {
-                skips
-                    .write(&list)
-                    .with_context(|| format!("cannot write {}", list.display()))?;
-                eprintln!(
-                    "{} of {} scenes: {}; the list is in {}",
-                    skips.len(),
-                    scenes.len() + unpaired,
-                    skips.summary(),
-                    list.display()
-                );
-            }
-            None => eprintln!(
-                "{} of {} scenes: {}",
+    let list = args
+        .out
+        .as_deref()
+        .map(skip_list_beside)
+        .or_else(|| args.plot.as_ref().map(|p| p.join("skipped.jsonl")));
+    match list {
+        Some(list) => {
+            skips
+                .write(&list)
+                .with_context(|| format!("cannot write {}", list.display()))?;
+            eprintln!(
+                "{} of {total} scenes: {}; the list is in {}",
                 skips.len(),
-                scenes.len() + unpaired,
-                skips.summary()
-            ),
+                skips.summary(),
+                list.display()
+            );
         }
+        None => eprintln!("{} of {total} scenes: {}", skips.len(), skips.summary()),
     }
-    if let Some(plot) = &args.plot {
-        eprintln!("wrote {}", plot.display());
-    }
+    Ok(())
+}
+
+/// Coverage warnings, the metrics over the targets with a future, and the speed.
+fn print_summary(
+    args: &PredictArgs,
+    report: &SplitReport,
+    many: bool,
+    scenes: usize,
+    elapsed: f64,
+) {
     let agents = report.agents;
     if report.outside_count > 0 {
         eprintln!(
@@ -235,14 +284,13 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         "{} scenes, {agents} agents in {:.2}s: {:.1} scenes/s (featurize + model{})",
         report.scenes,
         elapsed,
-        scenes.len() as f64 / elapsed.max(1e-9),
+        scenes as f64 / elapsed.max(1e-9),
         if args.plot.is_some() {
             ", pictures not included"
         } else {
             ""
         }
     );
-    Ok(())
 }
 
 /// The per-track table of a prediction (few scenes only).

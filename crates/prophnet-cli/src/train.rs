@@ -119,21 +119,10 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let leader = replica.as_ref().is_none_or(|(rank, _, _)| *rank == 0);
     // Per-GPU processes start after the launcher has featurized and cached the data;
     // they re-open it quietly (cache hits) and rank 0 reports the training.
-    let quiet = replica.is_some();
-    let say = |line: String| {
-        if !quiet {
-            println!("{line}");
-        }
-    };
-    let featurize_bar = |len: usize, label: &str| {
-        if quiet {
-            indicatif::ProgressBar::hidden()
-        } else {
-            progress_bar(len, label)
-        }
+    let output = Output {
+        quiet: replica.is_some(),
     };
     let train_dir = args.data.join("train");
-    let val_dir = args.data.join("val");
     if !train_dir.is_dir() {
         bail!("{}: no train/ split folder", args.data.display());
     }
@@ -144,7 +133,98 @@ pub fn train(args: TrainArgs) -> Result<()> {
         None => detect_dataset(&train_dir)
             .with_context(|| format!("cannot read scenes from {}", train_dir.display()))?,
     };
-    let model_config = if args.resume && args.out.join("config.json").is_file() {
+    let model_config = model_config(&args, dataset)?;
+    if model_config.features.dataset != dataset {
+        bail!(
+            "the model config is for {} but {} holds {} data",
+            model_config.features.dataset.name().to_uppercase(),
+            train_dir.display(),
+            dataset.name().to_uppercase()
+        );
+    }
+    output.say(format!(
+        "dataset: {} (T = {}, H = {}, {})",
+        dataset.name().to_uppercase(),
+        model_config.features.history_steps,
+        model_config.features.future_steps,
+        if model_config.features.map_free() {
+            "map-free".to_string()
+        } else {
+            format!("{} polylines", model_config.features.max_polylines)
+        }
+    ));
+    let train_config = train_config(&args)?;
+    let device = match (&replica, args.gpus) {
+        (Some((rank, _, _)), _) => device_from_name(&format!("cuda:{rank}"))?,
+        // The launcher of several processes trains nothing itself.
+        (None, Some(gpus)) if gpus > 1 => candle_core::Device::Cpu,
+        (None, Some(_)) => device_from_name("cuda:0")?,
+        (None, None) => device_from_name(&args.device)?,
+    };
+    let data = open_data(&args, &model_config, leader, output)?;
+    let caching_peak = crate::memory::peak_rss_bytes();
+    crate::memory::reset_peak_rss();
+    if let (Some(gpus), None) = (args.gpus, &replica) {
+        if gpus > 1 {
+            return launch_replicas(gpus, &args.out);
+        }
+    }
+    let collective = match (&replica, args.gpus) {
+        (Some((rank, world, id_file)), _) => Some(join_group(&device, *rank, *world, id_file)?),
+        (None, Some(_)) => {
+            // --gpus 1: the NCCL path in this process (a group of one).
+            std::fs::create_dir_all(&args.out)
+                .with_context(|| format!("cannot create {}", args.out.display()))?;
+            let id_file = args.out.join(format!(".nccl-id-{}", std::process::id()));
+            let joined = join_group(&device, 0, 1, &id_file);
+            let _ = std::fs::remove_file(&id_file);
+            Some(joined?)
+        }
+        (None, None) => None,
+    };
+    let summary = train_replica(
+        &data,
+        &model_config,
+        &train_config,
+        &args.out,
+        args.resume,
+        &device,
+        true,
+        collective.as_deref(),
+    )?;
+    if leader {
+        let gpus = collective.as_ref().map_or(0, |c| c.world_size());
+        report(&args, &summary, &device, gpus, caching_peak)?;
+    }
+    Ok(())
+}
+
+/// What a process prints: nothing from the per-GPU processes of a `--gpus` run
+/// (the launcher reported the data, rank 0 reports the training).
+#[derive(Clone, Copy)]
+struct Output {
+    quiet: bool,
+}
+
+impl Output {
+    fn say(self, line: String) {
+        if !self.quiet {
+            println!("{line}");
+        }
+    }
+
+    fn featurize_bar(self, len: usize, label: &str) -> indicatif::ProgressBar {
+        if self.quiet {
+            indicatif::ProgressBar::hidden()
+        } else {
+            progress_bar(len, label)
+        }
+    }
+}
+
+/// The model config: the run's own when resuming, else `--config`, else the preset.
+fn model_config(args: &TrainArgs, dataset: Dataset) -> Result<ModelConfig> {
+    Ok(if args.resume && args.out.join("config.json").is_file() {
         load_config(&args.out)?
     } else if let Some(path) = &args.config {
         let text = std::fs::read_to_string(path)
@@ -157,26 +237,12 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 args.preset
             )
         })?
-    };
-    if model_config.features.dataset != dataset {
-        bail!(
-            "the model config is for {} but {} holds {} data",
-            model_config.features.dataset.name().to_uppercase(),
-            train_dir.display(),
-            dataset.name().to_uppercase()
-        );
-    }
-    say(format!(
-        "dataset: {} (T = {}, H = {}, {})",
-        dataset.name().to_uppercase(),
-        model_config.features.history_steps,
-        model_config.features.future_steps,
-        if model_config.features.map_free() {
-            "map-free".to_string()
-        } else {
-            format!("{} polylines", model_config.features.max_polylines)
-        }
-    ));
+    })
+}
+
+/// The training config: `--train-config` (or the run's own when resuming) with the
+/// flags on top.
+fn train_config(args: &TrainArgs) -> Result<TrainConfig> {
     let mut train_config = match &args.train_config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -224,17 +290,22 @@ pub fn train(args: TrainArgs) -> Result<()> {
     }
     train_config.max_seconds = args.max_seconds.or(train_config.max_seconds);
     train_config.max_steps = args.max_steps.or(train_config.max_steps);
+    Ok(train_config)
+}
+
+/// The splits, featurized into the sample cache (what it lacks; an interrupted build
+/// resumes), bad scenes skipped and listed in the run folder.
+fn open_data(
+    args: &TrainArgs,
+    model_config: &ModelConfig,
+    leader: bool,
+    output: Output,
+) -> Result<TrainData> {
+    let (train_dir, val_dir) = (args.data.join("train"), args.data.join("val"));
     let cache = args
         .cache
         .clone()
         .unwrap_or_else(|| args.data.join(".prophnet-cache"));
-    let device = match (&replica, args.gpus) {
-        (Some((rank, _, _)), _) => device_from_name(&format!("cuda:{rank}"))?,
-        // The launcher of several processes trains nothing itself.
-        (None, Some(gpus)) if gpus > 1 => candle_core::Device::Cpu,
-        (None, Some(_)) => device_from_name("cuda:0")?,
-        (None, None) => device_from_name(&args.device)?,
-    };
     let selection = TargetSelection::for_training(&model_config.features);
     let mut train_set = SplitDataset::open(
         &train_dir,
@@ -245,12 +316,12 @@ pub fn train(args: TrainArgs) -> Result<()> {
     .with_context(|| format!("cannot index {}", train_dir.display()))?;
     // Featurize what the cache lacks into its shards (resumes an interrupted build);
     // epochs then read the shards.
-    let bar = featurize_bar(train_set.len(), "featurize train");
+    let bar = output.featurize_bar(train_set.len(), "featurize train");
     let on_bad = OnBadScene::strict(args.strict);
     let mut skips = SkipLog::default();
     let stats = train_set.build_cache(&|done| bar.set_position(done as u64), on_bad, &mut skips)?;
     bar.finish_and_clear();
-    say(format!(
+    output.say(format!(
         "train: {} scenes, {} samples ({} with a future; {} scenes from the cache) in {:.1}s",
         stats.scenes, stats.samples, stats.samples_with_future, stats.cache_hits, stats.seconds
     ));
@@ -265,17 +336,17 @@ pub fn train(args: TrainArgs) -> Result<()> {
         if let Some(limit) = args.val_scenes {
             val_set.truncate(limit);
         }
-        let bar = featurize_bar(val_set.len(), "featurize val");
+        let bar = output.featurize_bar(val_set.len(), "featurize val");
         let stats =
             val_set.build_cache(&|done| bar.set_position(done as u64), on_bad, &mut skips)?;
         bar.finish_and_clear();
-        say(format!(
+        output.say(format!(
             "val: {} scenes, {} focal samples in {:.1}s",
             stats.scenes, stats.samples, stats.seconds
         ));
         Some(Arc::new(val_set))
     } else {
-        say(format!(
+        output.say(format!(
             "val: no val/ split under {}; validation skipped",
             args.data.display()
         ));
@@ -288,52 +359,28 @@ pub fn train(args: TrainArgs) -> Result<()> {
         skips
             .write(&list)
             .with_context(|| format!("cannot write {}", list.display()))?;
-        say(format!(
+        output.say(format!(
             "data: {}; the list is in {}",
             skips.summary(),
             list.display()
         ));
     }
-    let caching_peak = crate::memory::peak_rss_bytes();
-    crate::memory::reset_peak_rss();
-    let data = TrainData {
+    Ok(TrainData {
         train: Arc::new(train_set),
         val,
         train_samples: Some(stats.samples_with_future),
-    };
-    if let (Some(gpus), None) = (args.gpus, &replica) {
-        if gpus > 1 {
-            return launch_replicas(gpus, &args.out);
-        }
-    }
-    let collective = match (&replica, args.gpus) {
-        (Some((rank, world, id_file)), _) => Some(join_group(&device, *rank, *world, id_file)?),
-        (None, Some(_)) => {
-            // --gpus 1: the NCCL path in this process (a group of one).
-            std::fs::create_dir_all(&args.out)
-                .with_context(|| format!("cannot create {}", args.out.display()))?;
-            let id_file = args.out.join(format!(".nccl-id-{}", std::process::id()));
-            let joined = join_group(&device, 0, 1, &id_file);
-            let _ = std::fs::remove_file(&id_file);
-            Some(joined?)
-        }
-        (None, None) => None,
-    };
-    let summary = train_replica(
-        &data,
-        &model_config,
-        &train_config,
-        &args.out,
-        args.resume,
-        &device,
-        true,
-        collective.as_deref(),
-    )?;
-    if !leader {
-        return Ok(());
-    }
+    })
+}
+
+/// The run's summary on the terminal and in `summary.json`.
+fn report(
+    args: &TrainArgs,
+    summary: &prophnet_train::RunSummary,
+    device: &candle_core::Device,
+    gpus: usize,
+    caching_peak: Option<u64>,
+) -> Result<()> {
     let training_peak = crate::memory::peak_rss_bytes();
-    let gpus = collective.as_ref().map_or(0, |c| c.world_size());
     let on = if gpus > 0 {
         format!(" on {gpus} GPU(s)")
     } else {
@@ -359,7 +406,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         "samples_per_second": summary.samples_per_second, "training_seconds": summary.state.elapsed_seconds,
         "parameters": summary.parameters, "best_brier_minFDE_6": summary.state.best_brier_min_fde_6,
         "peak_rss_bytes_caching": caching_peak, "peak_rss_bytes_training": training_peak,
-        "gpus": gpus, "device": prophnet_model::device::device_description(&device),
+        "gpus": gpus, "device": prophnet_model::device::device_description(device),
     });
     crate::write_text_atomic(
         &args.out.join("summary.json"),

@@ -33,8 +33,16 @@ pub fn has_default_model(dataset: Dataset) -> bool {
     }
 }
 
+impl Forecaster {
+    /// The default model of `dataset` embedded in this build (AV2: `fixtures/model`,
+    /// AV1: `fixtures/model-av1`).
+    pub fn default_model(dataset: Dataset, device: &Device) -> Result<Self> {
+        default_model(dataset, device)
+    }
+}
+
 /// The embedded default model of `dataset`.
-pub fn default_model(dataset: Dataset, device: &Device) -> Result<Forecaster> {
+fn default_model(dataset: Dataset, device: &Device) -> Result<Forecaster> {
     let (embedded, folder, origin) = match dataset {
         Dataset::Av2 => (DEFAULT_AV2, "fixtures/model", DEFAULT_AV2_ORIGIN),
         Dataset::Av1 => (DEFAULT_AV1, "fixtures/model-av1", DEFAULT_AV1_ORIGIN),

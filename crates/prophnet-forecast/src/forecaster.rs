@@ -172,12 +172,6 @@ impl Forecaster {
         }
     }
 
-    /// The default model of `dataset` embedded in this build (AV2: `fixtures/model`,
-    /// AV1: `fixtures/model-av1`).
-    pub fn default_model(dataset: Dataset, device: &Device) -> Result<Self> {
-        crate::embedded::default_model(dataset, device)
-    }
-
     /// A model folder (a run folder is its latest checkpoint) or an ensemble folder.
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
         Self::load_checkpoints(&[dir.to_path_buf()], device)

@@ -9,7 +9,7 @@ use rand_distr::{Distribution, Normal};
 use super::geometry::*;
 use super::roads::SynthMap;
 use super::traffic::{kinematics, Route, Vehicle};
-use super::{SensorNoise, SynthConfig, DT, OBSERVED_STEPS, STEPS};
+use super::{FocalKind, SensorNoise, SynthConfig, DT, OBSERVED_STEPS, STEPS};
 use crate::scenario::{ObjectCategory, ObjectType, Track, TrackState};
 
 pub(super) fn uuid_like(rng: &mut StdRng) -> String {
@@ -25,15 +25,6 @@ pub(super) fn uuid_like(rng: &mut StdRng) -> String {
         &s[16..20],
         &s[20..32]
     )
-}
-
-/// Which kind of road user the focal track is.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(super) enum FocalKind {
-    Vehicle,
-    Motorcyclist,
-    Cyclist,
-    Pedestrian,
 }
 
 /// Per-track measurement noise: white noise plus a slowly drifting AR(1) part.
@@ -93,27 +84,6 @@ pub(super) fn walk(route: &Route, speed: f64, start: f64, stops_at: usize) -> Wa
         walker.speeds.push(if moving { speed } else { 0.0 });
     }
     walker
-}
-
-impl FocalKind {
-    /// Draws the focal agent's kind from the config's shares.
-    pub(super) fn draw(config: &SynthConfig, rng: &mut StdRng) -> Self {
-        let u: f64 = rng.random_range(0.0..1.0);
-        let (p, c, m) = (
-            config.focal_pedestrian,
-            config.focal_cyclist,
-            config.focal_motorcyclist,
-        );
-        if u < p {
-            FocalKind::Pedestrian
-        } else if u < p + c {
-            FocalKind::Cyclist
-        } else if u < p + c + m {
-            FocalKind::Motorcyclist
-        } else {
-            FocalKind::Vehicle
-        }
-    }
 }
 
 /// Track ids of a scene, counting up.

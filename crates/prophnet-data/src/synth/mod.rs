@@ -112,6 +112,36 @@ pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
     populate(map, config, &mut rng)
 }
 
+/// Which kind of road user the focal track is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum FocalKind {
+    Vehicle,
+    Motorcyclist,
+    Cyclist,
+    Pedestrian,
+}
+
+impl FocalKind {
+    /// Draws the focal agent's kind from the config's shares.
+    fn draw(config: &SynthConfig, rng: &mut StdRng) -> Self {
+        let u: f64 = rng.random_range(0.0..1.0);
+        let (p, c, m) = (
+            config.focal_pedestrian,
+            config.focal_cyclist,
+            config.focal_motorcyclist,
+        );
+        if u < p {
+            FocalKind::Pedestrian
+        } else if u < p + c {
+            FocalKind::Cyclist
+        } else if u < p + c + m {
+            FocalKind::Motorcyclist
+        } else {
+            FocalKind::Vehicle
+        }
+    }
+}
+
 /// The sensor noise of reported headings and velocities.
 #[derive(Clone, Copy)]
 struct SensorNoise {

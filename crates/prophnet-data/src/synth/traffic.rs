@@ -5,10 +5,9 @@
 use rand::rngs::StdRng;
 use rand::Rng;
 
-use super::actors::FocalKind;
 use super::geometry::*;
 use super::roads::SynthMap;
-use super::{SynthConfig, DT, STEPS, VEHICLE_LENGTH};
+use super::{FocalKind, SynthConfig, DT, STEPS, VEHICLE_LENGTH};
 use crate::scenario::ObjectType;
 
 /// A path through the lane graph with arc-length lookup.
