@@ -234,7 +234,9 @@ fn parse_rows<'t>(
                     message: format!("line {line}: non-finite value {text}"),
                 });
             }
-            Ok(value)
+            // −0 is 0: the steps are the sorted unique timestamps, and a signed zero
+            // would sort apart from 0 but compare equal to it.
+            Ok(value + 0.0)
         };
         let timestamp = number(columns.timestamp, "TIMESTAMP")?;
         let x = number(columns.x, "X")?;

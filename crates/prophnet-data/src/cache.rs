@@ -379,10 +379,12 @@ fn read_table(path: &Path, key: u64) -> std::result::Result<Vec<(u64, EntryLocat
     let count = u64::from(u32::from_le_bytes(tail[0..4].try_into().expect("4 bytes")));
     let table_offset = u64::from_le_bytes(tail[4..12].try_into().expect("8 bytes"));
     let checksum = u64::from_le_bytes(tail[12..20].try_into().expect("8 bytes"));
-    if count > MAX_ENTRIES_PER_SHARD
-        || table_offset < HEADER_BYTES
-        || table_offset + count * TABLE_ROW_BYTES + TAIL_BYTES != size
-    {
+    // Checked: the tail's numbers come from the file and may be anything.
+    let table_end = count
+        .checked_mul(TABLE_ROW_BYTES)
+        .and_then(|table| table_offset.checked_add(table))
+        .and_then(|end| end.checked_add(TAIL_BYTES));
+    if count > MAX_ENTRIES_PER_SHARD || table_offset < HEADER_BYTES || table_end != Some(size) {
         return Err("its table does not match the file size".into());
     }
     let mut table = vec![0u8; (count * TABLE_ROW_BYTES) as usize];

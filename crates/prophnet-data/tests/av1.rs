@@ -216,6 +216,67 @@ fn bad_av1_files_name_the_file_and_the_problem() {
     assert!(err.contains("<sequence id>.csv"), "{err}");
 }
 
+/// `0` and `-0` are one timestamp (IEEE says they are equal): a sequence whose clock
+/// starts at 0 and that writes one row's `0` as `-0` loads with both rows at step 0.
+/// (The reader used to panic on it: its sort and its lookup disagreed on −0.)
+#[test]
+fn signed_zero_timestamps_are_one_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let shifted: String = sequence(50)
+        .lines()
+        .enumerate()
+        .map(|(i, line)| {
+            if i == 0 {
+                return format!("{line}\n");
+            }
+            let (stamp, rest) = line.split_once(',').unwrap();
+            let t: f64 = stamp.parse::<f64>().unwrap() - 100.0;
+            format!("{:.1},{rest}\n", (t * 10.0).round() / 10.0)
+        })
+        .collect();
+    assert!(shifted.contains("\n0.0,a,AGENT"), "{shifted}");
+    let signed = shifted.replacen("\n0.0,b,OTHERS", "\n-0,b,OTHERS", 1);
+    assert_ne!(signed, shifted);
+    for (name, text) in [("11.csv", &shifted), ("12.csv", &signed)] {
+        let path = write(dir.path(), name, text);
+        let scenario = load_av1_csv(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(scenario.track("b").unwrap().states[0].timestep, 0, "{name}");
+        assert_eq!(scenario.focal_track().unwrap().states.len(), 50, "{name}");
+        assert_eq!(scenario.start_timestamp, Some(0.0), "{name}");
+    }
+    // The real sample files, shifted the same way (where the licensed data is here).
+    if let Some(samples) = prophnet_data::test_support::real_data::real_av1_sequences_or_skip(
+        "signed_zero_timestamps_are_one_step (real samples)",
+    ) {
+        let text = std::fs::read_to_string(&samples[0]).unwrap();
+        let mut lines = text.lines();
+        let header = lines.next().unwrap();
+        let column = header.split(',').position(|c| c == "TIMESTAMP").unwrap();
+        let rows: Vec<Vec<String>> = lines
+            .map(|l| l.split(',').map(str::to_string).collect())
+            .collect();
+        let first = rows
+            .iter()
+            .map(|r| r[column].parse::<f64>().unwrap())
+            .fold(f64::INFINITY, f64::min);
+        let mut out = format!("{header}\n");
+        for (i, row) in rows.iter().enumerate() {
+            let mut row = row.clone();
+            let t = row[column].parse::<f64>().unwrap() - first;
+            row[column] = if t == 0.0 && i % 2 == 1 {
+                "-0".to_string()
+            } else {
+                format!("{t:.6}")
+            };
+            out.push_str(&row.join(","));
+            out.push('\n');
+        }
+        let path = write(dir.path(), "13.csv", &out);
+        let scenario = load_av1_csv(&path).unwrap_or_else(|e| panic!("13.csv: {e}"));
+        assert!(scenario.focal_track().unwrap().state_at(0).is_some());
+    }
+}
+
 /// The mirror augmentation equals featurizing the mirrored scene (y → −y of every
 /// position and velocity, heading → −heading), its segment features equal those of
 /// the mirrored points, and mirroring twice gives the sample back.

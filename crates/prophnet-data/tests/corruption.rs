@@ -15,7 +15,7 @@ mod common;
 use common::{read_batch, write_batch};
 use prophnet_data::cache::{decode_entry, encode_entry, ShardCache};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
-use prophnet_data::test_support::corrupt::{corrupt, Rng};
+use prophnet_data::test_support::corrupt::{corrupt, corrupt_text, Rng};
 use prophnet_data::{
     featurize_scenario, load_scenario_parquet, ArgoverseMap, FeatureConfig, SceneFiles,
     TargetSelection,
@@ -30,11 +30,23 @@ fn campaign(
     budget: Duration,
     check: &mut dyn FnMut(&[u8]) -> bool,
 ) -> (usize, usize) {
+    campaign_with(name, bytes, seed, budget, corrupt, check)
+}
+
+/// [`campaign`] with another corruption (e.g. [`corrupt_text`] for text formats).
+fn campaign_with(
+    name: &str,
+    bytes: &[u8],
+    seed: u64,
+    budget: Duration,
+    mutate: fn(&[u8], &mut Rng) -> Vec<u8>,
+    check: &mut dyn FnMut(&[u8]) -> bool,
+) -> (usize, usize) {
     let mut rng = Rng(seed);
     let start = Instant::now();
     let (mut tried, mut rejected) = (0, 0);
     while start.elapsed() < budget {
-        let input = corrupt(bytes, &mut rng);
+        let input = mutate(bytes, &mut rng);
         let ok = catch_unwind(AssertUnwindSafe(|| check(&input))).unwrap_or_else(|_| {
             panic!("{name}: the reader panicked on input {tried} (seed {seed})")
         });
@@ -202,10 +214,34 @@ fn av1_csv_reader_never_panics() {
         &|| {},
     )
     .unwrap();
-    let bytes = std::fs::read(&written[0]).unwrap();
+    // The clock shifted to start at 0 (as some exports do), so that a field turned
+    // into `-0` meets a real `0`.
+    let text = std::fs::read_to_string(&written[0]).unwrap();
+    let first: f64 = text
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let shifted: String = text
+        .lines()
+        .enumerate()
+        .map(|(i, line)| match (i, line.split_once(',')) {
+            (0, _) | (_, None) => format!("{line}\n"),
+            (_, Some((stamp, rest))) => {
+                let t = stamp.parse::<f64>().unwrap() - first;
+                format!("{:.1},{rest}\n", (t * 10.0).round() / 10.0)
+            }
+        })
+        .collect();
+    let bytes = shifted.into_bytes();
     let config = FeatureConfig::for_dataset(prophnet_data::Dataset::Av1);
     let path = dir.path().join("7.csv");
-    let (tried, rejected) = campaign("AV1 CSV", &bytes, 12, budget(), &mut |input| {
+    let mutate = |input: &[u8], rng: &mut Rng| corrupt_text(input, rng);
+    let (tried, rejected) = campaign_with("AV1 CSV", &bytes, 12, budget(), mutate, &mut |input| {
         std::fs::write(&path, input).unwrap();
         match prophnet_data::av1::load_av1_csv(&path) {
             Ok(scenario) => {
@@ -228,4 +264,41 @@ fn av1_csv_reader_never_panics() {
         tried > 100 && rejected > 0,
         "{tried} tried, {rejected} rejected"
     );
+}
+
+/// A shard whose tail claims an extreme table offset (u64::MAX, 2⁶³, …) or entry
+/// count is reported unreadable — the offset arithmetic used to overflow (a panic in
+/// debug and test builds).
+#[test]
+fn shard_tails_with_extreme_offsets_are_unreadable_not_a_panic() {
+    let scene = generate_scene(81, &SynthConfig::default());
+    let samples = featurize_scenario(
+        &scene.scenario,
+        &scene.map,
+        &TargetSelection::Focal,
+        &FeatureConfig::default(),
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let folder = dir.path().join("cache");
+    let cache = ShardCache::open(&folder, 7).unwrap();
+    let mut writer = cache.writer(1 << 30).unwrap();
+    writer.append(1, &samples).unwrap();
+    let shard = writer.finish_shard().unwrap().unwrap();
+    let good = std::fs::read(&shard.path).unwrap();
+    let n = good.len();
+    // The tail: count (u32) | table offset (u64) | table checksum (u64) | magic.
+    for (field, range) in [("table offset", n - 20..n - 12), ("count", n - 24..n - 20)] {
+        for value in [u64::MAX, u64::MAX - 11, 1 << 63, 1 << 40] {
+            let mut bad = good.clone();
+            let bytes = value.to_le_bytes();
+            bad[range.clone()].copy_from_slice(&bytes[..range.len()]);
+            std::fs::write(&shard.path, &bad).unwrap();
+            let opened = std::panic::catch_unwind(|| ShardCache::open(&folder, 7).unwrap());
+            let opened =
+                opened.unwrap_or_else(|_| panic!("{field} = {value}: the reader panicked"));
+            assert_eq!(opened.unreadable.len(), 1, "{field} = {value}");
+            assert!(opened.get(1).is_none(), "{field} = {value}");
+        }
+    }
 }
