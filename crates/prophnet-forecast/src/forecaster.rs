@@ -99,15 +99,26 @@ pub(crate) fn check_members_agree(members: &[ProphNet], what: &str) -> Result<()
     Ok(())
 }
 
-/// Parses an ensemble's aggregation settings; errors name the file.
+/// Parses and checks an ensemble's aggregation settings; errors name the file and
+/// the field.
 pub(crate) fn parse_ensemble(text: &str, what: &Path) -> Result<EnsembleConfig> {
-    serde_json::from_str(text).map_err(|error| {
+    let config: EnsembleConfig = serde_json::from_str(text).map_err(|error| {
         invalid(
             what,
             format!("not a valid {}: {error}", crate::layout::ENSEMBLE_FILE),
         )
-    })
+    })?;
+    config.validate().map_err(|message| {
+        invalid(
+            what,
+            format!("invalid {}: {message}", crate::layout::ENSEMBLE_FILE),
+        )
+    })?;
+    Ok(config)
 }
+
+/// Why the test-time mirror is refused for a model that reads a map.
+const MIRROR_NEEDS_MAP_FREE: &str = "the test-time mirror is for map-free models: a mirrored map is a left-hand-traffic world this model never saw (its forecasts of it would be pooled at half weight); leave it off for map-based models";
 
 /// Parses a training coverage file; errors name it.
 pub(crate) fn parse_coverage(text: &str, what: &Path) -> Result<TrainingCoverage> {
@@ -149,6 +160,11 @@ impl Forecaster {
         };
         let features = first.config.features.clone();
         check_members_agree(&members, &source)?;
+        if ensemble.as_ref().is_some_and(|e| e.test_time_mirror) && !features.map_free() {
+            return Err(ForecastError::Request(format!(
+                "{source}: `test_time_mirror` is set, but {MIRROR_NEEDS_MAP_FREE}"
+            )));
+        }
         Ok(Self {
             kind: Kind::ProphNet { members, ensemble },
             features,
@@ -283,8 +299,15 @@ impl Forecaster {
 
     /// Adds (or, with `false`, keeps out) the mirrored view of every input: each
     /// model also forecasts the input mirrored left–right and the mirrored-back
-    /// forecasts are pooled with the others. Baselines are left as they are.
+    /// forecasts are pooled with the others. Refused for models that read a map;
+    /// baselines are left as they are.
     pub fn with_test_time_mirror(mut self, mirror: bool) -> Result<Self> {
+        if mirror && matches!(self.kind, Kind::ProphNet { .. }) && !self.features.map_free() {
+            return Err(ForecastError::Request(format!(
+                "--test-time-mirror with {}: {MIRROR_NEEDS_MAP_FREE}",
+                self.source
+            )));
+        }
         if let (Kind::ProphNet { ensemble, .. }, true) = (&mut self.kind, mirror) {
             ensemble
                 .get_or_insert_with(EnsembleConfig::default)

@@ -39,6 +39,31 @@ impl Default for EnsembleConfig {
     }
 }
 
+impl EnsembleConfig {
+    /// Checks the settings as an `ensemble.json` gives them; the error names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.modes == 0 {
+            return Err("`modes` must be at least 1 (got 0)".into());
+        }
+        if !self.seed_threshold.is_finite() || self.seed_threshold < 0.0 {
+            return Err(format!(
+                "`seed_threshold` must be a distance in metres, finite and ≥ 0 (got {})",
+                self.seed_threshold
+            ));
+        }
+        if self.iterations > MAX_ITERATIONS {
+            return Err(format!(
+                "`iterations` must be at most {MAX_ITERATIONS} (got {}; k-means settles in a few)",
+                self.iterations
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// More k-means iterations than anyone needs (it settles in a few): a typo guard.
+pub const MAX_ITERATIONS: usize = 1000;
+
 /// Squared distance of two points.
 fn distance2(a: [f32; 2], b: [f32; 2]) -> f32 {
     (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)
