@@ -15,7 +15,7 @@ use parquet::file::properties::WriterProperties;
 use polars::prelude::*;
 use std::sync::Arc;
 
-use crate::atomic::temp_path;
+use crate::atomic::AtomicFile;
 use crate::error::{DataError, Result};
 use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track, TrackState, MAX_COORDINATE};
 
@@ -497,18 +497,10 @@ pub fn write_scenario_parquet(scenario: &Scenario, path: &Path) -> Result<()> {
     let properties = WriterProperties::builder()
         .set_compression(Compression::SNAPPY)
         .build();
-    let temp = temp_path(path);
-    let written = (|| -> std::result::Result<(), String> {
-        let file = File::create(&temp).map_err(|e| e.to_string())?;
-        let mut writer = ArrowWriter::try_new(file, batch.schema(), Some(properties))
-            .map_err(|e| e.to_string())?;
-        writer.write(&batch).map_err(|e| e.to_string())?;
-        let file = writer.into_inner().map_err(|e| e.to_string())?;
-        file.sync_all().map_err(|e| e.to_string())
-    })();
-    if let Err(message) = written {
-        let _ = std::fs::remove_file(&temp);
-        return Err(to_error(message));
-    }
-    std::fs::rename(&temp, path).map_err(|e| DataError::io(path, e))
+    let file = AtomicFile::create(path).map_err(|e| DataError::io(path, e))?;
+    let mut writer = ArrowWriter::try_new(file, batch.schema(), Some(properties))
+        .map_err(|e| to_error(e.to_string()))?;
+    writer.write(&batch).map_err(|e| to_error(e.to_string()))?;
+    let file = writer.into_inner().map_err(|e| to_error(e.to_string()))?;
+    file.commit().map_err(|e| DataError::io(path, e))
 }

@@ -2,9 +2,14 @@
 //! files, so that later epochs and runs read them sequentially instead of parsing
 //! parquet and JSON again, in memory that does not grow with the split.
 //!
-//! A cache folder holds `shard-NNNNN.pns` files. Each shard is written to a
-//! temporary name, synced and renamed, so a crash leaves only complete shards: an
-//! interrupted build resumes from them. A shard is
+//! A cache folder holds `shard-<writer>-NNNNN.pns` files (`<writer>`: the writer's
+//! clock, process and number, so several processes never pick one name, and names
+//! sort by creation). Each shard is written to a temporary name that its writer holds
+//! locked, synced and renamed, so a crash leaves only complete shards (an interrupted
+//! build resumes from them) and another process removes a temporary file only once
+//! its writer is gone. A build holds the folder's build lock (`.build.lock`): a second
+//! process building the same cache waits, then finds the first one's shards. A
+//! shard is
 //! `header | entry … | table | tail`:
 //! - header: magic `PNS1`, the cache key (u64);
 //! - entry: one scene's samples (count, then per sample its meta as JSON and its
@@ -18,13 +23,17 @@
 //! changed file is never read stale; the cache key covers the feature config, the
 //! target selection and [`crate::features::FEATURIZER_VERSION`]. An entry that fails
 //! its checksum or does not decode is reported as [`DataError::Cache`]; the dataset
-//! then featurizes the scene again with a warning.
+//! then featurizes the scene again with a warning and writes the new entry back
+//! ([`ShardCache::heal`]), so later runs read it again.
 
 use std::collections::HashMap;
 use std::fs::File;
 use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, RwLock};
 
+use crate::atomic::AtomicFile;
 use crate::config::fnv1a;
 use crate::error::{DataError, Result};
 use crate::features::{AgentSample, SampleMeta};
@@ -51,91 +60,162 @@ pub struct EntryLocation {
     pub checksum: u64,
 }
 
-/// The shards of one cache folder, indexed by scene key.
+/// The shards of one cache folder and where each scene's entry is; shared by the
+/// clones of a [`ShardCache`] (a healed entry is visible to all of them).
+#[derive(Debug, Default)]
+struct Index {
+    shards: Vec<PathBuf>,
+    entries: HashMap<u64, EntryLocation>,
+}
+
+impl Index {
+    /// Adds a shard's rows: later shards win (they hold the newest featurization).
+    fn add(&mut self, path: PathBuf, rows: Vec<(u64, EntryLocation)>) {
+        let shard = self.shards.len();
+        self.shards.push(path);
+        for (scene_key, mut location) in rows {
+            location.shard = shard;
+            self.entries.insert(scene_key, location);
+        }
+    }
+}
+
+/// The shards of one cache folder, indexed by scene key. Any number of processes
+/// may build and read one folder at once: shard names are unique per writer, a
+/// writer's temporary file is locked while it writes (and removed by others only
+/// once no process holds it), and a build holds the folder's build lock (see
+/// [`ShardCache::lock_build`]).
 #[derive(Debug, Clone)]
 pub struct ShardCache {
     folder: PathBuf,
     key: u64,
-    shards: Vec<PathBuf>,
-    entries: HashMap<u64, EntryLocation>,
+    index: Arc<RwLock<Index>>,
     /// Shards that could not be read (reported once, then ignored).
     pub unreadable: Vec<(PathBuf, String)>,
 }
 
+/// The file a cache build holds locked (exclusive) while it runs.
+pub const BUILD_LOCK_FILE: &str = ".build.lock";
+
+/// A held build lock (released on drop, or when the process ends).
+pub struct BuildLock {
+    _file: File,
+}
+
+fn is_temp_shard(name: &str) -> bool {
+    name.starts_with(".shard-") && name.contains(".tmp")
+}
+
+fn is_shard(name: &str) -> bool {
+    name.starts_with("shard-") && name.ends_with(".pns")
+}
+
 impl ShardCache {
     /// Opens (or prepares) the cache folder `folder` for `key`: reads every shard's
-    /// table, removes temporary files an interrupted build left, and reports shards
-    /// that fail their checks in [`ShardCache::unreadable`] (their scenes are then
-    /// featurized again).
+    /// table, removes temporary files that no running writer holds (an interrupted
+    /// build's), and reports shards that fail their checks in
+    /// [`ShardCache::unreadable`] (their scenes are then featurized again).
     pub fn open(folder: &Path, key: u64) -> Result<Self> {
         let mut cache = Self {
             folder: folder.to_path_buf(),
             key,
-            shards: Vec::new(),
-            entries: HashMap::new(),
+            index: Arc::default(),
             unreadable: Vec::new(),
         };
-        let listing = match std::fs::read_dir(folder) {
+        cache.refresh()?;
+        Ok(cache)
+    }
+
+    /// Reads the folder's shards again (those other processes finished since).
+    pub fn refresh(&mut self) -> Result<()> {
+        let listing = match std::fs::read_dir(&self.folder) {
             Ok(listing) => listing,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(cache),
-            Err(e) => return Err(DataError::io(folder, e)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+            Err(e) => return Err(DataError::io(&self.folder, e)),
         };
         let mut shards = Vec::new();
         for entry in listing.filter_map(|e| e.ok()) {
             let path = entry.path();
             let name = entry.file_name().to_string_lossy().into_owned();
-            if name.starts_with(".shard-") && name.contains(".tmp") {
-                let _ = std::fs::remove_file(&path);
-            } else if name.starts_with("shard-") && name.ends_with(".pns") {
+            if is_temp_shard(&name) {
+                remove_if_abandoned(&path);
+            } else if is_shard(&name) {
                 shards.push(path);
             }
         }
+        // Names sort by creation (a writer's names start with its clock).
         shards.sort();
+        let mut index = Index::default();
+        self.unreadable.clear();
         for path in shards {
-            match read_table(&path, key) {
-                Ok(rows) => {
-                    let shard = cache.shards.len();
-                    cache.shards.push(path);
-                    for (scene_key, mut location) in rows {
-                        location.shard = shard;
-                        // Later shards win: they hold the newest featurization.
-                        cache.entries.insert(scene_key, location);
-                    }
-                }
-                Err(message) => cache.unreadable.push((path, message)),
+            match read_table(&path, self.key) {
+                Ok(rows) => index.add(path, rows),
+                Err(message) => self.unreadable.push((path, message)),
             }
         }
-        Ok(cache)
+        *self.index.write().map_err(|_| poisoned(&self.folder))? = index;
+        Ok(())
+    }
+
+    /// Takes the folder's build lock, waiting while another process holds it (it
+    /// is building the same cache; afterwards [`ShardCache::refresh`] finds its
+    /// shards). `waiting` is called once if the lock is taken.
+    pub fn lock_build(&self, waiting: &dyn Fn()) -> Result<BuildLock> {
+        std::fs::create_dir_all(&self.folder).map_err(|e| DataError::io(&self.folder, e))?;
+        let path = self.folder.join(BUILD_LOCK_FILE);
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| DataError::io(&path, e))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                waiting();
+                file.lock().map_err(|e| DataError::io(&path, e))?;
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(DataError::io(&path, e)),
+        }
+        Ok(BuildLock { _file: file })
     }
 
     pub fn folder(&self) -> &Path {
         &self.folder
     }
 
-    pub fn shard_paths(&self) -> &[PathBuf] {
-        &self.shards
+    /// The shard files, in the order their entries were indexed.
+    pub fn shard_paths(&self) -> Vec<PathBuf> {
+        self.index
+            .read()
+            .map(|index| index.shards.clone())
+            .unwrap_or_default()
     }
 
     /// The entry of a scene, if cached.
     pub fn get(&self, scene_key: u64) -> Option<EntryLocation> {
-        self.entries.get(&scene_key).copied()
+        self.index.read().ok()?.entries.get(&scene_key).copied()
     }
 
     /// Number of cached scenes (entries, including ones no scene of the split uses now).
     pub fn len(&self) -> usize {
-        self.entries.len()
+        self.index.read().map_or(0, |index| index.entries.len())
     }
 
     pub fn is_empty(&self) -> bool {
-        self.entries.is_empty()
+        self.len() == 0
     }
 
     /// Reads and decodes one entry; a checksum or decoding failure is an error
     /// naming the shard.
     pub fn read(&self, location: &EntryLocation) -> Result<Vec<AgentSample>> {
         let path = self
+            .index
+            .read()
+            .map_err(|_| poisoned(&self.folder))?
             .shards
             .get(location.shard)
+            .cloned()
             .ok_or_else(|| DataError::Cache {
                 path: self.folder.clone(),
                 message: format!("no shard {}", location.shard),
@@ -144,9 +224,9 @@ impl ShardCache {
             path: path.clone(),
             message,
         };
-        let mut file = File::open(path).map_err(|e| DataError::io(path, e))?;
+        let mut file = File::open(&path).map_err(|e| DataError::io(&path, e))?;
         file.seek(SeekFrom::Start(location.offset))
-            .map_err(|e| DataError::io(path, e))?;
+            .map_err(|e| DataError::io(&path, e))?;
         let length =
             usize::try_from(location.length).map_err(|_| corrupt("entry too large".into()))?;
         let mut bytes = Vec::new();
@@ -155,7 +235,7 @@ impl ShardCache {
             .map_err(|_| corrupt(format!("entry of {length} bytes does not fit in memory")))?;
         file.take(location.length)
             .read_to_end(&mut bytes)
-            .map_err(|e| DataError::io(path, e))?;
+            .map_err(|e| DataError::io(&path, e))?;
         if bytes.len() != length {
             return Err(corrupt(format!(
                 "entry at byte {} is truncated ({} of {length} bytes)",
@@ -181,49 +261,71 @@ impl ShardCache {
         Ok(samples)
     }
 
-    /// A writer that appends new shards to this folder.
+    /// A writer that appends new shards to this folder (names of its own).
     pub fn writer(&self, max_shard_bytes: u64) -> Result<ShardWriter> {
         std::fs::create_dir_all(&self.folder).map_err(|e| DataError::io(&self.folder, e))?;
-        let next = self
-            .shards
-            .iter()
-            .chain(self.unreadable.iter().map(|(p, _)| p))
-            .filter_map(|p| {
-                p.file_name()?
-                    .to_str()?
-                    .strip_prefix("shard-")?
-                    .strip_suffix(".pns")?
-                    .parse::<usize>()
-                    .ok()
-            })
-            .max()
-            .map_or(0, |n| n + 1);
+        static WRITERS: AtomicUsize = AtomicUsize::new(0);
+        let clock = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let writer_id = format!(
+            "{clock:020}-{:08x}-{}",
+            std::process::id(),
+            WRITERS.fetch_add(1, Ordering::Relaxed)
+        );
         Ok(ShardWriter {
             folder: self.folder.clone(),
             key: self.key,
-            next_index: next,
+            writer_id,
+            next_index: 0,
             max_shard_bytes: max_shard_bytes.max(1),
             open: None,
         })
     }
 
     /// Registers a finished shard (from [`ShardWriter::finish_shard`]).
-    pub fn add_shard(&mut self, finished: FinishedShard) {
-        let shard = self.shards.len();
-        self.shards.push(finished.path);
-        for (scene_key, mut location) in finished.rows {
-            location.shard = shard;
-            self.entries.insert(scene_key, location);
+    pub fn add_shard(&self, finished: FinishedShard) {
+        if let Ok(mut index) = self.index.write() {
+            index.add(finished.path, finished.rows);
         }
+    }
+
+    /// Writes a scene's samples back as a shard of their own (a corrupt entry
+    /// featurized again): later runs read it instead of featurizing again.
+    pub fn heal(&self, scene_key: u64, samples: &[AgentSample]) -> Result<()> {
+        let mut writer = self.writer(u64::MAX)?;
+        writer.append(scene_key, samples)?;
+        if let Some(finished) = writer.finish_shard()? {
+            self.add_shard(finished);
+        }
+        Ok(())
     }
 
     /// Total bytes of the shard files.
     pub fn size_bytes(&self) -> u64 {
-        self.shards
+        self.shard_paths()
             .iter()
             .filter_map(|p| std::fs::metadata(p).ok())
             .map(|m| m.len())
             .sum()
+    }
+}
+
+fn poisoned(folder: &Path) -> DataError {
+    DataError::Cache {
+        path: folder.to_path_buf(),
+        message: "the cache index lock is poisoned".into(),
+    }
+}
+
+/// Removes a temporary shard file when no process holds its lock (its writer is
+/// gone: killed, or failed); one a running writer holds is left alone.
+fn remove_if_abandoned(path: &Path) {
+    let Ok(file) = std::fs::OpenOptions::new().read(true).open(path) else {
+        return;
+    };
+    if file.try_lock().is_ok() {
+        let _ = std::fs::remove_file(path);
     }
 }
 
@@ -235,9 +337,8 @@ pub struct FinishedShard {
 }
 
 struct OpenShard {
-    temp: PathBuf,
     path: PathBuf,
-    out: BufWriter<File>,
+    out: BufWriter<AtomicFile>,
     at: u64,
     rows: Vec<(u64, EntryLocation)>,
 }
@@ -247,6 +348,8 @@ struct OpenShard {
 pub struct ShardWriter {
     folder: PathBuf,
     key: u64,
+    /// Unique to this writer: its shards' names never collide with another's.
+    writer_id: String,
     next_index: usize,
     max_shard_bytes: u64,
     open: Option<OpenShard>,
@@ -260,21 +363,22 @@ impl ShardWriter {
         samples: &[AgentSample],
     ) -> Result<Option<FinishedShard>> {
         if self.open.is_none() {
-            let name = format!("shard-{:05}.pns", self.next_index);
+            let name = format!("shard-{}-{:05}.pns", self.writer_id, self.next_index);
             self.next_index += 1;
             let path = self.folder.join(&name);
-            let temp = self
-                .folder
-                .join(format!(".{name}.tmp{}", std::process::id()));
-            let file = File::create(&temp).map_err(|e| DataError::io(&temp, e))?;
+            let file = AtomicFile::create(&path).map_err(|e| DataError::io(&path, e))?;
+            // Held until the shard is renamed (or this process ends): others leave
+            // the temporary file alone meanwhile.
+            file.file()
+                .lock()
+                .map_err(|e| DataError::io(file.temp_path(), e))?;
             let mut out = BufWriter::with_capacity(1 << 20, file);
             let mut header = Vec::with_capacity(HEADER_BYTES as usize);
             header.extend_from_slice(SHARD_MAGIC);
             header.extend_from_slice(&self.key.to_le_bytes());
             out.write_all(&header)
-                .map_err(|e| DataError::io(&temp, e))?;
+                .map_err(|e| DataError::io(&path, e))?;
             self.open = Some(OpenShard {
-                temp,
                 path,
                 out,
                 at: HEADER_BYTES,
@@ -286,7 +390,7 @@ impl ShardWriter {
         shard
             .out
             .write_all(&bytes)
-            .map_err(|e| DataError::io(&shard.temp, e))?;
+            .map_err(|e| DataError::io(&shard.path, e))?;
         let with_future = samples.iter().filter(|s| s.has_future()).count();
         shard.rows.push((
             scene_key,
@@ -325,33 +429,18 @@ impl ShardWriter {
         tail.extend_from_slice(&shard.at.to_le_bytes());
         tail.extend_from_slice(&fnv1a(&table).to_le_bytes());
         tail.extend_from_slice(TAIL_MAGIC);
-        let temp = shard.temp.clone();
-        let written = (|| -> std::io::Result<()> {
+        let path = shard.path.clone();
+        (|| -> std::io::Result<()> {
             shard.out.write_all(&table)?;
             shard.out.write_all(&tail)?;
             let file = shard.out.into_inner().map_err(|e| e.into_error())?;
-            file.sync_all()
-        })();
-        if let Err(e) = written {
-            let _ = std::fs::remove_file(&temp);
-            return Err(DataError::io(&temp, e));
-        }
-        std::fs::rename(&temp, &shard.path).map_err(|e| DataError::io(&shard.path, e))?;
-        crate::atomic::sync_parent(&shard.path);
+            file.commit()
+        })()
+        .map_err(|e| DataError::io(&path, e))?;
         Ok(Some(FinishedShard {
             path: shard.path,
             rows: shard.rows,
         }))
-    }
-}
-
-impl Drop for ShardWriter {
-    fn drop(&mut self) {
-        // An unfinished shard is not a shard: remove its temporary file.
-        if let Some(shard) = self.open.take() {
-            drop(shard.out);
-            let _ = std::fs::remove_file(&shard.temp);
-        }
     }
 }
 

@@ -198,21 +198,35 @@ impl SplitDataset {
     /// whether they came from the cache.
     pub fn load_scene(&self, index: usize) -> Result<(Vec<AgentSample>, bool)> {
         let files = &self.scenes[index];
-        if let Some(cache) = &self.cache {
-            if let Some(entry) = cache.get(self.scene_keys[index]) {
-                match cache.read(&entry) {
-                    Ok(samples) => return Ok((samples, true)),
-                    Err(e) => eprintln!(
-                        "warning: {e}; featurizing {} again",
-                        files.scenario.display()
-                    ),
+        let Some(cache) = &self.cache else {
+            return Ok((
+                featurize_files(files, &self.selection, &self.config)?,
+                false,
+            ));
+        };
+        let key = self.scene_keys[index];
+        let Some(entry) = cache.get(key) else {
+            return Ok((
+                featurize_files(files, &self.selection, &self.config)?,
+                false,
+            ));
+        };
+        match cache.read(&entry) {
+            Ok(samples) => Ok((samples, true)),
+            Err(e) => {
+                eprintln!(
+                    "warning: {e}; featurizing {} again and writing it back to the cache",
+                    files.scenario.display()
+                );
+                let samples = featurize_files(files, &self.selection, &self.config)?;
+                // Healed for later reads (this run's and every later run's); a
+                // cache that cannot be written is only a slower cache.
+                if let Err(error) = cache.heal(key, &samples) {
+                    eprintln!("warning: cannot write the cache entry back: {error}");
                 }
+                Ok((samples, false))
             }
         }
-        Ok((
-            featurize_files(files, &self.selection, &self.config)?,
-            false,
-        ))
     }
 
     /// Featurizes every scene the cache lacks, in parallel chunks of
@@ -236,6 +250,20 @@ impl SplitDataset {
                 skips.record(&parquet, error, on_bad)?;
             }
         }
+        // One build at a time per cache folder: a process that finds another one
+        // building waits, then reads the shards that one wrote.
+        let split = self.root.display().to_string();
+        let _lock = match self.cache.as_mut() {
+            Some(cache) => {
+                let folder = cache.folder().display().to_string();
+                let lock = cache.lock_build(&|| {
+                    eprintln!("waiting for another process that is caching {split} (in {folder}) …")
+                })?;
+                cache.refresh()?;
+                Some(lock)
+            }
+            None => None,
+        };
         let missing: Vec<usize> = (0..self.scenes.len())
             .filter(|&i| {
                 self.cache
@@ -267,7 +295,7 @@ impl SplitDataset {
                         samples += scene_samples.len();
                         samples_with_future +=
                             scene_samples.iter().filter(|s| s.has_future()).count();
-                        if let (Some(writer), Some(cache)) = (writer.as_mut(), self.cache.as_mut())
+                        if let (Some(writer), Some(cache)) = (writer.as_mut(), self.cache.as_ref())
                         {
                             if let Some(finished) =
                                 writer.append(self.scene_keys[i], &scene_samples)?
@@ -283,7 +311,7 @@ impl SplitDataset {
                 }
             }
         }
-        if let (Some(mut writer), Some(cache)) = (writer, self.cache.as_mut()) {
+        if let (Some(mut writer), Some(cache)) = (writer, self.cache.as_ref()) {
             if let Some(finished) = writer.finish_shard()? {
                 cache.add_shard(finished);
             }

@@ -344,16 +344,31 @@ fn cache_build_resumes_and_survives_corruption() {
     }
     assert_eq!(misses, 1, "exactly the corrupt entry is featurized again");
     assert_eq!(set.load_all().unwrap(), reference);
+    // …and written back: a later run reads every scene from the cache again.
+    let set = open(&split, &cache);
+    assert_eq!(
+        set.cache().unwrap().shard_paths().len(),
+        3,
+        "one healed shard"
+    );
+    for i in 0..set.len() {
+        assert!(
+            set.load_scene(i).unwrap().1,
+            "scene {i} read from the cache"
+        );
+    }
+    assert_eq!(set.load_all().unwrap(), reference);
 
-    // A truncated shard (its table gone): unreadable, its scenes featurized again.
+    // A truncated shard (its table gone): unreadable, its scenes featurized again
+    // (but the healed one, which its own shard holds).
     std::fs::write(&first_shard, &bytes[..bytes.len() - 10]).unwrap();
     let mut set = open(&split, &cache);
     assert_eq!(set.cache().unwrap().unreadable.len(), 1);
-    assert_eq!(set.cached_scenes(), 2);
+    assert_eq!(set.cached_scenes(), 3);
     let stats = set
         .build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
         .unwrap();
-    assert_eq!(stats.cache_hits, 2);
+    assert_eq!(stats.cache_hits, 3);
     assert_eq!(set.load_all().unwrap(), reference);
 
     // A changed map is a changed scene: its entry is not read.
@@ -382,4 +397,118 @@ fn cache_build_resumes_and_survives_corruption() {
     )
     .unwrap();
     assert_eq!(other.cached_scenes(), 0);
+}
+
+/// A corrupt entry is featurized again once and written back: the next run reads
+/// every scene from the cache (it used to featurize that scene on every read of
+/// every later run).
+#[test]
+fn a_corrupt_cache_entry_heals() {
+    let dir = tempfile::tempdir().unwrap();
+    let split = dir.path().join("train");
+    let cache = dir.path().join("cache");
+    write_split(&split, 3, 300, &SynthConfig::default(), &|| {}).unwrap();
+    let mut set = open(&split, &cache);
+    set.build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
+        .unwrap();
+    let reference = set.load_all().unwrap();
+    let shard = set.cache().unwrap().shard_paths()[0].clone();
+    let mut bytes = std::fs::read(&shard).unwrap();
+    bytes[40] ^= 0x55;
+    std::fs::write(&shard, &bytes).unwrap();
+    for run in 0..3 {
+        let set = open(&split, &cache);
+        let hits = (0..set.len())
+            .filter(|&i| set.load_scene(i).unwrap().1)
+            .count();
+        assert_eq!(hits, if run == 0 { 2 } else { 3 }, "run {run}");
+        assert_eq!(set.load_all().unwrap(), reference, "run {run}");
+    }
+}
+
+/// Several builders of one cache at once (threads here; the command-line test runs
+/// processes): no temporary file of one is taken or removed by another, every shard
+/// is readable, each scene is featurized once, and all read the same samples.
+#[test]
+fn several_builders_share_one_cache() {
+    let dir = tempfile::tempdir().unwrap();
+    let split = dir.path().join("train");
+    let cache = dir.path().join("cache");
+    write_split(&split, 12, 400, &SynthConfig::default(), &|| {}).unwrap();
+    let reference = SplitDataset::open(
+        &split,
+        FeatureConfig::default(),
+        TargetSelection::FocalAndScored,
+        None,
+    )
+    .unwrap()
+    .load_all()
+    .unwrap();
+    let results: Vec<_> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..3)
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut set = open(&split, &cache);
+                    let stats = set
+                        .build_cache(&|_| {}, OnBadScene::Fail, &mut SkipLog::default())
+                        .unwrap();
+                    (stats, set.load_all().unwrap())
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (stats, samples) in &results {
+        assert_eq!(stats.scenes, 12);
+        assert_eq!(samples, &reference);
+    }
+    // One builder featurized everything; the others waited and read its shards.
+    let featurized: usize = results.iter().map(|(s, _)| s.scenes - s.cache_hits).sum();
+    assert_eq!(featurized, 12);
+    let set = open(&split, &cache);
+    assert!(set.cache().unwrap().unreadable.is_empty());
+    assert_eq!(set.cached_scenes(), 12);
+    let leftovers: Vec<_> = std::fs::read_dir(set.cache().unwrap().folder())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|name| name.contains(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
+/// A writer's temporary shard survives another process opening the folder (it is
+/// locked while written); one whose writer is gone is removed.
+#[test]
+fn only_abandoned_temporary_shards_are_removed() {
+    use prophnet_data::cache::ShardCache;
+    let dir = tempfile::tempdir().unwrap();
+    let split = dir.path().join("train");
+    let cache_root = dir.path().join("cache");
+    write_split(&split, 1, 500, &SynthConfig::default(), &|| {}).unwrap();
+    let set = open(&split, &cache_root);
+    let samples = set.load_all().unwrap();
+    let cache = set.cache().unwrap();
+    let mut writer = cache.writer(1 << 30).unwrap();
+    writer.append(9, &samples).unwrap();
+    let temporary = |folder: &Path| -> usize {
+        std::fs::read_dir(folder)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
+            .count()
+    };
+    assert_eq!(temporary(cache.folder()), 1);
+    let other = ShardCache::open(cache.folder(), 0).unwrap();
+    assert_eq!(temporary(cache.folder()), 1, "a live writer's file is kept");
+    let finished = writer.finish_shard().unwrap().unwrap();
+    assert!(finished.path.is_file());
+    drop(other);
+    std::fs::write(
+        cache.folder().join(".shard-x-00000.pns.tmp1-0"),
+        b"abandoned",
+    )
+    .unwrap();
+    ShardCache::open(cache.folder(), 0).unwrap();
+    assert_eq!(temporary(cache.folder()), 0, "an abandoned one is removed");
 }

@@ -5,7 +5,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use prophnet_metrics::columnar::{read_parquet, write_parquet, SubmissionWriter};
+use prophnet_data::atomic::AtomicFile;
+use prophnet_metrics::columnar::{read_parquet, SubmissionWriter};
 use prophnet_metrics::{ScenarioPrediction, Submission, TrackPrediction};
 use serde_json::json;
 
@@ -32,7 +33,7 @@ impl SubmissionFormat {
 /// Where a forecast split's submission goes.
 pub enum SubmissionSink {
     /// Written scenario by scenario; renamed into place by [`SubmissionSink::finish`].
-    Parquet(Box<SubmissionWriter>),
+    Parquet(Box<SubmissionWriter<AtomicFile>>),
     /// Assembled in memory, written by [`SubmissionSink::finish`].
     Json(PathBuf, Submission, usize),
 }
@@ -41,9 +42,7 @@ impl SubmissionSink {
     /// A sink for `path` (its extension picks the format) of `horizon`-step trajectories.
     pub fn create(path: &Path, horizon: usize) -> Result<Self> {
         Ok(match SubmissionFormat::of_path(path)? {
-            SubmissionFormat::Parquet => {
-                Self::Parquet(Box::new(SubmissionWriter::create(path, horizon)?))
-            }
+            SubmissionFormat::Parquet => Self::Parquet(Box::new(parquet_writer(path, horizon)?)),
             SubmissionFormat::Json => {
                 Self::Json(path.to_path_buf(), Submission::default(), horizon)
             }
@@ -66,10 +65,25 @@ impl SubmissionSink {
     /// Completes the file (nothing is under the final name before this).
     pub fn finish(self) -> Result<()> {
         match self {
-            Self::Parquet(writer) => Ok(writer.finish()?),
+            Self::Parquet(writer) => {
+                let path = writer_path(&writer);
+                let file = writer.into_inner()?;
+                file.commit().map_err(io(&path))
+            }
             Self::Json(path, submission, horizon) => write_submission(&submission, &path, horizon),
         }
     }
+}
+
+/// A parquet submission writer into an atomic file at `path`.
+fn parquet_writer(path: &Path, horizon: usize) -> Result<SubmissionWriter<AtomicFile>> {
+    let file = AtomicFile::create(path).map_err(io(path))?;
+    Ok(SubmissionWriter::to_writer(file, path, horizon)?)
+}
+
+/// The final path of a parquet sink's file.
+fn writer_path(writer: &SubmissionWriter<AtomicFile>) -> PathBuf {
+    writer.get_ref().path().to_path_buf()
 }
 
 /// Writes a whole submission (JSON or parquet, by extension), validated first, to a
@@ -101,7 +115,16 @@ pub fn write_submission(submission: &Submission, out: &Path, horizon: usize) -> 
             let text = serde_json::to_string(&value).expect("a submission serializes");
             prophnet_data::atomic::write_atomic(out, text.as_bytes()).map_err(io(out))
         }
-        SubmissionFormat::Parquet => Ok(write_parquet(submission, out, horizon)?),
+        SubmissionFormat::Parquet => {
+            submission
+                .validate(horizon)
+                .map_err(|e| invalid(out, format!("invalid submission: {e}")))?;
+            let mut writer = parquet_writer(out, horizon)?;
+            for (scenario_id, scenario) in &submission.scenarios {
+                writer.write_scenario(scenario_id, scenario)?;
+            }
+            writer.into_inner()?.commit().map_err(io(out))
+        }
     }
 }
 

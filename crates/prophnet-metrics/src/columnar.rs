@@ -4,6 +4,7 @@
 //! predicted trajectory, and parquet submission files read and written with it.
 
 use std::fs::File;
+use std::io::Write;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -192,20 +193,25 @@ fn file_error(path: &Path, message: impl ToString) -> MetricsError {
 const ROWS_PER_GROUP: usize = 16_384;
 
 /// Writes a parquet submission scenario by scenario, validating each one, in
-/// bounded memory (a row group every [`ROWS_PER_GROUP`] rows). The file appears
-/// under its name only at [`SubmissionWriter::finish`] (temp file, sync, rename);
-/// dropping the writer early removes the temporary file.
-pub struct SubmissionWriter {
+/// bounded memory (a row group every [`ROWS_PER_GROUP`] rows), into any writer. With
+/// [`SubmissionWriter::create`] the file appears under its name only at
+/// [`SubmissionWriter::finish`] (temp file, sync, rename) and dropping the writer
+/// early removes the temporary file; with [`SubmissionWriter::to_writer`] the caller
+/// owns the writer and gets it back from [`SubmissionWriter::into_inner`].
+pub struct SubmissionWriter<W: Write + Send = File> {
+    /// The file named in errors.
     path: std::path::PathBuf,
-    temp: std::path::PathBuf,
+    /// The temporary file of [`SubmissionWriter::create`], removed on drop.
+    temp: Option<std::path::PathBuf>,
     horizon: usize,
-    writer: Option<ArrowWriter<File>>,
+    writer: Option<ArrowWriter<W>>,
     pending: Submission,
     pending_rows: usize,
     tracks: usize,
 }
 
-impl SubmissionWriter {
+impl SubmissionWriter<File> {
+    /// Writes the submission file `path` (through a temporary file beside it).
     pub fn create(path: &Path, horizon: usize) -> Result<Self, MetricsError> {
         let name = path
             .file_name()
@@ -213,11 +219,37 @@ impl SubmissionWriter {
             .unwrap_or_default();
         let temp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
         let file = File::create(&temp).map_err(|e| file_error(path, e))?;
-        let writer = ArrowWriter::try_new(file, submission_schema(), None)
+        let mut writer = Self::to_writer(file, path, horizon)?;
+        writer.temp = Some(temp);
+        Ok(writer)
+    }
+
+    /// Writes what is left, syncs the file and renames it into place.
+    pub fn finish(mut self) -> Result<(), MetricsError> {
+        let temp = self
+            .temp
+            .take()
+            .expect("created by SubmissionWriter::create");
+        let path = self.path.clone();
+        let result = self.close().and_then(|file| {
+            file.sync_all().map_err(|e| file_error(&path, e))?;
+            std::fs::rename(&temp, &path).map_err(|e| file_error(&path, e))
+        });
+        if result.is_err() {
+            let _ = std::fs::remove_file(&temp);
+        }
+        result
+    }
+}
+
+impl<W: Write + Send> SubmissionWriter<W> {
+    /// Writes the submission into `writer`; `path` names it in errors.
+    pub fn to_writer(writer: W, path: &Path, horizon: usize) -> Result<Self, MetricsError> {
+        let writer = ArrowWriter::try_new(writer, submission_schema(), None)
             .map_err(|e| file_error(path, e))?;
         Ok(Self {
             path: path.to_path_buf(),
-            temp,
+            temp: None,
             horizon,
             writer: Some(writer),
             pending: Submission::default(),
@@ -255,6 +287,11 @@ impl SubmissionWriter {
         self.tracks
     }
 
+    /// The writer underneath.
+    pub fn get_ref(&self) -> &W {
+        self.writer.as_ref().expect("the writer is open").inner()
+    }
+
     fn flush(&mut self) -> Result<(), MetricsError> {
         if self.pending.scenarios.is_empty() {
             return Ok(());
@@ -268,20 +305,25 @@ impl SubmissionWriter {
         writer.flush().map_err(|e| file_error(&self.path, e))
     }
 
-    /// Writes what is left, syncs the file and renames it into place.
-    pub fn finish(mut self) -> Result<(), MetricsError> {
+    /// Writes what is left and the file's footer; returns the writer.
+    fn close(&mut self) -> Result<W, MetricsError> {
         self.flush()?;
         let writer = self.writer.take().expect("the writer is open");
-        let file = writer.into_inner().map_err(|e| file_error(&self.path, e))?;
-        file.sync_all().map_err(|e| file_error(&self.path, e))?;
-        std::fs::rename(&self.temp, &self.path).map_err(|e| file_error(&self.path, e))
+        writer.into_inner().map_err(|e| file_error(&self.path, e))
+    }
+
+    /// Writes what is left and the footer, and gives the writer back (the caller
+    /// completes the file, e.g. commits an atomic file).
+    pub fn into_inner(mut self) -> Result<W, MetricsError> {
+        self.close()
     }
 }
 
-impl Drop for SubmissionWriter {
+impl<W: Write + Send> Drop for SubmissionWriter<W> {
     fn drop(&mut self) {
-        if self.writer.take().is_some() {
-            let _ = std::fs::remove_file(&self.temp);
+        if let Some(temp) = self.temp.take() {
+            self.writer.take();
+            let _ = std::fs::remove_file(&temp);
         }
     }
 }

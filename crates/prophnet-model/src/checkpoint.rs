@@ -61,6 +61,26 @@ pub fn named_tensors(
     Ok(tensors)
 }
 
+/// The safetensors file of `tensors`, as bytes (what candle's `safetensors::save`
+/// writes).
+pub fn safetensors_bytes(tensors: &HashMap<String, Tensor>) -> candle_core::Result<Vec<u8>> {
+    safetensors::tensor::serialize(tensors, None)
+        .map_err(|e| candle_core::Error::Msg(format!("safetensors: {e}")))
+}
+
+/// Writes `tensors` as a safetensors file at `path`, atomically (temp file, sync,
+/// rename: a full disk or a crash leaves the previous file).
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+) -> Result<(), CheckpointError> {
+    let bytes = safetensors_bytes(tensors).map_err(|e| CheckpointError::Weights {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    write_atomic(path, &bytes)
+}
+
 /// Saves `config.json` and `model.safetensors` into `dir` (created if needed).
 pub fn save_model(
     dir: &Path,
@@ -74,12 +94,7 @@ pub fn save_model(
         path: weights.clone(),
         message: e.to_string(),
     })?;
-    let temp = prophnet_data::atomic::temp_path(&weights);
-    candle_core::safetensors::save(&tensors, &temp).map_err(|e| CheckpointError::Weights {
-        path: temp.clone(),
-        message: e.to_string(),
-    })?;
-    prophnet_data::atomic::sync_and_rename(&temp, &weights).map_err(io(&weights))?;
+    write_safetensors(&weights, &tensors)?;
     let json = serde_json::to_string_pretty(config).expect("config serializes");
     write_atomic(&dir.join(CONFIG_FILE), json.as_bytes())
 }
