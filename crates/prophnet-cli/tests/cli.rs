@@ -539,12 +539,16 @@ fn killed_training_resumes_without_lost_or_repeated_steps() {
         .unwrap();
     let started = std::time::Instant::now();
     let mut caught = None;
-    while caught.is_none() && started.elapsed().as_secs() < 60 {
-        caught = std::fs::read_dir(&run_dir)
-            .unwrap()
+    let checkpoints = run_dir.join("checkpoints");
+    let temporary_in = |folder: &Path| -> Option<String> {
+        std::fs::read_dir(folder)
+            .ok()?
             .filter_map(|e| e.ok())
             .map(|e| e.file_name().to_string_lossy().into_owned())
-            .find(|n| n.contains(".tmp"));
+            .find(|n| n.contains(".tmp"))
+    };
+    while caught.is_none() && started.elapsed().as_secs() < 60 {
+        caught = temporary_in(&run_dir).or_else(|| temporary_in(&checkpoints));
     }
     child.kill().unwrap();
     child.wait().unwrap();
@@ -558,8 +562,9 @@ fn killed_training_resumes_without_lost_or_repeated_steps() {
     let target = saved + 10;
     let resume = args(&["--resume", "--max-steps", &target.to_string()]);
     ok(&resume.iter().map(String::as_str).collect::<Vec<_>>());
-    let leftovers: Vec<String> = std::fs::read_dir(&run_dir)
-        .unwrap()
+    let leftovers: Vec<String> = [&run_dir, &checkpoints]
+        .into_iter()
+        .flat_map(|folder| std::fs::read_dir(folder).unwrap())
         .filter_map(|e| e.ok())
         .map(|e| e.file_name().to_string_lossy().into_owned())
         .filter(|n| n.contains(".tmp"))

@@ -255,9 +255,15 @@ fn compute(dir: &Path) -> BTreeMap<String, Value> {
         "train_weights".into(),
         json!(file_fingerprint(&run.join("model.safetensors"))),
     );
+    // The optimizer state lives in the latest checkpoint folder (`checkpoint.json`
+    // points at it; older code kept it at the top of the run folder).
+    let pointer: Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint.json")).unwrap())
+            .unwrap();
+    let checkpoint = run.join(pointer["folder"].as_str().unwrap());
     golden.insert(
         "train_optimizer".into(),
-        json!(file_fingerprint(&run.join("optimizer.safetensors"))),
+        json!(file_fingerprint(&checkpoint.join("optimizer.safetensors"))),
     );
     golden.insert(
         "train_log".into(),

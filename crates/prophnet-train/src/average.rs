@@ -83,6 +83,11 @@ impl WeightAverage {
 
     /// Saves the average (`avg.<var>`) and the update count (`updates`).
     pub fn save(&self, path: &Path) -> Result<()> {
+        candle_core::safetensors::save(&self.state_tensors()?, path)
+    }
+
+    /// The average (`avg.<var>`) and the update count (`updates`) as named tensors.
+    pub fn state_tensors(&self) -> Result<std::collections::HashMap<String, Tensor>> {
         let mut out = std::collections::HashMap::new();
         if let Some(average) = &self.average {
             for ((name, _), avg) in self.vars.iter().zip(average) {
@@ -98,7 +103,7 @@ impl WeightAverage {
             "updates".to_string(),
             Tensor::new(&[self.updates as u32], &device)?,
         );
-        candle_core::safetensors::save(&out, path)
+        Ok(out)
     }
 
     /// Restores what [`WeightAverage::save`] wrote.

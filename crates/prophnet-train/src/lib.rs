@@ -4,6 +4,7 @@
 //! JSONL logs, atomic checkpoints and exact resume.
 
 pub mod average;
+pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod loader;

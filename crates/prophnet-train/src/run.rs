@@ -26,9 +26,9 @@ use prophnet_data::training_coverage::{TrainingCoverage, COVERAGE_FILE};
 use prophnet_metrics::DatasetMetrics;
 use prophnet_model::checkpoint::{load_config, load_into_varmap, save_model, write_atomic};
 use prophnet_model::{ModelConfig, ProphNet};
-use serde::{Deserialize, Serialize};
 
 use crate::average::WeightAverage;
+use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::error::{io, TrainError};
 use crate::loader::{spawn_epoch, EpochPlan, LoadedBatch};
@@ -36,39 +36,9 @@ use crate::optimizer::Adam;
 use crate::parallel::{any_rank, broadcast_parameters, Collective};
 use crate::step::{train_step_synced, GradientSync};
 
-pub const STATE_FILE: &str = "trainer_state.json";
-pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
-/// The weight average (`ema_decay` > 0), for resume.
-pub const AVERAGE_FILE: &str = "weight_average.safetensors";
-pub const TRAIN_CONFIG_FILE: &str = "train_config.json";
-pub const TRAIN_LOG: &str = "train_log.jsonl";
-pub const VAL_LOG: &str = "val_log.jsonl";
-
-/// Where training stands; saved with every checkpoint.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct TrainerState {
-    /// Epoch in progress (0-based).
-    pub epoch: usize,
-    /// Batches of `epoch` already done.
-    pub batch_in_epoch: usize,
-    /// Optimizer steps done in total.
-    pub global_step: usize,
-    /// Batches per epoch (known after the first epoch).
-    pub steps_per_epoch: Option<usize>,
-    pub best_brier_min_fde_6: Option<f64>,
-    /// Training seconds so far (over all sessions of the run).
-    pub elapsed_seconds: f64,
-    pub samples_seen: usize,
-    /// Data-parallel replicas the run trains with (1 = one device): a batch index of
-    /// an epoch counts global batches of `world_size` × batch_size samples, so a run
-    /// resumes with the same number.
-    #[serde(default = "one")]
-    pub world_size: usize,
-}
-
-fn one() -> usize {
-    1
-}
+pub use crate::checkpoint::{
+    TrainerState, AVERAGE_FILE, OPTIMIZER_FILE, STATE_FILE, TRAIN_CONFIG_FILE, TRAIN_LOG, VAL_LOG,
+};
 
 /// The data of a run.
 pub struct TrainData {
@@ -277,6 +247,7 @@ impl<'a> Trainer<'a> {
         if run.leader() {
             remove_stale_temp_files(run_dir);
             remove_stale_temp_files(&run_dir.join("best"));
+            checkpoint::remove_unfinished(run_dir);
             if !coverage_path.is_file() {
                 write_coverage(&run.data.train, &coverage_path)?;
             }
@@ -312,7 +283,7 @@ impl<'a> Trainer<'a> {
             elapsed_before: 0.0,
             samples_before: 0,
         };
-        if run_dir.join(STATE_FILE).is_file() {
+        if checkpoint::holds_run(run_dir) {
             if !resume {
                 return Err(TrainError::Run {
                     path: run_dir.to_path_buf(),
@@ -360,17 +331,21 @@ impl<'a> Trainer<'a> {
         Ok(trainer)
     }
 
-    /// Loads the saved run: its config must be this one, its world size this one.
+    /// Loads the saved run — its latest complete checkpoint, checked against its
+    /// manifest — whose config must be this one and world size this one.
     fn resume(&mut self) -> Result<(), TrainError> {
         let (run_dir, device) = (self.run.run_dir, self.run.device);
-        let saved = load_config(run_dir)?;
-        if &saved != self.run.model_config {
+        let saved = match checkpoint::locate(run_dir)? {
+            checkpoint::Saved::Checkpoint(folder) | checkpoint::Saved::Legacy(folder) => folder,
+        };
+        let saved_config = load_config(&saved)?;
+        if &saved_config != self.run.model_config {
             return Err(TrainError::Run {
-                path: run_dir.join("config.json"),
+                path: saved.join("config.json"),
                 message: "the run was started with another model config".into(),
             });
         }
-        let state_path = run_dir.join(STATE_FILE);
+        let state_path = saved.join(STATE_FILE);
         let text = std::fs::read_to_string(&state_path).map_err(io(&state_path))?;
         self.state = serde_json::from_str(&text).map_err(|e| TrainError::Run {
             path: state_path.clone(),
@@ -386,15 +361,16 @@ impl<'a> Trainer<'a> {
                 ),
             });
         }
-        self.load_weights(run_dir)?;
+        self.load_weights(&saved)?;
+        let optimizer_path = saved.join(OPTIMIZER_FILE);
         self.optimizer
-            .load(&run_dir.join(OPTIMIZER_FILE), device)
+            .load(&optimizer_path, device)
             .map_err(|e| TrainError::Run {
-                path: run_dir.join(OPTIMIZER_FILE),
+                path: optimizer_path.clone(),
                 message: e.to_string(),
             })?;
         self.optimizer.step = self.state.global_step;
-        let average_path = run_dir.join(AVERAGE_FILE);
+        let average_path = saved.join(AVERAGE_FILE);
         if let (Some(average), true) = (&mut self.average, average_path.is_file()) {
             average
                 .load(&average_path, device)
@@ -657,19 +633,21 @@ impl<'a> Trainer<'a> {
         }
     }
 
-    /// Saves the checkpoint (rank 0 only).
+    /// Saves a checkpoint, all-or-nothing (rank 0 only; [`crate::checkpoint`]).
     fn checkpoint(&self) -> Result<(), TrainError> {
         if !self.run.leader() {
             return Ok(());
         }
-        save_checkpoint(
+        checkpoint::save(
             self.run.run_dir,
-            self.run.model_config,
-            &self.varmap,
-            &self.model,
-            &self.optimizer,
-            self.average.as_ref(),
-            &self.state,
+            checkpoint::Contents {
+                config: self.run.model_config,
+                varmap: &self.varmap,
+                model: &self.model,
+                optimizer: &self.optimizer,
+                average: self.average.as_ref(),
+                state: &self.state,
+            },
         )
     }
 }
@@ -701,30 +679,4 @@ fn validate_weights(
         }
     }
     Ok(Some(metrics))
-}
-
-fn save_checkpoint(
-    run_dir: &Path,
-    config: &ModelConfig,
-    varmap: &VarMap,
-    model: &ProphNet,
-    optimizer: &Adam,
-    average: Option<&WeightAverage>,
-    state: &TrainerState,
-) -> Result<(), TrainError> {
-    save_model(run_dir, config, varmap, model.hydra_subsets())?;
-    let temp = prophnet_data::atomic::temp_path(&run_dir.join(OPTIMIZER_FILE));
-    optimizer.save(&temp)?;
-    prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(OPTIMIZER_FILE))
-        .map_err(io(run_dir))?;
-    if let Some(average) = average {
-        let temp = prophnet_data::atomic::temp_path(&run_dir.join(AVERAGE_FILE));
-        average.save(&temp)?;
-        prophnet_data::atomic::sync_and_rename(&temp, &run_dir.join(AVERAGE_FILE))
-            .map_err(io(run_dir))?;
-    }
-    // The state goes last: it only ever points at files that are complete.
-    let json = serde_json::to_string_pretty(state).expect("state serializes");
-    write_atomic(&run_dir.join(STATE_FILE), json.as_bytes())?;
-    Ok(())
 }

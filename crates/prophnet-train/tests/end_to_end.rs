@@ -75,6 +75,12 @@ fn setup() -> (tempfile::TempDir, TrainData, ModelConfig, TrainConfig) {
     )
 }
 
+/// The latest complete checkpoint folder of a run (`checkpoint.json` names it).
+fn latest_checkpoint(run: &std::path::Path) -> std::path::PathBuf {
+    let pointer = prophnet_train::checkpoint::read_pointer(run).unwrap().unwrap();
+    run.join(pointer.folder)
+}
+
 fn losses(run: &std::path::Path) -> Vec<f64> {
     std::fs::read_to_string(run.join("train_log.jsonl"))
         .unwrap()
@@ -101,14 +107,24 @@ fn train_checkpoint_resume() {
     for file in [
         "config.json",
         "model.safetensors",
-        "optimizer.safetensors",
         "trainer_state.json",
+        "checkpoint.json",
         "best/model.safetensors",
         "val_log.jsonl",
         "training_coverage.json",
         "best/training_coverage.json",
     ] {
         assert!(full.join(file).is_file(), "{file} missing");
+    }
+    let latest = latest_checkpoint(&full);
+    for file in [
+        "config.json",
+        "model.safetensors",
+        "optimizer.safetensors",
+        "trainer_state.json",
+        "manifest.json",
+    ] {
+        assert!(latest.join(file).is_file(), "checkpoint {file} missing");
     }
     load_model(&full, &Device::Cpu).unwrap();
     // What predict checks its input against: every training target counted.
@@ -167,7 +183,9 @@ fn the_weight_average_and_rotation_resume_exactly() {
     config.max_steps = Some(16);
     let full = dir.path().join("full");
     train(&data, &model, &config, &full, false, &Device::Cpu, false).unwrap();
-    assert!(full.join("weight_average.safetensors").is_file());
+    assert!(latest_checkpoint(&full)
+        .join("weight_average.safetensors")
+        .is_file());
     let split = dir.path().join("split");
     let mut first = config.clone();
     first.max_steps = Some(10);
@@ -188,7 +206,10 @@ fn the_weight_average_and_rotation_resume_exactly() {
     let close = |key: &str| (a[key].as_f64().unwrap() - b[key].as_f64().unwrap()).abs() < 1e-3;
     assert!(close("minFDE_6") && close("brier_minFDE_6"), "{a} vs {b}");
     let average = |run: &std::path::Path| {
-        candle_core::safetensors::load(run.join("weight_average.safetensors"), &Device::Cpu)
+        candle_core::safetensors::load(
+            latest_checkpoint(run).join("weight_average.safetensors"),
+            &Device::Cpu,
+        )
             .unwrap()
     };
     let (ta, tb) = (average(&full), average(&split));
@@ -278,4 +299,116 @@ fn the_loader_skips_a_scene_that_breaks_mid_run() {
         agents += item.unwrap().batch.num_agents();
     }
     assert_eq!(agents, 5, "five of the six focal samples");
+}
+
+/// Copies a folder tree.
+fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.path().is_dir() {
+            copy_tree(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+/// A checkpoint cut at any point — the new checkpoint's files half written, its
+/// folder complete but not pointed at, the run folder's top-level weights already
+/// the new ones (the torn folder older code could leave: step-10 weights beside a
+/// step-5 optimizer and state) — resumes into exactly the uninterrupted run; a
+/// checkpoint whose files were mixed by hand is refused, naming the file.
+#[test]
+fn a_torn_checkpoint_resumes_exactly_or_is_refused() {
+    use prophnet_train::checkpoint::{read_pointer, CHECKPOINTS_DIR, MANIFEST_FILE};
+    let (dir, data, model, mut config) = setup();
+    config.checkpoint_every = 5;
+    config.max_steps = Some(10);
+    let full = dir.path().join("full");
+    train(&data, &model, &config, &full, false, &Device::Cpu, false).unwrap();
+    let expected = std::fs::read(full.join("model.safetensors")).unwrap();
+    // The run stopped at step 5 with a complete checkpoint, and the same run
+    // continued to step 10 (whose checkpoint supplies the pieces that "landed").
+    let mut five = config.clone();
+    five.max_steps = Some(5);
+    let snapshot = dir.path().join("step5");
+    train(&data, &model, &five, &snapshot, false, &Device::Cpu, false).unwrap();
+    let continued = dir.path().join("step10");
+    copy_tree(&snapshot, &continued);
+    train(&data, &model, &config, &continued, true, &Device::Cpu, false).unwrap();
+    let new_checkpoint = latest_checkpoint(&continued);
+    let pointer = read_pointer(&snapshot).unwrap().unwrap();
+    let next_name = format!("{:06}", pointer.number + 1);
+    type Tear<'a> = Box<dyn Fn(&std::path::Path) + 'a>;
+    let landed_folder = new_checkpoint.clone();
+    let tears: Vec<(&str, Tear<'_>)> = vec![
+        (
+            "killed while writing the new checkpoint folder",
+            Box::new(|run: &std::path::Path| {
+                let partial = run.join(CHECKPOINTS_DIR).join(".000009.tmp4242");
+                std::fs::create_dir_all(&partial).unwrap();
+                std::fs::copy(
+                    new_checkpoint.join("model.safetensors"),
+                    partial.join("model.safetensors"),
+                )
+                .unwrap();
+            }),
+        ),
+        (
+            "killed after the new folder landed, before the pointer moved",
+            Box::new(move |run: &std::path::Path| {
+                copy_tree(&landed_folder, &run.join(CHECKPOINTS_DIR).join(&next_name));
+            }),
+        ),
+        (
+            "step-10 weights at the top of a step-5 run folder",
+            Box::new(|run: &std::path::Path| {
+                let landed = latest_checkpoint(&continued);
+                std::fs::remove_file(run.join("model.safetensors")).unwrap();
+                std::fs::copy(landed.join("model.safetensors"), run.join("model.safetensors"))
+                    .unwrap();
+            }),
+        ),
+    ];
+    for (i, (what, tear)) in tears.iter().enumerate() {
+        let run = dir.path().join(format!("torn-{i}"));
+        copy_tree(&snapshot, &run);
+        tear(&run);
+        train(&data, &model, &config, &run, true, &Device::Cpu, false)
+            .unwrap_or_else(|e| panic!("{what}: {e}"));
+        assert!(
+            std::fs::read(run.join("model.safetensors")).unwrap() == expected,
+            "{what}: the resumed run's weights differ from the uninterrupted run's"
+        );
+    }
+    // Mixed by hand: the step-5 checkpoint with the step-10 optimizer state.
+    let mixed = dir.path().join("mixed");
+    copy_tree(&snapshot, &mixed);
+    let old_checkpoint = latest_checkpoint(&mixed);
+    std::fs::copy(
+        latest_checkpoint(&continued).join("optimizer.safetensors"),
+        old_checkpoint.join("optimizer.safetensors"),
+    )
+    .unwrap();
+    let error = train(&data, &model, &config, &mixed, true, &Device::Cpu, false)
+        .err()
+        .expect("a mixed checkpoint is refused")
+        .to_string();
+    assert!(
+        error.contains("optimizer.safetensors") && error.contains("does not belong"),
+        "{error}"
+    );
+    // A manifest whose step is not the pointer's.
+    let edited = dir.path().join("edited");
+    copy_tree(&snapshot, &edited);
+    let manifest = latest_checkpoint(&edited).join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    std::fs::write(&manifest, text.replace("\"step\": 5", "\"step\": 9")).unwrap();
+    let error = train(&data, &model, &config, &edited, true, &Device::Cpu, false)
+        .err()
+        .expect("an edited manifest is refused")
+        .to_string();
+    assert!(error.contains("step 9") && error.contains("step 5"), "{error}");
 }
