@@ -101,10 +101,12 @@ fn fingerprint(bytes: &[u8]) -> String {
 pub fn read_pointer(run_dir: &Path) -> Result<Option<Pointer>, TrainError> {
     let path = run_dir.join(POINTER_FILE);
     match std::fs::read_to_string(&path) {
-        Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| TrainError::Run {
-            path,
-            message: format!("not a checkpoint pointer: {e}"),
-        }),
+        Ok(text) => serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| TrainError::Run {
+                path,
+                message: format!("not a checkpoint pointer: {e}"),
+            }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(io(&path)(e)),
     }
@@ -244,14 +246,23 @@ fn write_files(folder: &Path, contents: &Contents<'_>) -> Result<(), TrainError>
         contents.varmap,
         contents.model.hydra_subsets(),
     )?;
-    write_safetensors(&folder.join(OPTIMIZER_FILE), &contents.optimizer.state_tensors())?;
+    write_safetensors(
+        &folder.join(OPTIMIZER_FILE),
+        &contents.optimizer.state_tensors(),
+    )?;
     if let Some(average) = contents.average {
         write_safetensors(&folder.join(AVERAGE_FILE), &average.state_tensors()?)?;
     }
     let state = serde_json::to_string_pretty(contents.state).expect("state serializes");
     write_atomic(&folder.join(STATE_FILE), state.as_bytes())?;
     let mut files = BTreeMap::new();
-    for name in [CONFIG_FILE, WEIGHTS_FILE, OPTIMIZER_FILE, AVERAGE_FILE, STATE_FILE] {
+    for name in [
+        CONFIG_FILE,
+        WEIGHTS_FILE,
+        OPTIMIZER_FILE,
+        AVERAGE_FILE,
+        STATE_FILE,
+    ] {
         let path = folder.join(name);
         match std::fs::read(&path) {
             Ok(bytes) => {

@@ -64,12 +64,14 @@ pub struct RunSummary {
 }
 
 fn append_line(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
+    let line = format!("{value}\n");
+    prophnet_data::atomic::charge_write(line.len()).map_err(io(path))?;
     let mut file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(path)
         .map_err(io(path))?;
-    writeln!(file, "{value}").map_err(io(path))
+    file.write_all(line.as_bytes()).map_err(io(path))
 }
 
 /// Removes the temporary files (`.name.tmpPID`) a killed process left in `dir`: they

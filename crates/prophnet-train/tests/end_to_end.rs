@@ -77,7 +77,9 @@ fn setup() -> (tempfile::TempDir, TrainData, ModelConfig, TrainConfig) {
 
 /// The latest complete checkpoint folder of a run (`checkpoint.json` names it).
 fn latest_checkpoint(run: &std::path::Path) -> std::path::PathBuf {
-    let pointer = prophnet_train::checkpoint::read_pointer(run).unwrap().unwrap();
+    let pointer = prophnet_train::checkpoint::read_pointer(run)
+        .unwrap()
+        .unwrap();
     run.join(pointer.folder)
 }
 
@@ -210,7 +212,7 @@ fn the_weight_average_and_rotation_resume_exactly() {
             latest_checkpoint(run).join("weight_average.safetensors"),
             &Device::Cpu,
         )
-            .unwrap()
+        .unwrap()
     };
     let (ta, tb) = (average(&full), average(&split));
     let updates = |t: &std::collections::HashMap<String, candle_core::Tensor>| {
@@ -337,7 +339,16 @@ fn a_torn_checkpoint_resumes_exactly_or_is_refused() {
     train(&data, &model, &five, &snapshot, false, &Device::Cpu, false).unwrap();
     let continued = dir.path().join("step10");
     copy_tree(&snapshot, &continued);
-    train(&data, &model, &config, &continued, true, &Device::Cpu, false).unwrap();
+    train(
+        &data,
+        &model,
+        &config,
+        &continued,
+        true,
+        &Device::Cpu,
+        false,
+    )
+    .unwrap();
     let new_checkpoint = latest_checkpoint(&continued);
     let pointer = read_pointer(&snapshot).unwrap().unwrap();
     let next_name = format!("{:06}", pointer.number + 1);
@@ -367,8 +378,11 @@ fn a_torn_checkpoint_resumes_exactly_or_is_refused() {
             Box::new(|run: &std::path::Path| {
                 let landed = latest_checkpoint(&continued);
                 std::fs::remove_file(run.join("model.safetensors")).unwrap();
-                std::fs::copy(landed.join("model.safetensors"), run.join("model.safetensors"))
-                    .unwrap();
+                std::fs::copy(
+                    landed.join("model.safetensors"),
+                    run.join("model.safetensors"),
+                )
+                .unwrap();
             }),
         ),
     ];
@@ -410,5 +424,8 @@ fn a_torn_checkpoint_resumes_exactly_or_is_refused() {
         .err()
         .expect("an edited manifest is refused")
         .to_string();
-    assert!(error.contains("step 9") && error.contains("step 5"), "{error}");
+    assert!(
+        error.contains("step 9") && error.contains("step 5"),
+        "{error}"
+    );
 }
