@@ -62,6 +62,10 @@ pub struct TrainArgs {
     /// Continue the run in --out where it stopped.
     #[arg(long)]
     resume: bool,
+    /// With --gpus N: seconds a rank may keep running after another one exited
+    /// before every rank is stopped (a rank stuck in a collective nobody joins).
+    #[arg(long, default_value_t = 60.0)]
+    rank_exit_timeout: f64,
     /// Sample cache folder (default: DATA/.prophnet-cache).
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -166,7 +170,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     crate::memory::reset_peak_rss();
     if let (Some(gpus), None) = (args.gpus, &replica) {
         if gpus > 1 {
-            return launch_replicas(gpus, &args.out);
+            return launch_replicas(gpus, &args.out, args.rank_exit_timeout);
         }
     }
     let collective = match (&replica, args.gpus) {
@@ -443,8 +447,9 @@ fn join_group(
 
 /// Runs this command again once per GPU (ranks 0..gpus, GPU r for rank r), with the
 /// data already cached; waits for all of them. When one fails the others are
-/// stopped (they would wait for it forever inside NCCL).
-fn launch_replicas(gpus: usize, out: &std::path::Path) -> Result<()> {
+/// stopped (they would wait for it forever inside NCCL), and when one has exited
+/// and another is still running `exit_timeout` seconds later, all are stopped.
+fn launch_replicas(gpus: usize, out: &std::path::Path, exit_timeout: f64) -> Result<()> {
     let created = !out.exists();
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let id_file = out.join(format!(".nccl-id-{}", std::process::id()));
@@ -475,27 +480,11 @@ fn launch_replicas(gpus: usize, out: &std::path::Path) -> Result<()> {
             }
         }
     }
-    let mut failure = None;
-    let mut running: Vec<usize> = (0..gpus).collect();
-    while !running.is_empty() && failure.is_none() {
-        std::thread::sleep(std::time::Duration::from_millis(100));
-        let mut still = Vec::with_capacity(running.len());
-        for rank in running {
-            match children[rank].try_wait() {
-                Ok(Some(status)) if status.success() => {}
-                Ok(Some(status)) => failure = Some(format!("rank {rank} failed ({status})")),
-                Ok(None) => still.push(rank),
-                Err(error) => failure = Some(format!("rank {rank}: {error}")),
-            }
-        }
-        running = still;
-    }
-    if failure.is_some() {
-        for child in &mut children {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-    }
+    let failure = prophnet_train::parallel::supervise_ranks(
+        &mut children,
+        std::time::Duration::from_secs_f64(exit_timeout.max(0.0)),
+    )
+    .err();
     let _ = std::fs::remove_file(&id_file);
     let Some(reason) = failure else {
         return Ok(());

@@ -1,6 +1,9 @@
 //! Multi-head attention with a key-padding mask, and the pre-norm transformer
 //! layers built on it (self-attention over AcSR, cross-attention for proposals).
 
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -125,19 +128,74 @@ impl FeedForward {
     }
 }
 
-/// Inverted dropout on the residual branches ([`crate::cpu::dropout`]).
+/// The source of a model's dropout masks: one seed per training step (set by the
+/// trainer, [`crate::ProphNet::set_dropout_seed`]) and a counter of the masks drawn
+/// since, so that the same seed, data and step give the same masks — a run is
+/// reproducible and a resumed one draws the masks the uninterrupted one drew.
+#[derive(Debug, Default)]
+pub struct DropoutClock {
+    seed: AtomicU64,
+    calls: AtomicU64,
+}
+
+impl DropoutClock {
+    /// Starts a new sequence of masks from `seed`.
+    pub fn reseed(&self, seed: u64) {
+        self.seed.store(seed, Ordering::SeqCst);
+        self.calls.store(0, Ordering::SeqCst);
+    }
+
+    /// The seed of the next mask (SplitMix64 of the step seed and the mask's number).
+    fn next_mask_seed(&self) -> u64 {
+        let call = self.calls.fetch_add(1, Ordering::SeqCst);
+        let mut z = self
+            .seed
+            .load(Ordering::SeqCst)
+            .wrapping_add(call.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+}
+
+thread_local! {
+    /// The clock the layers built in this scope share ([`with_dropout_clock`]).
+    static BUILD_CLOCK: std::cell::RefCell<Option<Arc<DropoutClock>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Builds layers with `build` whose dropouts all draw from `clock` (what
+/// `ProphNet::new` does, as `init::with_init_seed` does for the weights).
+pub fn with_dropout_clock<R>(clock: Arc<DropoutClock>, build: impl FnOnce() -> R) -> R {
+    struct Restore(Option<Arc<DropoutClock>>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            BUILD_CLOCK.with(|c| *c.borrow_mut() = self.0.take());
+        }
+    }
+    let _restore = Restore(BUILD_CLOCK.with(|c| c.borrow_mut().replace(clock)));
+    build()
+}
+
+/// Inverted dropout on the residual branches ([`crate::cpu::dropout`]); its masks
+/// come from the model's [`DropoutClock`].
 #[derive(Debug, Clone)]
 pub struct Dropout {
     probability: f32,
+    clock: Arc<DropoutClock>,
 }
 
 impl Dropout {
     pub fn new(probability: f32) -> Self {
-        Self { probability }
+        let clock = BUILD_CLOCK.with(|c| c.borrow().clone()).unwrap_or_default();
+        Self { probability, clock }
     }
 
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        crate::cpu::dropout(x, self.probability, train)
+        if !train || self.probability == 0.0 {
+            return Ok(x.clone());
+        }
+        crate::cpu::dropout(x, self.probability, train, self.clock.next_mask_seed())
     }
 }
 

@@ -130,6 +130,8 @@ pub struct ProphNet {
     anchors: AnchorLearner,
     fusion: AipFusion,
     hydra: HydraHeads,
+    /// Where every dropout of the model draws its masks.
+    dropout_clock: std::sync::Arc<crate::attention::DropoutClock>,
 }
 
 impl ProphNet {
@@ -141,11 +143,22 @@ impl ProphNet {
         vb: VarBuilder,
     ) -> Result<Self> {
         config.validate().map_err(candle_core::Error::Msg)?;
-        crate::init::with_init_seed(config.init_seed, || Self::build(config, subsets, vb))
+        let clock = std::sync::Arc::new(crate::attention::DropoutClock::default());
+        clock.reseed(config.init_seed);
+        crate::attention::with_dropout_clock(clock.clone(), || {
+            crate::init::with_init_seed(config.init_seed, || {
+                Self::build(config, subsets, vb, clock.clone())
+            })
+        })
     }
 
     /// The layers, each initialising its own fresh parameters (seeded).
-    fn build(config: &ModelConfig, subsets: Option<Vec<Vec<u32>>>, vb: VarBuilder) -> Result<Self> {
+    fn build(
+        config: &ModelConfig,
+        subsets: Option<Vec<Vec<u32>>>,
+        vb: VarBuilder,
+        dropout_clock: std::sync::Arc<crate::attention::DropoutClock>,
+    ) -> Result<Self> {
         let d = config.d_model;
         let f = &config.features;
         let subsets = subsets.unwrap_or_else(|| {
@@ -184,7 +197,15 @@ impl ProphNet {
             anchors: AnchorLearner::new(config, vb.pp("anchors"))?,
             fusion: AipFusion::new(config, vb.pp("fusion"))?,
             hydra: HydraHeads::new(config, subsets, vb.pp("hydra"))?,
+            dropout_clock,
         })
+    }
+
+    /// Seeds the dropout masks of the next forward passes (the trainer calls it
+    /// before every step with a seed of its own seed, the step and the replica):
+    /// the same seed gives the same masks.
+    pub fn set_dropout_seed(&self, seed: u64) {
+        self.dropout_clock.reseed(seed);
     }
 
     /// A freshly initialised model whose parameters live in `varmap` (training): the

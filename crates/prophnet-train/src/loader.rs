@@ -48,6 +48,22 @@ pub struct LoadedBatch {
     pub index: usize,
     pub batch: Batch,
     pub global_samples: usize,
+    /// Which samples the global batch holds, hashed to 20 bits (exact in f32): every
+    /// replica must train on the same global batch, which the gradient all-reduce
+    /// checks ([`crate::step::GradientSync::signature`]).
+    pub signature: u32,
+}
+
+/// The 20-bit fingerprint of a global batch's samples (scenario and track of each).
+pub fn batch_signature(samples: &[AgentSample]) -> u32 {
+    let mut text = String::new();
+    for sample in samples {
+        text.push_str(&sample.meta.scenario_id);
+        text.push('|');
+        text.push_str(&sample.meta.track_id);
+        text.push(';');
+    }
+    (prophnet_data::config::fnv1a(text.as_bytes()) & 0xF_FFFF) as u32
 }
 
 /// The scene order of an epoch: a permutation seeded by (seed, epoch).
@@ -143,6 +159,7 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
                 }
             }
             let global_samples = samples.len();
+            let signature = batch_signature(&samples);
             let mine = match plan.shard {
                 Some((_, world)) if global_samples < world => return true,
                 Some((rank, world)) => &samples[shard_range(global_samples, rank, world)],
@@ -153,6 +170,7 @@ pub fn spawn_epoch(dataset: Arc<SplitDataset>, plan: EpochPlan) -> EpochLoader {
                 index,
                 batch,
                 global_samples,
+                signature,
             });
             sender.send(loaded).is_ok()
         };

@@ -9,7 +9,7 @@
 //! ([`nccl::NcclCollective`], `cuda` feature), or [`ThreadGroup`], threads of one
 //! process on the CPU (tests, and a reference the NCCL path is held to).
 
-use std::sync::{Arc, Barrier, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Result, Tensor, Var};
@@ -40,14 +40,15 @@ pub fn shard_range(global: usize, rank: usize, world: usize) -> std::ops::Range<
 /// share of the global batch, the gradient of the global batch's mean loss. A
 /// variable without a local gradient contributes zeros. `extras` (loss values, for
 /// logging) are reduced the same way in the same call: their weighted sums (the
-/// global batch's means) are returned.
+/// global batch's means) are returned, with the plain sum of `check` over ranks.
 pub fn all_reduce_gradients(
     collective: &dyn Collective,
     vars: &[(String, Var)],
     grads: &mut GradStore,
     weight: f64,
     extras: &[f32],
-) -> Result<Vec<f32>> {
+    check: f32,
+) -> Result<(Vec<f32>, f32)> {
     let Some((_, first)) = vars.first() else {
         candle_core::bail!("no parameters to synchronise");
     };
@@ -61,7 +62,8 @@ pub fn all_reduce_gradients(
         parts.push(part);
     }
     parts.push(Tensor::new(extras, &device)?);
-    let flat = (Tensor::cat(&parts, 0)? * weight)?;
+    let weighted = (Tensor::cat(&parts, 0)? * weight)?;
+    let flat = Tensor::cat(&[weighted, Tensor::new(&[check], &device)?], 0)?;
     let summed = collective.all_reduce_sum(&flat)?;
     let mut offset = 0;
     for (_, var) in vars {
@@ -70,10 +72,12 @@ pub fn all_reduce_gradients(
         grads.insert(var.as_tensor(), grad);
         offset += n;
     }
-    summed
-        .narrow(0, offset, extras.len())?
+    let tail = summed
+        .narrow(0, offset, extras.len() + 1)?
         .to_device(&Device::Cpu)?
-        .to_vec1::<f32>()
+        .to_vec1::<f32>()?;
+    let (values, check) = tail.split_at(extras.len());
+    Ok((values.to_vec(), check[0]))
 }
 
 /// Makes every rank's parameters rank 0's (the other ranks contribute zeros to a
@@ -113,11 +117,26 @@ pub fn any_rank(collective: &dyn Collective, flag: bool, device: &Device) -> Res
 }
 
 /// A group of replicas that are threads of one process, reducing through shared
-/// memory on the CPU: what the NCCL path is tested against without a GPU.
+/// memory on the CPU: what the NCCL path is tested against without a GPU. A rank
+/// that leaves the group — it returned, failed or panicked — makes every rank
+/// waiting in (or later entering) a collective fail with an error naming it, instead
+/// of waiting forever.
 pub struct ThreadGroup {
     world_size: usize,
-    barrier: Barrier,
-    sum: Mutex<Option<Vec<f32>>>,
+    state: Mutex<GroupState>,
+    arrived_all: Condvar,
+}
+
+#[derive(Default)]
+struct GroupState {
+    /// Ranks at the current barrier.
+    arrived: usize,
+    /// Barriers passed (a waiter leaves when this moves on).
+    generation: u64,
+    /// The sum being formed, then read.
+    sum: Option<Vec<f32>>,
+    /// Why the group is broken: a rank left it.
+    broken: Option<String>,
 }
 
 /// One thread's handle on a [`ThreadGroup`].
@@ -131,8 +150,8 @@ impl ThreadGroup {
     pub fn ranks(world_size: usize) -> Vec<ThreadRank> {
         let group = Arc::new(ThreadGroup {
             world_size,
-            barrier: Barrier::new(world_size),
-            sum: Mutex::new(None),
+            state: Mutex::new(GroupState::default()),
+            arrived_all: Condvar::new(),
         });
         (0..world_size)
             .map(|rank| ThreadRank {
@@ -140,6 +159,62 @@ impl ThreadGroup {
                 group: group.clone(),
             })
             .collect()
+    }
+}
+
+impl ThreadRank {
+    fn lock(&self) -> Result<std::sync::MutexGuard<'_, GroupState>> {
+        self.group
+            .state
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("thread group lock poisoned".into()))
+    }
+
+    /// Waits until every rank reached this barrier; fails when a rank left.
+    fn barrier(&self) -> Result<()> {
+        let mut state = self.lock()?;
+        if let Some(why) = &state.broken {
+            candle_core::bail!("rank {}: {why}", self.rank);
+        }
+        let generation = state.generation;
+        state.arrived += 1;
+        if state.arrived == self.group.world_size {
+            state.arrived = 0;
+            state.generation += 1;
+            self.group.arrived_all.notify_all();
+            return Ok(());
+        }
+        loop {
+            state = self
+                .group
+                .arrived_all
+                .wait(state)
+                .map_err(|_| candle_core::Error::Msg("thread group lock poisoned".into()))?;
+            if state.generation != generation {
+                return Ok(());
+            }
+            if let Some(why) = &state.broken {
+                candle_core::bail!("rank {}: {why}", self.rank);
+            }
+        }
+    }
+}
+
+impl Drop for ThreadRank {
+    /// Leaving the group (at the end, after an error, in a panic) breaks it for the
+    /// others: a rank still waiting for this one would wait forever.
+    fn drop(&mut self) {
+        let how = if std::thread::panicking() {
+            "panicked"
+        } else {
+            "left the group"
+        };
+        if let Ok(mut state) = self.group.state.lock() {
+            state.broken.get_or_insert_with(|| {
+                format!("rank {} {how} while the others still needed it", self.rank)
+            });
+            self.group.arrived_all.notify_all();
+        }
     }
 }
 
@@ -154,13 +229,12 @@ impl Collective for ThreadRank {
 
     fn all_reduce_sum(&self, values: &Tensor) -> Result<Tensor> {
         let local = values.to_dtype(DType::F32)?.to_vec1::<f32>()?;
-        let poisoned = || candle_core::Error::Msg("thread group lock poisoned".into());
         // Phase 1: every rank adds its values; phase 2: every rank reads the sum;
         // phase 3: the sum is cleared for the next call.
         {
-            let mut sum = self.group.sum.lock().map_err(|_| poisoned())?;
-            match sum.as_mut() {
-                None => *sum = Some(local.clone()),
+            let mut state = self.lock()?;
+            match state.sum.as_mut() {
+                None => state.sum = Some(local.clone()),
                 Some(total) if total.len() == local.len() => {
                     total.iter_mut().zip(&local).for_each(|(t, x)| *t += x);
                 }
@@ -172,20 +246,58 @@ impl Collective for ThreadRank {
                 ),
             }
         }
-        self.group.barrier.wait();
-        let total = self
-            .group
-            .sum
-            .lock()
-            .map_err(|_| poisoned())?
-            .clone()
-            .unwrap_or_default();
-        if self.group.barrier.wait().is_leader() {
-            *self.group.sum.lock().map_err(|_| poisoned())? = None;
+        self.barrier()?;
+        let total = self.lock()?.sum.clone().unwrap_or_default();
+        self.barrier()?;
+        if self.rank == 0 {
+            self.lock()?.sum = None;
         }
-        self.group.barrier.wait();
+        self.barrier()?;
         Tensor::from_vec(total, local.len(), values.device())
     }
+}
+
+/// Waits for the per-GPU processes of a `--gpus` run. When one fails, the others are
+/// stopped (they would wait for it forever inside NCCL); when one has exited and
+/// another is still running `exit_timeout` later (stuck in a collective nobody else
+/// will join), every rank still running is stopped. Returns why, naming the rank.
+pub fn supervise_ranks(
+    children: &mut [std::process::Child],
+    exit_timeout: std::time::Duration,
+) -> std::result::Result<(), String> {
+    let mut failure = None;
+    let mut running: Vec<usize> = (0..children.len()).collect();
+    let mut first_exit: Option<(usize, std::time::Instant)> = None;
+    while !running.is_empty() && failure.is_none() {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        let mut still = Vec::with_capacity(running.len());
+        for rank in running {
+            match children[rank].try_wait() {
+                Ok(Some(status)) if status.success() => {
+                    first_exit.get_or_insert((rank, std::time::Instant::now()));
+                }
+                Ok(Some(status)) => failure = Some(format!("rank {rank} failed ({status})")),
+                Ok(None) => still.push(rank),
+                Err(error) => failure = Some(format!("rank {rank}: {error}")),
+            }
+        }
+        running = still;
+        if let (None, Some((done, since)), Some(&stuck)) = (&failure, first_exit, running.first()) {
+            if since.elapsed() >= exit_timeout {
+                failure = Some(format!(
+                    "rank {stuck} had not exited {} s after rank {done} did (stuck in a collective?)",
+                    exit_timeout.as_secs_f64()
+                ));
+            }
+        }
+    }
+    if failure.is_some() {
+        for child in children.iter_mut() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+    failure.map_or(Ok(()), Err)
 }
 
 /// NCCL through cudarc: one process per GPU.
@@ -350,5 +462,26 @@ mod tests {
                 assert_eq!(sum, &vec![3.0, 30.0 + 3.0 * call as f32]);
             }
         }
+    }
+
+    #[test]
+    fn a_rank_still_running_after_another_exited_is_stopped_and_named() {
+        use std::process::Command;
+        use std::time::{Duration, Instant};
+        let spawn = |script: &str| Command::new("sh").args(["-c", script]).spawn().unwrap();
+        let started = Instant::now();
+        let mut stuck = vec![spawn("exit 0"), spawn("sleep 30")];
+        let error = supervise_ranks(&mut stuck, Duration::from_millis(500)).unwrap_err();
+        assert!(error.contains("rank 1 had not exited"), "{error}");
+        assert!(error.contains("after rank 0"), "{error}");
+        let mut failing = vec![spawn("sleep 30"), spawn("exit 3")];
+        let error = supervise_ranks(&mut failing, Duration::from_secs(60)).unwrap_err();
+        assert!(error.contains("rank 1 failed"), "{error}");
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "the stuck ranks were stopped"
+        );
+        let mut fine = vec![spawn("exit 0"), spawn("sleep 0.3")];
+        supervise_ranks(&mut fine, Duration::from_secs(60)).unwrap();
     }
 }

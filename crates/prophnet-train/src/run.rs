@@ -500,6 +500,7 @@ impl<'a> Trainer<'a> {
             index,
             batch,
             global_samples,
+            signature,
         } = loaded;
         let batch = if device.is_cpu() {
             batch
@@ -508,9 +509,17 @@ impl<'a> Trainer<'a> {
         };
         let steps_per_epoch = self.state.steps_per_epoch.unwrap_or(self.steps_estimate);
         let lr = config.lr_at(self.state.global_step, self.state.epoch, steps_per_epoch);
+        // Masks of this step: a function of the seed, the step and the replica only,
+        // so a run is reproducible and a resumed one draws the same masks.
+        self.model.set_dropout_seed(dropout_seed(
+            config.seed,
+            self.state.global_step,
+            self.run.replica.map_or(0, |c| c.rank()),
+        ));
         let sync = self.run.replica.map(|collective| GradientSync {
             collective,
             weight: batch.num_agents() as f64 / global_samples as f64,
+            signature,
         });
         let stats = train_step_synced(
             &self.model,
@@ -652,6 +661,11 @@ impl<'a> Trainer<'a> {
             },
         )
     }
+}
+
+/// The dropout seed of one step of one replica.
+fn dropout_seed(seed: u64, step: usize, rank: usize) -> u64 {
+    prophnet_data::config::fnv1a(format!("dropout|{seed}|{step}|{rank}").as_bytes())
 }
 
 /// Validates the weights `model` holds now on `val`, logs the metrics, and saves

@@ -37,6 +37,11 @@ pub struct StepTimes {
 pub struct GradientSync<'a> {
     pub collective: &'a dyn crate::parallel::Collective,
     pub weight: f64,
+    /// The global batch's fingerprint ([`crate::loader::batch_signature`]), summed in
+    /// the same all-reduce: replicas that loaded different global batches (a scene
+    /// that failed to load on one of them) stop together instead of applying a
+    /// wrong update or falling out of step.
+    pub signature: u32,
 }
 
 /// Runs one optimizer step on `batch`.
@@ -68,13 +73,21 @@ pub fn train_step_synced(
     let mut grads = loss.total.backward()?;
     let mut values = loss.values()?;
     if let Some(sync) = sync {
-        let reduced = crate::parallel::all_reduce_gradients(
+        let (reduced, signatures) = crate::parallel::all_reduce_gradients(
             sync.collective,
             optimizer.vars(),
             &mut grads,
             sync.weight,
             &values,
+            sync.signature as f32,
         )?;
+        let world = sync.collective.world_size() as f32;
+        if signatures != world * sync.signature as f32 {
+            candle_core::bail!(
+                "the data-parallel replicas disagree on this step's global batch (rank {} has another one: a scene that failed to load on some replicas only); every replica stops here without updating the weights — the run folder keeps its last checkpoint: fix the data and --resume",
+                sync.collective.rank()
+            );
+        }
         values.copy_from_slice(&reduced);
     }
     let grad_norm = optimizer.grad_norm(&grads)?;

@@ -54,18 +54,36 @@ fn seven_samples(data: &TrainData) -> Vec<prophnet_data::AgentSample> {
     samples
 }
 
-/// Runs `replica` on `world` threads, one [`ThreadGroup`] rank each; results in rank
-/// order.
+/// Runs `replica` on `world` threads, one [`ThreadGroup`] rank each (a rank's handle
+/// is dropped when its thread ends, which releases ranks waiting for it); results in
+/// rank order. A rank's panic is the caller's panic.
 fn on_ranks<T: Send>(world: usize, replica: impl Fn(&ThreadRank) -> T + Sync) -> Vec<T> {
-    let ranks = ThreadGroup::ranks(world);
     let replica = &replica;
-    std::thread::scope(|scope| {
-        let handles: Vec<_> = ranks
-            .iter()
-            .map(|rank| scope.spawn(move || replica(rank)))
+    let results: Vec<std::thread::Result<T>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = ThreadGroup::ranks(world)
+            .into_iter()
+            .map(|rank| scope.spawn(move || replica(&rank)))
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap()).collect()
-    })
+        handles.into_iter().map(|h| h.join()).collect()
+    });
+    results
+        .into_iter()
+        .map(|result| result.unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
+        .collect()
+}
+
+/// `work` on another thread, failing the test if it has not finished in `seconds`
+/// (a deadlock must fail a test, not hang it).
+fn within<T: Send + 'static>(seconds: u64, work: impl FnOnce() -> T + Send + 'static) -> T {
+    let (sender, receiver) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = sender.send(std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)));
+    });
+    match receiver.recv_timeout(std::time::Duration::from_secs(seconds)) {
+        Ok(Ok(value)) => value,
+        Ok(Err(panic)) => std::panic::resume_unwind(panic),
+        Err(_) => panic!("still running after {seconds} s: deadlocked"),
+    }
 }
 
 fn parameters(varmap: &VarMap) -> HashMap<String, Vec<f32>> {
@@ -148,7 +166,8 @@ fn reduced_gradients_are_the_whole_batch_gradients() {
         let batch = Batch::collate(mine, &config.features, &Device::Cpu).unwrap();
         let mut grads = grads_of(&batch);
         let weight = mine.len() as f64 / samples.len() as f64;
-        all_reduce_gradients(rank, &vars, &mut grads, weight, &[]).unwrap();
+        let (_, check) = all_reduce_gradients(rank, &vars, &mut grads, weight, &[], 1.0).unwrap();
+        assert_eq!(check, world as f32, "the check value is summed unweighted");
         grads
     });
     for (rank, grads) in reduced.iter().enumerate() {
@@ -186,6 +205,7 @@ fn replicas_apply_the_update_of_the_whole_batch() {
         let sync = GradientSync {
             collective: rank,
             weight: mine.len() as f64 / samples.len() as f64,
+            signature: 7,
         };
         let stats =
             train_step_synced(&model, &mut optimizer, &batch, 1e-3, 5.0, Some(sync)).unwrap();
@@ -289,4 +309,107 @@ fn a_replicated_run_trains_as_one_process_with_the_whole_batch() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("trained on 2 replica(s)"), "{err}");
+}
+
+/// A rank that fails (here: before its first collective) or panics releases the
+/// others with an error naming it; the harness reports it instead of hanging.
+#[test]
+fn a_failing_replica_stops_the_others_instead_of_hanging() {
+    let errors: Vec<String> = within(60, || {
+        on_ranks(3, |rank| {
+            if rank.rank() == 1 {
+                return "rank 1 failed on its own".to_string();
+            }
+            let values = Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap();
+            rank.all_reduce_sum(&values)
+                .map(|_| "a sum without rank 1".to_string())
+                .unwrap_or_else(|e| e.to_string())
+        })
+    });
+    for (rank, error) in errors.iter().enumerate().filter(|(r, _)| *r != 1) {
+        assert!(
+            error.contains("rank 1 left the group"),
+            "rank {rank}: {error}"
+        );
+    }
+    let panicked = within(60, || {
+        std::panic::catch_unwind(|| {
+            on_ranks(2, |rank| {
+                if rank.rank() == 0 {
+                    panic!("rank 0 broke");
+                }
+                let values = Tensor::new(&[1f32], &Device::Cpu).unwrap();
+                rank.all_reduce_sum(&values).map(|_| ())
+            })
+        })
+    });
+    assert!(panicked.is_err(), "the harness re-raises a rank's panic");
+}
+
+/// A scene that fails to load on one replica only (its copy of the file is broken)
+/// changes that replica's global batches: every replica stops at that step with
+/// the same clear error instead of applying a wrong update or falling out of step.
+#[test]
+fn replicas_that_load_different_batches_stop_together() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_without_dropout();
+    let data = split(dir.path(), &model);
+    // Rank 1 reads its own copy of the split, with one scene broken.
+    let copy = dir.path().join("copy");
+    let train_dir = dir.path().join("train");
+    for entry in std::fs::read_dir(&train_dir).unwrap() {
+        let scene = entry.unwrap().path();
+        let target = copy.join("train").join(scene.file_name().unwrap());
+        std::fs::create_dir_all(&target).unwrap();
+        for file in std::fs::read_dir(&scene).unwrap() {
+            let file = file.unwrap().path();
+            std::fs::copy(&file, target.join(file.file_name().unwrap())).unwrap();
+        }
+    }
+    let broken = SplitDataset::open(
+        &copy.join("train"),
+        model.features.clone(),
+        TargetSelection::FocalAndScored,
+        None,
+    )
+    .unwrap();
+    std::fs::write(&broken.scenes()[2].scenario, b"not a parquet file any more").unwrap();
+    let broken = TrainData {
+        train: Arc::new(broken),
+        val: None,
+        train_samples: None,
+    };
+    let config = TrainConfig {
+        epochs: 1,
+        batch_size: 4,
+        max_steps: Some(4),
+        checkpoint_every: 0,
+        loader_chunk: 6,
+        ..TrainConfig::default()
+    };
+    let results: Vec<String> = within(120, move || {
+        on_ranks(2, |rank| {
+            let data = if rank.rank() == 1 { &broken } else { &data };
+            let run_dir = dir.path().join(format!("run-{}", rank.rank()));
+            match train_replica(
+                data,
+                &model,
+                &config,
+                &run_dir,
+                false,
+                &Device::Cpu,
+                false,
+                Some(rank),
+            ) {
+                Ok(summary) => format!("trained {} steps", summary.state.global_step),
+                Err(error) => error.to_string(),
+            }
+        })
+    });
+    for (rank, outcome) in results.iter().enumerate() {
+        assert!(
+            outcome.contains("disagree on this step's global batch"),
+            "rank {rank}: {outcome}"
+        );
+    }
 }

@@ -407,8 +407,7 @@ fn a_torn_checkpoint_resumes_exactly_or_is_refused() {
     )
     .unwrap();
     let error = train(&data, &model, &config, &mixed, true, &Device::Cpu, false)
-        .err()
-        .expect("a mixed checkpoint is refused")
+        .expect_err("a mixed checkpoint is refused")
         .to_string();
     assert!(
         error.contains("optimizer.safetensors") && error.contains("does not belong"),
@@ -421,11 +420,45 @@ fn a_torn_checkpoint_resumes_exactly_or_is_refused() {
     let text = std::fs::read_to_string(&manifest).unwrap();
     std::fs::write(&manifest, text.replace("\"step\": 5", "\"step\": 9")).unwrap();
     let error = train(&data, &model, &config, &edited, true, &Device::Cpu, false)
-        .err()
-        .expect("an edited manifest is refused")
+        .expect_err("an edited manifest is refused")
         .to_string();
     assert!(
         error.contains("step 9") && error.contains("step 5"),
         "{error}"
+    );
+}
+
+/// The same seed, data, thread count and binary give bit-identical weights — with
+/// dropout on too (its masks come from the training seed, the step and the replica,
+/// not from a random source), and across a stop and resume. Another seed gives
+/// other weights, so the masks are really drawn.
+#[test]
+fn the_same_seed_gives_the_same_weights_with_dropout_on() {
+    let (dir, data, mut model, mut config) = setup();
+    model.dropout = 0.2;
+    config.max_steps = Some(8);
+    config.checkpoint_every = 0;
+    let weights = |name: &str, config: &TrainConfig, resume: bool| -> Vec<u8> {
+        let run = dir.path().join(name);
+        train(&data, &model, config, &run, resume, &Device::Cpu, false).unwrap();
+        std::fs::read(run.join("model.safetensors")).unwrap()
+    };
+    let first = weights("a", &config, false);
+    assert!(
+        first == weights("b", &config, false),
+        "the same seed gave other weights"
+    );
+    let mut stopped = config.clone();
+    stopped.max_steps = Some(3);
+    weights("c", &stopped, false);
+    assert!(
+        first == weights("c", &config, true),
+        "a stopped and resumed run with dropout differs from the uninterrupted one"
+    );
+    let mut other = config.clone();
+    other.seed = 99;
+    assert!(
+        first != weights("d", &other, false),
+        "another seed, the same weights"
     );
 }

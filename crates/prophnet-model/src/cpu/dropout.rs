@@ -8,12 +8,13 @@ use super::{contiguous_f32, count_fast_kernel_call, runs, Kernel};
 
 /// Inverted dropout with probability `p`: the identity in evaluation and at p = 0
 /// (candle's `Dropout` draws and applies a mask even then); in training the fused
-/// node ([`fused_dropout`]) where the training kernels run, candle's op elsewhere.
-pub fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
+/// node with the mask of `seed` ([`fused_dropout_seeded`]) where the training kernels
+/// run, candle's op (the device's generator) elsewhere.
+pub fn dropout(x: &Tensor, p: f32, train: bool, seed: u64) -> Result<Tensor> {
     if !train || p == 0.0 {
         Ok(x.clone())
     } else if runs(Kernel::Training, x) {
-        fused_dropout(x, p)
+        fused_dropout_seeded(x, p, seed)
     } else {
         candle_nn::ops::dropout(x, p)
     }
@@ -97,12 +98,8 @@ impl CustomOp1 for DropoutMask<'_> {
     }
 }
 
-/// Inverted dropout with probability `p` in [0, 1) and a fresh random mask.
-pub fn fused_dropout(x: &Tensor, p: f32) -> Result<Tensor> {
-    fused_dropout_seeded(x, p, rand::random())
-}
-
-/// [`fused_dropout`] with the mask given by `seed` (the same seed, the same mask).
+/// Inverted dropout with probability `p` in [0, 1) as one node, the mask given by
+/// `seed` (the same seed, the same mask).
 pub fn fused_dropout_seeded(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
     if !(0.0..1.0).contains(&p) {
         candle_core::bail!("dropout probability has to be in [0, 1), got {p}")
