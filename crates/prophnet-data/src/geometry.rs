@@ -164,6 +164,23 @@ pub fn polyline_distance_to_origin(points: &[[f64; 2]]) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// Whether `point` lies inside the closed polygon `boundary` (even-odd rule; the
+/// last point need not repeat the first).
+pub fn point_in_polygon(point: [f64; 2], boundary: &[[f64; 2]]) -> bool {
+    let mut inside = false;
+    let n = boundary.len();
+    for i in 0..n {
+        let (a, b) = (boundary[i], boundary[(i + 1) % n]);
+        if (a[1] > point[1]) != (b[1] > point[1]) {
+            let x = a[0] + (point[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0]);
+            if point[0] < x {
+                inside = !inside;
+            }
+        }
+    }
+    inside
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -201,6 +218,27 @@ mod tests {
         for (a, b) in out.iter().zip(&expected) {
             assert!(distance(*a, *b) < 1e-12, "{out:?}");
         }
+    }
+
+    #[test]
+    fn points_inside_polygons() {
+        let square = [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]];
+        assert!(point_in_polygon([1.0, 2.0], &square));
+        assert!(!point_in_polygon([5.0, 2.0], &square));
+        assert!(!point_in_polygon([-0.1, 2.0], &square));
+        // A U shape: the notch is outside.
+        let u = [
+            [0.0, 0.0],
+            [3.0, 0.0],
+            [3.0, 3.0],
+            [2.0, 3.0],
+            [2.0, 1.0],
+            [1.0, 1.0],
+            [1.0, 3.0],
+            [0.0, 3.0],
+        ];
+        assert!(!point_in_polygon([1.5, 2.0], &u));
+        assert!(point_in_polygon([0.5, 2.0], &u));
     }
 
     #[test]

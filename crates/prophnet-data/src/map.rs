@@ -26,6 +26,9 @@ impl MapPoint {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LaneSegment {
     pub id: i64,
+    /// The motion-forecasting maps store it; the sensor dataset's maps do not, and
+    /// it is then derived from the boundaries on reading ([`midpoint_line`]).
+    #[serde(default)]
     pub centerline: Vec<MapPoint>,
     pub left_lane_boundary: Vec<MapPoint>,
     pub right_lane_boundary: Vec<MapPoint>,
@@ -78,17 +81,25 @@ impl ArgoverseMap {
 
     /// Parses map JSON; `path` only names the source in errors.
     pub fn from_json_str(text: &str, path: &Path) -> Result<Self> {
-        let map: ArgoverseMap = serde_json::from_str(text).map_err(|e| DataError::MapJson {
+        let mut map: ArgoverseMap = serde_json::from_str(text).map_err(|e| DataError::MapJson {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
-        for (key, lane) in &map.lane_segments {
+        for (key, lane) in &mut map.lane_segments {
             if lane.centerline.is_empty() {
-                return Err(DataError::MapJson {
-                    path: path.to_path_buf(),
-                    message: format!("lane segment {key} has an empty centerline"),
-                });
+                if lane.left_lane_boundary.len() < 2 || lane.right_lane_boundary.len() < 2 {
+                    return Err(DataError::MapJson {
+                        path: path.to_path_buf(),
+                        message: format!(
+                            "lane segment {key} has no centerline and no two boundaries to derive one from"
+                        ),
+                    });
+                }
+                lane.centerline =
+                    midpoint_line(&lane.left_lane_boundary, &lane.right_lane_boundary);
             }
+        }
+        for (key, lane) in &map.lane_segments {
             let all = lane
                 .centerline
                 .iter()
@@ -111,6 +122,30 @@ impl ArgoverseMap {
     pub fn to_json_string(&self) -> String {
         serde_json::to_string(self).expect("map serializes")
     }
+}
+
+/// The centerline of a lane given only its boundaries (the sensor dataset's maps), as
+/// the av2 API derives it: both boundaries resampled to the same number of points
+/// evenly spaced by arc length (at least 10, one per 3 m on long lanes), averaged.
+pub fn midpoint_line(left: &[MapPoint], right: &[MapPoint]) -> Vec<MapPoint> {
+    let xy = |points: &[MapPoint]| points.iter().map(MapPoint::xy).collect::<Vec<_>>();
+    let (left_xy, right_xy) = (xy(left), xy(right));
+    let length =
+        crate::geometry::polyline_length(&left_xy).max(crate::geometry::polyline_length(&right_xy));
+    let segments = ((length / 3.0).ceil() as usize).max(9);
+    let left_points = crate::geometry::resample_polyline(&left_xy, segments);
+    let right_points = crate::geometry::resample_polyline(&right_xy, segments);
+    let mean_z =
+        left.iter().chain(right).map(|p| p.z).sum::<f64>() / (left.len() + right.len()) as f64;
+    left_points
+        .iter()
+        .zip(&right_points)
+        .map(|(l, r)| MapPoint {
+            x: (l[0] + r[0]) / 2.0,
+            y: (l[1] + r[1]) / 2.0,
+            z: mean_z,
+        })
+        .collect()
 }
 
 /// Lane-type embedding index: VEHICLE, BIKE, BUS; 3 = none (crosswalk) or other.
