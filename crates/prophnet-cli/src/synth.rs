@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use prophnet_data::synth::{write_av1_split, write_split, SynthConfig};
+use prophnet_data::synth::{write_av1_split, write_world, RoadNetwork, SynthConfig, World};
 use prophnet_data::Dataset;
 
 use crate::progress::progress_bar;
@@ -25,10 +25,75 @@ pub struct SynthArgs {
     /// av2 (scenario parquet + map JSON) or av1 (one CSV per sequence, no map).
     #[arg(long, default_value = "av2")]
     format: String,
+    /// Simulate traffic on the real maps under this folder (AV2 scene folders or
+    /// `log_map_archive_*.json` files) instead of the procedural world. Scenes made on
+    /// a licensed map are licensed data: --out must lie outside any git repository.
+    #[arg(long)]
+    maps: Option<PathBuf>,
+    /// With --maps: the share of scenes (0–1) from the procedural world instead.
+    #[arg(long, default_value_t = 0.0)]
+    procedural_share: f64,
+    /// With --maps: leave out every map of this city (`austin`, `pittsburgh`,
+    /// `washington-dc`, …; repeatable) — for leave-one-city-out evaluation, where no
+    /// training map may overlap the held-out city's scenes.
+    #[arg(long)]
+    leave_out_city: Vec<String>,
+}
+
+/// The git work tree that holds `path` (or would, once created), if any.
+fn repository_holding(path: &std::path::Path) -> Option<PathBuf> {
+    let absolute = std::path::absolute(path).ok()?;
+    absolute
+        .ancestors()
+        .find(|folder| folder.join(".git").exists())
+        .map(std::path::Path::to_path_buf)
+}
+
+/// The world `args` asks for: procedural, or traffic on the real maps of --maps.
+fn world(args: &SynthArgs) -> Result<World> {
+    let Some(maps) = &args.maps else {
+        return Ok(World::default());
+    };
+    if !(0.0..=1.0).contains(&args.procedural_share) {
+        anyhow::bail!(
+            "--procedural-share {} is not a share between 0 and 1",
+            args.procedural_share
+        );
+    }
+    if let Some(repository) = repository_holding(&args.out) {
+        anyhow::bail!(
+            "--out {} lies inside the git repository {}: scenes simulated on real (licensed) maps must be written outside any repository",
+            args.out.display(),
+            repository.display()
+        );
+    }
+    let mut networks = RoadNetwork::discover(maps)
+        .with_context(|| format!("cannot read the maps under {}", maps.display()))?;
+    networks.retain(|network| !args.leave_out_city.contains(&network.city));
+    if networks.is_empty() {
+        anyhow::bail!(
+            "no map under {} is left once {} are left out",
+            maps.display(),
+            args.leave_out_city.join(", ")
+        );
+    }
+    for network in &networks {
+        eprintln!(
+            "map {} ({}, {} lanes)",
+            network.source.display(),
+            network.city,
+            network.lane_count()
+        );
+    }
+    Ok(World {
+        networks,
+        procedural_share: args.procedural_share,
+    })
 }
 
 pub fn synth(args: SynthArgs) -> Result<()> {
     let config = SynthConfig::default();
+    let world = world(&args)?;
     let splits: Vec<(PathBuf, usize, u64)> = match args.split_val {
         Some(val) => vec![
             (args.out.join("train"), args.scenes, args.seed),
@@ -42,7 +107,12 @@ pub fn synth(args: SynthArgs) -> Result<()> {
         let bar = progress_bar(count, "synth");
         let start = std::time::Instant::now();
         match dataset {
-            Dataset::Av2 => write_split(&folder, count, seed, &config, &|| bar.inc(1)).map(drop),
+            Dataset::Av2 => {
+                write_world(&folder, count, seed, &config, &world, &|| bar.inc(1)).map(drop)
+            }
+            Dataset::Av1 if !world.networks.is_empty() => {
+                anyhow::bail!("--maps writes AV2 scenes (maps and all); --format av1 is the procedural world only")
+            }
             Dataset::Av1 => {
                 // Sequence ids: 1.. for training, 1,000,001.. for validation.
                 let first_id = 1 + index as u64 * 1_000_000;

@@ -106,9 +106,14 @@ pub(super) fn place_pedestrians(
 ) -> Vec<Walker> {
     let pedestrian_count = config.pedestrians + usize::from(focal_kind == FocalKind::Pedestrian);
     let mut walkers = Vec::with_capacity(pedestrian_count);
+    if map.crossings.is_empty() && map.sidewalks.is_empty() {
+        return walkers; // nowhere to walk (a real map crop may have neither)
+    }
     for k in 0..pedestrian_count {
         let focal = focal_kind == FocalKind::Pedestrian && k == 0;
-        let route = if !map.crossings.is_empty() && rng.random_bool(0.45) {
+        let route = if !map.crossings.is_empty()
+            && (map.sidewalks.is_empty() || rng.random_bool(0.45))
+        {
             let (a, b) = crossing_axis(&map.crossings[rng.random_range(0..map.crossings.len())]);
             // Walk up to the crosswalk along the kerb, then across.
             let (a, b) = if rng.random_bool(0.5) { (a, b) } else { (b, a) };
@@ -275,6 +280,9 @@ pub(super) fn parked_tracks(
     rng: &mut StdRng,
     tracks: &mut Vec<Track>,
 ) {
+    if map.kerbs.is_empty() {
+        return;
+    }
     for k in 0..rng.random_range(2..9) {
         let kerb = Route::new(map.kerbs[rng.random_range(0..map.kerbs.len())].clone());
         let (p, h) = kerb.pose(rng.random_range(0.1..0.9) * kerb.length());

@@ -39,14 +39,16 @@ use crate::scenario::{Scenario, Track};
 
 mod actors;
 mod geometry;
+mod real_roads;
 mod roads;
 mod traffic;
 mod write;
 
 use actors::*;
+pub use real_roads::{city_from_map_name, generate_on_network, RoadNetwork};
 use roads::*;
 use traffic::*;
-pub use write::{write_av1_split, write_scene, write_split};
+pub use write::{write_av1_split, write_scene, write_split, write_world, World};
 
 const LANE_WIDTH: f64 = 3.6;
 const BIKE_LANE_WIDTH: f64 = 1.8;
@@ -80,6 +82,9 @@ pub struct SynthConfig {
     pub focal_pedestrian: f64,
     pub focal_cyclist: f64,
     pub focal_motorcyclist: f64,
+    /// Scenes on real maps: the map is cropped to the lanes, crosswalks and drivable
+    /// areas within this many metres (per axis) of the focal and scored tracks.
+    pub map_crop_radius: f64,
 }
 
 impl Default for SynthConfig {
@@ -95,6 +100,7 @@ impl Default for SynthConfig {
             focal_pedestrian: 0.07,
             focal_cyclist: 0.07,
             focal_motorcyclist: 0.04,
+            map_crop_radius: 60.0,
         }
     }
 }
@@ -109,7 +115,8 @@ pub struct SynthScene {
 pub fn generate_scene(seed: u64, config: &SynthConfig) -> SynthScene {
     let mut rng = StdRng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5EED);
     let map = SynthMap::procedural(&mut rng);
-    populate(map, config, &mut rng)
+    let (focal_id, tracks) = populate(&map, config, &mut rng);
+    scene(map.to_av2(), None, focal_id, tracks, &mut rng)
 }
 
 /// Which kind of road user the focal track is.
@@ -151,16 +158,16 @@ struct SensorNoise {
 
 /// Traffic on `map`: who is focal, pedestrians (first: vehicles yield to those on
 /// crosswalks), vehicles placed and simulated, then every track as a tracker
-/// reports it, and the scenario around them.
-fn populate(map: SynthMap, config: &SynthConfig, rng: &mut StdRng) -> SynthScene {
+/// reports it. Returns the focal track's id and the tracks.
+fn populate(map: &SynthMap, config: &SynthConfig, rng: &mut StdRng) -> (String, Vec<Track>) {
     let noise = SensorNoise {
         heading: Normal::new(0.0, config.heading_noise.max(1e-9)).expect("valid noise"),
         velocity: Normal::new(0.0, config.velocity_noise.max(1e-9)).expect("valid noise"),
     };
     let focal_kind = FocalKind::draw(config, rng);
-    let walkers = place_pedestrians(&map, config, focal_kind, rng);
-    let occupied = crosswalk_occupancy(&map, &walkers);
-    let mut vehicles = place_vehicles(&map, config, focal_kind, rng);
+    let walkers = place_pedestrians(map, config, focal_kind, rng);
+    let occupied = crosswalk_occupancy(map, &walkers);
+    let mut vehicles = place_vehicles(map, config, focal_kind, rng);
     simulate(&mut vehicles, &occupied);
     let mut track_ids = TrackIds(rng.random_range(10_000..200_000));
     let focal_id = track_ids.next();
@@ -185,19 +192,25 @@ fn populate(map: SynthMap, config: &SynthConfig, rng: &mut StdRng) -> SynthScene
         rng,
         &mut tracks,
     );
-    parked_tracks(&map, config, &mut track_ids, noise, rng, &mut tracks);
-    scene(map, focal_id, tracks, rng)
+    parked_tracks(map, config, &mut track_ids, noise, rng, &mut tracks);
+    (focal_id, tracks)
 }
 
-/// The scenario record around the tracks (id, city, timestamps) and the map in the
-/// AV2 layout.
-fn scene(map: SynthMap, focal_id: String, tracks: Vec<Track>, rng: &mut StdRng) -> SynthScene {
+/// The scenario record around the tracks (id, city — a random one unless given —,
+/// timestamps) with its map.
+fn scene(
+    map: ArgoverseMap,
+    city: Option<String>,
+    focal_id: String,
+    tracks: Vec<Track>,
+    rng: &mut StdRng,
+) -> SynthScene {
     let scenario_id = uuid_like(rng);
     let start_timestamp =
         315_970_000_000_000_000.0 + (rng.random_range(0..1_000_000_000u64) as f64) * 1e3;
     let scenario = Scenario {
         scenario_id,
-        city: Some(
+        city: Some(city.unwrap_or_else(|| {
             [
                 "austin",
                 "miami",
@@ -206,8 +219,8 @@ fn scene(map: SynthMap, focal_id: String, tracks: Vec<Track>, rng: &mut StdRng) 
                 "washington-dc",
                 "palo-alto",
             ][rng.random_range(0..6)]
-            .to_string(),
-        ),
+            .to_string()
+        })),
         focal_track_id: focal_id,
         // The dataset's own files carry neither (only the av2-api test file does).
         map_id: None,
@@ -218,10 +231,7 @@ fn scene(map: SynthMap, focal_id: String, tracks: Vec<Track>, rng: &mut StdRng) 
         warnings: Vec::new(),
         tracks,
     };
-    SynthScene {
-        scenario,
-        map: map.to_av2(),
-    }
+    SynthScene { scenario, map }
 }
 
 #[cfg(test)]

@@ -48,6 +48,8 @@ pub(super) struct SynthMap {
     /// Speeds of the focal and scored vehicles at the start (m/s): faster on roads
     /// between intersections.
     pub(super) speed_range: (f64, f64),
+    /// How its drivers behave beyond car following.
+    pub(super) rules: super::traffic::TrafficRules,
 }
 
 impl Default for SynthMap {
@@ -62,6 +64,7 @@ impl Default for SynthMap {
             kerbs: Vec::new(),
             stop_controlled: false,
             speed_range: (5.0, 12.0),
+            rules: Default::default(),
         }
     }
 }

@@ -20,6 +20,8 @@ fn straight_vehicle(y: f64) -> Vehicle {
         stopped_at: None,
         positions: Vec::new(),
         path_headings: Vec::new(),
+        lateral_offset: 0.0,
+        conflicts: Vec::new(),
     }
 }
 

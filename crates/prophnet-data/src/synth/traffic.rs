@@ -10,6 +10,65 @@ use super::roads::SynthMap;
 use super::{FocalKind, SynthConfig, DT, STEPS, VEHICLE_LENGTH};
 use crate::scenario::ObjectType;
 
+/// How the drivers of a map behave beyond car following. The procedural world keeps
+/// [`TrafficRules::default`] (none of these: what the main job and the golden test
+/// were made with); traffic on real maps uses [`TrafficRules::real_roads`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct TrafficRules {
+    /// Lateral acceleration (m/s²) drivers accept in curves: the speed ahead of a bend
+    /// is limited to √(a / curvature), and drivers brake for it in time. None: no limit.
+    pub(super) lateral_acceleration: Option<f64>,
+    /// Vehicles whose paths cross or merge inside an intersection let the one that
+    /// gets there first go (arrival time, then who is inside already).
+    pub(super) yield_at_conflicts: bool,
+    /// Lane changes only across a dashed mark (or none).
+    pub(super) lane_changes_obey_marks: bool,
+    /// The share of road users (outside intersections) that plan a lane change.
+    pub(super) lane_change_share: f64,
+    /// Standard deviation (m) of a driver's constant offset from the lane centreline.
+    pub(super) lateral_wander: f64,
+    /// How many times likelier a route goes straight on than turns (1: uniform).
+    pub(super) straight_preference: f64,
+    /// Routes of road users that leave the lane graph run on straight past its
+    /// edge (as real tracks leave a map crop) instead of stopping there.
+    pub(super) extend_dead_ends: bool,
+    /// Road users are placed at least 6.5 m plus this many seconds at the faster
+    /// one's speed apart (None: 9 m, whatever the speed).
+    pub(super) placement_headway: Option<f64>,
+}
+
+impl Default for TrafficRules {
+    fn default() -> Self {
+        Self {
+            lateral_acceleration: None,
+            yield_at_conflicts: false,
+            lane_changes_obey_marks: false,
+            lane_change_share: 0.3,
+            lateral_wander: 0.0,
+            straight_preference: 1.0,
+            extend_dead_ends: false,
+            placement_headway: None,
+        }
+    }
+}
+
+impl TrafficRules {
+    /// The rules of traffic on real maps (calibrated against real AV2 tracks:
+    /// `prophnet-cli behaviour`, docs/data.md).
+    pub(super) fn real_roads() -> Self {
+        Self {
+            lateral_acceleration: Some(3.0),
+            yield_at_conflicts: true,
+            lane_changes_obey_marks: true,
+            lane_change_share: 0.1,
+            lateral_wander: 0.3,
+            straight_preference: 6.0,
+            extend_dead_ends: true,
+            placement_headway: Some(1.2),
+        }
+    }
+}
+
 /// A path through the lane graph with arc-length lookup.
 #[derive(Debug, Clone)]
 pub(super) struct Route {
@@ -17,6 +76,11 @@ pub(super) struct Route {
     pub(super) cumulative: Vec<f64>,
     /// Arc length at which each lane of the route starts, with the lane.
     pub(super) lane_starts: Vec<(f64, i64)>,
+    /// The curve speed limit at each point (m/s); empty: none.
+    pub(super) speed_limits: Vec<f64>,
+    /// Arc length covered by lanes (less than [`Route::length`] where the route runs
+    /// on past the end of the lane graph).
+    pub(super) on_lanes: f64,
 }
 
 impl Route {
@@ -26,11 +90,54 @@ impl Route {
             let last = *cumulative.last().unwrap_or(&0.0);
             cumulative.push(last + crate::geometry::distance(w[0], w[1]));
         }
+        let on_lanes = *cumulative.last().unwrap_or(&0.0);
         Self {
             points,
             cumulative,
             lane_starts: Vec::new(),
+            speed_limits: Vec::new(),
+            on_lanes,
         }
+    }
+    /// Sets the curve speed limits for a lateral acceleration of `lateral` m/s²: the
+    /// curvature at each point is that of the circle through the route's points 5 m
+    /// before, at and 5 m after it (so the jitter of a real map's centerline points
+    /// does not read as a bend).
+    pub(super) fn with_speed_limits(mut self, lateral: f64) -> Self {
+        const HALF_SPAN: f64 = 5.0;
+        self.speed_limits = self
+            .cumulative
+            .iter()
+            .map(|&s| {
+                let (from, to) = ((s - HALF_SPAN).max(0.0), (s + HALF_SPAN).min(self.length()));
+                if to - from < 2.0 {
+                    return f64::INFINITY;
+                }
+                let (a, b, c) = (self.pose(from).0, self.pose(s).0, self.pose(to).0);
+                let twice_area =
+                    ((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])).abs();
+                let sides = crate::geometry::distance(a, b)
+                    * crate::geometry::distance(b, c)
+                    * crate::geometry::distance(a, c);
+                let curvature = 2.0 * twice_area / sides.max(1e-9);
+                (lateral / curvature.max(1e-6)).sqrt()
+            })
+            .collect();
+        self
+    }
+    /// The highest speed at arc length `s` from which a driver braking at `braking`
+    /// m/s² keeps to every curve limit within `lookahead` metres (infinite: no limit).
+    pub(super) fn speed_limit_ahead(&self, s: f64, lookahead: f64, braking: f64) -> f64 {
+        if self.speed_limits.is_empty() {
+            return f64::INFINITY;
+        }
+        let first = self.cumulative.partition_point(|&c| c < s);
+        self.cumulative[first..]
+            .iter()
+            .zip(&self.speed_limits[first..])
+            .take_while(|(c, _)| **c <= s + lookahead)
+            .map(|(c, limit)| (limit * limit + 2.0 * braking * (c - s)).sqrt())
+            .fold(f64::INFINITY, f64::min)
     }
     pub(super) fn length(&self) -> f64 {
         *self.cumulative.last().unwrap_or(&0.0)
@@ -61,7 +168,11 @@ impl Route {
     }
 }
 
-/// Random route from a lane: follows random successors for at least `min_length` m.
+/// Random route from a lane: follows random successors for at least `min_length` m
+/// (with [`TrafficRules::straight_preference`], a successor that keeps the heading
+/// is that many times likelier than a turn). Where the lane graph ends first and
+/// [`TrafficRules::extend_dead_ends`] is set, the route runs on straight past the
+/// map's edge ([`Route::on_lanes`] says how much of it is on lanes).
 pub(super) fn random_route(map: &SynthMap, start: i64, min_length: f64, rng: &mut StdRng) -> Route {
     let mut lane_starts = vec![(0.0, start)];
     let mut points = map.lanes[&start].points.clone();
@@ -72,18 +183,66 @@ pub(super) fn random_route(map: &SynthMap, start: i64, min_length: f64, rng: &mu
         if successors.is_empty() {
             break;
         }
-        current = successors[rng.random_range(0..successors.len())];
+        current = if map.rules.straight_preference == 1.0 {
+            successors[rng.random_range(0..successors.len())]
+        } else {
+            let heading = end_heading(&points);
+            let weights: Vec<f64> = successors
+                .iter()
+                .map(|id| {
+                    let next = &map.lanes[id].points;
+                    let turn = crate::geometry::wrap_angle(end_heading(next) - heading);
+                    if turn.abs() < 0.5 {
+                        map.rules.straight_preference
+                    } else {
+                        1.0
+                    }
+                })
+                .collect();
+            let mut pick = rng.random_range(0.0..weights.iter().sum::<f64>());
+            let mut chosen = successors[0];
+            for (id, weight) in successors.iter().zip(&weights) {
+                chosen = *id;
+                if pick < *weight {
+                    break;
+                }
+                pick -= weight;
+            }
+            chosen
+        };
         let next = &map.lanes[&current].points;
         lane_starts.push((length, current));
         length += crate::geometry::polyline_length(next);
         points.extend_from_slice(&next[1..]);
     }
+    let on_lanes = length;
+    if map.rules.extend_dead_ends && length < min_length {
+        let heading = end_heading(&points);
+        let end = points[points.len() - 1];
+        let tail = line(
+            end,
+            add(end, scale(unit(heading), min_length - length + 5.0)),
+            2.0,
+        );
+        points.extend_from_slice(&tail[1..]);
+    }
     let mut route = Route::new(points);
+    if let Some(lateral) = map.rules.lateral_acceleration {
+        route = route.with_speed_limits(lateral);
+    }
     route.lane_starts = lane_starts;
+    route.on_lanes = on_lanes;
     route
 }
 
+/// The heading of a polyline's last segment.
+fn end_heading(points: &[[f64; 2]]) -> f64 {
+    let (a, b) = (points[points.len() - 2], points[points.len() - 1]);
+    (b[1] - a[1]).atan2(b[0] - a[0])
+}
+
 /// A simulated road user that follows a route (vehicle, bus, motorcycle, bicycle).
+#[derive(Clone)]
 pub(super) struct Vehicle {
     pub(super) route: Route,
     /// Lane change: the neighbour lane's route, start step and duration (steps).
@@ -105,6 +264,24 @@ pub(super) struct Vehicle {
     pub(super) positions: Vec<[f64; 2]>,
     /// The path's heading per step (used when standing still).
     pub(super) path_headings: Vec<f64>,
+    /// The driver's constant offset to the right of the lane centreline (m).
+    pub(super) lateral_offset: f64,
+    /// Where this vehicle's path crosses or merges with another's inside an
+    /// intersection ([`TrafficRules::yield_at_conflicts`]).
+    pub(super) conflicts: Vec<Conflict>,
+}
+
+/// A point inside an intersection that two vehicles' paths share.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Conflict {
+    /// The other vehicle (index into the scene's vehicles).
+    pub(super) other: usize,
+    /// Arc length of the point on this vehicle's path and on the other's.
+    pub(super) at: f64,
+    pub(super) other_at: f64,
+    /// How far before the point a vehicle that gives way stops, and how far past it
+    /// the other must be (m): more where the paths meet at a shallow angle.
+    pub(super) clearance: f64,
 }
 
 impl Vehicle {
@@ -129,7 +306,7 @@ impl Vehicle {
     pub(super) fn pose(&self, step: usize) -> ([f64; 2], f64) {
         let (p, h) = self.route.pose(self.s);
         let w = self.change_weight(step);
-        match &self.lane_change {
+        let (p, h) = match &self.lane_change {
             Some((other, _, _)) if w > 0.0 => {
                 let (q, g) = other.pose(self.s);
                 let blended = [p[0] + w * (q[0] - p[0]), p[1] + w * (q[1] - p[1])];
@@ -137,6 +314,19 @@ impl Vehicle {
                 (blended, heading)
             }
             _ => (p, h),
+        };
+        if self.lateral_offset == 0.0 {
+            return (p, h);
+        }
+        (add(p, scale(right_of(unit(h)), self.lateral_offset)), h)
+    }
+    /// The route the vehicle drives on at `step` (the neighbour's once a lane change
+    /// is half done).
+    fn route_at(&self, step: usize) -> &Route {
+        if self.change_weight(step) > 0.5 {
+            self.final_route()
+        } else {
+            &self.route
         }
     }
 }
@@ -153,6 +343,7 @@ pub(super) fn simulate(vehicles: &mut [Vehicle], occupied: &[Vec<bool>]) {
                 (p, h, v.speed)
             })
             .collect();
+        let progress: Vec<(f64, f64)> = vehicles.iter().map(|v| (v.s, v.speed)).collect();
         for (i, v) in vehicles.iter_mut().enumerate() {
             let (p, h, _) = snapshot[i];
             v.positions.push(p);
@@ -199,7 +390,26 @@ pub(super) fn simulate(vehicles: &mut [Vehicle], occupied: &[Vec<bool>]) {
                     obstacle(at, &mut gap, &mut leader_speed);
                 }
             }
-            let free = 1.0 - (v.speed / v.desired_speed.max(0.1)).powi(4);
+            for conflict in &v.conflicts {
+                let distance = conflict.at - v.s - VEHICLE_LENGTH / 2.0;
+                if distance > -1.0
+                    && distance < 50.0
+                    && (distance > comfortable || v.speed < 2.0)
+                    && gives_way(i, v.s, v.speed, conflict, &progress)
+                {
+                    obstacle(
+                        conflict.at - conflict.clearance,
+                        &mut gap,
+                        &mut leader_speed,
+                    );
+                }
+            }
+            let curve_limit = v
+                .route_at(step)
+                .speed_limit_ahead(v.s, 60.0, b_comf)
+                .max(1.0);
+            let desired = v.desired_speed.min(curve_limit);
+            let free = 1.0 - (v.speed / desired.max(0.1)).powi(4);
             let interaction = if gap.is_finite() {
                 let s_star = s0
                     + v.speed * headway
@@ -213,6 +423,29 @@ pub(super) fn simulate(vehicles: &mut [Vehicle], occupied: &[Vec<bool>]) {
             v.s += v.speed * DT;
         }
     }
+}
+
+/// Whether vehicle `me` (at arc length `s`, `speed`) lets the other vehicle of
+/// `conflict` through first: the other is already inside the conflict zone (and
+/// deeper in than `me`), or gets there sooner (ties: the lower index goes first).
+/// `progress[j]` is vehicle j's (arc length, speed) at this step.
+fn gives_way(me: usize, s: f64, speed: f64, conflict: &Conflict, progress: &[(f64, f64)]) -> bool {
+    let (other_s, other_speed) = progress[conflict.other];
+    let other_distance = conflict.other_at - other_s;
+    if other_distance < -conflict.clearance.max(VEHICLE_LENGTH) {
+        return false; // it is through
+    }
+    let my_distance = conflict.at - s;
+    // Inside the zone: negative keys, deeper in first.
+    let key = |distance: f64, speed: f64| {
+        if distance < VEHICLE_LENGTH {
+            distance - 1000.0
+        } else {
+            distance / speed.max(0.5)
+        }
+    };
+    let (mine, theirs) = (key(my_distance, speed), key(other_distance, other_speed));
+    theirs < mine - 0.5 || ((theirs - mine).abs() <= 0.5 && conflict.other < me)
 }
 
 /// The vehicle that `snapshot[me]` (at `p`, heading `h`) follows: the nearest by
@@ -297,12 +530,17 @@ pub(super) fn place_vehicles(
         let first_len = crate::geometry::polyline_length(&map.lanes[&start].points);
         let s = rng.random_range(0.0..first_len.max(1.0) * 0.9);
         let (p, _) = route.pose(s);
-        // Keep a safe distance from vehicles already placed.
+        // Keep a safe distance from vehicles already placed (with a placement
+        // headway: the time gap at the faster one's speed on top of 6.5 m).
         let clash = vehicles.iter().any(|v| {
             let (q, _) = v.route.pose(v.s);
-            crate::geometry::distance(p, q) < 9.0
+            let spacing = map
+                .rules
+                .placement_headway
+                .map_or(9.0, |headway| 6.5 + headway * speed.max(v.speed));
+            crate::geometry::distance(p, q) < spacing
         });
-        if clash || (important && route.length() - s < speed * 11.5 + 5.0) {
+        if clash || (important && route.on_lanes - s < speed * 11.5 + 5.0) {
             continue;
         }
         let desired = if cyclist {
@@ -336,13 +574,163 @@ pub(super) fn place_vehicles(
             stopped_at: None,
             positions: Vec::with_capacity(STEPS),
             path_headings: Vec::with_capacity(STEPS),
+            lateral_offset: 0.0,
+            conflicts: Vec::new(),
         };
+        if map.rules.lateral_wander > 0.0 && !cyclist {
+            let wander = map.rules.lateral_wander;
+            vehicle.lateral_offset = rng.random_range(-1.0..1.0) * wander * 1.7;
+        }
         let (crossings, stop_line) = hazards_ahead(map, vehicle.final_route(), s, speed);
         vehicle.crossings = crossings;
         vehicle.stop_line = stop_line;
         vehicles.push(vehicle);
     }
+    if map.rules.yield_at_conflicts {
+        find_conflicts(map, &mut vehicles);
+    }
     vehicles
+}
+
+/// The stretches of `route` on intersection lanes: (lane, first and last arc length).
+fn intersection_stretches(map: &SynthMap, route: &Route) -> Vec<(i64, f64, f64)> {
+    let ends = route
+        .lane_starts
+        .iter()
+        .skip(1)
+        .map(|(at, _)| *at)
+        .chain([route.length()]);
+    route
+        .lane_starts
+        .iter()
+        .zip(ends)
+        .filter(|((_, lane), _)| map.lanes.get(lane).is_some_and(|l| l.is_intersection))
+        .map(|(&(start, lane), end)| (lane, start, end))
+        .collect()
+}
+
+/// Where two stretches of route cross: the first crossing along `a`'s stretch
+/// (arc lengths on both), or where they end together (a merge). Paths that only
+/// share their start (a split) do not conflict.
+fn stretch_crossing(a: (&Route, f64, f64), b: (&Route, f64, f64)) -> Option<(f64, f64)> {
+    let indices = |route: &Route, from: f64, to: f64| {
+        let first = route
+            .cumulative
+            .partition_point(|&c| c < from)
+            .saturating_sub(1);
+        let last = route
+            .cumulative
+            .partition_point(|&c| c <= to)
+            .min(route.points.len() - 1);
+        first..last
+    };
+    let (ra, a_from, a_to) = a;
+    let (rb, b_from, b_to) = b;
+    for i in indices(ra, a_from, a_to) {
+        for j in indices(rb, b_from, b_to) {
+            let Some((t, u)) = segment_intersection(
+                ra.points[i],
+                ra.points[i + 1],
+                rb.points[j],
+                rb.points[j + 1],
+            ) else {
+                continue;
+            };
+            let at = ra.cumulative[i] + t * (ra.cumulative[i + 1] - ra.cumulative[i]);
+            let other_at = rb.cumulative[j] + u * (rb.cumulative[j + 1] - rb.cumulative[j]);
+            if at - a_from < 1.5 && other_at - b_from < 1.5 {
+                continue; // a split where both paths leave the same lane
+            }
+            return Some((at, other_at));
+        }
+    }
+    let (end_a, _) = ra.pose(a_to);
+    let (end_b, _) = rb.pose(b_to);
+    (crate::geometry::distance(end_a, end_b) < 1.0).then_some((a_to, b_to))
+}
+
+/// Segment p1–p2 against q1–q2: the parameters along both where they cross.
+fn segment_intersection(
+    p1: [f64; 2],
+    p2: [f64; 2],
+    q1: [f64; 2],
+    q2: [f64; 2],
+) -> Option<(f64, f64)> {
+    let r = [p2[0] - p1[0], p2[1] - p1[1]];
+    let d = [q2[0] - q1[0], q2[1] - q1[1]];
+    let denominator = r[0] * d[1] - r[1] * d[0];
+    if denominator.abs() < 1e-12 {
+        return None;
+    }
+    let w = [q1[0] - p1[0], q1[1] - p1[1]];
+    let t = (w[0] * d[1] - w[1] * d[0]) / denominator;
+    let u = (w[0] * r[1] - w[1] * r[0]) / denominator;
+    ((0.0..=1.0).contains(&t) && (0.0..=1.0).contains(&u)).then_some((t, u))
+}
+
+/// Every pair of vehicles whose paths (after any lane change) cross or merge on
+/// different intersection lanes ahead of both, recorded on both vehicles.
+pub(super) fn find_conflicts(map: &SynthMap, vehicles: &mut [Vehicle]) {
+    let stretches: Vec<Vec<(i64, f64, f64)>> = vehicles
+        .iter()
+        .map(|v| {
+            let mut ahead = intersection_stretches(map, v.final_route());
+            ahead.retain(|(_, _, end)| *end > v.s);
+            ahead
+        })
+        .collect();
+    let mut found = Vec::new();
+    for i in 0..vehicles.len() {
+        for j in i + 1..vehicles.len() {
+            let (ri, rj) = (vehicles[i].final_route(), vehicles[j].final_route());
+            let shared = |lane: i64| stretches[j].iter().any(|(other, _, _)| *other == lane);
+            'pair: for &(lane_i, from_i, to_i) in &stretches[i] {
+                if shared(lane_i) {
+                    continue;
+                }
+                for &(lane_j, from_j, to_j) in &stretches[j] {
+                    if lane_j == lane_i {
+                        continue;
+                    }
+                    if let Some((at, other_at)) =
+                        stretch_crossing((ri, from_i, to_i), (rj, from_j, to_j))
+                    {
+                        if at > vehicles[i].s && other_at > vehicles[j].s {
+                            found.push((i, j, at, other_at));
+                            break 'pair;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    for (i, j, at, other_at) in found {
+        let (_, heading) = vehicles[i].final_route().pose(at);
+        let (_, other_heading) = vehicles[j].final_route().pose(other_at);
+        let angle = crate::geometry::wrap_angle(heading - other_heading).abs();
+        // Two metres of side clearance between the paths (12 m at most: merges).
+        let clearance = (2.5 / angle.sin().max(0.2)).clamp(2.5, 12.0);
+        vehicles[i].conflicts.push(Conflict {
+            other: j,
+            at,
+            other_at,
+            clearance,
+        });
+        vehicles[j].conflicts.push(Conflict {
+            other: i,
+            at: other_at,
+            other_at: at,
+            clearance,
+        });
+    }
+}
+
+/// Whether a lane change across `mark` is allowed (dashed lines or none).
+fn crossable(mark: &str) -> bool {
+    matches!(
+        mark,
+        "DASHED_WHITE" | "DASHED_YELLOW" | "DOUBLE_DASH_WHITE" | "DOUBLE_DASH_YELLOW" | "NONE"
+    )
 }
 
 /// The object type of the next road user placed: the focal one's from `focal_kind`,
@@ -385,13 +773,20 @@ fn plan_lane_change(
     rng: &mut StdRng,
 ) -> Option<(Route, usize, usize)> {
     let lane = &map.lanes[&start];
-    if lane.is_intersection || cyclist || !rng.random_bool(0.3) {
+    if lane.is_intersection || cyclist || !rng.random_bool(map.rules.lane_change_share) {
         return None;
     }
-    let options: Vec<i64> = [lane.left_neighbor, lane.right_neighbor]
-        .into_iter()
-        .flatten()
-        .collect();
+    let obey = map.rules.lane_changes_obey_marks;
+    let options: Vec<i64> = [
+        lane.left_neighbor
+            .filter(|_| !obey || crossable(lane.left_mark)),
+        lane.right_neighbor
+            .filter(|_| !obey || crossable(lane.right_mark)),
+    ]
+    .into_iter()
+    .flatten()
+    .filter(|id| map.lanes.contains_key(id))
+    .collect();
     let side_by_side = route
         .lane_starts
         .iter()

@@ -3,7 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{generate_scene, SynthConfig, SynthScene};
+use rand::{Rng, SeedableRng};
+
+use super::{generate_on_network, generate_scene, RoadNetwork, SynthConfig, SynthScene};
 use crate::atomic::write_atomic;
 use crate::av2_parquet::write_scenario_parquet;
 use crate::error::{DataError, Result};
@@ -23,13 +25,51 @@ pub fn write_scene(scene: &SynthScene, split: &Path) -> Result<PathBuf> {
     Ok(folder)
 }
 
-/// Generates `count` scenes with seeds `seed, seed+1, ...` into `split` in parallel;
-/// `progress` is called once per finished scene.
+/// Where generated scenes come from: the procedural world, traffic on real road
+/// networks, or a mix (one generator: the same traffic on either kind of map).
+#[derive(Debug, Clone, Default)]
+pub struct World {
+    /// Real road networks (none: procedural only).
+    pub networks: Vec<RoadNetwork>,
+    /// With networks: the share of scenes from the procedural world instead (0–1).
+    pub procedural_share: f64,
+}
+
+impl World {
+    /// The scene of `seed`: procedural, or on one of the networks (chosen by the seed).
+    pub fn scene(&self, seed: u64, config: &SynthConfig) -> Result<SynthScene> {
+        if self.networks.is_empty() {
+            return Ok(generate_scene(seed, config));
+        }
+        let mut choice = rand::rngs::StdRng::seed_from_u64(seed ^ 0x3011_d5ca_7e50_0f1e);
+        if choice.random_bool(self.procedural_share.clamp(0.0, 1.0)) {
+            return Ok(generate_scene(seed, config));
+        }
+        let network = &self.networks[choice.random_range(0..self.networks.len())];
+        generate_on_network(network, seed, config)
+    }
+}
+
+/// Generates `count` procedural scenes with seeds `seed, seed+1, ...` into `split` in
+/// parallel; `progress` is called once per finished scene.
 pub fn write_split(
     split: &Path,
     count: usize,
     seed: u64,
     config: &SynthConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<PathBuf>> {
+    write_world(split, count, seed, config, &World::default(), progress)
+}
+
+/// Generates `count` scenes of `world` with seeds `seed, seed+1, ...` into `split` in
+/// parallel; `progress` is called once per finished scene.
+pub fn write_world(
+    split: &Path,
+    count: usize,
+    seed: u64,
+    config: &SynthConfig,
+    world: &World,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(split).map_err(|e| DataError::io(split, e))?;
@@ -43,7 +83,7 @@ pub fn write_split(
         (0..count)
             .into_par_iter()
             .map(|i| {
-                let scene = generate_scene(seed.wrapping_add(i as u64), config);
+                let scene = world.scene(seed.wrapping_add(i as u64), config)?;
                 let folder = write_scene(&scene, split)?;
                 progress();
                 Ok(folder)

@@ -75,3 +75,12 @@ pub fn real_av1_sequences_or_skip(test: &str) -> Option<Vec<PathBuf>> {
         p.extension().is_some_and(|x| x == "csv")
     })
 }
+
+/// For tests: the real AV2 sensor-log maps without scenarios
+/// (`<root>/av2-maps/log_map_archive_*.json`), sorted; `None` (one line printed)
+/// when the variable is unset; fails when they are missing.
+pub fn real_av2_maps_or_skip(test: &str) -> Option<Vec<PathBuf>> {
+    real_entries_or_skip(test, "av2-maps", "AV2 maps", |p| {
+        p.extension().is_some_and(|x| x == "json")
+    })
+}
