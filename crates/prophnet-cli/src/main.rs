@@ -1,6 +1,7 @@
 //! `prophnet-cli`: synthetic data, scene inspection, prediction, evaluation,
 //! pictures, training and benchmarks for ProphNet-rs.
 
+mod behaviour;
 mod bench;
 mod coverage;
 mod evaluate;
@@ -58,6 +59,8 @@ enum Command {
     Coverage(coverage::CoverageArgs),
     /// Write time-reversed copies of AV1 training sequences (map-free augmentation).
     ReverseAv1(reverse::ReverseArgs),
+    /// Measure how the road users of a folder of scenes move (real or synthetic).
+    Behaviour(behaviour::BehaviourArgs),
 }
 
 fn main() -> ExitCode {
@@ -89,6 +92,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => bench::bench(args),
         Command::Coverage(args) => coverage::coverage(args),
         Command::ReverseAv1(args) => reverse::reverse_av1(args),
+        Command::Behaviour(args) => behaviour::behaviour(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -8,6 +8,7 @@
 
 pub mod atomic;
 pub mod batch;
+pub mod behaviour;
 pub mod cache;
 pub mod config;
 pub mod error;

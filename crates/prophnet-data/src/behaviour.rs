@@ -1,0 +1,305 @@
+//! How road users move, measured on scenes: the distributions that matter for
+//! forecasting — speed at t0 by object type, longitudinal acceleration, yaw rate,
+//! time stopped, the share of focal agents that turn, and (with a map) the lateral
+//! offset from the nearest lane centerline. Measured the same way on real and on
+//! synthetic scenes, so the synthetic drivers can be calibrated against the real ones
+//! (`prophnet-cli behaviour DATA --json`, docs/data.md).
+//!
+//! Kinematics come from positions, smoothed over one second (speed and heading from
+//! the displacement between 0.5 s before and 0.5 s after a step; acceleration and
+//! yaw rate from those one second apart) — not from the files' velocity columns — so
+//! AV2 scenes, AV1 sequences (no velocity column, noisier positions) and synthetic
+//! scenes are measured alike and tracker noise does not read as motion.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::map::ArgoverseMap;
+use crate::scenario::{ObjectCategory, ObjectType, Scenario, Track};
+
+/// Seconds per step (10 Hz in both datasets).
+const DT: f64 = 0.1;
+/// Half the smoothing window (steps): 0.5 s.
+const HALF_WINDOW: usize = 5;
+/// Below this speed (m/s) a road user is stopped, and its heading is not measured.
+pub const STOPPED_SPEED: f64 = 0.5;
+/// Yaw rate is measured only where the road user moves at least this fast (m/s)
+/// before and after: slower, a heading from positions is mostly tracking noise.
+pub const YAW_MIN_SPEED: f64 = 2.0;
+/// A focal agent turns when its heading changes by more than this between t0 and
+/// the end of its future (degrees).
+pub const TURN_DEGREES: f64 = 30.0;
+
+/// A distribution summarised by its quantiles.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub count: usize,
+    pub median: f64,
+    pub p10: f64,
+    pub p90: f64,
+    pub mean: f64,
+}
+
+impl Summary {
+    /// The summary of `values` (empty: all zeros).
+    pub fn of(mut values: Vec<f64>) -> Self {
+        values.retain(|v| v.is_finite());
+        if values.is_empty() {
+            return Self::default();
+        }
+        values.sort_by(f64::total_cmp);
+        let quantile = |q: f64| {
+            let at = q * (values.len() - 1) as f64;
+            let (low, high) = (at.floor() as usize, at.ceil() as usize);
+            values[low] + (values[high] - values[low]) * (at - low as f64)
+        };
+        Self {
+            count: values.len(),
+            median: quantile(0.5),
+            p10: quantile(0.1),
+            p90: quantile(0.9),
+            mean: values.iter().sum::<f64>() / values.len() as f64,
+        }
+    }
+}
+
+/// The measured behaviour of one group of road users.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Kinematics {
+    /// Speed at t0 (m/s), of the tracks observed at t0.
+    pub speed_t0: Summary,
+    /// |longitudinal acceleration| (m/s²) at every step where it is measured (moving).
+    pub abs_longitudinal_acceleration: Summary,
+    /// |yaw rate| (deg/s) at every step where the road user moves at least
+    /// [`YAW_MIN_SPEED`].
+    pub abs_yaw_rate: Summary,
+    /// Share of each track's measured steps spent stopped (0–1), one value per track.
+    pub stopped_share: Summary,
+}
+
+/// Everything [`measure`] reports.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Behaviour {
+    pub scenes: usize,
+    /// By object type (`vehicle`, `pedestrian`, …; AV1's road users are `others`).
+    pub by_type: BTreeMap<String, Kinematics>,
+    /// Focal agents only.
+    pub focal: Kinematics,
+    /// Focal agents that are vehicles (AV1's focal agents all are).
+    pub focal_vehicles: Kinematics,
+    /// Share of the focal agents with a full future whose heading changes by more than
+    /// [`TURN_DEGREES`] between t0 and the end of the future.
+    pub focal_turning_share: f64,
+    pub focal_with_future: usize,
+    /// Distance (m) from a moving vehicle's position at t0 to the nearest lane
+    /// centerline of the scene's map (AV2 only; empty without maps).
+    pub vehicle_lateral_offset: Summary,
+}
+
+/// Speeds and headings of a track's consecutive steps (runs without gaps), each from
+/// the displacement over the second around it (runs shorter than that are left out).
+fn motion_of(track: &Track) -> Vec<Vec<(f64, f64)>> {
+    let mut runs = Vec::new();
+    let mut run: Vec<([f64; 2], usize)> = Vec::new();
+    for state in &track.states {
+        if run.last().is_some_and(|(_, t)| *t + 1 != state.timestep) {
+            runs.push(std::mem::take(&mut run));
+        }
+        run.push((state.position, state.timestep));
+    }
+    runs.push(run);
+    runs.into_iter()
+        .filter(|run| run.len() > 2 * HALF_WINDOW)
+        .map(|run| {
+            (HALF_WINDOW..run.len() - HALF_WINDOW)
+                .map(|i| {
+                    let (a, b) = (run[i - HALF_WINDOW].0, run[i + HALF_WINDOW].0);
+                    let span = 2.0 * HALF_WINDOW as f64 * DT;
+                    let v = [(b[0] - a[0]) / span, (b[1] - a[1]) / span];
+                    (v[0].hypot(v[1]), v[1].atan2(v[0]))
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Samples of one group, before they are summarised.
+#[derive(Default)]
+struct Samples {
+    speed_t0: Vec<f64>,
+    acceleration: Vec<f64>,
+    yaw_rate: Vec<f64>,
+    stopped_share: Vec<f64>,
+}
+
+impl Samples {
+    fn add(&mut self, track: &Track, t0: usize) {
+        if let Some(state) = track.state_at(t0) {
+            // The file's velocity where it has one; AV1 tracks get it derived from
+            // positions by the reader.
+            self.speed_t0
+                .push(state.velocity[0].hypot(state.velocity[1]));
+        }
+        let mut steps = 0usize;
+        let mut stopped = 0usize;
+        let span = 2 * HALF_WINDOW;
+        for run in motion_of(track) {
+            for (i, &(speed, _)) in run.iter().enumerate() {
+                steps += 1;
+                if speed < STOPPED_SPEED {
+                    stopped += 1;
+                    continue;
+                }
+                let (Some(&(before, from)), Some(&(after, to))) = (
+                    i.checked_sub(HALF_WINDOW).and_then(|j| run.get(j)),
+                    run.get(i + HALF_WINDOW),
+                ) else {
+                    continue;
+                };
+                let seconds = span as f64 * DT;
+                if before >= STOPPED_SPEED && after >= STOPPED_SPEED {
+                    self.acceleration.push(((after - before) / seconds).abs());
+                }
+                if before >= YAW_MIN_SPEED && after >= YAW_MIN_SPEED {
+                    let turn = crate::geometry::wrap_angle(to - from);
+                    self.yaw_rate.push((turn / seconds).abs().to_degrees());
+                }
+            }
+        }
+        if steps > 0 {
+            self.stopped_share.push(stopped as f64 / steps as f64);
+        }
+    }
+
+    fn summarise(self) -> Kinematics {
+        Kinematics {
+            speed_t0: Summary::of(self.speed_t0),
+            abs_longitudinal_acceleration: Summary::of(self.acceleration),
+            abs_yaw_rate: Summary::of(self.yaw_rate),
+            stopped_share: Summary::of(self.stopped_share),
+        }
+    }
+}
+
+/// Accumulates scenes into a [`Behaviour`].
+#[derive(Default)]
+pub struct BehaviourMeter {
+    scenes: usize,
+    by_type: BTreeMap<String, Samples>,
+    focal: Samples,
+    focal_vehicles: Samples,
+    turning: usize,
+    focal_with_future: usize,
+    lateral: Vec<f64>,
+}
+
+/// Road users that are not moving objects of the scene (AV2's static objects and the
+/// unknown/background kinds): left out of the kinematics.
+fn measured(object_type: ObjectType) -> bool {
+    !matches!(
+        object_type,
+        ObjectType::Static
+            | ObjectType::Background
+            | ObjectType::Construction
+            | ObjectType::RiderlessBicycle
+            | ObjectType::Unknown
+    )
+}
+
+impl BehaviourMeter {
+    /// Adds one scene (its map, when it has one, for the lateral offsets).
+    pub fn add(&mut self, scenario: &Scenario, map: Option<&ArgoverseMap>) {
+        let Some(t0) = scenario.current_step() else {
+            return;
+        };
+        self.scenes += 1;
+        let centerlines: Vec<Vec<[f64; 2]>> = map
+            .map(|m| {
+                m.lane_segments
+                    .values()
+                    .map(|l| l.centerline.iter().map(|p| p.xy()).collect())
+                    .collect()
+            })
+            .unwrap_or_default();
+        for track in &scenario.tracks {
+            if !measured(track.object_type) {
+                continue;
+            }
+            self.by_type
+                .entry(track.object_type.as_str().to_string())
+                .or_default()
+                .add(track, t0);
+            if track.category == ObjectCategory::Focal {
+                self.focal.add(track, t0);
+                // AV1's focal agent has no type (`others`): it is a vehicle.
+                if matches!(track.object_type, ObjectType::Vehicle | ObjectType::Others) {
+                    self.focal_vehicles.add(track, t0);
+                }
+                self.add_turn(scenario, track, t0);
+            }
+            if track.object_type == ObjectType::Vehicle && !centerlines.is_empty() {
+                if let Some(state) = track.state_at(t0) {
+                    if state.velocity[0].hypot(state.velocity[1]) >= 2.0 {
+                        self.lateral
+                            .push(distance_to_centerlines(state.position, &centerlines));
+                    }
+                }
+            }
+        }
+    }
+
+    fn add_turn(&mut self, scenario: &Scenario, track: &Track, t0: usize) {
+        let last = t0 + scenario.future_capacity(t0);
+        let (Some(start), Some(end)) = (track.state_at(t0), track.state_at(last)) else {
+            return;
+        };
+        // Headings from motion: the displacement over the last and first seconds.
+        let before = track.state_at(t0.saturating_sub(10)).map(|s| s.position);
+        let after = track.state_at(last.saturating_sub(10)).map(|s| s.position);
+        let (Some(before), Some(after)) = (before, after) else {
+            return;
+        };
+        let moved = |a: [f64; 2], b: [f64; 2]| (b[0] - a[0]).hypot(b[1] - a[1]) > 1.0;
+        self.focal_with_future += 1;
+        if !moved(before, start.position) || !moved(after, end.position) {
+            return;
+        }
+        let heading = |a: [f64; 2], b: [f64; 2]| (b[1] - a[1]).atan2(b[0] - a[0]);
+        let change = crate::geometry::wrap_angle(
+            heading(after, end.position) - heading(before, start.position),
+        );
+        if change.abs().to_degrees() > TURN_DEGREES {
+            self.turning += 1;
+        }
+    }
+
+    pub fn finish(self) -> Behaviour {
+        Behaviour {
+            scenes: self.scenes,
+            by_type: self
+                .by_type
+                .into_iter()
+                .map(|(kind, samples)| (kind, samples.summarise()))
+                .collect(),
+            focal: self.focal.summarise(),
+            focal_vehicles: self.focal_vehicles.summarise(),
+            focal_turning_share: self.turning as f64 / self.focal_with_future.max(1) as f64,
+            focal_with_future: self.focal_with_future,
+            vehicle_lateral_offset: Summary::of(self.lateral),
+        }
+    }
+}
+
+/// Distance from `p` to the nearest of `lines` (polylines).
+fn distance_to_centerlines(p: [f64; 2], lines: &[Vec<[f64; 2]>]) -> f64 {
+    let mut best = f64::INFINITY;
+    for line in lines {
+        for pair in line.windows(2) {
+            let relative = |q: [f64; 2]| [q[0] - p[0], q[1] - p[1]];
+            let c = crate::geometry::closest_point_to_origin(relative(pair[0]), relative(pair[1]));
+            best = best.min(c[0].hypot(c[1]));
+        }
+    }
+    best
+}
