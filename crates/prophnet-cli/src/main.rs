@@ -3,6 +3,7 @@
 
 mod behaviour;
 mod bench;
+mod compare;
 mod coverage;
 mod evaluate;
 mod input;
@@ -61,6 +62,9 @@ enum Command {
     ReverseAv1(reverse::ReverseArgs),
     /// Measure how the road users of a folder of scenes move (real or synthetic).
     Behaviour(behaviour::BehaviourArgs),
+    /// Models and baselines side by side on real scenes: every scored track with a
+    /// full future, bootstrap intervals.
+    Compare(compare::CompareArgs),
 }
 
 fn main() -> ExitCode {
@@ -93,6 +97,7 @@ fn main() -> ExitCode {
         Command::Coverage(args) => coverage::coverage(args),
         Command::ReverseAv1(args) => reverse::reverse_av1(args),
         Command::Behaviour(args) => behaviour::behaviour(args),
+        Command::Compare(args) => compare::compare(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

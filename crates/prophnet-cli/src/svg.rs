@@ -50,7 +50,47 @@ const MODE_COLORS: [&str; 6] = [
     "#e74c3c", "#e67e22", "#f1c40f", "#d35400", "#c0392b", "#f39c12",
 ];
 
-/// Renders the scene around the first target (±60 m) to an SVG document.
+/// The smallest half-width of the view (m): 120 m × 120 m around a slow target.
+const MIN_HALF_VIEW: f64 = 60.0;
+/// Room left around what must be seen (m).
+const VIEW_MARGIN: f64 = 8.0;
+
+/// The square view that frames every target's history, true future and predicted
+/// trajectories (at least [`MIN_HALF_VIEW`] each way, centred on them), falling
+/// back to the focal track at t0.
+fn frame(scenario: &Scenario, targets: &[PlotTarget<'_>], t0: usize) -> View {
+    let mut seen: Vec<[f64; 2]> = Vec::new();
+    for target in targets {
+        if let Some(track) = scenario.track(target.track_id) {
+            seen.extend(track.states.iter().map(|s| s.position));
+        }
+        seen.extend(target.trajectories.iter().flatten().copied());
+    }
+    seen.retain(|p| p[0].is_finite() && p[1].is_finite());
+    if seen.is_empty() {
+        let focus = scenario
+            .focal_track()
+            .and_then(|t| t.state_at(t0).or(t.states.last()))
+            .map_or([0.0, 0.0], |s| s.position);
+        seen.push(focus);
+    }
+    let (mut low, mut high) = (seen[0], seen[0]);
+    for p in &seen {
+        for axis in 0..2 {
+            low[axis] = low[axis].min(p[axis]);
+            high[axis] = high[axis].max(p[axis]);
+        }
+    }
+    let half = ((high[0] - low[0]).max(high[1] - low[1]) / 2.0 + VIEW_MARGIN).max(MIN_HALF_VIEW);
+    View {
+        center: [(low[0] + high[0]) / 2.0, (low[1] + high[1]) / 2.0],
+        half,
+        size: 900.0,
+    }
+}
+
+/// Renders the scene framing every target's history, true future and forecasts
+/// (at least 120 m × 120 m) to an SVG document.
 pub fn render_scene(
     scenario: &Scenario,
     map: &ArgoverseMap,
@@ -58,17 +98,7 @@ pub fn render_scene(
     t0: usize,
     title: &str,
 ) -> String {
-    let focus = targets
-        .first()
-        .and_then(|t| scenario.track(t.track_id))
-        .or_else(|| scenario.focal_track())
-        .and_then(|t| t.state_at(t0).or(t.states.last()))
-        .map_or([0.0, 0.0], |s| s.position);
-    let view = View {
-        center: focus,
-        half: 60.0,
-        size: 900.0,
-    };
+    let view = frame(scenario, targets, t0);
     let mut svg = String::new();
     let _ = writeln!(
         svg,
@@ -225,9 +255,10 @@ pub fn render_scene(
             x + 24.0
         );
     }
+    let side = 2.0 * view.half;
     let _ = writeln!(
         svg,
-        r##"<text x="800" y="895" font-size="11" fill="#777">view 120 m × 120 m</text></svg>"##
+        r##"<text x="888" y="895" font-size="11" fill="#777" text-anchor="end">view {side:.0} m × {side:.0} m</text></svg>"##
     );
     svg
 }
@@ -246,4 +277,100 @@ fn escape(text: &str) -> String {
     text.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prophnet_data::{ObjectCategory, Track, TrackState};
+
+    /// A target at 25 m/s along +x (110 steps): history, future and forecasts span
+    /// far more than 120 m.
+    fn fast_scene() -> (Scenario, Vec<Vec<[f64; 2]>>) {
+        let states = (0..110)
+            .map(|t| TrackState {
+                timestep: t,
+                observed: t < 50,
+                position: [1000.0 + 2.5 * t as f64, 500.0],
+                heading: 0.0,
+                velocity: [25.0, 0.0],
+            })
+            .collect();
+        let scenario = Scenario {
+            scenario_id: "fast".into(),
+            city: None,
+            focal_track_id: "7".into(),
+            map_id: None,
+            slice_id: None,
+            start_timestamp: None,
+            end_timestamp: None,
+            num_timestamps: Some(110),
+            warnings: Vec::new(),
+            tracks: vec![Track {
+                track_id: "7".into(),
+                object_type: ObjectType::Vehicle,
+                category: ObjectCategory::Focal,
+                states,
+            }],
+        };
+        // Six modes: straight on faster, and turning off 90 m to either side.
+        let forecasts = (0..6)
+            .map(|m| {
+                (1..=60)
+                    .map(|t| {
+                        let x = 1000.0 + 2.5 * 49.0 + 3.0 * t as f64;
+                        let side = (m as f64 - 2.5) * 0.6 * t as f64;
+                        [x, 500.0 + side]
+                    })
+                    .collect()
+            })
+            .collect();
+        (scenario, forecasts)
+    }
+
+    #[test]
+    fn the_view_frames_history_every_mode_and_the_truth() {
+        let (scenario, forecasts) = fast_scene();
+        let probabilities = [0.3, 0.2, 0.2, 0.1, 0.1, 0.1];
+        let targets = [PlotTarget {
+            track_id: "7",
+            trajectories: &forecasts,
+            probabilities: &probabilities,
+        }];
+        let view = frame(&scenario, &targets, 49);
+        let inside = |p: [f64; 2]| {
+            let (x, y) = view.px(p);
+            (0.0..=900.0).contains(&x) && (0.0..=900.0).contains(&y)
+        };
+        for state in &scenario.tracks[0].states {
+            assert!(
+                inside(state.position),
+                "track point {:?} off the picture",
+                state.position
+            );
+        }
+        for point in forecasts.iter().flatten() {
+            assert!(inside(*point), "forecast point {point:?} off the picture");
+        }
+        // The old fixed view (±60 m around t0) cut both the history and the forecasts.
+        assert!(view.half > 60.0, "half-width {}", view.half);
+        let svg = render_scene(&scenario, &ArgoverseMap::default(), &targets, 49, "fast");
+        let side = format!("view {:.0} m × {:.0} m", 2.0 * view.half, 2.0 * view.half);
+        assert!(svg.contains(&side), "the label states the real view");
+        assert!(
+            svg.contains(r#"text-anchor="end""#),
+            "the label ends inside the picture"
+        );
+        // A slow target keeps the 120 m view.
+        let slow = [PlotTarget {
+            track_id: "7",
+            trajectories: &[],
+            probabilities: &[],
+        }];
+        let mut still = scenario.clone();
+        for state in &mut still.tracks[0].states {
+            state.position = [1000.0 + 0.1 * state.timestep as f64, 500.0];
+        }
+        assert_eq!(frame(&still, &slow, 49).half, MIN_HALF_VIEW);
+    }
 }

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Leave-one-city-out evaluation of fine-tuning on traffic simulated on real maps
+# (issue #29; docs/benchmarks.md, "Real roads").
+#
+#   scripts/real-roads-loco.sh SHARED_FIXTURES OUT [CITY ...]
+#
+# For each held-out city (default: austin pittsburgh washington-dc): simulate traffic
+# on every real map of the *other* cities (scenario maps and sensor-log maps; a city's
+# maps are all left out, so none can overlap its scenes) plus a share of the
+# procedural world, fine-tune the shipped model (fixtures/model) on it for at most
+# $FOLD_SECONDS (default 1800) with validation on synthetic scenes only (the epoch
+# chosen never sees a real scene), then score the held-out city's real scenes —
+# every focal and scored track with a full future — against the shipped model,
+# constant velocity and lane following (`prophnet-cli compare`, bootstrap intervals).
+#
+# OUT must lie outside the repository: scenes made on real maps are licensed data.
+set -euo pipefail
+shared=$(realpath "$1")
+out=$2
+shift 2
+cities=("$@")
+[ ${#cities[@]} -eq 0 ] && cities=(austin pittsburgh washington-dc)
+cli=${PROPHNET_CLI:-target/release/prophnet-cli}
+scenes=${FOLD_SCENES:-6000}
+share=${PROCEDURAL_SHARE:-0.3}
+seconds=${FOLD_SECONDS:-1800}
+epochs=${FOLD_EPOCHS:-8}
+lr=${FOLD_LR:-3e-4}
+mkdir -p "$out"
+for city in "${cities[@]}"; do
+  fold="$out/$city"
+  mkdir -p "$fold/held-out"
+  # The held-out city's real scenes, linked in place (never copied).
+  for scene in "$shared"/av2/*/; do
+    parquet=$(ls "$scene"/scenario_*.parquet)
+    if "$cli" inspect "$parquet" 2>/dev/null | sed -n 1p | grep -q "($city)"; then
+      ln -sfn "$scene" "$fold/held-out/$(basename "$scene")"
+    fi
+  done
+  if [ ! -d "$fold/data/train" ]; then
+    "$cli" synth --maps "$shared" --leave-out-city "$city" --procedural-share "$share" \
+      --scenes "$scenes" --split-val 200 --seed 29 --out "$fold/data"
+  fi
+  if [ ! -f "$fold/run/best/model.safetensors" ]; then
+    "$cli" train --data "$fold/data" --out "$fold/run" --config fixtures/model/config.json \
+      --init-from fixtures/model --epochs "$epochs" --lr "$lr" --schedule cosine \
+      --max-seconds "$seconds" --val-scenes 200
+  fi
+  "$cli" compare "$fold/held-out" --model shipped --model "fine-tuned=$fold/run/best" \
+    | tee "$fold/compare.txt"
+  "$cli" compare "$fold/held-out" --model shipped --model "fine-tuned=$fold/run/best" --json \
+    > "$fold/compare.json"
+done
