@@ -67,7 +67,28 @@ enum Command {
     Compare(compare::CompareArgs),
 }
 
+/// A reader that stopped listening (`prophnet-cli inspect … | head -1`) is not an
+/// error: `println!` panics on the closed pipe, and this hook ends the program
+/// quietly with success instead (as other command-line tools do), before any panic
+/// message; every other panic goes to the default hook.
+fn exit_quietly_on_broken_pipe() {
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let message = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or_default();
+        if message.starts_with("failed printing to stdout") && message.contains("Broken pipe") {
+            std::process::exit(0);
+        }
+        default_hook(info);
+    }));
+}
+
 fn main() -> ExitCode {
+    exit_quietly_on_broken_pipe();
     let cli = Cli::parse();
     // Deep stacks for the parquet reader/writer on rayon workers; thread count from
     // `bench --threads` (candle's CPU kernels read RAYON_NUM_THREADS too).

@@ -847,3 +847,30 @@ fn gpu_flags_are_clear_errors_on_a_cpu_build() {
     ]);
     assert!(err.contains("runs in f32"), "{err}");
 }
+
+#[test]
+fn a_reader_that_stops_early_is_not_a_crash() {
+    // `prophnet-cli inspect SCENE | head -1`: the pipe closes after the first line;
+    // inspect used to panic ("failed printing to stdout: Broken pipe", exit 101).
+    use std::process::Stdio;
+    let dir = tempfile::tempdir().unwrap();
+    let (folder, id) = fixture(dir.path());
+    let parquet = parquet_of(&folder, &id);
+    let mut child = common::bin()
+        .args(["inspect", parquet.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The reader is gone before inspect writes anything: its first line meets a
+    // closed pipe, deterministically.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(
+        out.status.success(),
+        "exit {:?}: {stderr}",
+        out.status.code()
+    );
+}
