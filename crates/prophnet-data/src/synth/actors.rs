@@ -8,7 +8,7 @@ use rand_distr::{Distribution, Normal};
 
 use super::geometry::*;
 use super::roads::SynthMap;
-use super::traffic::{kinematics, Route, Vehicle};
+use super::traffic::{kinematics, Route, Vehicle, PARKED_SCORED_RADIUS};
 use super::{FocalKind, SensorNoise, SynthConfig, DT, OBSERVED_STEPS, STEPS};
 use crate::scenario::{ObjectCategory, ObjectType, Track, TrackState};
 
@@ -271,7 +271,8 @@ pub(super) fn pedestrian_tracks(
 }
 
 /// Parked vehicles at the kerb and static objects, present at t0: most over the
-/// whole scene, some leaving the sensor's view after t0.
+/// whole scene, some leaving the sensor's view after t0; under real-road rules most
+/// whole parked vehicles near the focal agent are scored, as in AV2.
 pub(super) fn parked_tracks(
     map: &SynthMap,
     config: &SynthConfig,
@@ -283,6 +284,11 @@ pub(super) fn parked_tracks(
     if map.kerbs.is_empty() {
         return;
     }
+    let focal_at_t0 = tracks
+        .iter()
+        .find(|t| t.category == ObjectCategory::Focal)
+        .and_then(|t| t.states.iter().find(|s| s.timestep == OBSERVED_STEPS - 1))
+        .map(|s| s.position);
     for k in 0..rng.random_range(2..9) {
         let kerb = Route::new(map.kerbs[rng.random_range(0..map.kerbs.len())].clone());
         let (p, h) = kerb.pose(rng.random_range(0.1..0.9) * kerb.length());
@@ -313,10 +319,20 @@ pub(super) fn parked_tracks(
                 }
             })
             .collect();
+        let whole = first == 0 && last == STEPS - 1;
+        let near_focal =
+            focal_at_t0.is_some_and(|f| (f[0] - p[0]).hypot(f[1] - p[1]) <= PARKED_SCORED_RADIUS);
+        let scored = whole
+            && object_type == ObjectType::Vehicle
+            && near_focal
+            && map.rules.parked_scored_share > 0.0
+            && rng.random_bool(map.rules.parked_scored_share);
         tracks.push(Track {
             track_id: track_ids.next(),
             object_type,
-            category: if first == 0 && last == STEPS - 1 {
+            category: if scored {
+                ObjectCategory::Scored
+            } else if whole {
                 ObjectCategory::Unscored
             } else {
                 ObjectCategory::Fragment

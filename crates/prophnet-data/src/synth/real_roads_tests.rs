@@ -1,6 +1,7 @@
 //! Tests of traffic on the real maps in ../shared (skipped, saying so, without them).
 
 use super::super::traffic::{find_conflicts, random_route, simulate, Route, Vehicle};
+use super::super::OBSERVED_STEPS;
 use super::*;
 use crate::scenario::ObjectType;
 use crate::test_support::real_data::{real_av2_maps_or_skip, real_av2_scenes_or_skip};
@@ -198,7 +199,7 @@ fn vehicles_whose_paths_cross_in_a_real_intersection_take_turns() {
                     }
                     simulate(&mut fleet, &vec![vec![]; STEPS]);
                     // How close both come to the crossing point at the same time.
-                    let (point, _) = fleet[0].route.pose(conflict.at);
+                    let point = fleet[0].route.position(conflict.at);
                     (0..STEPS)
                         .map(|t| {
                             let d0 = crate::geometry::distance(fleet[0].positions[t], point);
@@ -315,4 +316,39 @@ fn lane_changes_on_real_maps_cross_only_dashed_marks() {
         }
     }
     assert!(changes > 5, "only {changes} lane changes");
+}
+
+#[test]
+fn parked_vehicles_near_the_focal_agent_are_scored_on_real_maps() {
+    // AV2 scores parked cars too (17 of the 31 scored tracks of the shared real scenes
+    // move less than 1 m); a world that scores only moving vehicles teaches a model
+    // that every scored track drives off.
+    let Some(networks) =
+        real_networks("parked_vehicles_near_the_focal_agent_are_scored_on_real_maps")
+    else {
+        return;
+    };
+    let config = SynthConfig::default();
+    let (mut scored, mut standing) = (0, 0);
+    for (n, network) in networks.iter().enumerate() {
+        for seed in 0..20u64 {
+            let scene = generate_on_network(network, seed * 17 + n as u64, &config).unwrap();
+            for track in &scene.scenario.tracks {
+                if track.category != ObjectCategory::Scored {
+                    continue;
+                }
+                assert_eq!(track.states.len(), STEPS, "a scored track is whole");
+                scored += 1;
+                let (t0, end) = (&track.states[OBSERVED_STEPS - 1], &track.states[STEPS - 1]);
+                if crate::geometry::distance(t0.position, end.position) < 1.0 {
+                    standing += 1;
+                }
+            }
+        }
+    }
+    let share = standing as f64 / scored as f64;
+    assert!(
+        (0.1..0.6).contains(&share),
+        "{standing} of {scored} scored tracks stand still"
+    );
 }

@@ -35,7 +35,14 @@ pub(super) struct TrafficRules {
     /// Road users are placed at least 6.5 m plus this many seconds at the faster
     /// one's speed apart (None: 9 m, whatever the speed).
     pub(super) placement_headway: Option<f64>,
+    /// The share of parked vehicles observed over the whole scene within
+    /// [`PARKED_SCORED_RADIUS`] of the focal agent that are scored tracks (AV2 scores
+    /// parked cars too: 17 of the 31 scored tracks of the shared real scenes stand still).
+    pub(super) parked_scored_share: f64,
 }
+
+/// Parked vehicles farther than this (m) from the focal agent at t0 are never scored.
+pub(super) const PARKED_SCORED_RADIUS: f64 = 50.0;
 
 impl Default for TrafficRules {
     fn default() -> Self {
@@ -48,6 +55,7 @@ impl Default for TrafficRules {
             straight_preference: 1.0,
             extend_dead_ends: false,
             placement_headway: None,
+            parked_scored_share: 0.0,
         }
     }
 }
@@ -65,6 +73,7 @@ impl TrafficRules {
             straight_preference: 6.0,
             extend_dead_ends: true,
             placement_headway: Some(1.2),
+            parked_scored_share: 1.0,
         }
     }
 }
@@ -113,7 +122,7 @@ impl Route {
                 if to - from < 2.0 {
                     return f64::INFINITY;
                 }
-                let (a, b, c) = (self.pose(from).0, self.pose(s).0, self.pose(to).0);
+                let (a, b, c) = (self.position(from), self.position(s), self.position(to));
                 let twice_area =
                     ((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])).abs();
                 let sides = crate::geometry::distance(a, b)
@@ -144,6 +153,17 @@ impl Route {
     }
     /// Position and heading at arc length `s`.
     pub(super) fn pose(&self, s: f64) -> ([f64; 2], f64) {
+        let (i, position) = self.locate(s);
+        let (a, b) = (self.points[i], self.points[i + 1]);
+        (position, (b[1] - a[1]).atan2(b[0] - a[0]))
+    }
+    /// Position at arc length `s` (no heading: curvature needs only positions, and the
+    /// heading's atan2 was a fifth of the real-map generator's time).
+    pub(super) fn position(&self, s: f64) -> [f64; 2] {
+        self.locate(s).1
+    }
+    /// The segment holding arc length `s` (clamped to the route) and the point there.
+    fn locate(&self, s: f64) -> (usize, [f64; 2]) {
         let s = s.clamp(0.0, self.length());
         let i = match self.cumulative.binary_search_by(|c| c.total_cmp(&s)) {
             Ok(i) => i.min(self.points.len() - 2),
@@ -152,11 +172,7 @@ impl Route {
         let (a, b) = (self.points[i], self.points[i + 1]);
         let span = (self.cumulative[i + 1] - self.cumulative[i]).max(1e-9);
         let t = ((s - self.cumulative[i]) / span).clamp(0.0, 1.0);
-        let heading = (b[1] - a[1]).atan2(b[0] - a[0]);
-        (
-            [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])],
-            heading,
-        )
+        (i, [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])])
     }
     /// Arc length of the first route point within `radius` of the segment a–b.
     pub(super) fn first_near(&self, a: [f64; 2], b: [f64; 2], radius: f64) -> Option<f64> {
@@ -172,7 +188,8 @@ impl Route {
 /// (with [`TrafficRules::straight_preference`], a successor that keeps the heading
 /// is that many times likelier than a turn). Where the lane graph ends first and
 /// [`TrafficRules::extend_dead_ends`] is set, the route runs on straight past the
-/// map's edge ([`Route::on_lanes`] says how much of it is on lanes).
+/// map's edge ([`Route::on_lanes`] says how much of it is on lanes). Without curve
+/// speed limits: [`with_curve_limits`] adds them once a road user takes the route.
 pub(super) fn random_route(map: &SynthMap, start: i64, min_length: f64, rng: &mut StdRng) -> Route {
     let mut lane_starts = vec![(0.0, start)];
     let mut points = map.lanes[&start].points.clone();
@@ -227,12 +244,18 @@ pub(super) fn random_route(map: &SynthMap, start: i64, min_length: f64, rng: &mu
         points.extend_from_slice(&tail[1..]);
     }
     let mut route = Route::new(points);
-    if let Some(lateral) = map.rules.lateral_acceleration {
-        route = route.with_speed_limits(lateral);
-    }
     route.lane_starts = lane_starts;
     route.on_lanes = on_lanes;
     route
+}
+
+/// The route with the map's curve speed limits, if its rules have them (computed
+/// only for routes a road user keeps: most placements are rejected).
+pub(super) fn with_curve_limits(map: &SynthMap, route: Route) -> Route {
+    match map.rules.lateral_acceleration {
+        Some(lateral) => route.with_speed_limits(lateral),
+        None => route,
+    }
 }
 
 /// The heading of a polyline's last segment.
@@ -529,11 +552,11 @@ pub(super) fn place_vehicles(
         let route = random_route(map, start, 40.0 + speed * 12.0, rng);
         let first_len = crate::geometry::polyline_length(&map.lanes[&start].points);
         let s = rng.random_range(0.0..first_len.max(1.0) * 0.9);
-        let (p, _) = route.pose(s);
+        let p = route.position(s);
         // Keep a safe distance from vehicles already placed (with a placement
         // headway: the time gap at the faster one's speed on top of 6.5 m).
         let clash = vehicles.iter().any(|v| {
-            let (q, _) = v.route.pose(v.s);
+            let q = v.route.position(v.s);
             let spacing = map
                 .rules
                 .placement_headway
@@ -543,6 +566,7 @@ pub(super) fn place_vehicles(
         if clash || (important && route.on_lanes - s < speed * 11.5 + 5.0) {
             continue;
         }
+        let route = with_curve_limits(map, route);
         let desired = if cyclist {
             rng.random_range(3.0..6.0)
         } else {
@@ -644,8 +668,8 @@ fn stretch_crossing(a: (&Route, f64, f64), b: (&Route, f64, f64)) -> Option<(f64
             return Some((at, other_at));
         }
     }
-    let (end_a, _) = ra.pose(a_to);
-    let (end_b, _) = rb.pose(b_to);
+    let end_a = ra.position(a_to);
+    let end_b = rb.position(b_to);
     (crate::geometry::distance(end_a, end_b) < 1.0).then_some((a_to, b_to))
 }
 
@@ -797,7 +821,7 @@ fn plan_lane_change(
     let reach = s + (begin + duration) as f64 * DT * desired.max(speed) * 1.3;
     (!options.is_empty() && reach < side_by_side).then(|| {
         let target = options[rng.random_range(0..options.len())];
-        let other = random_route(map, target, route.length(), rng);
+        let other = with_curve_limits(map, random_route(map, target, route.length(), rng));
         (other, begin, duration)
     })
 }
