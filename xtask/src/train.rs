@@ -380,3 +380,48 @@ fn is_av1_root(data: &Path) -> bool {
             .any(|e| e.path().extension().is_some_and(|x| x == "csv"))
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A scratch folder under the system's temp folder, removed when dropped.
+    struct Scratch(PathBuf);
+    impl Drop for Scratch {
+        fn drop(&mut self) {
+            std::fs::remove_dir_all(&self.0).ok();
+        }
+    }
+
+    #[test]
+    fn the_main_job_replaces_only_a_model_it_made() {
+        let scratch =
+            Scratch(std::env::temp_dir().join(format!("xtask-replaceable-{}", std::process::id())));
+        let model = scratch.0.join("model");
+        std::fs::create_dir_all(&model).unwrap();
+        // No weights yet: nothing to lose.
+        check_default_model_replaceable(&model).unwrap();
+        std::fs::write(model.join("model.safetensors"), b"weights").unwrap();
+        let refused = check_default_model_replaceable(&model)
+            .unwrap_err()
+            .to_string();
+        assert!(refused.contains("missing or unreadable"), "{refused}");
+        let provenance = model.join(PROVENANCE_FILE);
+        std::fs::write(&provenance, r#"{"made_by": "scripts/train-real-roads.sh"}"#).unwrap();
+        let refused = check_default_model_replaceable(&model)
+            .unwrap_err()
+            .to_string();
+        assert!(refused.contains("scripts/train-real-roads.sh"), "{refused}");
+        std::fs::write(
+            &provenance,
+            format!(r#"{{"made_by": "{MADE_BY_MAIN_JOB}"}}"#),
+        )
+        .unwrap();
+        check_default_model_replaceable(&model).unwrap();
+        std::fs::write(model.join("ensemble.json"), "{}").unwrap();
+        let refused = check_default_model_replaceable(&model)
+            .unwrap_err()
+            .to_string();
+        assert!(refused.contains("ensemble"), "{refused}");
+    }
+}

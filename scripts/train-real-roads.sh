@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Trains the shipped AV2 model (fixtures/model) on traffic simulated on every real
+# map in ../shared (issue #29; fixtures/model/TRAINING.md):
+#
+#   scripts/train-real-roads.sh SHARED_FIXTURES OUT [--install]
+#
+# Simulates $SCENES scenes (default 12000) on all 11 real maps plus a $PROCEDURAL_SHARE
+# (default 0.3) of the procedural world, fine-tunes the main job's procedural model
+# from $INIT (default fixtures/model) for $EPOCHS epochs (default 6) with a cosine
+# schedule from $LR (default 3e-4), validating on 200 synthetic scenes only — no real
+# scene chooses the epoch. With --install the best checkpoint replaces fixtures/model
+# (weights, config, coverage, curves, metrics) with a provenance.json that names this
+# script, so `cargo xtask train --update-default-model` will not overwrite it.
+#
+# OUT must lie outside the repository: scenes made on real maps are licensed data.
+# About 40 minutes on the 2-core machine.
+set -euo pipefail
+shared=$(realpath "$1")
+out=$2
+install=${3:-}
+cli=${PROPHNET_CLI:-target/release/prophnet-cli}
+scenes=${SCENES:-12000}
+share=${PROCEDURAL_SHARE:-0.3}
+epochs=${EPOCHS:-6}
+lr=${LR:-3e-4}
+init=${INIT:-fixtures/model}
+mkdir -p "$out"
+if [ ! -d "$out/data/train" ]; then
+  "$cli" synth --maps "$shared" --procedural-share "$share" --scenes "$scenes" \
+    --split-val 200 --seed 2029 --out "$out/data"
+fi
+if [ ! -f "$out/run/best/model.safetensors" ]; then
+  resume=()
+  [ -f "$out/run/checkpoint.json" ] && resume=(--resume)
+  "$cli" train --data "$out/data" --out "$out/run" --config "$init/config.json" \
+    --init-from "$init" --epochs "$epochs" --lr "$lr" --schedule cosine \
+    --val-scenes 200 "${resume[@]}"
+fi
+"$cli" compare "$shared/av2" --model "before=$init" --model "after=$out/run/best" | tee "$out/compare-shared.txt"
+if [ "$install" = "--install" ]; then
+  target=fixtures/model
+  best=$out/run/best
+  for file in config.json model.safetensors training_coverage.json; do
+    cp "$best/$file" "$target/$file"
+  done
+  [ -f "$out/run/curves.svg" ] && cp "$out/run/curves.svg" "$target/curves-real-roads.svg"
+  cat > "$target/provenance.json" <<JSON
+{
+  "made_by": "scripts/train-real-roads.sh",
+  "data": "$scenes scenes simulated on the 11 real AV2 maps of ../shared/fixtures (7 scenario maps, 4 sensor-log maps) with a $share share of the procedural world, 200 synthetic val scenes",
+  "init": "$init (the main job's procedural model)",
+  "recipe": "$epochs epochs, cosine from lr $lr"
+}
+JSON
+  echo "installed $best into $target"
+fi
