@@ -7,9 +7,10 @@
 # For each held-out city (default: austin pittsburgh washington-dc): simulate traffic
 # on every real map of the *other* cities (scenario maps and sensor-log maps; a city's
 # maps are all left out, so none can overlap its scenes) plus a share of the
-# procedural world, fine-tune the shipped model (fixtures/model) on it for at most
-# $FOLD_SECONDS (default 1800) with validation on synthetic scenes only (the epoch
-# chosen never sees a real scene), then score the held-out city's real scenes —
+# procedural world, fine-tune the main job's procedural model ($INIT, default
+# fixtures/model-procedural: the model shipped before real roads) on it for at most
+# $FOLD_SECONDS (default 900; its 4 epochs, $FOLD_EPOCHS, take about 10 minutes)
+# with validation on synthetic scenes only (the epoch chosen never sees a real scene), then score the held-out city's real scenes —
 # every focal and scored track with a full future — against the shipped model,
 # constant velocity and lane following (`prophnet-cli compare`, bootstrap intervals).
 #
@@ -23,9 +24,10 @@ cities=("$@")
 cli=${PROPHNET_CLI:-target/release/prophnet-cli}
 scenes=${FOLD_SCENES:-6000}
 share=${PROCEDURAL_SHARE:-0.3}
-seconds=${FOLD_SECONDS:-1800}
-epochs=${FOLD_EPOCHS:-8}
+seconds=${FOLD_SECONDS:-900}
+epochs=${FOLD_EPOCHS:-4}
 lr=${FOLD_LR:-3e-4}
+init=${INIT:-fixtures/model-procedural}
 mkdir -p "$out"
 for city in "${cities[@]}"; do
   fold="$out/$city"
@@ -42,12 +44,12 @@ for city in "${cities[@]}"; do
       --scenes "$scenes" --split-val 200 --seed 29 --out "$fold/data"
   fi
   if [ ! -f "$fold/run/best/model.safetensors" ]; then
-    "$cli" train --data "$fold/data" --out "$fold/run" --config fixtures/model/config.json \
-      --init-from fixtures/model --epochs "$epochs" --lr "$lr" --schedule cosine \
+    "$cli" train --data "$fold/data" --out "$fold/run" --config "$init/config.json" \
+      --init-from "$init" --epochs "$epochs" --lr "$lr" --schedule cosine \
       --max-seconds "$seconds" --val-scenes 200
   fi
-  "$cli" compare "$fold/held-out" --model shipped --model "fine-tuned=$fold/run/best" \
+  "$cli" compare "$fold/held-out" --model "procedural=$init" --model "fine-tuned=$fold/run/best" \
     | tee "$fold/compare.txt"
-  "$cli" compare "$fold/held-out" --model shipped --model "fine-tuned=$fold/run/best" --json \
+  "$cli" compare "$fold/held-out" --model "procedural=$init" --model "fine-tuned=$fold/run/best" --json \
     > "$fold/compare.json"
 done

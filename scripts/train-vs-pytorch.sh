@@ -1,14 +1,22 @@
 #!/usr/bin/env bash
-# Training throughput of ProphNet-rs against the eager-PyTorch peer, in the same run, on
-# the same machine and thread count: one training step (forward, hydra + endpoint loss,
-# backward, Adam) at the two shapes of issue #13, with the paper's per-step head on both
-# sides (`--trajectory-basis 0`) and no dropout (the peer's layers have dropout 0.0).
-# Prints a table with the ratio.
+# ProphNet-rs against the PyTorch peer (../shared/peers/torch_prophnet.py), eager and
+# torch.compile (inductor), for training and inference, in one run on the same
+# machine and thread count — the one comparison script (issue #30).
 #
 #   scripts/train-vs-pytorch.sh PYTHON_WITH_TORCH [THREADS] [RUNS] [ROUNDS]
 #
-# PROPHNET_CLI (default target/release/prophnet-cli, or $CARGO_TARGET_DIR/release/…)
-# and PROPHNET_PEERS (default ../shared/peers) override the binaries' locations.
+# Training: one step (forward, hydra + endpoint loss, backward, Adam) at the two shapes
+# of issue #13, with the paper's per-step head on both sides (`--trajectory-basis 0`)
+# and no dropout (the peer's layers have dropout 0.0): samples/s, ratio ours ÷ theirs
+# (above 1: we are faster). Inference: the paper preset at the SPEC shapes (B 32,
+# L 128, P 10) with 64, 8 and 1 target agents: median latency, ratio ours ÷ theirs
+# (below 1: we are faster). Each round runs every side of every row in turn (ours,
+# eager, compiled), so a slow spell of this shared machine hits all of them; the
+# table gives the median over rounds of each ratio and every round's ratio.
+#
+# PROPHNET_CLI (default target/release/prophnet-cli, or $CARGO_TARGET_DIR/release/…),
+# PROPHNET_PEERS (default ../shared/peers) override the binaries' locations;
+# NO_COMPILE=1 skips torch.compile (its first call compiles for about a minute).
 set -euo pipefail
 python=${1:?usage: scripts/train-vs-pytorch.sh PYTHON_WITH_TORCH [THREADS] [RUNS] [ROUNDS]}
 threads=${2:-2}
@@ -19,42 +27,55 @@ peer=${PROPHNET_PEERS:-../shared/peers}/torch_prophnet.py
 [ -x "$cli" ] || { echo "error: $cli not found: cargo build --release -p prophnet-cli" >&2; exit 1; }
 [ -f "$peer" ] || { echo "error: $peer not found (set PROPHNET_PEERS)" >&2; exit 1; }
 "$python" -c "import torch" 2>/dev/null || { echo "error: $python cannot import torch (pip install torch)" >&2; exit 1; }
+sides=(ours eager)
+[ "${NO_COMPILE:-0}" = 1 ] || sides+=(compiled)
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
-# name | our flags | peer flags
+# name | kind | our flags | peer flags
 rows=(
-  "small-32|--preset small --trajectory-basis 0 --batch-size 32 --neighbors 8 --polylines 48|--batch 32 --dim 64 --neighbors 8 --polylines 48"
-  "paper-8|--preset paper --dropout 0 --batch-size 8|--batch 8"
+  "train small-32|train|--stage train --preset small --trajectory-basis 0 --batch-size 32 --neighbors 8 --polylines 48|--train --batch 32 --dim 64 --neighbors 8 --polylines 48"
+  "train paper-8|train|--stage train --preset paper --dropout 0 --batch-size 8|--train --batch 8"
+  "infer 64 agents|infer|--stage model --preset paper --agents 64|--agents 64"
+  "infer 8 agents|infer|--stage model --preset paper --agents 8|--agents 8"
+  "infer 1 agent|infer|--stage model --preset paper --agents 1|--agents 1"
 )
-# Rounds alternate the two sides so that a slow spell of the machine hits both; each
-# row reports the round with the median ratio.
 for round in $(seq 1 "$rounds"); do
-  for row in "${rows[@]}"; do
-    IFS='|' read -r name ours theirs <<<"$row"
-    echo "[$name, round $round/$rounds] ProphNet-rs …" >&2
-    # shellcheck disable=SC2086
-    "$cli" bench --stage train $ours --threads "$threads" --runs "$runs" --no-reference --json \
-      | tail -n 1 >"$out/$name.$round.ours.json"
-    echo "[$name, round $round/$rounds] eager PyTorch …" >&2
-    # shellcheck disable=SC2086
-    "$python" "$peer" --train $theirs --threads "$threads" --json | tail -n 1 >"$out/$name.$round.torch.json"
+  for i in "${!rows[@]}"; do
+    IFS='|' read -r name kind ours theirs <<<"${rows[$i]}"
+    for side in "${sides[@]}"; do
+      echo "[$name, round $round/$rounds] $side …" >&2
+      file="$out/$i.$round.$side.json"
+      # shellcheck disable=SC2086
+      case $side in
+        ours) "$cli" bench $ours --threads "$threads" --runs "$runs" --no-reference --json | tail -n 1 >"$file" ;;
+        eager) "$python" "$peer" $theirs --threads "$threads" --runs "$runs" --json | tail -n 1 >"$file" ;;
+        compiled) "$python" "$peer" $theirs --compile --threads "$threads" --runs "$runs" --json 2>/dev/null | tail -n 1 >"$file" ;;
+      esac
+    done
   done
 done
-"$python" - "$out" "$rounds" "${rows[@]%%|*}" <<'PY'
-import json, sys
-out, rounds, names = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
-print("| preset, batch | ours samples/s | forward + loss | backward | Adam | peak RSS | PyTorch samples/s | ratio (median of rounds) | all rounds |")
-print("|---|---:|---:|---:|---:|---:|---:|---:|---|")
-for name in names:
-    pairs = []
-    for r in range(1, rounds + 1):
-        ours = json.load(open(f"{out}/{name}.{r}.ours.json"))
-        torch = json.load(open(f"{out}/{name}.{r}.torch.json"))
-        pairs.append((ours["samples_per_s"] / torch["samples_per_s"], ours, torch))
-    pairs.sort(key=lambda p: p[0])
-    ratio, ours, torch = pairs[len(pairs) // 2]
-    every = " ".join(f"{p[0]:.2f}" for p in sorted(pairs, key=lambda p: p[0]))
-    print(f"| {name} | {ours['samples_per_s']:.1f} | {ours['forward_ms']:.0f} ms | {ours['backward_ms']:.0f} ms "
-          f"| {ours['optimizer_ms']:.0f} ms | {ours['peak_rss_bytes'] / 2**20:.0f} MB "
-          f"| {torch['samples_per_s']:.1f} | {ratio:.2f}× | {every} |")
+"$python" - "$out" "$rounds" "${sides[*]}" "${rows[@]}" <<'PY'
+import json, statistics, sys
+out, rounds, sides, rows = sys.argv[1], int(sys.argv[2]), sys.argv[3].split(), sys.argv[4:]
+peers = [s for s in sides if s != "ours"]
+head = "| shape | ours | " + " | ".join(peers) + " | " + " | ".join(f"ours ÷ {p} (median; every round)" for p in peers) + " |"
+print(head)
+print("|---" * (2 + 2 * len(peers)) + "|")
+for i, row in enumerate(rows):
+    name, kind = row.split("|")[:2]
+    def figure(r, side):
+        d = json.load(open(f"{out}/{i}.{r}.{side}.json"))
+        return d["samples_per_s"] if kind == "train" else d["median_ms"]
+    unit = "samples/s" if kind == "train" else "ms"
+    cells, ratios = {}, {}
+    for side in sides:
+        cells[side] = statistics.median(figure(r, side) for r in range(1, rounds + 1))
+    for p in peers:
+        ratios[p] = sorted(figure(r, "ours") / figure(r, p) for r in range(1, rounds + 1))
+    line = f"| {name} | {cells['ours']:.1f} {unit} | " + " | ".join(f"{cells[p]:.1f} {unit}" for p in peers)
+    line += " | " + " | ".join(
+        f"**{statistics.median(ratios[p]):.2f}×**; " + " ".join(f"{x:.2f}" for x in ratios[p]) for p in peers) + " |"
+    print(line)
+print()
+print("Training: ratio above 1 = ProphNet-rs faster. Inference: ratio below 1 = ProphNet-rs faster.")
 PY

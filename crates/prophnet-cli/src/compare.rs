@@ -97,6 +97,11 @@ struct Report {
     tracks: usize,
     bootstrap: usize,
     models: Vec<ModelReport>,
+    /// Per scene, per track, per model (in `models` order): the figures in
+    /// [`TrackFigures::NAMES`] order — for pooling several comparisons (e.g. the
+    /// leave-one-city-out folds, `scripts/loco-pool.py`) with a bootstrap of their own.
+    figure_names: [&'static str; 5],
+    per_track: Vec<Vec<Vec<[f64; 5]>>>,
 }
 
 /// Whether `point` lies in one of the map's drivable areas.
@@ -278,6 +283,16 @@ pub fn compare(args: CompareArgs) -> Result<()> {
                         .collect(),
                     point[model][0] / point[0][0].max(1e-9),
                 ),
+            })
+            .collect(),
+        figure_names: TrackFigures::NAMES,
+        per_track: per_scene
+            .iter()
+            .map(|tracks| {
+                tracks
+                    .iter()
+                    .map(|models| models.iter().map(TrackFigures::values).collect())
+                    .collect()
             })
             .collect(),
     };
