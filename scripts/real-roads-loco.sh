@@ -26,7 +26,7 @@ scenes=${FOLD_SCENES:-6000}
 share=${PROCEDURAL_SHARE:-0.3}
 seconds=${FOLD_SECONDS:-900}
 epochs=${FOLD_EPOCHS:-4}
-lr=${FOLD_LR:-3e-4}
+lr=${FOLD_LR:-1e-4}
 init=${INIT:-fixtures/model-procedural}
 mkdir -p "$out"
 for city in "${cities[@]}"; do

@@ -4,26 +4,27 @@
 #
 #   scripts/train-real-roads.sh SHARED_FIXTURES OUT [--install]
 #
-# Simulates $SCENES scenes (default 12000) on all 11 real maps plus a $PROCEDURAL_SHARE
+# Simulates $SCENES scenes (default 6000) on all 11 real maps plus a $PROCEDURAL_SHARE
 # (default 0.3) of the procedural world, fine-tunes the main job's procedural model
-# from $INIT (default fixtures/model) for $EPOCHS epochs (default 6) with a cosine
-# schedule from $LR (default 3e-4), validating on 200 synthetic scenes only — no real
+# from $INIT (default fixtures/model-procedural) for $EPOCHS epochs (default 4) with a cosine
+# schedule from $LR (default 1e-4), validating on 200 synthetic scenes only — no real
 # scene chooses the epoch. With --install the best checkpoint replaces fixtures/model
-# (weights, config, coverage, curves, metrics) with a provenance.json that names this
+# (weights, config, coverage, the validation log) with a provenance.json that names this
 # script, so `cargo xtask train --update-default-model` will not overwrite it.
 #
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
-# About 40 minutes on the 2-core machine.
+# The recipe of the leave-one-city-out folds (scripts/real-roads-loco.sh) on every
+# map; about 15 minutes on the 2-core machine.
 set -euo pipefail
 shared=$(realpath "$1")
 out=$2
 install=${3:-}
 cli=${PROPHNET_CLI:-target/release/prophnet-cli}
-scenes=${SCENES:-12000}
+scenes=${SCENES:-6000}
 share=${PROCEDURAL_SHARE:-0.3}
-epochs=${EPOCHS:-6}
-lr=${LR:-3e-4}
-init=${INIT:-fixtures/model}
+epochs=${EPOCHS:-4}
+lr=${LR:-1e-4}
+init=${INIT:-fixtures/model-procedural}
 mkdir -p "$out"
 if [ ! -d "$out/data/train" ]; then
   "$cli" synth --maps "$shared" --procedural-share "$share" --scenes "$scenes" \
@@ -43,7 +44,12 @@ if [ "$install" = "--install" ]; then
   for file in config.json model.safetensors training_coverage.json; do
     cp "$best/$file" "$target/$file"
   done
-  [ -f "$out/run/curves.svg" ] && cp "$out/run/curves.svg" "$target/curves-real-roads.svg"
+  # The main job's curves and metrics stay with its model (fixtures/model-procedural).
+  rm -f "$target/metrics.json" "$target"/curves*.svg
+  cp "$out/run/val_log.jsonl" "$target/val_log.jsonl"
+  # The coverage names the data, not this machine's scratch folder.
+  sed -i "s|\"source\": \"[^\"]*\"|\"source\": \"$scenes scenes simulated on the 11 real AV2 maps of ../shared (+ a $share share of the procedural world)\"|" \
+    "$target/training_coverage.json"
   cat > "$target/provenance.json" <<JSON
 {
   "made_by": "scripts/train-real-roads.sh",
