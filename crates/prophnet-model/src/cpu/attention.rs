@@ -169,6 +169,23 @@ impl AttentionCore {
     }
 }
 
+/// Query rows below which a block is not worth a task of its own.
+const MIN_QUERY_ROWS_PER_BLOCK: usize = 32;
+
+/// How many blocks each agent's query rows are split into: 1 (one task per agent)
+/// unless there are fewer agents than threads and this is inference (training keeps
+/// each agent's softmax weights whole for its backward pass).
+fn query_blocks(agents: usize, query_rows: usize, training: bool) -> usize {
+    let threads = rayon::current_num_threads();
+    if training || agents == 0 || agents >= threads {
+        return 1;
+    }
+    threads
+        .div_ceil(agents)
+        .min(query_rows / MIN_QUERY_ROWS_PER_BLOCK)
+        .max(1)
+}
+
 /// Whether a key-mask value marks a real key: ≥ 0.5, the same rule as the reference
 /// path's [`crate::attention::mask_scores`] (masks are meant to be 0/1).
 pub fn key_is_valid(mask: f32) -> bool {
@@ -206,6 +223,47 @@ impl AttentionCore {
         let (n, s_q, d) = q_layout.shape().dims3()?;
         let (_n, s_k, _d) = self.check(q_layout.shape(), k_layout.shape(), v_layout.shape())?;
         let mut output = vec![0f32; n * s_q * d];
+        let blocks = query_blocks(n, s_q, save);
+        if blocks > 1 {
+            // Fewer agents than threads (an onboard stack's handful of agents): each
+            // agent's query rows are split into blocks on different threads. Every
+            // output row is computed exactly as in one pass (the keys and values are
+            // packed again per block).
+            let rows_per_block = s_q.div_ceil(blocks);
+            output
+                .par_chunks_mut(s_q * d)
+                .enumerate()
+                .for_each(|(agent, agent_out)| {
+                    agent_out
+                        .par_chunks_mut(rows_per_block * d)
+                        .enumerate()
+                        .for_each(|(block, out)| {
+                            let first = agent * s_q + block * rows_per_block;
+                            let rows = out.len() / d;
+                            with_simd(
+                                #[inline(always)]
+                                || {
+                                    let mut scratch = Scratch::default();
+                                    self.agent(
+                                        &q[first * d..(first + rows) * d],
+                                        &k[agent * s_k * d..(agent + 1) * s_k * d],
+                                        &v[agent * s_k * d..(agent + 1) * s_k * d],
+                                        self.agent_mask(agent, s_k),
+                                        d,
+                                        &mut scratch,
+                                        out,
+                                        None,
+                                    );
+                                },
+                            )
+                        })
+                });
+            return Ok((
+                CpuStorage::F32(output),
+                Shape::from((n, s_q, d)),
+                Vec::new(),
+            ));
+        }
         let mut saved = vec![SavedWeights::default(); if save { n } else { 0 }];
         let mut saved_slots: Vec<Option<&mut SavedWeights>> = if save {
             saved.iter_mut().map(Some).collect()
@@ -709,6 +767,71 @@ mod tests {
         vars.iter()
             .map(|var| values(grads.get(var.as_tensor()).unwrap()))
             .collect()
+    }
+
+    #[test]
+    fn one_agent_split_across_threads_computes_what_one_thread_does() {
+        // Fewer agents than threads: each agent's query rows are split into blocks
+        // (inference only). Every row must come out bit for bit as in one pass, and
+        // match the composed reference.
+        let device = Device::Cpu;
+        let (s_q, s_k, d, heads) = (161, 161, 32, 4);
+        let mask = Tensor::new(
+            (0..2 * s_k)
+                .map(|j| f32::from(j % 7 != 3))
+                .collect::<Vec<_>>(),
+            &device,
+        )
+        .unwrap()
+        .reshape((2, s_k))
+        .unwrap();
+        let q = Tensor::randn(0f32, 1.0, (2, s_q, d), &device).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (2, s_k, d), &device).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (2, s_k, d), &device).unwrap();
+        let run = |threads: usize, agents: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                assert_eq!(
+                    query_blocks(agents, s_q, false) > 1,
+                    threads > agents,
+                    "{threads} threads, {agents} agents"
+                );
+                let (q, k, v) = (
+                    q.narrow(0, 0, agents).unwrap(),
+                    k.narrow(0, 0, agents).unwrap(),
+                    v.narrow(0, 0, agents).unwrap(),
+                );
+                let mask = mask.narrow(0, 0, agents).unwrap();
+                values(&attention_core(&q, &k, &v, Some(&mask), heads).unwrap())
+            })
+        };
+        for agents in [1, 2] {
+            let whole = run(1, agents);
+            let split = run(4, agents);
+            assert_eq!(whole, split, "{agents} agents: split rows differ");
+            let reference = crate::cpu::with_reference_path(|| {
+                reference_attention(
+                    &q.narrow(0, 0, agents).unwrap(),
+                    &k.narrow(0, 0, agents).unwrap(),
+                    &v.narrow(0, 0, agents).unwrap(),
+                    Some(&mask.narrow(0, 0, agents).unwrap()),
+                    heads,
+                )
+            });
+            let worst = values(&reference)
+                .iter()
+                .zip(&split)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                worst < 1e-5,
+                "{agents} agents: off the reference by {worst}"
+            );
+        }
+        assert_eq!(query_blocks(1, s_q, true), 1, "training keeps agents whole");
+        assert_eq!(query_blocks(1, 20, false), 1, "too few rows to split");
     }
 
     #[test]
