@@ -66,28 +66,14 @@ pub fn city_from_map_name(path: &Path) -> Option<&'static str> {
 /// A lane type or mark of a real map as the generator's static name (unknown
 /// values read as `UNKNOWN`, which forbids lane changes across them).
 fn known_name(value: &str) -> &'static str {
-    const KNOWN: &[&str] = &[
-        "VEHICLE",
-        "BIKE",
-        "BUS",
-        "NON_VEHICLE",
-        "DASH_SOLID_YELLOW",
-        "DASH_SOLID_WHITE",
-        "DASHED_WHITE",
-        "DASHED_YELLOW",
-        "DOUBLE_SOLID_YELLOW",
-        "DOUBLE_SOLID_WHITE",
-        "DOUBLE_DASH_YELLOW",
-        "DOUBLE_DASH_WHITE",
-        "SOLID_YELLOW",
-        "SOLID_WHITE",
-        "SOLID_DASH_WHITE",
-        "SOLID_DASH_YELLOW",
-        "SOLID_BLUE",
-        "NONE",
-    ];
-    KNOWN
+    const LANE_TYPES: [&str; 4] = ["VEHICLE", "BIKE", "BUS", "NON_VEHICLE"];
+    LANE_TYPES
         .iter()
+        .chain(
+            crate::map::MARK_TYPES
+                .iter()
+                .filter(|mark| **mark != "OTHER"),
+        )
         .find(|known| **known == value)
         .copied()
         .unwrap_or("UNKNOWN")

@@ -1,9 +1,9 @@
 //! Tests of traffic on the real maps in ../shared (skipped, saying so, without them).
 
-use super::super::traffic::{find_conflicts, random_route, simulate, Route, Vehicle};
+use super::super::tests::vehicle_on;
+use super::super::traffic::{find_conflicts, random_route, simulate, Route};
 use super::super::OBSERVED_STEPS;
 use super::*;
-use crate::scenario::ObjectType;
 use crate::test_support::real_data::{real_av2_maps_or_skip, real_av2_scenes_or_skip};
 
 /// The real sensor-log maps as networks (None: skipped).
@@ -128,26 +128,6 @@ fn route_through(map: &SynthMap, lane: i64, before: f64, after: f64) -> Option<(
     let mut route = Route::new(points);
     route.lane_starts = lane_starts;
     Some((route, length))
-}
-
-fn vehicle_on(route: Route, s: f64, speed: f64) -> Vehicle {
-    Vehicle {
-        route,
-        lane_change: None,
-        s,
-        speed,
-        desired_speed: speed,
-        speed_change: None,
-        object_type: ObjectType::Vehicle,
-        crossings: Vec::new(),
-        stop_line: None,
-        stop_wait: 15,
-        stopped_at: None,
-        positions: Vec::new(),
-        path_headings: Vec::new(),
-        lateral_offset: 0.0,
-        conflicts: Vec::new(),
-    }
 }
 
 #[test]

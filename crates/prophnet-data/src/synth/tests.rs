@@ -4,14 +4,15 @@ use super::geometry::*;
 use super::*;
 use crate::scenario::{ObjectCategory, ObjectType};
 
-/// A vehicle at 10 m/s on a straight 300 m route along +x.
-fn straight_vehicle(y: f64) -> Vehicle {
+/// A vehicle on `route` at arc length `s` and `speed` (m/s), keeping that speed, with
+/// no plans of its own (the traffic tests' road user).
+pub(super) fn vehicle_on(route: Route, s: f64, speed: f64) -> Vehicle {
     Vehicle {
-        route: Route::new(line([0.0, y], [300.0, y], 2.0)),
+        route,
         lane_change: None,
-        s: 0.0,
-        speed: 10.0,
-        desired_speed: 10.0,
+        s,
+        speed,
+        desired_speed: speed,
         speed_change: None,
         object_type: ObjectType::Vehicle,
         crossings: Vec::new(),
@@ -23,6 +24,11 @@ fn straight_vehicle(y: f64) -> Vehicle {
         lateral_offset: 0.0,
         conflicts: Vec::new(),
     }
+}
+
+/// A vehicle at 10 m/s on a straight 300 m route along +x.
+fn straight_vehicle(y: f64) -> Vehicle {
+    vehicle_on(Route::new(line([0.0, y], [300.0, y], 2.0)), 0.0, 10.0)
 }
 
 #[test]
