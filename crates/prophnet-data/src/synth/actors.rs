@@ -271,8 +271,8 @@ pub(super) fn pedestrian_tracks(
 }
 
 /// Parked vehicles at the kerb and static objects, present at t0: most over the
-/// whole scene, some leaving the sensor's view after t0; under real-road rules most
-/// whole parked vehicles near the focal agent are scored, as in AV2.
+/// whole scene, some leaving the sensor's view after t0. Under real-road rules whole
+/// parked vehicles near the focal agent are scored (`parked_scored_share`), as in AV2.
 pub(super) fn parked_tracks(
     map: &SynthMap,
     config: &SynthConfig,
@@ -320,8 +320,8 @@ pub(super) fn parked_tracks(
             })
             .collect();
         let whole = first == 0 && last == STEPS - 1;
-        let near_focal =
-            focal_at_t0.is_some_and(|f| (f[0] - p[0]).hypot(f[1] - p[1]) <= PARKED_SCORED_RADIUS);
+        let near_focal = focal_at_t0
+            .is_some_and(|focal| crate::geometry::distance(focal, p) <= PARKED_SCORED_RADIUS);
         let scored = whole
             && object_type == ObjectType::Vehicle
             && near_focal
