@@ -113,14 +113,13 @@ fn a_full_disk_while_caching_keeps_the_shards_there_were() {
     let run2 = dir.path().join("run2");
     let err = fails_when_full(&train_args(&data, &run2, &config, "1"), 2_000);
     assert!(err.contains(".pns"), "the error names the shard: {err}");
-    let after: Vec<_> = snapshot(&cache)
-        .into_iter()
-        .filter(|(p, _)| !p.ends_with(".build.lock"))
-        .collect();
-    let before: Vec<_> = before
-        .into_iter()
-        .filter(|(p, _)| !p.ends_with(".build.lock"))
-        .collect();
+    let without_lock = |files: Vec<(PathBuf, Vec<u8>)>| -> Vec<(PathBuf, Vec<u8>)> {
+        files
+            .into_iter()
+            .filter(|(p, _)| !p.ends_with(".build.lock"))
+            .collect()
+    };
+    let (after, before) = (without_lock(snapshot(&cache)), without_lock(before));
     assert_eq!(
         after, before,
         "the shards there were are untouched, none added"

@@ -126,21 +126,13 @@ impl RoadNetwork {
             lane.left_neighbor = lane.left_neighbor.filter(|id| present.contains(id));
             lane.right_neighbor = lane.right_neighbor.filter(|id| present.contains(id));
         }
+        // An edge's two ends (None: an empty edge).
+        let ends = |edge: &[crate::map::MapPoint]| {
+            edge.first().zip(edge.last()).map(|(a, b)| [a.xy(), b.xy()])
+        };
         for crossing in map.pedestrian_crossings.values() {
-            let (Some(&[a, b]), Some(&[c, d])) = (
-                crossing
-                    .edge1
-                    .first()
-                    .zip(crossing.edge1.last())
-                    .map(|(a, b)| [a.xy(), b.xy()])
-                    .as_ref(),
-                crossing
-                    .edge2
-                    .first()
-                    .zip(crossing.edge2.last())
-                    .map(|(a, b)| [a.xy(), b.xy()])
-                    .as_ref(),
-            ) else {
+            let (Some([a, b]), Some([c, d])) = (ends(&crossing.edge1), ends(&crossing.edge2))
+            else {
                 continue;
             };
             // Both edges the same way round, so that the walking axis joins their middles.
