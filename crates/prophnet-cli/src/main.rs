@@ -6,6 +6,7 @@ mod bench;
 mod compare;
 mod coverage;
 mod evaluate;
+mod export;
 mod input;
 mod inspect;
 mod memory;
@@ -65,6 +66,8 @@ enum Command {
     /// Models and baselines side by side on real scenes: every scored track with a
     /// full future, bootstrap intervals.
     Compare(compare::CompareArgs),
+    /// Export a trained model to ONNX (standard operators; NMS is post-processing).
+    Export(export::ExportArgs),
 }
 
 /// A reader that stopped listening (`prophnet-cli inspect … | head -1`) is not an
@@ -119,6 +122,7 @@ fn main() -> ExitCode {
         Command::ReverseAv1(args) => reverse::reverse_av1(args),
         Command::Behaviour(args) => behaviour::behaviour(args),
         Command::Compare(args) => compare::compare(args),
+        Command::Export(args) => export::export(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

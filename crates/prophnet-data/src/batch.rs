@@ -51,11 +51,57 @@ impl Batch {
         self.meta.len()
     }
 
-    /// Collates samples (all featurized with `config`) on `device`.
+    /// Collates samples (all featurized with `config`) on `device`, padded to the
+    /// most neighbours and polylines any of them has.
     pub fn collate(
         samples: &[AgentSample],
         config: &FeatureConfig,
         device: &Device,
+    ) -> Result<Self> {
+        let b = samples.iter().map(AgentSample::num_neighbors).max();
+        let l = samples.iter().map(AgentSample::num_polylines).max();
+        Self::collate_to(samples, config, device, b.unwrap_or(0), l.unwrap_or(0))
+    }
+
+    /// Collates samples padded to the config's limits, B = `max_neighbors` and L =
+    /// `max_polylines` (at least 1 each): the fixed shapes of an exported model's
+    /// inputs. The forecasts equal [`Batch::collate`]'s (padding is masked).
+    pub fn collate_padded(
+        samples: &[AgentSample],
+        config: &FeatureConfig,
+        device: &Device,
+    ) -> Result<Self> {
+        for s in samples {
+            if s.num_neighbors() > config.max_neighbors || s.num_polylines() > config.max_polylines
+            {
+                return Err(DataError::Other(format!(
+                    "sample {}/{} has {} neighbours and {} polylines, more than the config's {} and {}",
+                    s.meta.scenario_id,
+                    s.meta.track_id,
+                    s.num_neighbors(),
+                    s.num_polylines(),
+                    config.max_neighbors,
+                    config.max_polylines
+                )));
+            }
+        }
+        Self::collate_to(
+            samples,
+            config,
+            device,
+            config.max_neighbors,
+            config.max_polylines,
+        )
+    }
+
+    /// Collates samples padded to `neighbors` neighbours and `polylines` polylines
+    /// (each at least 1 and at least what every sample has).
+    fn collate_to(
+        samples: &[AgentSample],
+        config: &FeatureConfig,
+        device: &Device,
+        neighbors: usize,
+        polylines: usize,
     ) -> Result<Self> {
         if samples.is_empty() {
             return Err(DataError::Other("cannot batch zero samples".into()));
@@ -65,18 +111,8 @@ impl Batch {
         let h = config.future_steps;
         let p = config.segments_per_polyline;
         let f = config.segment_features();
-        let b = samples
-            .iter()
-            .map(AgentSample::num_neighbors)
-            .max()
-            .unwrap_or(0)
-            .max(1);
-        let l = samples
-            .iter()
-            .map(AgentSample::num_polylines)
-            .max()
-            .unwrap_or(0)
-            .max(1);
+        let b = neighbors.max(1);
+        let l = polylines.max(1);
         for s in samples {
             s.check_consistent().map_err(DataError::Other)?;
             let consistent = s.history.len() == t * AGENT_FEATURES

@@ -33,6 +33,34 @@ pub fn has_default_model(dataset: Dataset) -> bool {
     }
 }
 
+/// The files of an embedded single model (not an ensemble).
+#[derive(Debug, Clone, Copy)]
+pub struct EmbeddedFiles {
+    /// Its `config.json`.
+    pub config_json: &'static str,
+    /// Its `model.safetensors`.
+    pub weights: &'static [u8],
+    /// Its `training_coverage.json`, if it has one.
+    pub coverage_json: Option<&'static str>,
+    /// Where it came from, in words.
+    pub origin: &'static str,
+}
+
+/// The embedded AV2 default model's files (`None` if this build has none); the AV1
+/// default is an ensemble, whose members are exported one by one from their folders.
+pub fn default_av2_files() -> Option<EmbeddedFiles> {
+    let embedded = DEFAULT_AV2.as_ref()?;
+    let [(config_json, weights)] = embedded.members else {
+        return None;
+    };
+    Some(EmbeddedFiles {
+        config_json,
+        weights,
+        coverage_json: embedded.coverage,
+        origin: DEFAULT_AV2_ORIGIN,
+    })
+}
+
 impl Forecaster {
     /// The default model of `dataset` embedded in this build (AV2: `fixtures/model`,
     /// AV1: `fixtures/model-av1`).

@@ -11,7 +11,7 @@ use crate::anchors::AnchorLearner;
 use crate::config::{ModelConfig, TrajectoryPrior};
 use crate::encoder::SequenceEncoder;
 use crate::hydra::{draw_subsets, HydraHeads};
-use crate::nms::{nms_select, renormalize};
+use crate::nms::select_candidates;
 use crate::proposals::ProposalGenerator;
 
 /// Everything a forward pass produces.
@@ -38,6 +38,41 @@ pub struct AgentPrediction {
     /// M × H points.
     pub trajectories: Vec<Vec<[f32; 2]>>,
     pub probabilities: Vec<f32>,
+}
+
+impl AgentPrediction {
+    /// One agent's forecast from every hydra candidate (what the exported ONNX model
+    /// returns): `trajectories` C × H × 2 values (candidate c = head · M + mode),
+    /// `probabilities` C (softmax per head ÷ N). Keeps `keep` candidates — by NMS on
+    /// the endpoints when `use_nms` (N > 1), else the most probable — and
+    /// renormalises their probabilities ([`select_candidates`]).
+    pub fn from_candidates(
+        trajectories: &[f32],
+        probabilities: &[f32],
+        horizon: usize,
+        keep: usize,
+        use_nms: bool,
+        nms_threshold: f32,
+    ) -> Self {
+        let selection = select_candidates(
+            trajectories,
+            probabilities,
+            horizon,
+            keep,
+            use_nms,
+            nms_threshold,
+        );
+        let trajectory = |c: usize| -> Vec<[f32; 2]> {
+            let base = c * horizon * 2;
+            (0..horizon)
+                .map(|s| [trajectories[base + 2 * s], trajectories[base + 2 * s + 1]])
+                .collect()
+        };
+        AgentPrediction {
+            trajectories: selection.indices.iter().map(|&c| trajectory(c)).collect(),
+            probabilities: selection.probabilities,
+        }
+    }
 }
 
 /// Seconds spent per stage of one inference.
@@ -403,46 +438,19 @@ impl ProphNet {
             .flatten_all()?
             .to_vec1::<f32>()?;
         let per_agent = n * m;
-        let keep = self.config.num_modes;
-        let mut predictions = Vec::with_capacity(a);
-        for agent in 0..a {
-            let candidate_probs = &probs[agent * per_agent..(agent + 1) * per_agent];
-            let trajectory = |c: usize| -> Vec<[f32; 2]> {
-                let base = (agent * per_agent + c) * h * 2;
-                (0..h)
-                    .map(|s| [means[base + 2 * s], means[base + 2 * s + 1]])
-                    .collect()
-            };
-            let endpoints: Vec<[f32; 2]> = (0..per_agent)
-                .map(|c| {
-                    let base = (agent * per_agent + c) * h * 2 + (h - 1) * 2;
-                    [means[base], means[base + 1]]
-                })
-                .collect();
-            let chosen = if n == 1 {
-                let mut order: Vec<usize> = (0..per_agent).collect();
-                order.sort_by(|&x, &y| {
-                    candidate_probs[y]
-                        .total_cmp(&candidate_probs[x])
-                        .then(x.cmp(&y))
-                });
-                order.truncate(keep);
-                order
-            } else {
-                nms_select(
-                    &endpoints,
-                    candidate_probs,
-                    keep,
+        let candidate_values = per_agent * h * 2;
+        let predictions = (0..a)
+            .map(|agent| {
+                AgentPrediction::from_candidates(
+                    &means[agent * candidate_values..(agent + 1) * candidate_values],
+                    &probs[agent * per_agent..(agent + 1) * per_agent],
+                    h,
+                    self.config.num_modes,
+                    n > 1,
                     self.config.nms_threshold as f32,
                 )
-            };
-            let mut probabilities: Vec<f32> = chosen.iter().map(|&c| candidate_probs[c]).collect();
-            renormalize(&mut probabilities);
-            predictions.push(AgentPrediction {
-                trajectories: chosen.iter().map(|&c| trajectory(c)).collect(),
-                probabilities,
-            });
-        }
+            })
+            .collect();
         Ok(predictions)
     }
 }

@@ -56,6 +56,60 @@ pub fn nms_select(
     kept
 }
 
+/// The candidates one agent keeps and their renormalised probabilities, most
+/// probable first.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Selection {
+    /// Indices into the C candidates.
+    pub indices: Vec<usize>,
+    /// Their probabilities, summing to 1.
+    pub probabilities: Vec<f32>,
+}
+
+/// The post-processing of inference for one agent: `trajectories` holds C × H × 2
+/// values (C candidates of H points), `probabilities` C. With `use_nms` (more than
+/// one hydra head) [`nms_select`] on the endpoints, otherwise the `keep` most
+/// probable (ties: the earlier index); the kept probabilities renormalised.
+pub fn select_candidates(
+    trajectories: &[f32],
+    probabilities: &[f32],
+    horizon: usize,
+    keep: usize,
+    use_nms: bool,
+    nms_threshold: f32,
+) -> Selection {
+    let candidates = probabilities.len();
+    assert_eq!(
+        trajectories.len(),
+        candidates * horizon * 2,
+        "C × H × 2 trajectory values"
+    );
+    let indices = if use_nms {
+        let endpoints: Vec<[f32; 2]> = (0..candidates)
+            .map(|c| {
+                let base = c * horizon * 2 + (horizon - 1) * 2;
+                [trajectories[base], trajectories[base + 1]]
+            })
+            .collect();
+        nms_select(&endpoints, probabilities, keep, nms_threshold)
+    } else {
+        let mut order: Vec<usize> = (0..candidates).collect();
+        order.sort_by(|&x, &y| {
+            probabilities[y]
+                .total_cmp(&probabilities[x])
+                .then(x.cmp(&y))
+        });
+        order.truncate(keep);
+        order
+    };
+    let mut kept: Vec<f32> = indices.iter().map(|&c| probabilities[c]).collect();
+    renormalize(&mut kept);
+    Selection {
+        indices,
+        probabilities: kept,
+    }
+}
+
 /// Scales probabilities to sum to 1 (uniform when they sum to 0).
 pub fn renormalize(probabilities: &mut [f32]) {
     let total: f32 = probabilities.iter().sum();
