@@ -88,7 +88,7 @@ pub fn input_specs(config: &ModelConfig) -> Vec<TensorSpec> {
             "history",
             &[t, AGENT_FEATURES],
             "float32",
-            "target history: x, y, vx, vy, cos, sin of heading per step, agent frame",
+            "target history per step: x, y, vx, vy, sin θ, cos θ in its own frame at t0",
         ),
         spec(
             "history_mask",

@@ -1,0 +1,116 @@
+"""The post-processing of ProphNet's exported ONNX graph, the Python twin of
+``prophnet_model::nms::select_candidates`` (Rust): same candidates, same order,
+same probabilities. All arithmetic is float32 in the Rust order, so borderline
+endpoint distances decide the same way.
+"""
+
+from dataclasses import dataclass
+from typing import List, Sequence
+
+import numpy as np
+
+
+@dataclass
+class Selection:
+    """The candidates one agent keeps, most probable first."""
+
+    indices: List[int]
+    """Indices into the N·M candidates (candidate c = mode c % M of head c // M)."""
+    probabilities: np.ndarray
+    """Their probabilities, renormalised to sum to 1 (float32)."""
+
+
+def _by_probability(probabilities: np.ndarray, candidates: Sequence[int]) -> List[int]:
+    # Descending probability, ties to the earlier index (Rust: total_cmp, then index).
+    return sorted(candidates, key=lambda c: (-float(probabilities[c]), c))
+
+
+def _renormalize(values: np.ndarray) -> np.ndarray:
+    total = np.float32(0.0)
+    for v in values:
+        total = np.float32(total + v)
+    if total > 0 and np.isfinite(total):
+        return (values / total).astype(np.float32)
+    return np.full(len(values), np.float32(1.0) / np.float32(max(len(values), 1)), np.float32)
+
+
+def nms_select(endpoints: np.ndarray, probabilities: np.ndarray, keep: int, threshold: float) -> List[int]:
+    """Greedy NMS on endpoints (C, 2): by descending probability, skip a candidate whose
+    endpoint is within ``threshold`` metres of a kept one; fill up with the most
+    probable suppressed ones; the result sorted by descending probability."""
+    endpoints = np.asarray(endpoints, np.float32)
+    probabilities = np.asarray(probabilities, np.float32)
+    threshold2 = np.float32(threshold) * np.float32(threshold)
+    kept: List[int] = []
+    suppressed: List[int] = []
+    for i in _by_probability(probabilities, range(len(probabilities))):
+        if len(kept) == keep:
+            break
+        close = False
+        for j in kept:
+            dx = endpoints[i, 0] - endpoints[j, 0]
+            dy = endpoints[i, 1] - endpoints[j, 1]
+            if dx * dx + dy * dy <= threshold2:
+                close = True
+                break
+        (suppressed if close else kept).append(i)
+    for i in suppressed:
+        if len(kept) == keep:
+            break
+        kept.append(i)
+    return _by_probability(probabilities, kept)
+
+
+def select_candidates(
+    trajectories: np.ndarray,
+    probabilities: np.ndarray,
+    keep: int,
+    use_nms: bool,
+    nms_threshold: float,
+) -> Selection:
+    """One agent: ``trajectories`` (C, H, 2) and ``probabilities`` (C,) as the exported
+    model returns them → the ``keep`` candidates ``predict`` keeps (NMS on the
+    endpoints when the model has more than one hydra head, else the most probable)."""
+    trajectories = np.asarray(trajectories, np.float32)
+    probabilities = np.asarray(probabilities, np.float32)
+    if trajectories.ndim != 3 or trajectories.shape[0] != probabilities.shape[0]:
+        raise ValueError(
+            f"expected trajectories (C, H, 2) and probabilities (C,), got {trajectories.shape} and {probabilities.shape}"
+        )
+    if use_nms:
+        indices = nms_select(trajectories[:, -1, :], probabilities, keep, nms_threshold)
+    else:
+        indices = _by_probability(probabilities, range(len(probabilities)))[:keep]
+    return Selection(indices=indices, probabilities=_renormalize(probabilities[indices]))
+
+
+def to_map_frame(points: np.ndarray, origin: Sequence[float], heading: float) -> np.ndarray:
+    """Agent-frame points (…, 2) → map frame: rotate by ``heading`` and add ``origin``
+    (the target's position and heading at t0), in float64 as the Rust code does."""
+    points = np.asarray(points, np.float64)
+    cos, sin = np.cos(heading), np.sin(heading)
+    x = origin[0] + cos * points[..., 0] - sin * points[..., 1]
+    y = origin[1] + sin * points[..., 0] + cos * points[..., 1]
+    return np.stack([x, y], axis=-1)
+
+
+def forecast_agents(outputs: dict, metadata: dict) -> List[dict]:
+    """Every agent of one ONNX Runtime call: ``outputs`` maps output names to arrays
+    (``trajectories`` (A, C, H, 2), ``probabilities`` (A, C)); ``metadata`` is the
+    model's metadata (``prophnet.num_modes``, ``prophnet.num_hydra_heads``,
+    ``prophnet.nms_threshold``). Returns per agent the kept ``indices``,
+    ``probabilities`` and agent-frame ``trajectories`` (M, H, 2)."""
+    keep = int(metadata["prophnet.num_modes"])
+    heads = int(metadata["prophnet.num_hydra_heads"])
+    threshold = float(metadata["prophnet.nms_threshold"])
+    forecasts = []
+    for trajectories, probabilities in zip(outputs["trajectories"], outputs["probabilities"]):
+        selection = select_candidates(trajectories, probabilities, keep, heads > 1, threshold)
+        forecasts.append(
+            {
+                "indices": selection.indices,
+                "probabilities": selection.probabilities,
+                "trajectories": np.asarray(trajectories, np.float32)[selection.indices],
+            }
+        )
+    return forecasts
