@@ -114,3 +114,26 @@ def forecast_agents(outputs: dict, metadata: dict) -> List[dict]:
             }
         )
     return forecasts
+
+
+def joint_worlds(tracks: dict) -> dict:
+    """The multi-agent submission's worlds (as ``prophnet-cli predict --multi-agent``
+    writes them): world w is every agent's w-th most probable mode, with the mean of
+    the agents' w-th probabilities, renormalised, shared by all of a scenario's tracks.
+    ``tracks``: {track_id: (trajectories (K, H, 2), probabilities (K,))}, in place and
+    returned; agents with fewer modes repeat their last one."""
+    worlds = max((len(t[0]) for t in tracks.values()), default=0)
+    totals = [0.0] * worlds
+    for track_id in sorted(tracks):
+        trajectories, probabilities = (list(x) for x in tracks[track_id])
+        while len(trajectories) < worlds:
+            trajectories.append(trajectories[-1] if trajectories else [])
+            probabilities.append(0.0)
+        tracks[track_id] = (trajectories, probabilities)
+        for w, p in enumerate(probabilities):
+            totals[w] += float(p)
+    total = max(sum(totals), 1e-12)
+    shared = [p / total for p in totals]
+    for track_id in tracks:
+        tracks[track_id] = (tracks[track_id][0], list(shared))
+    return tracks

@@ -131,6 +131,30 @@ def test_onnx_runtime_then_nms_gives_what_predict_gives(folder):
             np.testing.assert_allclose(mapped, np.asarray(want["map_frame"]), atol=1e-6)
 
 
+@needs_reference
+@parametrize
+def test_featurize_gives_the_exact_inputs_of_the_rust_pipeline(folder):
+    import prophnet
+
+    reference, inputs, _ = load(folder)
+    if reference["scenes"] is None:
+        pytest.skip(f"{folder.name}: random inputs, no scenes to featurize")
+    config_json = json.dumps(reference["config"])
+    featurized = [
+        prophnet.featurize(scene, config_json, reference["multi_agent"])
+        for scene in prophnet.scene_paths(reference["scenes"])
+    ]
+    names = [i.name for i in session(folder).get_inputs()]
+    assert sorted(featurized[0]["inputs"]) == sorted(names)
+    for name in names:
+        ours = np.concatenate([f["inputs"][name] for f in featurized])
+        assert ours.dtype == inputs[name].dtype and ours.shape == inputs[name].shape, name
+        assert np.array_equal(ours, inputs[name]), f"{folder.name}: {name} differs"
+    agents = [a for f in featurized for a in f["agents"]]
+    assert [a["track_id"] for a in agents] == [a["track_id"] for a in reference["agents"]]
+    assert [a["origin"] for a in agents] == [a["origin"] for a in reference["agents"]]
+
+
 def test_nms_keeps_distant_endpoints_and_fills_up_with_suppressed_ones():
     # Candidates 0 and 1 end 1 m apart (threshold 2 m): 1 is suppressed, then used to fill up.
     trajectories = np.zeros((4, 3, 2), np.float32)

@@ -128,6 +128,14 @@ impl Track {
             .ok()
             .map(|i| &self.states[i])
     }
+
+    /// The positions at the `horizon` steps after `t0` (the ground truth of a
+    /// forecast); `None` when any of them is missing (a test-split scene).
+    pub fn positions_after(&self, t0: usize, horizon: usize) -> Option<Vec<[f64; 2]>> {
+        (t0 + 1..=t0 + horizon)
+            .map(|t| self.state_at(t).map(|s| s.position))
+            .collect()
+    }
 }
 
 /// A whole AV2 scenario. The optional fields are columns that not every writer

@@ -37,9 +37,7 @@ pub fn future_of(
             ),
         ));
     }
-    Ok((t0 + 1..=t0 + horizon)
-        .map(|t| track.state_at(t).map(|s| s.position))
-        .collect())
+    Ok(track.positions_after(t0, horizon))
 }
 
 /// The ground truth a benchmark scores in `scenario`: the focal track (single-agent)

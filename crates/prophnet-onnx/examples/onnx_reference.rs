@@ -188,6 +188,8 @@ fn main() -> Result<(), Error> {
         outputs.insert(spec.name.into(), tensor_json(tensor)?);
     }
     let reference = json!({
+        "scenes": args.scenes,
+        "multi_agent": config.features.include_scored_targets,
         "config": config,
         "inputs": inputs,
         "outputs": outputs,
