@@ -1,12 +1,14 @@
-//! Batching agent samples into candle tensors with named fields. Neighbours and
-//! polylines are padded to the largest count in the batch (at least 1); padding is
-//! masked, never read as data.
+//! Batching agent samples into candle tensors with named fields (the `tensors`
+//! feature). Neighbours and polylines are padded ([`crate::padded`]) to the largest
+//! count in the batch (at least 1), or to the config's limits; padding is masked,
+//! never read as data.
 
 use candle_core::{DType, Device, Tensor};
 
 use crate::config::{FeatureConfig, AGENT_FEATURES};
-use crate::error::{DataError, Result};
+use crate::error::Result;
 use crate::features::{AgentSample, SampleMeta};
+use crate::padded::PaddedSamples;
 
 /// A batch of A target agents. Masks are f32 (1 valid, 0 padding); categorical
 /// attributes are u32 indices.
@@ -71,20 +73,6 @@ impl Batch {
         config: &FeatureConfig,
         device: &Device,
     ) -> Result<Self> {
-        for s in samples {
-            if s.num_neighbors() > config.max_neighbors || s.num_polylines() > config.max_polylines
-            {
-                return Err(DataError::Other(format!(
-                    "sample {}/{} has {} neighbours and {} polylines, more than the config's {} and {}",
-                    s.meta.scenario_id,
-                    s.meta.track_id,
-                    s.num_neighbors(),
-                    s.num_polylines(),
-                    config.max_neighbors,
-                    config.max_polylines
-                )));
-            }
-        }
         Self::collate_to(
             samples,
             config,
@@ -103,96 +91,37 @@ impl Batch {
         neighbors: usize,
         polylines: usize,
     ) -> Result<Self> {
-        if samples.is_empty() {
-            return Err(DataError::Other("cannot batch zero samples".into()));
-        }
-        let a = samples.len();
-        let t = config.history_steps;
-        let h = config.future_steps;
-        let p = config.segments_per_polyline;
-        let f = config.segment_features();
-        let b = neighbors.max(1);
-        let l = polylines.max(1);
-        for s in samples {
-            s.check_consistent().map_err(DataError::Other)?;
-            let consistent = s.history.len() == t * AGENT_FEATURES
-                && s.history_mask.len() == t
-                && s.future.len() == h * 2
-                && s.polylines.len() == s.num_polylines() * p * f
-                && s.future_mask.len() == h
-                && s.neighbors.len() == s.num_neighbors() * t * AGENT_FEATURES;
-            if !consistent {
-                return Err(DataError::Other(format!(
-                    "sample {}/{} does not match the feature config (T={t}, H={h}, P={p}, F={f})",
-                    s.meta.scenario_id, s.meta.track_id
-                )));
-            }
-        }
-        let mut history = Vec::with_capacity(a * t * AGENT_FEATURES);
-        let mut history_mask = Vec::with_capacity(a * t);
-        let mut neighbors = vec![0f32; a * b * t * AGENT_FEATURES];
-        let mut neighbor_mask = vec![0f32; a * b * t];
-        let mut neighbor_valid = vec![0f32; a * b];
-        let mut neighbor_types = vec![0u32; a * b];
-        let mut polylines = vec![0f32; a * l * p * f];
-        let mut polyline_valid = vec![0f32; a * l];
-        let mut kinds = vec![0u32; a * l];
-        let mut lanes = vec![0u32; a * l];
-        let mut marks = vec![0u32; a * l];
-        let mut inters = vec![0u32; a * l];
-        let mut future = Vec::with_capacity(a * h * 2);
-        let mut future_mask = Vec::with_capacity(a * h);
-        for (i, s) in samples.iter().enumerate() {
-            history.extend_from_slice(&s.history);
-            history_mask.extend(s.history_mask.iter().map(|m| f32::from(*m)));
-            let n = s.num_neighbors();
-            let base = i * b * t * AGENT_FEATURES;
-            neighbors[base..base + s.neighbors.len()].copy_from_slice(&s.neighbors);
-            let base = i * b * t;
-            for (j, m) in s.neighbor_mask.iter().enumerate() {
-                neighbor_mask[base + j] = f32::from(*m);
-            }
-            for j in 0..n {
-                neighbor_valid[i * b + j] = 1.0;
-                neighbor_types[i * b + j] = u32::from(s.neighbor_types[j]);
-            }
-            let base = i * l * p * f;
-            polylines[base..base + s.polylines.len()].copy_from_slice(&s.polylines);
-            for j in 0..s.num_polylines() {
-                polyline_valid[i * l + j] = 1.0;
-                kinds[i * l + j] = u32::from(s.polyline_kinds[j]);
-                lanes[i * l + j] = u32::from(s.polyline_lane_types[j]);
-                marks[i * l + j] = u32::from(s.polyline_marks[j]);
-                inters[i * l + j] = u32::from(s.polyline_intersections[j]);
-            }
-            future.extend_from_slice(&s.future);
-            future_mask.extend(s.future_mask.iter().map(|m| f32::from(*m)));
-        }
+        let padded = PaddedSamples::new(samples, config, neighbors, polylines)?;
+        let (a, t, b, l) = (
+            padded.agents,
+            config.history_steps,
+            padded.neighbors,
+            padded.polylines,
+        );
+        let (h, p, f) = (
+            config.future_steps,
+            config.segments_per_polyline,
+            config.segment_features(),
+        );
         let tensor = |data: Vec<f32>, shape: &[usize]| Tensor::from_vec(data, shape, device);
         let index = |data: Vec<u32>, shape: &[usize]| Tensor::from_vec(data, shape, device);
         Ok(Self {
-            history: tensor(history, &[a, t, AGENT_FEATURES])?,
-            history_mask: tensor(history_mask, &[a, t])?,
-            neighbors: tensor(neighbors, &[a, b, t, AGENT_FEATURES])?,
-            neighbor_mask: tensor(neighbor_mask, &[a, b, t])?,
-            neighbor_valid: tensor(neighbor_valid, &[a, b])?,
-            neighbor_types: index(neighbor_types, &[a, b])?,
-            polylines: tensor(polylines, &[a, l, p, f])?,
-            polyline_valid: tensor(polyline_valid, &[a, l])?,
-            polyline_kinds: index(kinds, &[a, l])?,
-            polyline_lane_types: index(lanes, &[a, l])?,
-            polyline_marks: index(marks, &[a, l])?,
-            polyline_intersections: index(inters, &[a, l])?,
-            future: tensor(future, &[a, h, 2])?,
-            future_mask: tensor(future_mask, &[a, h])?,
-            target_types: index(
-                samples
-                    .iter()
-                    .map(|s| s.meta.object_type.index() as u32)
-                    .collect(),
-                &[a],
-            )?,
-            meta: samples.iter().map(|s| s.meta.clone()).collect(),
+            history: tensor(padded.history, &[a, t, AGENT_FEATURES])?,
+            history_mask: tensor(padded.history_mask, &[a, t])?,
+            neighbors: tensor(padded.neighbor_states, &[a, b, t, AGENT_FEATURES])?,
+            neighbor_mask: tensor(padded.neighbor_mask, &[a, b, t])?,
+            neighbor_valid: tensor(padded.neighbor_valid, &[a, b])?,
+            neighbor_types: index(padded.neighbor_types, &[a, b])?,
+            polylines: tensor(padded.polyline_segments, &[a, l, p, f])?,
+            polyline_valid: tensor(padded.polyline_valid, &[a, l])?,
+            polyline_kinds: index(padded.polyline_kinds, &[a, l])?,
+            polyline_lane_types: index(padded.polyline_lane_types, &[a, l])?,
+            polyline_marks: index(padded.polyline_marks, &[a, l])?,
+            polyline_intersections: index(padded.polyline_intersections, &[a, l])?,
+            future: tensor(padded.future, &[a, h, 2])?,
+            future_mask: tensor(padded.future_mask, &[a, h])?,
+            target_types: index(padded.target_types, &[a])?,
+            meta: padded.meta,
         })
     }
 

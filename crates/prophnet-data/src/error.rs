@@ -29,6 +29,7 @@ pub enum DataError {
     NoScenario { path: PathBuf },
     #[error("{path}: cache file is invalid: {message}")]
     Cache { path: PathBuf, message: String },
+    #[cfg(feature = "tensors")]
     #[error("batching: {0}")]
     Tensor(#[from] candle_core::Error),
     #[error("{0}")]
@@ -48,6 +49,7 @@ impl DataError {
             DataError::MissingMap { .. } => "missing map",
             DataError::NoScenario { .. } => "no scenario",
             DataError::Cache { .. } => "corrupt cache",
+            #[cfg(feature = "tensors")]
             DataError::Tensor(_) => "batching",
             DataError::Other(_) => "other",
         }

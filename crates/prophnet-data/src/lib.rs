@@ -7,6 +7,7 @@
 //! feature; no polars type appears in this crate's public API.
 
 pub mod atomic;
+#[cfg(feature = "tensors")]
 pub mod batch;
 pub mod behaviour;
 pub mod cache;
@@ -15,6 +16,7 @@ pub mod error;
 pub mod features;
 pub mod geometry;
 pub mod map;
+pub mod padded;
 pub mod scenario;
 pub mod skip;
 pub mod test_support;
@@ -31,6 +33,7 @@ pub mod discovery;
 #[cfg(feature = "parquet")]
 pub mod synth;
 
+#[cfg(feature = "tensors")]
 pub use batch::Batch;
 pub use config::{Dataset, FeatureConfig};
 pub use error::{DataError, Result};

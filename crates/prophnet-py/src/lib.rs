@@ -1,15 +1,16 @@
 //! `prophnet._native`: scenes → the exported ONNX model's input tensors, exactly as
 //! the Rust pipeline featurizes them (`prophnet_data::featurize_files` →
-//! `Batch::collate_padded`), the agents' frames, and the ground truth a benchmark
-//! scores. The Python package (`python/prophnet`) turns the raw bytes into numpy
+//! `PaddedSamples::to_limits`, the data of `Batch::collate_padded`), the agents'
+//! frames, and the ground truth a benchmark scores. The Python package (`python/prophnet`) turns the raw bytes into numpy
 //! arrays; the names and order are those of `prophnet_onnx::input_specs` (a test
 //! checks them against the ONNX model's inputs).
 
 use std::path::PathBuf;
 
-use candle_core::{DType, Device, Tensor};
+use prophnet_data::config::AGENT_FEATURES;
+use prophnet_data::padded::PaddedSamples;
 use prophnet_data::{
-    dataset::featurize_files, discover_scenes, Batch, FeatureConfig, SceneFiles, TargetSelection,
+    dataset::featurize_files, discover_scenes, FeatureConfig, SceneFiles, TargetSelection,
 };
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -45,29 +46,29 @@ fn scene_paths(path: PathBuf) -> PyResult<Vec<PathBuf>> {
     Ok(found.scenes.into_iter().map(|s| s.scenario).collect())
 }
 
-/// (name, tensor) → (shape, dtype, little-endian bytes); u32 indices become int64.
-fn raw_tensor<'py>(py: Python<'py>, tensor: &Tensor) -> PyResult<Bound<'py, PyAny>> {
-    let flat = tensor.flatten_all().map_err(value_error)?;
-    let (dtype, bytes): (&str, Vec<u8>) = match tensor.dtype() {
-        DType::U32 => (
-            "int64",
-            flat.to_vec1::<u32>()
-                .map_err(value_error)?
-                .into_iter()
-                .flat_map(|v| i64::from(v).to_le_bytes())
-                .collect(),
-        ),
-        _ => (
-            "float32",
-            flat.to_dtype(DType::F32)
-                .and_then(|t| t.to_vec1::<f32>())
-                .map_err(value_error)?
-                .into_iter()
-                .flat_map(f32::to_le_bytes)
-                .collect(),
-        ),
-    };
-    Ok((tensor.dims().to_vec(), dtype, PyBytes::new(py, &bytes))
+/// An f32 array as (shape, "float32", little-endian bytes).
+fn float_array<'py>(
+    py: Python<'py>,
+    shape: &[usize],
+    values: &[f32],
+) -> PyResult<Bound<'py, PyAny>> {
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    Ok((shape.to_vec(), "float32", PyBytes::new(py, &bytes))
+        .into_pyobject(py)?
+        .into_any())
+}
+
+/// u32 indices as (shape, "int64", little-endian bytes).
+fn index_array<'py>(
+    py: Python<'py>,
+    shape: &[usize],
+    values: &[u32],
+) -> PyResult<Bound<'py, PyAny>> {
+    let bytes: Vec<u8> = values
+        .iter()
+        .flat_map(|&v| i64::from(v).to_le_bytes())
+        .collect();
+    Ok((shape.to_vec(), "int64", PyBytes::new(py, &bytes))
         .into_pyobject(py)?
         .into_any())
 }
@@ -93,32 +94,61 @@ fn featurize<'py>(
         TargetSelection::Focal
     };
     let samples = featurize_files(&files, &selection, &features).map_err(value_error)?;
-    let batch = Batch::collate_padded(&samples, &features, &Device::Cpu).map_err(value_error)?;
-    let mut named = vec![
-        ("history", &batch.history),
-        ("history_mask", &batch.history_mask),
-        ("neighbors", &batch.neighbors),
-        ("neighbor_mask", &batch.neighbor_mask),
-        ("neighbor_valid", &batch.neighbor_valid),
-        ("neighbor_types", &batch.neighbor_types),
-        ("target_types", &batch.target_types),
-    ];
-    if !features.map_free() {
-        named.extend([
-            ("polylines", &batch.polylines),
-            ("polyline_valid", &batch.polyline_valid),
-            ("polyline_kinds", &batch.polyline_kinds),
-            ("polyline_lane_types", &batch.polyline_lane_types),
-            ("polyline_marks", &batch.polyline_marks),
-            ("polyline_intersections", &batch.polyline_intersections),
-        ]);
-    }
+    let padded = PaddedSamples::to_limits(&samples, &features).map_err(value_error)?;
+    let (a, b, l) = (padded.agents, padded.neighbors, padded.polylines);
+    let (t, p, f) = (
+        features.history_steps,
+        features.segments_per_polyline,
+        features.segment_features(),
+    );
+    let six = AGENT_FEATURES;
     let inputs = PyDict::new(py);
-    for (name, tensor) in named {
-        inputs.set_item(name, raw_tensor(py, tensor)?)?;
+    inputs.set_item("history", float_array(py, &[a, t, six], &padded.history)?)?;
+    inputs.set_item(
+        "history_mask",
+        float_array(py, &[a, t], &padded.history_mask)?,
+    )?;
+    inputs.set_item(
+        "neighbors",
+        float_array(py, &[a, b, t, six], &padded.neighbor_states)?,
+    )?;
+    inputs.set_item(
+        "neighbor_mask",
+        float_array(py, &[a, b, t], &padded.neighbor_mask)?,
+    )?;
+    inputs.set_item(
+        "neighbor_valid",
+        float_array(py, &[a, b], &padded.neighbor_valid)?,
+    )?;
+    inputs.set_item(
+        "neighbor_types",
+        index_array(py, &[a, b], &padded.neighbor_types)?,
+    )?;
+    inputs.set_item("target_types", index_array(py, &[a], &padded.target_types)?)?;
+    if !features.map_free() {
+        inputs.set_item(
+            "polylines",
+            float_array(py, &[a, l, p, f], &padded.polyline_segments)?,
+        )?;
+        inputs.set_item(
+            "polyline_valid",
+            float_array(py, &[a, l], &padded.polyline_valid)?,
+        )?;
+        inputs.set_item(
+            "polyline_kinds",
+            index_array(py, &[a, l], &padded.polyline_kinds)?,
+        )?;
+        let lanes = index_array(py, &[a, l], &padded.polyline_lane_types)?;
+        inputs.set_item("polyline_lane_types", lanes)?;
+        inputs.set_item(
+            "polyline_marks",
+            index_array(py, &[a, l], &padded.polyline_marks)?,
+        )?;
+        let crossings = index_array(py, &[a, l], &padded.polyline_intersections)?;
+        inputs.set_item("polyline_intersections", crossings)?;
     }
     let agents = PyList::empty(py);
-    for meta in &batch.meta {
+    for meta in &padded.meta {
         let agent = PyDict::new(py);
         agent.set_item("scenario_id", &meta.scenario_id)?;
         agent.set_item("track_id", &meta.track_id)?;
