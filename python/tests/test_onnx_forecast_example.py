@@ -31,19 +31,17 @@ def run(command):
     return done.stdout
 
 
-def scored(submission_path, data, horizon, multi_agent):
-    import prophnet
-    import prophnet_metrics
+def _load_comparison_script():
+    # scripts/onnx-vs-predict.py holds the scoring both paths share.
+    import importlib.util
 
-    submission = prophnet_metrics.read_submission(str(submission_path), horizon)
-    truth = dict(prophnet.ground_truth(scene, horizon, multi_agent) for scene in prophnet.scene_paths(data))
-    accumulator = prophnet_metrics.MetricsAccumulator([1, 6])
-    for scenario_id, tracks in submission.items():
-        for track_id, (trajectories, probabilities) in tracks.items():
-            future = truth[scenario_id]["tracks"].get(track_id)
-            if future is not None:
-                accumulator.update(trajectories, probabilities, future)
-    return submission, accumulator.compute()
+    spec = importlib.util.spec_from_file_location("onnx_vs_predict", ROOT / "scripts" / "onnx-vs-predict.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+scored = _load_comparison_script().scored
 
 
 def compare(tmp_path, data, model, predict_flags, horizon, multi_agent=False):

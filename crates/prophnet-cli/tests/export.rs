@@ -63,13 +63,16 @@ fn export_refuses_what_it_cannot_export_and_leaves_no_file() {
         no_weights.join("config.json"),
     )
     .unwrap();
-    let stderr = fails(&[
-        "export",
-        "--checkpoint",
-        path_str(&no_weights),
-        "--out",
-        path_str(&out),
-    ]);
+    let export_no_weights = || {
+        fails(&[
+            "export",
+            "--checkpoint",
+            path_str(&no_weights),
+            "--out",
+            path_str(&out),
+        ])
+    };
+    let stderr = export_no_weights();
     assert!(stderr.contains("model.safetensors"), "{stderr}");
     // Weights of another model under this config.
     std::fs::copy(
@@ -77,13 +80,7 @@ fn export_refuses_what_it_cannot_export_and_leaves_no_file() {
         no_weights.join("model.safetensors"),
     )
     .unwrap();
-    let stderr = fails(&[
-        "export",
-        "--checkpoint",
-        path_str(&no_weights),
-        "--out",
-        path_str(&out),
-    ]);
+    let stderr = export_no_weights();
     assert!(stderr.contains("no-weights"), "{stderr}");
     let missing = dir.path().join("missing/model.onnx");
     let stderr = fails(&["export", "--out", path_str(&missing)]);
