@@ -82,7 +82,6 @@ pub struct NodeProto {
 pub mod attribute_type {
     pub const FLOAT: i32 = 1;
     pub const INT: i32 = 2;
-    pub const TENSOR: i32 = 4;
     pub const INTS: i32 = 7;
 }
 
@@ -97,8 +96,6 @@ pub struct AttributeProto {
     pub f: f32,
     #[prost(int64, tag = "3")]
     pub i: i64,
-    #[prost(message, optional, tag = "5")]
-    pub t: Option<TensorProto>,
     #[prost(int64, repeated, tag = "8")]
     pub ints: Vec<i64>,
 }
@@ -107,7 +104,6 @@ pub struct AttributeProto {
 pub mod data_type {
     pub const FLOAT: i32 = 1;
     pub const INT64: i32 = 7;
-    pub const BOOL: i32 = 9;
 }
 
 /// A constant tensor (weights, shapes), its values little-endian in `raw_data`.
