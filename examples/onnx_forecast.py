@@ -30,14 +30,13 @@ def main():
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
 
-    import onnx
     import onnxruntime as ort
     import prophnet
     import prophnet_metrics
 
     if not args.out.endswith(".parquet"):
         sys.exit(f"error: {args.out}: --out must end in .parquet")
-    metadata = {p.key: p.value for p in onnx.load(args.model, load_external_data=False).metadata_props}
+    metadata = prophnet.read_metadata(args.model)
     if "prophnet.config" not in metadata:
         sys.exit(f"error: {args.model}: not a ProphNet export (no prophnet.config metadata)")
     config_json = metadata["prophnet.config"]

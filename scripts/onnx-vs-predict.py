@@ -55,9 +55,9 @@ def main():
     args = parser.parse_args()
     import json
 
-    import onnx
+    import prophnet
 
-    metadata = {p.key: p.value for p in onnx.load(args.model).metadata_props}
+    metadata = prophnet.read_metadata(args.model)
     horizon = args.horizon or json.loads(metadata["prophnet.config"])["features"]["future_steps"]
     target = os.environ.get("CARGO_TARGET_DIR", "target")
     cli = os.environ.get("PROPHNET_CLI", os.path.join(target, "release", "prophnet-cli"))

@@ -94,6 +94,15 @@ def to_map_frame(points: np.ndarray, origin: Sequence[float], heading: float) ->
     return np.stack([x, y], axis=-1)
 
 
+def read_metadata(model_path) -> dict:
+    """The ``prophnet.*`` metadata of an exported model file (config, modes, heads,
+    NMS threshold, training coverage) as a dict of strings; needs the ``onnx`` package."""
+    import onnx
+
+    model = onnx.load(str(model_path), load_external_data=False)
+    return {p.key: p.value for p in model.metadata_props}
+
+
 def forecast_agents(outputs: dict, metadata: dict) -> List[dict]:
     """Every agent of one ONNX Runtime call: ``outputs`` maps output names to arrays
     (``trajectories`` (A, C, H, 2), ``probabilities`` (A, C)); ``metadata`` is the

@@ -56,6 +56,13 @@ def session(folder):
     return ort.InferenceSession(str(folder / "model.onnx"), options, providers=["CPUExecutionProvider"])
 
 
+def run_all(folder, inputs):
+    """Every output of the model in ``folder`` by name."""
+    sess = session(folder)
+    names = [o.name for o in sess.get_outputs()]
+    return dict(zip(names, sess.run(None, inputs)))
+
+
 @needs_reference
 @parametrize
 def test_onnx_checker_accepts_the_model(folder):
@@ -75,9 +82,7 @@ def test_onnx_checker_accepts_the_model(folder):
 @parametrize
 def test_onnx_runtime_equals_candle(folder):
     _, inputs, expected = load(folder)
-    sess = session(folder)
-    names = [o.name for o in sess.get_outputs()]
-    got = dict(zip(names, sess.run(None, inputs)))
+    got = run_all(folder, inputs)
     for name, want in expected.items():
         assert got[name].shape == want.shape, name
         diff = float(np.max(np.abs(got[name] - want)))
@@ -115,13 +120,11 @@ def test_python_nms_selects_what_rust_selects(folder):
 @needs_reference
 @parametrize
 def test_onnx_runtime_then_nms_gives_what_predict_gives(folder):
-    import onnx
+    from prophnet import read_metadata
 
     reference, inputs, _ = load(folder)
-    sess = session(folder)
-    names = [o.name for o in sess.get_outputs()]
-    outputs = dict(zip(names, sess.run(None, inputs)))
-    metadata = {p.key: p.value for p in onnx.load(str(folder / "model.onnx")).metadata_props}
+    outputs = run_all(folder, inputs)
+    metadata = read_metadata(folder / "model.onnx")
     for agent, (forecast, want) in enumerate(zip(forecast_agents(outputs, metadata), reference["agents"])):
         assert forecast["indices"] == want["indices"], f"agent {agent}"
         diff = float(np.max(np.abs(forecast["trajectories"] - np.asarray(want["trajectories"], np.float32))))
