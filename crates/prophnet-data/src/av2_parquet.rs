@@ -1,7 +1,8 @@
-//! Reading and writing AV2 scenario parquet files: polars reads any file av2's
+//! Reading and writing AV2 scenario parquet files: two readers (polars by default,
+//! arrow-rs alone for the Python wheel) read any file av2's
 //! `load_argoverse_scenario_parquet` reads (any string encoding, int or float
-//! timestamps, extra columns); arrow-rs writes files with exactly the dataset's
-//! schema.
+//! timestamps, extra columns) through one set of column rules and one scenario
+//! builder; arrow-rs writes files with exactly the dataset's schema.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -12,8 +13,16 @@ use arrow::datatypes::{DataType as ArrowType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
-use polars::prelude::*;
 use std::sync::Arc;
+
+mod arrow_reader;
+mod columns;
+#[cfg(feature = "polars")]
+mod polars_reader;
+
+use columns::{
+    bool_values, f64_values, first_present, i64_values, require, str_values, ColumnSource,
+};
 
 use crate::atomic::AtomicFile;
 use crate::error::{DataError, Result};
@@ -65,122 +74,12 @@ const EXTRA_COLUMNS: [&str; 2] = ["map_id", "slice_id"];
 /// larger one are rejected.
 pub const MAX_TIMESTEP: i64 = 109;
 
-fn column<'a>(df: &'a DataFrame, path: &Path, name: &str) -> Result<&'a Column> {
-    df.column(name).map_err(|_| DataError::Column {
-        path: path.to_path_buf(),
-        column: name.to_string(),
-        message: "missing".to_string(),
-    })
-}
-
-fn dtype_error(path: &Path, name: &str, expected: &str, column: &Column) -> DataError {
-    DataError::Column {
-        path: path.to_path_buf(),
-        column: name.to_string(),
-        message: format!("expected {expected}, found {}", column.dtype()),
-    }
-}
-
-/// Float or integer columns (timestamps are float in the dataset, int elsewhere).
-fn f64_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<f64>>> {
-    let col = column(df, path, name)?;
-    if !(col.dtype().is_float() || col.dtype().is_integer()) {
-        return Err(dtype_error(path, name, "a number", col));
-    }
-    let cast = col
-        .cast(&DataType::Float64)
-        .map_err(|_| dtype_error(path, name, "a number", col))?;
-    let values = cast
-        .f64()
-        .map_err(|_| dtype_error(path, name, "a number", col))?;
-    Ok(values.iter().collect())
-}
-
-/// Integer columns; floats are accepted when every value is a whole number.
-fn i64_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<i64>>> {
-    let col = column(df, path, name)?;
-    if col.dtype().is_float() {
-        let values = f64_values(df, path, name)?;
-        return values
-            .into_iter()
-            .enumerate()
-            .map(|(row, v)| match v {
-                Some(x) if x.fract() == 0.0 && x.abs() < 9.0e15 => Ok(Some(x as i64)),
-                Some(x) => Err(DataError::Column {
-                    path: path.to_path_buf(),
-                    column: name.to_string(),
-                    message: format!("expected a whole number, found {x} in row {row}"),
-                }),
-                None => Ok(None),
-            })
-            .collect();
-    }
-    if !col.dtype().is_integer() {
-        return Err(dtype_error(path, name, "an integer", col));
-    }
-    let cast = col
-        .cast(&DataType::Int64)
-        .map_err(|_| dtype_error(path, name, "an integer", col))?;
-    let values = cast
-        .i64()
-        .map_err(|_| dtype_error(path, name, "an integer", col))?;
-    Ok(values.iter().collect())
-}
-
-/// String columns in any encoding a writer produces (string, large string, string
-/// view, dictionary of strings).
-fn str_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<String>>> {
-    let col = column(df, path, name)?;
-    let cast;
-    let strings = match col.dtype() {
-        DataType::String => col,
-        other if other.is_numeric() || other.is_bool() => {
-            return Err(dtype_error(path, name, "a string", col))
-        }
-        _ => {
-            cast = col
-                .cast(&DataType::String)
-                .map_err(|_| dtype_error(path, name, "a string", col))?;
-            &cast
-        }
-    };
-    let values = strings
-        .str()
-        .map_err(|_| dtype_error(path, name, "a string", col))?;
-    Ok(values.iter().map(|v| v.map(str::to_owned)).collect())
-}
-
-fn bool_values(df: &DataFrame, path: &Path, name: &str) -> Result<Vec<Option<bool>>> {
-    let col = column(df, path, name)?;
-    if col.dtype().is_integer() {
-        // Some writers store flags as 0/1 integers.
-        let values = i64_values(df, path, name)?;
-        return Ok(values.into_iter().map(|v| v.map(|x| x != 0)).collect());
-    }
-    let values = col
-        .bool()
-        .map_err(|_| dtype_error(path, name, "a bool", col))?;
-    Ok(values.iter().collect())
-}
-
 fn required<T>(value: Option<T>, path: &Path, name: &str, row: usize) -> Result<T> {
     value.ok_or_else(|| DataError::Column {
         path: path.to_path_buf(),
         column: name.to_string(),
         message: format!("null value in row {row}"),
     })
-}
-
-/// The first non-null value of an optional column (`None` when the column is absent).
-fn first_present<T: Clone>(
-    df: &DataFrame,
-    name: &str,
-    read: impl Fn() -> Result<Vec<Option<T>>>,
-) -> Result<Option<T>> {
-    if df.column(name).is_err() {
-        return Ok(None);
-    }
-    Ok(read()?.into_iter().flatten().next())
 }
 
 thread_local! {
@@ -210,11 +109,50 @@ pub(crate) fn quiet_catch_unwind<R>(
     result
 }
 
-/// Reads one AV2 scenario parquet file into a typed [`Scenario`], as av2's
-/// `load_argoverse_scenario_parquet` does: the columns in [`REQUIRED_COLUMNS`] must
-/// be there; timestamps, `num_timestamps`, `city`, `map_id` and `slice_id` are read
-/// when present; other columns are not read at all.
-pub fn load_scenario_parquet(path: &Path) -> Result<Scenario> {
+/// Which library reads the scenario parquet files. Both apply the same column rules
+/// ([`columns`]) and give the same [`Scenario`] for the same file; polars is the
+/// default where it is built, arrow-rs alone is what the Python wheel builds (no
+/// polars, a third of the cold build).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ScenarioReader {
+    /// polars (the `polars` feature, on by default).
+    #[cfg(feature = "polars")]
+    Polars,
+    /// arrow-rs and the parquet crate only.
+    Arrow,
+}
+
+impl ScenarioReader {
+    /// The reader [`load_scenario_parquet`] uses: polars when built, else arrow-rs.
+    pub const DEFAULT: ScenarioReader = {
+        #[cfg(feature = "polars")]
+        {
+            ScenarioReader::Polars
+        }
+        #[cfg(not(feature = "polars"))]
+        {
+            ScenarioReader::Arrow
+        }
+    };
+
+    /// Every reader this build has (for parity tests).
+    pub fn all() -> Vec<ScenarioReader> {
+        vec![
+            #[cfg(feature = "polars")]
+            ScenarioReader::Polars,
+            ScenarioReader::Arrow,
+        ]
+    }
+}
+
+/// Whether a column is one the readers read ([`AV2_COLUMNS`] and av2-api's extras);
+/// any other column is not read at all.
+pub(crate) fn is_known_column(name: &str) -> bool {
+    AV2_COLUMNS.contains(&name) || EXTRA_COLUMNS.contains(&name)
+}
+
+/// Opens a scenario file, refusing an empty one with an error naming it.
+pub(crate) fn open_nonempty(path: &Path) -> Result<File> {
     let file = File::open(path).map_err(|e| DataError::io(path, e))?;
     let length = file.metadata().map_err(|e| DataError::io(path, e))?.len();
     if length == 0 {
@@ -223,44 +161,29 @@ pub fn load_scenario_parquet(path: &Path) -> Result<Scenario> {
             message: "the file is empty".into(),
         });
     }
-    // polars can panic on some malformed files; a panic here must become an error.
-    // Parallelism is per scene (rayon) upstream; polars' own pool nested inside it
-    // only adds stack depth, so read each file on the calling thread.
-    let read = quiet_catch_unwind(move || -> PolarsResult<DataFrame> {
-        let mut reader = ParquetReader::new(file);
-        let schema = reader.schema()?;
-        let known: Vec<String> = schema
-            .iter_names()
-            .map(|n| n.to_string())
-            .filter(|n| AV2_COLUMNS.contains(&n.as_str()) || EXTRA_COLUMNS.contains(&n.as_str()))
-            .collect();
-        reader
-            .with_columns(Some(known))
-            .read_parallel(ParallelStrategy::None)
-            .finish()
-    });
-    let df = match read {
-        Ok(Ok(df)) => df,
-        Ok(Err(e)) => {
-            return Err(DataError::Parquet {
-                path: path.to_path_buf(),
-                message: e.to_string(),
-            })
-        }
-        Err(_) => {
-            return Err(DataError::Parquet {
-                path: path.to_path_buf(),
-                message: "the reader failed on a malformed file".into(),
-            })
-        }
-    };
-    scenario_from_frame(&df, path)
+    Ok(file)
 }
 
-fn scenario_from_frame(df: &DataFrame, path: &Path) -> Result<Scenario> {
-    for name in REQUIRED_COLUMNS {
-        column(df, path, name)?;
+/// Reads one AV2 scenario parquet file into a typed [`Scenario`], as av2's
+/// `load_argoverse_scenario_parquet` does: the columns in [`REQUIRED_COLUMNS`] must
+/// be there; timestamps, `num_timestamps`, `city`, `map_id` and `slice_id` are read
+/// when present; other columns are not read at all. Uses
+/// [`ScenarioReader::DEFAULT`].
+pub fn load_scenario_parquet(path: &Path) -> Result<Scenario> {
+    load_scenario_parquet_with(path, ScenarioReader::DEFAULT)
+}
+
+/// [`load_scenario_parquet`] with a chosen reader.
+pub fn load_scenario_parquet_with(path: &Path, reader: ScenarioReader) -> Result<Scenario> {
+    match reader {
+        #[cfg(feature = "polars")]
+        ScenarioReader::Polars => polars_reader::load(path),
+        ScenarioReader::Arrow => arrow_reader::load(path),
     }
+}
+
+pub(crate) fn scenario_from_columns(df: &dyn ColumnSource, path: &Path) -> Result<Scenario> {
+    require(df, path, &REQUIRED_COLUMNS)?;
     if df.height() == 0 {
         return Err(DataError::invalid(path, "the scenario has no rows"));
     }

@@ -3,7 +3,7 @@
 //! dataset over a split folder, and a synthetic scenario generator that writes the
 //! exact AV2 on-disk format.
 //!
-//! Everything that touches parquet (polars) sits behind the default `parquet`
+//! Everything that touches parquet sits behind the default `parquet`
 //! feature; no polars type appears in this crate's public API.
 
 pub mod atomic;

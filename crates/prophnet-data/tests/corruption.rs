@@ -13,13 +13,11 @@ use arrow::datatypes::{DataType, Field, Schema};
 mod common;
 
 use common::{read_batch, write_batch};
+use prophnet_data::av2_parquet::{load_scenario_parquet_with, ScenarioReader};
 use prophnet_data::cache::{decode_entry, encode_entry, ShardCache};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
 use prophnet_data::test_support::corrupt::{corrupt, corrupt_text, Rng};
-use prophnet_data::{
-    featurize_scenario, load_scenario_parquet, ArgoverseMap, FeatureConfig, SceneFiles,
-    TargetSelection,
-};
+use prophnet_data::{featurize_scenario, ArgoverseMap, FeatureConfig, SceneFiles, TargetSelection};
 
 /// Runs `check` on corrupted copies of `bytes` until `budget` is spent; returns how
 /// many inputs were tried and how many were rejected with an error.
@@ -73,26 +71,29 @@ fn scenario_parquet_reader_never_panics() {
     let bytes = std::fs::read(&files.scenario).unwrap();
     let map = ArgoverseMap::from_json_file(files.map.as_ref().unwrap()).unwrap();
     let path = dir.path().join("scenario_fuzz.parquet");
-    let (tried, _) = campaign("scenario parquet", &bytes, 1, budget(), &mut |input| {
-        std::fs::write(&path, input).unwrap();
-        match load_scenario_parquet(&path) {
-            // Whatever loads must featurize or fail cleanly too.
-            Ok(scenario) => {
-                let _ = featurize_scenario(
-                    &scenario,
-                    &map,
-                    &TargetSelection::Focal,
-                    &FeatureConfig::default(),
-                );
-                true
+    for reader in ScenarioReader::all() {
+        let name = format!("scenario parquet ({reader:?} reader)");
+        let (tried, _) = campaign(&name, &bytes, 1, budget(), &mut |input| {
+            std::fs::write(&path, input).unwrap();
+            match load_scenario_parquet_with(&path, reader) {
+                // Whatever loads must featurize or fail cleanly too.
+                Ok(scenario) => {
+                    let _ = featurize_scenario(
+                        &scenario,
+                        &map,
+                        &TargetSelection::Focal,
+                        &FeatureConfig::default(),
+                    );
+                    true
+                }
+                Err(e) => {
+                    assert!(e.to_string().contains("scenario_fuzz.parquet"), "{e}");
+                    false
+                }
             }
-            Err(e) => {
-                assert!(e.to_string().contains("scenario_fuzz.parquet"), "{e}");
-                false
-            }
-        }
-    });
-    assert!(tried > 10);
+        });
+        assert!(tried > 10);
+    }
 }
 
 #[test]
@@ -110,6 +111,7 @@ fn dropped_columns_and_changed_types_are_errors_or_valid() {
     ];
     let path = dir.path().join("scenario_schema.parquet");
     let mut outcomes = (0, 0);
+    let mut polars_int8 = 0;
     for column in 0..batch.num_columns() {
         for change in 0..=targets.len() {
             let mut fields = Vec::new();
@@ -135,9 +137,40 @@ fn dropped_columns_and_changed_types_are_errors_or_valid() {
             }
             let changed = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap();
             write_batch(&changed, &path);
-            let result = catch_unwind(|| load_scenario_parquet(&path))
-                .unwrap_or_else(|_| panic!("panic on column {column}, change {change}"));
-            match result {
+            // Every reader gives the same answer: the same scenario, or an error.
+            let results: Vec<_> = ScenarioReader::all()
+                .into_iter()
+                .map(|reader| {
+                    catch_unwind(|| load_scenario_parquet_with(&path, reader)).unwrap_or_else(
+                        |_| panic!("{reader:?}: panic on column {column}, change {change}"),
+                    )
+                })
+                .collect();
+            let what = format!(
+                "column {column} ({}), change {change}",
+                batch.schema().field(column).name()
+            );
+            for result in &results[1..] {
+                match (&results[0], result) {
+                    (Ok(a), Ok(b)) => assert_eq!(a, b, "{what}"),
+                    (Err(_), Err(_)) => {}
+                    // The one known difference: polars, built without its 8-bit
+                    // integer types, cannot read an int8 column at all; arrow-rs reads
+                    // it (as pandas, and so av2, do).
+                    (Err(e), Ok(_))
+                        if targets.get(change) == Some(&DataType::Int8)
+                            && e.to_string().contains("Int8") =>
+                    {
+                        polars_int8 += 1
+                    }
+                    (a, b) => panic!(
+                        "the readers disagree on {what}: {:?} vs {:?}",
+                        a.as_ref().map(|_| "a scenario"),
+                        b.as_ref().map(|_| "a scenario")
+                    ),
+                }
+            }
+            match &results[0] {
                 Ok(_) => outcomes.0 += 1,
                 Err(e) => {
                     assert!(e.to_string().contains("scenario_schema.parquet"), "{e}");
@@ -147,7 +180,8 @@ fn dropped_columns_and_changed_types_are_errors_or_valid() {
         }
     }
     eprintln!(
-        "schema changes: {} read (compatible types), {} rejected with an error",
+        "schema changes: {} read (compatible types), {} rejected with an error; \
+         the readers agree on all but {polars_int8} int8 columns only arrow-rs reads",
         outcomes.0, outcomes.1
     );
     assert!(outcomes.1 > 0);

@@ -1,5 +1,6 @@
 //! Reader parity with av2's `load_argoverse_scenario_parquet` (other string
-//! encodings, int timestamps, optional and extra columns), strict split discovery,
+//! encodings, int timestamps, optional and extra columns; for both readers, polars
+//! and arrow-rs), strict split discovery,
 //! time indices from the data, and the sharded sample cache (resume, corruption,
 //! invalidation).
 
@@ -11,6 +12,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 mod common;
 
 use common::{read_batch, write_batch};
+use prophnet_data::av2_parquet::{load_scenario_parquet_with, ScenarioReader};
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::synth::{generate_scene, write_scene, write_split, SynthConfig};
@@ -82,8 +84,11 @@ fn other_encodings_read_as_the_same_scenario() {
             .path()
             .join(format!("scenario_{}.parquet", label.replace(' ', "_")));
         write_batch(&rewrite(&batch, &changes, vec![]), &path);
-        let loaded = load_scenario_parquet(&path).unwrap_or_else(|e| panic!("{label}: {e}"));
-        assert_eq!(loaded, expected, "{label}");
+        for reader in ScenarioReader::all() {
+            let loaded = load_scenario_parquet_with(&path, reader)
+                .unwrap_or_else(|e| panic!("{label}, {reader:?}: {e}"));
+            assert_eq!(loaded, expected, "{label}, {reader:?}");
+        }
     }
     // Integer timestamps, int32 categories and a float timestep column.
     let path = dir.path().join("scenario_ints.parquet");
@@ -95,13 +100,16 @@ fn other_encodings_read_as_the_same_scenario() {
         ("num_timestamps", Some(DataType::Int32)),
     ];
     write_batch(&rewrite(&batch, &changes, vec![]), &path);
-    let loaded = load_scenario_parquet(&path).unwrap();
-    assert_eq!(loaded.tracks, expected.tracks);
-    assert_eq!(loaded.num_timestamps, Some(110));
-    assert_eq!(
-        loaded.start_timestamp.map(f64::round),
-        expected.start_timestamp.map(f64::round)
-    );
+    for reader in ScenarioReader::all() {
+        let loaded = load_scenario_parquet_with(&path, reader).unwrap();
+        assert_eq!(loaded.tracks, expected.tracks, "{reader:?}");
+        assert_eq!(loaded.num_timestamps, Some(110), "{reader:?}");
+        assert_eq!(
+            loaded.start_timestamp.map(f64::round),
+            expected.start_timestamp.map(f64::round),
+            "{reader:?}"
+        );
+    }
 }
 
 #[test]
@@ -142,22 +150,28 @@ fn only_the_used_columns_are_required() {
     );
     let path = dir.path().join("scenario_slim.parquet");
     write_batch(&slim, &path);
-    let loaded = load_scenario_parquet(&path).unwrap();
-    assert_eq!(loaded.tracks, expected.tracks);
-    assert_eq!(loaded.city, None);
-    assert_eq!(loaded.num_timestamps, None);
-    assert_eq!(loaded.map_id, Some(7));
+    for reader in ScenarioReader::all() {
+        let loaded = load_scenario_parquet_with(&path, reader).unwrap();
+        assert_eq!(loaded.tracks, expected.tracks, "{reader:?}");
+        assert_eq!(loaded.city, None);
+        assert_eq!(loaded.num_timestamps, None);
+        assert_eq!(loaded.map_id, Some(7), "{reader:?}");
+    }
     // A required column missing is an error naming file and column.
     for column in ["observed", "focal_track_id", "velocity_y"] {
         let path = dir.path().join(format!("scenario_no_{column}.parquet"));
         write_batch(&rewrite(&batch, &[(column, None)], vec![]), &path);
-        let err = load_scenario_parquet(&path).unwrap_err().to_string();
-        assert!(
-            err.contains(path.to_str().unwrap())
-                && err.contains(&format!("`{column}`"))
-                && err.contains("missing"),
-            "{err}"
-        );
+        for reader in ScenarioReader::all() {
+            let err = load_scenario_parquet_with(&path, reader)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains(path.to_str().unwrap())
+                    && err.contains(&format!("`{column}`"))
+                    && err.contains("missing"),
+                "{reader:?}: {err}"
+            );
+        }
     }
 }
 

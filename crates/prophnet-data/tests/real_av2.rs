@@ -5,13 +5,16 @@
 
 use std::path::{Path, PathBuf};
 
-use prophnet_data::av2_parquet::{av2_arrow_schema, AV2_COLUMNS};
+use prophnet_data::av2_parquet::{
+    av2_arrow_schema, load_scenario_parquet_with, ScenarioReader, AV2_COLUMNS,
+};
 use prophnet_data::dataset::SplitDataset;
 use prophnet_data::skip::{OnBadScene, SkipLog};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
 use prophnet_data::test_support::real_data::real_av2_scenes_or_skip;
 use prophnet_data::{
-    featurize_scenario, load_scene, scenario_files, FeatureConfig, ObjectCategory, TargetSelection,
+    featurize_scenario, load_scene, scenario_files, FeatureConfig, ObjectCategory, SceneFiles,
+    TargetSelection,
 };
 
 const AUSTIN: &str = "0a1e6f0a-1817-4a98-b02e-db8c9327d151";
@@ -101,6 +104,45 @@ fn every_real_scene_loads_and_featurizes() {
             .unwrap()
             .ends_with(format!("log_map_archive_{id}.json")));
     }
+}
+
+/// The two scenario readers (polars, arrow-rs alone — what the Python wheel builds)
+/// give the same scenario for every real scene and for synthetic scenes of every
+/// object kind.
+#[test]
+fn both_readers_read_every_scene_alike() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut parquets: Vec<PathBuf> = (0..12u64)
+        .map(|seed| {
+            let folder =
+                write_scene(&generate_scene(seed, &SynthConfig::default()), dir.path()).unwrap();
+            SceneFiles::locate(&folder).unwrap().scenario
+        })
+        .collect();
+    let real = real_av2_scenes_or_skip("both_readers_read_every_scene_alike (real part)");
+    if let Some(scenes) = &real {
+        assert_eq!(scenes.len(), 7);
+        parquets.extend(
+            scenes
+                .iter()
+                .map(|s| SceneFiles::locate(s).unwrap().scenario),
+        );
+    }
+    let readers = ScenarioReader::all();
+    assert!(readers.len() >= 2, "this test needs the polars feature");
+    for parquet in &parquets {
+        let first = load_scenario_parquet_with(parquet, readers[0]).unwrap();
+        assert!(!first.tracks.is_empty());
+        for reader in &readers[1..] {
+            let other = load_scenario_parquet_with(parquet, *reader).unwrap();
+            assert_eq!(other, first, "{} ({reader:?})", parquet.display());
+        }
+    }
+    eprintln!(
+        "{} scenario files read alike by {readers:?} ({} real)",
+        parquets.len(),
+        real.map_or(0, |r| r.len())
+    );
 }
 
 #[test]

@@ -1,0 +1,107 @@
+//! The scenario reader on polars (the crate's default): the file's known columns as
+//! a polars DataFrame, exposed to the shared column rules as [`RawColumn`]s. No
+//! polars type leaves this file.
+
+use std::fs::File;
+use std::path::Path;
+
+use polars::prelude::*;
+
+use super::columns::{ColumnSource, RawColumn};
+use super::{is_known_column, quiet_catch_unwind};
+use crate::error::{DataError, Result};
+
+struct Frame(DataFrame);
+
+impl ColumnSource for Frame {
+    fn height(&self) -> usize {
+        self.0.height()
+    }
+
+    fn has(&self, name: &str) -> bool {
+        self.0.column(name).is_ok()
+    }
+
+    fn raw(&self, name: &str) -> RawColumn {
+        let Ok(column) = self.0.column(name) else {
+            return RawColumn::Other("missing".into());
+        };
+        let dtype = column.dtype();
+        let other = || RawColumn::Other(dtype.to_string());
+        if dtype.is_bool() {
+            return match column.bool() {
+                Ok(values) => RawColumn::Bool(values.iter().collect()),
+                Err(_) => other(),
+            };
+        }
+        if dtype.is_integer() {
+            return match column.cast(&DataType::Int64) {
+                Ok(cast) => match cast.i64() {
+                    Ok(values) => RawColumn::Int(values.iter().collect()),
+                    Err(_) => other(),
+                },
+                Err(_) => other(),
+            };
+        }
+        if dtype.is_float() {
+            return match column.cast(&DataType::Float64) {
+                Ok(cast) => match cast.f64() {
+                    Ok(values) => RawColumn::Float(values.iter().collect()),
+                    Err(_) => other(),
+                },
+                Err(_) => other(),
+            };
+        }
+        if dtype.is_numeric() {
+            return other();
+        }
+        // Strings in any encoding polars has (categorical, binary text, ...).
+        let strings = match column.cast(&DataType::String) {
+            Ok(cast) => cast,
+            Err(_) => return other(),
+        };
+        match strings.str() {
+            Ok(values) => RawColumn::Str(values.iter().map(|v| v.map(str::to_owned)).collect()),
+            Err(_) => other(),
+        }
+    }
+}
+
+/// Reads the known columns of one scenario file and builds the [`Scenario`].
+///
+/// [`Scenario`]: crate::Scenario
+pub(crate) fn load(path: &Path) -> Result<crate::Scenario> {
+    let file = super::open_nonempty(path)?;
+    let frame = read_frame(file, path)?;
+    super::scenario_from_columns(&Frame(frame), path)
+}
+
+fn read_frame(file: File, path: &Path) -> Result<DataFrame> {
+    // polars can panic on some malformed files; a panic here must become an error.
+    // Parallelism is per scene (rayon) upstream; polars' own pool nested inside it
+    // only adds stack depth, so read each file on the calling thread.
+    let read = quiet_catch_unwind(move || -> PolarsResult<DataFrame> {
+        let mut reader = ParquetReader::new(file);
+        let schema = reader.schema()?;
+        let known: Vec<String> = schema
+            .iter_names()
+            .map(|n| n.to_string())
+            .filter(|n| is_known_column(n))
+            .collect();
+        reader
+            .with_columns(Some(known))
+            .read_parallel(ParallelStrategy::None)
+            .finish()
+    });
+    match read {
+        Ok(Ok(df)) => Ok(df),
+        Ok(Err(e)) => Err(DataError::Parquet {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }),
+        Err(_) => Err(DataError::Parquet {
+            path: path.to_path_buf(),
+            message: "the reader failed on a malformed file".into(),
+        }),
+    }
+}
