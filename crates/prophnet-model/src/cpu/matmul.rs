@@ -1,15 +1,20 @@
 //! A register-blocked single-threaded GEMM core for the fused CPU kernels
-//! ([`crate::cpu::encoder`], [`crate::cpu::attention`]): 12 × 32 output tiles held in 24
-//! vector registers, the right operand packed into 32-column panels, rows packed per
-//! call. The kernels call it from inside their rayon tasks on cache-resident
+//! ([`crate::cpu::encoder`], [`crate::cpu::attention`]): 6 × 16 output tiles held in 12
+//! AVX2 registers (plus two for a row of the right operand and one broadcast: 15 of
+//! the 16), the right operand packed into 16-column panels, rows packed per call.
+//! The kernels are compiled for pulp's x86-v3 level (AVX2 + FMA) on every x86 CPU,
+//! AVX-512 ones included (pulp's `x86-v4` is off), so the tile is sized for 16 ymm
+//! registers: the earlier 12 × 32 tile (48 registers' worth) spilled, and replacing
+//! it made the encoders 0.6× and a paper-preset training step 0.7× as long
+//! (docs/benchmarks.md). The kernels call it from inside their rayon tasks on cache-resident
 //! blocks (a chunk of encoder rows, one attention head), where candle's matmul — a
 //! parallel call per product — cannot go. Linear layers use candle's matmul.
 //! Callers run it under [`crate::cpu::with_simd`] so that it is compiled for the
 //! CPU's widest SIMD, and only on CPUs with FMA ([`cpu_has_fma`]).
 
 /// Output tile: MR rows × NR columns.
-const MR: usize = 12;
-const NR: usize = 32;
+const MR: usize = 6;
+const NR: usize = 16;
 
 /// Whether the CPU has fused multiply-add (without it `mul_add` is a library call
 /// and the fused kernels would be slower than candle's ops).
