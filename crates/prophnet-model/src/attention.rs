@@ -81,6 +81,66 @@ impl MultiHeadAttention {
         self.output.forward_t(&context, train)
     }
 
+    /// [`MultiHeadAttention::forward`] for one query per row, with the key and value
+    /// projections folded onto the query side: head h scores key j as
+    /// (W_k,hᵀ q_h)·x_j + q_h·b_k,h and returns W_v,h (Σ_j p_j x_j) + b_v,h (the
+    /// weights sum to 1, padded keys included as in `forward`). The same function as
+    /// `forward` up to rounding, in D² + 2·H·S·D multiply-adds per row instead of
+    /// 2·S·D² for projecting every key — what lets the last AcSR layer, read only at
+    /// the target token, skip projecting the scene's 161 tokens.
+    ///
+    /// `query`: (N, 1, D), `keys`: (N, S, D), `key_mask`: (N, S) → (N, 1, D).
+    pub fn forward_single_query(
+        &self,
+        query: &Tensor,
+        keys: &Tensor,
+        key_mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let (n, one, d) = query.dims3()?;
+        let (_n, s, _d) = keys.dims3()?;
+        if one != 1 {
+            candle_core::bail!("forward_single_query takes one query per row, got {one}");
+        }
+        let (heads, head_dim) = (self.heads, self.head_dim);
+        let scale = 1.0 / (head_dim as f64).sqrt();
+        // (H, N, d_h)
+        let q = self
+            .query
+            .forward_t(query, train)?
+            .reshape((n, heads, head_dim))?
+            .transpose(0, 1)?
+            .contiguous()?;
+        // W_k,hᵀ q_h: (H, N, d_h) × (H, d_h, D) → (N, H, D)
+        let key_weight = self.key.weight().reshape((heads, head_dim, d))?;
+        let folded_query = (q.matmul(&key_weight)?.transpose(0, 1)?.contiguous()? * scale)?;
+        let mut scores = folded_query.matmul(&keys.t()?)?; // (N, H, S)
+        if let Some(key_bias) = self.key.bias() {
+            // q_h·b_k,h: the same for every key (softmax ignores it; kept so that this
+            // is `forward`'s function term for term).
+            let bias_scores = q
+                .matmul(&key_bias.reshape((heads, head_dim, 1))?)?
+                .transpose(0, 1)?; // (N, H, 1)
+            scores = scores.broadcast_add(&(bias_scores * scale)?)?;
+        }
+        if let Some(mask) = key_mask {
+            scores =
+                mask_scores(&scores.reshape((n, heads, 1, s))?, mask)?.reshape((n, heads, s))?;
+        }
+        let weights = softmax_last(&scores, train)?;
+        // Σ_j p_j x_j: (N, H, D), then W_v,h per head: (H, N, D) × (H, D, d_h).
+        let pooled = weights.matmul(keys)?.transpose(0, 1)?.contiguous()?;
+        let value_weight = self.value.weight().reshape((heads, head_dim, d))?;
+        let mut context = pooled
+            .matmul(&value_weight.t()?)?
+            .transpose(0, 1)?
+            .reshape((n, 1, heads * head_dim))?;
+        if let Some(value_bias) = self.value.bias() {
+            context = context.broadcast_add(value_bias)?;
+        }
+        self.output.forward_t(&context, train)
+    }
+
     /// Scaled dot-product attention of projected queries, keys and values, heads
     /// split and merged (the composed reference of [`crate::cpu::attention`]).
     fn reference_context(
@@ -273,7 +333,9 @@ impl AttentionLayer {
         let (_n, _s, _d) = x.dims3()?;
         let normed = self.query_norm.forward_t(x, train)?;
         let query = normed.narrow(1, 0, 1)?;
-        let attended = self.attention.forward(&query, &normed, key_mask, train)?;
+        let attended = self
+            .attention
+            .forward_single_query(&query, &normed, key_mask, train)?;
         let first = (x.narrow(1, 0, 1)? + self.dropout.forward(&attended, train)?)?;
         let h = self
             .ffn
@@ -353,6 +415,18 @@ mod tests {
             ] {
                 let diff = crate::compare::max_abs_diff(a, b).unwrap();
                 assert!(diff < 1e-4, "cross = {cross}, {name}: max |Δ| = {diff}");
+            }
+            // `forward_first` (keys and values folded onto the one query) is the full
+            // layer at token 0, on both paths, padded and all-padded rows included.
+            if !cross {
+                for (path, (full, first)) in [("fast", &fused), ("reference", &reference)] {
+                    let token0 = full.narrow(1, 0, 1).unwrap();
+                    let diff = crate::compare::max_abs_diff(first, &token0).unwrap();
+                    assert!(
+                        diff < 1e-4,
+                        "{path}: forward_first vs forward at token 0: {diff}"
+                    );
+                }
             }
         }
     }
