@@ -47,6 +47,20 @@ fn attention_macs(cfg: &ModelConfig, queries: usize, keys: usize) -> u64 {
     q * d * d + 2 * k * d * d + 2 * q * k * d + q * d * d + 2 * q * d * f
 }
 
+/// One query against `keys` with the key and value projections folded onto the query
+/// ([`crate::attention::MultiHeadAttention::forward_single_query`]): the query, folded
+/// key, folded value and output projections (D² each), scores and pooling over the keys
+/// per head, and the feed-forward.
+fn single_query_attention_macs(cfg: &ModelConfig, keys: usize) -> u64 {
+    let (k, d, f, h) = (
+        keys as u64,
+        cfg.d_model as u64,
+        cfg.attention_ffn as u64,
+        cfg.attention_heads as u64,
+    );
+    4 * d * d + 2 * h * k * d + 2 * d * f
+}
+
 /// Multiply-adds per target agent.
 pub fn macs_per_agent(cfg: &ModelConfig, shapes: Shapes) -> u64 {
     let t = cfg.features.history_steps;
@@ -89,7 +103,7 @@ fn folded_encoder_macs(cfg: &ModelConfig, sequence: usize, outputs: usize, input
 /// Multiply-adds per target agent that the fast CPU inference path actually
 /// executes (all steps valid): gMLP encoders with the input projection folded in
 /// ([`crate::cpu::encoder`]), relation encodings at t0 only, the last AcSR layer for the
-/// target token only. `None` where that path does not apply (encoders other than
+/// target token only, its key and value projections folded onto that token. `None` where that path does not apply (encoders other than
 /// one-block gMLP).
 pub fn executed_macs_per_agent(cfg: &ModelConfig, shapes: Shapes) -> Option<u64> {
     if cfg.encoder != EncoderKind::Gmlp || cfg.gmlp_depth != 1 || cfg.self_attention_layers == 0 {
@@ -104,7 +118,8 @@ pub fn executed_macs_per_agent(cfg: &ModelConfig, shapes: Shapes) -> Option<u64>
     let executed_encoders = folded_encoder_macs(cfg, t, t, 6)
         + shapes.neighbors as u64 * folded_encoder_macs(cfg, t, 1, 6)
         + shapes.polylines as u64 * folded_encoder_macs(cfg, p, p, cfg.features.segment_features());
-    let last_layer_saving = attention_macs(cfg, tokens, tokens) - attention_macs(cfg, 1, tokens);
+    let last_layer_saving =
+        attention_macs(cfg, tokens, tokens) - single_query_attention_macs(cfg, tokens);
     Some(macs_per_agent(cfg, shapes) - analytic_encoders + executed_encoders - last_layer_saving)
 }
 

@@ -363,7 +363,7 @@ fn print_bench(args: &BenchArgs, bench: &ModelBench, device: &Device, threads: u
     println!("  network FLOPs / median time: {achieved:.1} GFLOP/s");
     if let (Some(executed), Some(rate)) = (bench.executed, executed_rate) {
         println!(
-            "  executed by the fast path: {:.3} GFLOPs/agent (folded encoders, t0-only relations, target-only last AcSR layer) = {rate:.1} GFLOP/s",
+            "  executed by the fast path: {:.3} GFLOPs/agent (folded encoders, t0-only relations, target-only last AcSR layer with folded keys and values) = {rate:.1} GFLOP/s",
             executed / 1e9
         );
     }
