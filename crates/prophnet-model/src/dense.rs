@@ -44,8 +44,9 @@ impl Dense {
         }
     }
 
-    /// `x`: (…, in) → (…, out) ([`crate::cpu::linear`]).
-    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        crate::cpu::linear(x, self.weights(), train)
+    /// `x`: (…, in) → (…, out) ([`crate::cpu::linear`]). The same computation in
+    /// training and evaluation; `_train` keeps the signature of the other layers.
+    pub fn forward_t(&self, x: &Tensor, _train: bool) -> Result<Tensor> {
+        crate::cpu::linear(x, self.weights())
     }
 }

@@ -13,14 +13,17 @@ use super::{
     LinearWeights,
 };
 
-/// `x` (…, in) → (…, out) with the layer's `weights`: in training with a bias the
-/// fused node ([`fused_linear`]) where the training kernels run; otherwise candle's
+/// `x` (…, in) → (…, out) with the layer's `weights`: with a bias, the fused node
+/// ([`fused_linear`]) where the training kernels run — in training for its one-node
+/// backward, in evaluation because the tiled GEMM with the bias added in place beats
+/// candle's matmul + a separate broadcast add (inference at the SPEC shapes 0.965×,
+/// 8 pairs 0.89–0.98; docs/benchmarks.md); otherwise candle's
 /// matmul with every leading dimension flattened into one matrix product (candle's
 /// `Linear` on a rank-3/4 input broadcasts the weight and runs one small GEMM per
 /// batch row; one large GEMM is several times faster for the encoders' (A·B·T, D)
 /// activations).
-pub fn linear(x: &Tensor, weights: LinearWeights, train: bool) -> Result<Tensor> {
-    if let (true, Some(bias)) = (train, weights.bias) {
+pub fn linear(x: &Tensor, weights: LinearWeights) -> Result<Tensor> {
+    if let Some(bias) = weights.bias {
         if runs(Kernel::Training, x) {
             return fused_linear(x, weights.weight, bias);
         }

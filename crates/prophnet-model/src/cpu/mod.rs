@@ -126,9 +126,10 @@ pub struct Kernels {
     /// The fused attention core in evaluation ([`attention::attention_core`]); off:
     /// composed ops.
     pub attention: bool,
-    /// Ops with fused backward passes (LayerNorm in training, GELU′, dense layers in
-    /// a training pass, the attention core, the gating unit, the max-pool, dropout,
-    /// Adam); off: candle's composed ops and their autograd.
+    /// Ops with fused backward passes (LayerNorm in training, GELU′, dense layers with
+    /// a bias — also their forward in evaluation —, the attention core, the gating
+    /// unit, the max-pool, dropout, Adam); off: candle's composed ops and their
+    /// autograd.
     pub training: bool,
     /// The parallel GELU ([`gelu::parallel_gelu`]); off: candle's `gelu`.
     pub activation: bool,

@@ -80,12 +80,12 @@ pub fn gelu_gate_at(
     };
     let at_row = normed.narrow(1, at, 1)?.reshape((n, d))?;
     if fused_evaluation {
-        let v = linear(normed, v_projection, train)?;
-        let u = linear(&at_row, u_projection, train)?;
+        let v = linear(normed, v_projection)?;
+        let u = linear(&at_row, u_projection)?;
         return gating_at(weights, &u, &v, mask, at);
     }
-    let v = gelu(&linear(normed, v_projection, train)?)?;
-    let u = gelu(&linear(&at_row, u_projection, train)?)?;
+    let v = gelu(&linear(normed, v_projection)?)?;
+    let u = gelu(&linear(&at_row, u_projection)?)?;
     training::spatial_gate_at(&u, &v, mask, weights, at)
 }
 
