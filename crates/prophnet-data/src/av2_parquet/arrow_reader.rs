@@ -41,43 +41,32 @@ impl ColumnSource for Table {
 
 fn raw_column(column: &ArrayRef) -> RawColumn {
     let dtype = column.data_type();
-    let other = || RawColumn::Other(dtype.to_string());
-    let values_as = |target: &DataType| cast(column, target).ok();
-    match dtype {
-        DataType::Dictionary(_, value_type) => match cast(column, value_type) {
-            Ok(values) => raw_column(&values),
-            Err(_) => other(),
-        },
-        DataType::Boolean => match column.as_any().downcast_ref::<BooleanArray>() {
-            Some(values) => RawColumn::Bool(values.iter().collect()),
-            None => other(),
-        },
-        t if t.is_integer() => match values_as(&DataType::Int64) {
-            Some(values) => match values.as_any().downcast_ref::<Int64Array>() {
-                Some(values) => RawColumn::Int(values.iter().collect()),
-                None => other(),
-            },
-            None => other(),
-        },
-        t if t.is_floating() => match values_as(&DataType::Float64) {
-            Some(values) => match values.as_any().downcast_ref::<Float64Array>() {
-                Some(values) => RawColumn::Float(values.iter().collect()),
-                None => other(),
-            },
-            None => other(),
-        },
-        t if t.is_numeric() => other(),
-        // Strings in every encoding (large, view, binary text, ...).
-        _ => match values_as(&DataType::Utf8) {
-            Some(values) => match values.as_any().downcast_ref::<StringArray>() {
-                Some(values) => {
-                    RawColumn::Str(values.iter().map(|v| v.map(str::to_owned)).collect())
-                }
-                None => other(),
-            },
-            None => other(),
-        },
+    // The column cast to `target`, downcast to its array type `A`.
+    fn cast_as<A: Array + Clone + 'static>(column: &ArrayRef, target: &DataType) -> Option<A> {
+        let values = cast(column, target).ok()?;
+        values.as_any().downcast_ref::<A>().cloned()
     }
+    let values = match dtype {
+        DataType::Dictionary(_, value_type) => {
+            return match cast(column, value_type) {
+                Ok(values) => raw_column(&values),
+                Err(_) => RawColumn::Other(dtype.to_string()),
+            }
+        }
+        DataType::Boolean => column
+            .as_any()
+            .downcast_ref::<BooleanArray>()
+            .map(|v| RawColumn::Bool(v.iter().collect())),
+        t if t.is_integer() => cast_as::<Int64Array>(column, &DataType::Int64)
+            .map(|v| RawColumn::Int(v.iter().collect())),
+        t if t.is_floating() => cast_as::<Float64Array>(column, &DataType::Float64)
+            .map(|v| RawColumn::Float(v.iter().collect())),
+        t if t.is_numeric() => None,
+        // Strings in every encoding (large, view, binary text, ...).
+        _ => cast_as::<StringArray>(column, &DataType::Utf8)
+            .map(|v| RawColumn::Str(v.iter().map(|s| s.map(str::to_owned)).collect())),
+    };
+    values.unwrap_or_else(|| RawColumn::Other(dtype.to_string()))
 }
 
 /// Reads the known columns of one scenario file and builds the [`Scenario`].

@@ -27,43 +27,29 @@ impl ColumnSource for Frame {
             return RawColumn::Other("missing".into());
         };
         let dtype = column.dtype();
-        let other = || RawColumn::Other(dtype.to_string());
-        if dtype.is_bool() {
-            return match column.bool() {
-                Ok(values) => RawColumn::Bool(values.iter().collect()),
-                Err(_) => other(),
-            };
-        }
-        if dtype.is_integer() {
-            return match column.cast(&DataType::Int64) {
-                Ok(cast) => match cast.i64() {
-                    Ok(values) => RawColumn::Int(values.iter().collect()),
-                    Err(_) => other(),
-                },
-                Err(_) => other(),
-            };
-        }
-        if dtype.is_float() {
-            return match column.cast(&DataType::Float64) {
-                Ok(cast) => match cast.f64() {
-                    Ok(values) => RawColumn::Float(values.iter().collect()),
-                    Err(_) => other(),
-                },
-                Err(_) => other(),
-            };
-        }
-        if dtype.is_numeric() {
-            return other();
-        }
-        // Strings in any encoding polars has (categorical, binary text, ...).
-        let strings = match column.cast(&DataType::String) {
-            Ok(cast) => cast,
-            Err(_) => return other(),
+        let cast = |target: &DataType| column.cast(target).ok();
+        let values = if dtype.is_bool() {
+            column
+                .bool()
+                .ok()
+                .map(|v| RawColumn::Bool(v.iter().collect()))
+        } else if dtype.is_integer() {
+            cast(&DataType::Int64)
+                .and_then(|c| c.i64().ok().map(|v| RawColumn::Int(v.iter().collect())))
+        } else if dtype.is_float() {
+            cast(&DataType::Float64)
+                .and_then(|c| c.f64().ok().map(|v| RawColumn::Float(v.iter().collect())))
+        } else if dtype.is_numeric() {
+            None
+        } else {
+            // Strings in any encoding polars has (categorical, binary text, ...).
+            cast(&DataType::String).and_then(|c| {
+                c.str()
+                    .ok()
+                    .map(|v| RawColumn::Str(v.iter().map(|s| s.map(str::to_owned)).collect()))
+            })
         };
-        match strings.str() {
-            Ok(values) => RawColumn::Str(values.iter().map(|v| v.map(str::to_owned)).collect()),
-            Err(_) => other(),
-        }
+        values.unwrap_or_else(|| RawColumn::Other(dtype.to_string()))
     }
 }
 
