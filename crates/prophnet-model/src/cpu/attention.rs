@@ -842,7 +842,7 @@ mod tests {
         let device = Device::Cpu;
         // Agent 1 has one valid key, agent 2 none (uniform weights: no gradient for q
         // and k), agent 3 keys at 0.7 (valid) and 0.3 (padded). The large case spans
-        // several GEMM tiles (12 rows × 32 columns).
+        // several GEMM tiles (6 rows × 16 columns).
         for (n, s_q, s_k, d, heads) in [(4, 3, 5, 8, 2), (4, 1, 5, 8, 2), (4, 30, 40, 32, 4)] {
             let pattern = [
                 vec![1f32; s_k],

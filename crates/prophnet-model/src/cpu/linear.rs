@@ -49,7 +49,7 @@ pub fn linear(x: &Tensor, weights: LinearWeights) -> Result<Tensor> {
 /// with its own zero-filled gradient buffer in backward.)
 struct Linear;
 
-/// Rows per rayon task of the forward GEMM (a multiple of its 12-row tile).
+/// Rows per rayon task of the forward GEMM (a multiple of its 6-row tile).
 const LINEAR_ROWS_PER_TASK: usize = 96;
 
 fn linear_dims(x: &Shape, w: &Shape) -> Result<(usize, usize, usize)> {
