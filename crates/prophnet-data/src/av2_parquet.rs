@@ -91,7 +91,7 @@ thread_local! {
 /// does, on corrupt pages): the panic becomes an `Err`, and the panic hook stays
 /// quiet for it (no "thread panicked" lines before the clean error). Panics
 /// elsewhere are reported by the previous hook as before.
-pub(crate) fn quiet_catch_unwind<R>(
+fn quiet_catch_unwind<R>(
     work: impl FnOnce() -> R + std::panic::UnwindSafe,
 ) -> std::thread::Result<R> {
     static HOOK: std::sync::Once = std::sync::Once::new();
@@ -107,6 +107,23 @@ pub(crate) fn quiet_catch_unwind<R>(
     let result = std::panic::catch_unwind(work);
     IN_GUARDED_READ.with(|flag| flag.set(false));
     result
+}
+
+/// A third-party read of `path` (`read`), with [`quiet_catch_unwind`] around it: its
+/// error and its panic both become a [`DataError::Parquet`] naming the file.
+pub(crate) fn guarded_read<T, E: std::fmt::Display>(
+    path: &Path,
+    read: impl FnOnce() -> std::result::Result<T, E> + std::panic::UnwindSafe,
+) -> Result<T> {
+    let message = match quiet_catch_unwind(read) {
+        Ok(Ok(value)) => return Ok(value),
+        Ok(Err(e)) => e.to_string(),
+        Err(_) => "the reader failed on a malformed file".into(),
+    };
+    Err(DataError::Parquet {
+        path: path.to_path_buf(),
+        message,
+    })
 }
 
 /// Which library reads the scenario parquet files. Both apply the same column rules

@@ -17,8 +17,8 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
 
 use super::columns::{ColumnSource, RawColumn};
-use super::{is_known_column, quiet_catch_unwind};
-use crate::error::{DataError, Result};
+use super::{guarded_read, is_known_column};
+use crate::error::Result;
 
 struct Table(RecordBatch);
 
@@ -81,7 +81,7 @@ pub(crate) fn load(path: &Path) -> Result<crate::Scenario> {
 fn read_table(file: File, path: &Path) -> Result<RecordBatch> {
     // The parquet crate may panic on some malformed files; a panic must become an
     // error, as with polars.
-    let read = quiet_catch_unwind(move || -> std::result::Result<RecordBatch, String> {
+    guarded_read(path, move || -> std::result::Result<RecordBatch, String> {
         let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| e.to_string())?;
         let known: Vec<usize> = builder
             .schema()
@@ -101,16 +101,5 @@ fn read_table(file: File, path: &Path) -> Result<RecordBatch> {
             .collect::<std::result::Result<Vec<_>, _>>()
             .map_err(|e| e.to_string())?;
         concat_batches(&schema, &batches).map_err(|e| e.to_string())
-    });
-    match read {
-        Ok(Ok(table)) => Ok(table),
-        Ok(Err(message)) => Err(DataError::Parquet {
-            path: path.to_path_buf(),
-            message,
-        }),
-        Err(_) => Err(DataError::Parquet {
-            path: path.to_path_buf(),
-            message: "the reader failed on a malformed file".into(),
-        }),
-    }
+    })
 }

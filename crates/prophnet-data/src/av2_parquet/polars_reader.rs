@@ -8,8 +8,8 @@ use std::path::Path;
 use polars::prelude::*;
 
 use super::columns::{ColumnSource, RawColumn};
-use super::{is_known_column, quiet_catch_unwind};
-use crate::error::{DataError, Result};
+use super::{guarded_read, is_known_column};
+use crate::error::Result;
 
 struct Frame(DataFrame);
 
@@ -66,7 +66,7 @@ fn read_frame(file: File, path: &Path) -> Result<DataFrame> {
     // polars can panic on some malformed files; a panic here must become an error.
     // Parallelism is per scene (rayon) upstream; polars' own pool nested inside it
     // only adds stack depth, so read each file on the calling thread.
-    let read = quiet_catch_unwind(move || -> PolarsResult<DataFrame> {
+    guarded_read(path, move || -> PolarsResult<DataFrame> {
         let mut reader = ParquetReader::new(file);
         let schema = reader.schema()?;
         let known: Vec<String> = schema
@@ -78,16 +78,5 @@ fn read_frame(file: File, path: &Path) -> Result<DataFrame> {
             .with_columns(Some(known))
             .read_parallel(ParallelStrategy::None)
             .finish()
-    });
-    match read {
-        Ok(Ok(df)) => Ok(df),
-        Ok(Err(e)) => Err(DataError::Parquet {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        }),
-        Err(_) => Err(DataError::Parquet {
-            path: path.to_path_buf(),
-            message: "the reader failed on a malformed file".into(),
-        }),
-    }
+    })
 }
