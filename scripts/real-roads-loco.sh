@@ -14,6 +14,11 @@
 # every focal and scored track with a full future — against the shipped model,
 # constant velocity and lane following (`prophnet-cli compare`, bootstrap intervals).
 #
+# With AV1_DIR set (a folder of AV1 sequence CSVs, e.g. the Miami ones of
+# ../shared/data/av1/train.tar.zst unpacked: AV1 also has Pittsburgh, a held-out city), their real
+# motion is mixed into every fold's training split, placed on AV2's timeline
+# (`train --av1-in-av2-timeline`).
+#
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
 set -euo pipefail
 shared=$(realpath "$1")
@@ -28,6 +33,9 @@ seconds=${FOLD_SECONDS:-900}
 epochs=${FOLD_EPOCHS:-4}
 lr=${FOLD_LR:-1e-4}
 init=${INIT:-fixtures/model-procedural}
+av1_dir=${AV1_DIR:-}
+mix=()
+[ -n "$av1_dir" ] && mix=(--av1-in-av2-timeline)
 mkdir -p "$out"
 for city in "${cities[@]}"; do
   fold="$out/$city"
@@ -43,10 +51,13 @@ for city in "${cities[@]}"; do
     "$cli" synth --maps "$shared" --leave-out-city "$city" --procedural-share "$share" \
       --scenes "$scenes" --split-val 200 --seed 29 --out "$fold/data"
   fi
+  if [ -n "$av1_dir" ]; then
+    ln -sfn "$(realpath "$av1_dir")" "$fold/data/train/av1"
+  fi
   if [ ! -f "$fold/run/best/model.safetensors" ]; then
     "$cli" train --data "$fold/data" --out "$fold/run" --config "$init/config.json" \
       --init-from "$init" --epochs "$epochs" --lr "$lr" --schedule cosine \
-      --max-seconds "$seconds" --val-scenes 200
+      --max-seconds "$seconds" --val-scenes 200 "${mix[@]}"
   fi
   "$cli" compare "$fold/held-out" --model "procedural=$init" --model "fine-tuned=$fold/run/best" \
     | tee "$fold/compare.txt"

@@ -12,6 +12,9 @@
 # (weights, config, coverage, the validation log) with a provenance.json that names this
 # script, so `cargo xtask train --update-default-model` will not overwrite it.
 #
+# With AV1_DIR (a folder of AV1 sequence CSVs) their real motion is mixed into the
+# training split on AV2's timeline (`train --av1-in-av2-timeline`), as the folds do.
+#
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
 # The recipe of the leave-one-city-out folds (scripts/real-roads-loco.sh) on every
 # map; about 15 minutes on the 2-core machine.
@@ -25,20 +28,30 @@ share=${PROCEDURAL_SHARE:-0.3}
 epochs=${EPOCHS:-4}
 lr=${LR:-1e-4}
 init=${INIT:-fixtures/model-procedural}
+av1_dir=${AV1_DIR:-}
+mix=()
 mkdir -p "$out"
 if [ ! -d "$out/data/train" ]; then
   "$cli" synth --maps "$shared" --procedural-share "$share" --scenes "$scenes" \
     --split-val 200 --seed 2029 --out "$out/data"
+fi
+if [ -n "$av1_dir" ]; then
+  ln -sfn "$(realpath "$av1_dir")" "$out/data/train/av1"
+  mix=(--av1-in-av2-timeline)
 fi
 if [ ! -f "$out/run/best/model.safetensors" ]; then
   resume=()
   [ -f "$out/run/checkpoint.json" ] && resume=(--resume)
   "$cli" train --data "$out/data" --out "$out/run" --config "$init/config.json" \
     --init-from "$init" --epochs "$epochs" --lr "$lr" --schedule cosine \
-    --val-scenes 200 "${resume[@]}"
+    --val-scenes 200 "${resume[@]}" "${mix[@]}"
 fi
 "$cli" compare "$shared/av2" --model "before=$init" --model "after=$out/run/best" | tee "$out/compare-shared.txt"
 if [ "$install" = "--install" ]; then
+  real_motion=""
+  if [ -n "$av1_dir" ]; then
+    real_motion=", plus the real motion of $(ls "$av1_dir" | grep -c '\.csv$') AV1 sequences ($(basename "$(realpath "$av1_dir")")) on AV2's timeline"
+  fi
   target=fixtures/model
   best=$out/run/best
   for file in config.json model.safetensors training_coverage.json; do
@@ -48,12 +61,12 @@ if [ "$install" = "--install" ]; then
   rm -f "$target/metrics.json" "$target"/curves*.svg
   cp "$out/run/val_log.jsonl" "$target/val_log.jsonl"
   # The coverage names the data, not this machine's scratch folder.
-  sed -i "s|\"source\": \"[^\"]*\"|\"source\": \"$scenes scenes simulated on the 11 real AV2 maps of ../shared (+ a $share share of the procedural world)\"|" \
+  sed -i "s|\"source\": \"[^\"]*\"|\"source\": \"$scenes scenes simulated on the 11 real AV2 maps of ../shared (+ a $share share of the procedural world$real_motion)\"|" \
     "$target/training_coverage.json"
   cat > "$target/provenance.json" <<JSON
 {
   "made_by": "scripts/train-real-roads.sh",
-  "data": "$scenes scenes simulated on the 11 real AV2 maps of ../shared/fixtures (7 scenario maps, 4 sensor-log maps) with a $share share of the procedural world, 200 synthetic val scenes",
+  "data": "$scenes scenes simulated on the 11 real AV2 maps of ../shared/fixtures (7 scenario maps, 4 sensor-log maps) with a $share share of the procedural world$real_motion, 200 synthetic val scenes",
   "init": "$init (the main job's procedural model)",
   "recipe": "$epochs epochs, cosine from lr $lr"
 }

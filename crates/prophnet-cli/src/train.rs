@@ -84,6 +84,12 @@ pub struct TrainArgs {
     /// RUN/skipped_scenes.jsonl).
     #[arg(long)]
     strict: bool,
+    /// AV2 training with real AV1 motion mixed in: AV1 sequence CSVs in the train
+    /// split (e.g. a sub-folder of them beside the scene folders) are placed on AV2's
+    /// timeline (2 s history, 3 s future, the rest masked; no map). The model stays
+    /// an AV2 model; validation reads AV2 scenes only.
+    #[arg(long)]
+    av1_in_av2_timeline: bool,
 }
 
 /// Where this process stands in a `--gpus` run: the environment the launcher gives
@@ -130,13 +136,22 @@ pub fn train(args: TrainArgs) -> Result<()> {
     if !train_dir.is_dir() {
         bail!("{}: no train/ split folder", args.data.display());
     }
+    let train_config = train_config(&args)?;
     let dataset = match args.dataset.as_deref() {
         Some(name) => {
             Dataset::parse(name).with_context(|| format!("unknown dataset `{name}` (av2, av1)"))?
         }
+        // AV1 sequences on AV2's timeline train an AV2 model, whichever file comes first.
+        None if train_config.av1_in_av2_timeline => Dataset::Av2,
         None => detect_dataset(&train_dir)
             .with_context(|| format!("cannot read scenes from {}", train_dir.display()))?,
     };
+    if train_config.av1_in_av2_timeline && dataset != Dataset::Av2 {
+        bail!(
+            "--av1-in-av2-timeline trains an AV2 model, but the dataset is {}",
+            dataset.name().to_uppercase()
+        );
+    }
     let model_config = model_config(&args, dataset)?;
     if model_config.features.dataset != dataset {
         bail!(
@@ -157,7 +172,6 @@ pub fn train(args: TrainArgs) -> Result<()> {
             format!("{} polylines", model_config.features.max_polylines)
         }
     ));
-    let train_config = train_config(&args)?;
     let device = match (&replica, args.gpus) {
         (Some((rank, _, _)), _) => device_from_name(&format!("cuda:{rank}"))?,
         // The launcher of several processes trains nothing itself.
@@ -165,7 +179,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         (None, Some(_)) => device_from_name("cuda:0")?,
         (None, None) => device_from_name(&args.device)?,
     };
-    let data = open_data(&args, &model_config, leader, output)?;
+    let data = open_data(&args, &model_config, &train_config, leader, output)?;
     let caching_peak = crate::memory::peak_rss_bytes();
     crate::memory::reset_peak_rss();
     if let (Some(gpus), None) = (args.gpus, &replica) {
@@ -292,6 +306,9 @@ fn train_config(args: &TrainArgs) -> Result<TrainConfig> {
         train_config.init_from =
             Some(prophnet_forecast::layout::single_model_folder(dir).map_err(anyhow::Error::msg)?);
     }
+    if args.av1_in_av2_timeline {
+        train_config.av1_in_av2_timeline = true;
+    }
     train_config.max_seconds = args.max_seconds.or(train_config.max_seconds);
     train_config.max_steps = args.max_steps.or(train_config.max_steps);
     Ok(train_config)
@@ -302,6 +319,7 @@ fn train_config(args: &TrainArgs) -> Result<TrainConfig> {
 fn open_data(
     args: &TrainArgs,
     model_config: &ModelConfig,
+    train_config: &TrainConfig,
     leader: bool,
     output: Output,
 ) -> Result<TrainData> {
@@ -311,13 +329,10 @@ fn open_data(
         .clone()
         .unwrap_or_else(|| args.data.join(".prophnet-cache"));
     let selection = TargetSelection::for_training(&model_config.features);
-    let mut train_set = SplitDataset::open(
-        &train_dir,
-        model_config.features.clone(),
-        selection,
-        Some(&cache),
-    )
-    .with_context(|| format!("cannot index {}", train_dir.display()))?;
+    let mut train_features = model_config.features.clone();
+    train_features.av1_in_av2_timeline = train_config.av1_in_av2_timeline;
+    let mut train_set = SplitDataset::open(&train_dir, train_features, selection, Some(&cache))
+        .with_context(|| format!("cannot index {}", train_dir.display()))?;
     // Featurize what the cache lacks into its shards (resumes an interrupted build);
     // epochs then read the shards.
     let bar = output.featurize_bar(train_set.len(), "featurize train");

@@ -529,6 +529,33 @@ pub fn time_reversed(scenario: &Scenario, sequence_id: u64, path: &Path) -> Resu
     Ok(reversed)
 }
 
+/// AV2's current step t0 (50 history steps at 10 Hz) and its timeline (110 steps).
+const AV2_CURRENT_STEP: usize = 49;
+const AV2_TIMELINE_STEPS: usize = 110;
+
+/// An AV1 sequence placed on AV2's timeline, for training an AV2-shaped model on AV1's
+/// real motion (`FeatureConfig::av1_in_av2_timeline`): every step moves 30 later, so
+/// AV1's t0 (step 19) is AV2's (step 49). The 2 s of history fill the last 20 of AV2's
+/// 50 history steps and the 3 s of future the first 30 of its 60 future steps; the
+/// steps before and after are unobserved, i.e. masked like any missing step. Every
+/// track becomes a [`ObjectType::Vehicle`]: AV1's files give no class, and its
+/// forecasting targets are vehicles. The scene has no map, as AV1's never has.
+pub fn in_av2_timeline(scenario: &Scenario) -> Scenario {
+    let offset = AV2_CURRENT_STEP - AV1_CURRENT_STEP;
+    let mut placed = scenario.clone();
+    for track in &mut placed.tracks {
+        track.object_type = ObjectType::Vehicle;
+        track
+            .states
+            .retain(|s| s.timestep + offset < AV2_TIMELINE_STEPS);
+        for state in &mut track.states {
+            state.timestep += offset;
+        }
+    }
+    placed.num_timestamps = Some(AV2_TIMELINE_STEPS);
+    placed
+}
+
 /// Writes a scenario in the AV1 CSV format: steps `first_step..first_step + steps`
 /// of every track become rows (timestamps 0.1 s apart from `start_timestamp`), the
 /// focal track is `AGENT`, a track with id [`AV1_AV_TRACK_ID`] is `AV`, the rest

@@ -77,6 +77,14 @@ pub struct FeatureConfig {
     pub segment_sincos: bool,
     /// Training: also make a sample for every scored track observed at t0.
     pub include_scored_targets: bool,
+    /// AV2 features only: accept AV1 sequences too, placed on AV2's timeline
+    /// ([`crate::av1::in_av2_timeline`]: 2 s of history, 3 s of future, the rest
+    /// masked; no map). Training sets it on its train split to learn real motion from
+    /// AV1 (`--av1-in-av2-timeline`); a model's saved config never has it, so
+    /// prediction still refuses an AV1 scene for an AV2 model. Left out of the JSON
+    /// when off, so configs and cache keys without it are unchanged.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub av1_in_av2_timeline: bool,
 }
 
 impl Default for FeatureConfig {
@@ -92,6 +100,7 @@ impl Default for FeatureConfig {
             segments_per_polyline: 10,
             segment_sincos: true,
             include_scored_targets: false,
+            av1_in_av2_timeline: false,
         }
     }
 }

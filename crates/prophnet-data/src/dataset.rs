@@ -8,8 +8,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 
+use crate::av1::in_av2_timeline;
 use crate::cache::ShardCache;
-use crate::config::{fnv1a, FeatureConfig};
+use crate::config::{fnv1a, Dataset, FeatureConfig};
 use crate::discovery::{discover_scenes, SceneFiles};
 use crate::error::{DataError, Result};
 use crate::features::{featurize_scenario, AgentSample, TargetSelection, FEATURIZER_VERSION};
@@ -374,11 +375,16 @@ pub fn featurize_files(
     selection: &TargetSelection,
     config: &FeatureConfig,
 ) -> Result<Vec<AgentSample>> {
-    let scenario = files.load_scenario()?;
+    let mut scenario = files.load_scenario()?;
     for warning in &scenario.warnings {
         eprintln!("warning: {}: {warning}", files.scenario.display());
     }
-    if files.dataset() != config.dataset {
+    let placed_on_av2 = files.dataset() == Dataset::Av1
+        && config.dataset == Dataset::Av2
+        && config.av1_in_av2_timeline;
+    if placed_on_av2 {
+        scenario = in_av2_timeline(&scenario);
+    } else if files.dataset() != config.dataset {
         return Err(DataError::invalid(
             &files.scenario,
             format!(

@@ -516,3 +516,80 @@ fn a_time_reversed_sequence_is_the_drive_backwards_and_reads_back_the_same() {
         "{err}"
     );
 }
+
+#[test]
+fn av1_sequences_on_av2_timeline_join_an_av2_split() {
+    let dir = tempfile::tempdir().unwrap();
+    let split = dir.path().join("train");
+    let config = SynthConfig::default();
+    prophnet_data::synth::write_split(&split, 2, 40, &config, &|| {}).unwrap();
+    let av1 = write_av1_split(&split.join("av1"), 2, 7, 100, &config, &|| {}).unwrap();
+    let mut av2_features = FeatureConfig::default();
+    av2_features.include_scored_targets = true;
+    let mut mixed_features = av2_features.clone();
+    mixed_features.av1_in_av2_timeline = true;
+    // Off, the config JSON (and so every cache key) is what it was without the switch.
+    assert!(!serde_json::to_string(&av2_features)
+        .unwrap()
+        .contains("av1_in_av2_timeline"));
+    assert_ne!(av2_features.fingerprint(), mixed_features.fingerprint());
+
+    // One AV1 sequence: the AV1-shaped sample is the last 20 history steps and the
+    // first 30 future steps of the AV2-shaped one; the rest is masked.
+    let files = SceneFiles::for_file(&av1[0]).unwrap();
+    let native = prophnet_data::dataset::featurize_files(
+        &files,
+        &TargetSelection::FocalAndScored,
+        &FeatureConfig {
+            include_scored_targets: true,
+            ..FeatureConfig::for_dataset(Dataset::Av1)
+        },
+    )
+    .unwrap();
+    let placed = prophnet_data::dataset::featurize_files(
+        &files,
+        &TargetSelection::FocalAndScored,
+        &mixed_features,
+    )
+    .unwrap();
+    assert_eq!(native.len(), placed.len());
+    assert!(placed.len() > 1, "the AGENT and fully observed neighbours");
+    for (native, placed) in native.iter().zip(&placed) {
+        assert_eq!(native.meta.track_id, placed.meta.track_id);
+        assert_eq!(native.meta.origin, placed.meta.origin);
+        assert_eq!(placed.meta.object_type, ObjectType::Vehicle);
+        assert_eq!(placed.history_mask.len(), 50);
+        assert!(placed.history_mask[..30].iter().all(|m| *m == 0));
+        assert_eq!(&placed.history_mask[30..], &native.history_mask[..]);
+        assert_eq!(&placed.history[30 * 6..], &native.history[..]);
+        assert_eq!(placed.future_mask.len(), 60);
+        assert_eq!(&placed.future_mask[..30], &native.future_mask[..]);
+        assert!(placed.future_mask[30..].iter().all(|m| *m == 0));
+        assert_eq!(&placed.future[..60], &native.future[..]);
+        assert!(placed.polylines.is_empty(), "AV1 has no map");
+    }
+
+    // The split folder with both: the AV2 scenes and the AV1 sub-folder all featurize
+    // with the switch; without it the AV1 sequences are refused, naming the file.
+    let mut set = SplitDataset::open(
+        &split,
+        mixed_features,
+        TargetSelection::FocalAndScored,
+        Some(&dir.path().join("cache")),
+    )
+    .unwrap();
+    assert_eq!(set.len(), 4);
+    let mut skips = prophnet_data::skip::SkipLog::default();
+    let stats = set
+        .build_cache(&|_| {}, prophnet_data::skip::OnBadScene::Fail, &mut skips)
+        .unwrap();
+    assert_eq!(stats.scenes, 4);
+    let err =
+        prophnet_data::dataset::featurize_files(&files, &TargetSelection::Focal, &av2_features)
+            .unwrap_err()
+            .to_string();
+    assert!(
+        err.contains("100.csv") && err.contains("av1 scene"),
+        "{err}"
+    );
+}

@@ -2,7 +2,8 @@
 //! nearest the ground truth is positive (hard assignment); the negative
 //! log-likelihood of the ground truth under that mode (masked mean over known
 //! future steps) plus the cross-entropy of the mode logits. Total = sum over heads
-//! plus the smooth-L1 anchor endpoint loss on the closest of the K endpoints.
+//! plus the smooth-L1 anchor endpoint loss on the closest of the K endpoints (for
+//! samples whose endpoint at the horizon is known).
 //! Samples without any known future (test split) get zero weight.
 
 use candle_core::{DType, Result, Tensor, D};
@@ -142,7 +143,11 @@ pub fn prophnet_loss(
     let regression = per_sample(&regression_per)?;
     let classification = per_sample(&ce_per)?;
 
-    // Anchor endpoints: smooth-L1 to the closest of the K predictions.
+    // Anchor endpoints: smooth-L1 to the closest of the K predictions. An anchor is
+    // an endpoint at the horizon, so only samples whose last future step is known
+    // supervise it (not e.g. an AV1 sequence on AV2's timeline, known 3 s of 6).
+    let endpoint_weight = mask.narrow(1, h - 1, 1)?.squeeze(1)?; // (A)
+    let endpoint_weight_sum = endpoint_weight.sum_all()?.clamp(1f32, f32::MAX)?;
     let anchor_dist = output
         .anchor_endpoints
         .broadcast_sub(&gt_end.unsqueeze(1)?)?
@@ -155,9 +160,9 @@ pub fn prophnet_loss(
         .sum(1)?; // (A, 2)
     let endpoint = smooth_l1(&(chosen - &gt_end)?)?
         .sum(1)?
-        .mul(&weight)?
+        .mul(&endpoint_weight)?
         .sum_all()?
-        .div(&weight_sum)?;
+        .div(&endpoint_weight_sum)?;
 
     let total = ((&regression + &classification)? + &endpoint)?;
     Ok(LossParts {

@@ -778,3 +778,35 @@ fn outputs_of(output: &prophnet_model::model::ModelOutput) -> Vec<f32> {
         .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
         .collect()
 }
+
+#[test]
+fn only_samples_known_at_the_horizon_supervise_the_anchors() {
+    let (config, _varmap, model) = tiny();
+    let all = samples(&config, 2);
+    let full = &all[..2];
+    // The same two samples, the second known only over the first half of the horizon
+    // (an AV1 sequence on AV2's timeline is known 3 s of 6).
+    let mut cut = full.to_vec();
+    let h = cut[1].future_mask.len();
+    cut[1].future_mask[h / 2..].iter_mut().for_each(|m| *m = 0);
+    let loss = |samples: &[AgentSample]| {
+        let batch = Batch::collate(samples, &config.features, &Device::Cpu).unwrap();
+        let out = model.forward_t(&batch, false).unwrap();
+        prophnet_loss(&out, &batch, &config)
+            .unwrap()
+            .values()
+            .unwrap()
+    };
+    let [_, _, _, endpoint_cut] = loss(&cut);
+    let [_, _, _, endpoint_first] = loss(&full[..1]);
+    let [_, regression_full, _, endpoint_full] = loss(full);
+    let [_, regression_cut, _, _] = loss(&cut);
+    // The endpoint term is the first sample's alone; the half-known sample still
+    // counts in the regression (over its known steps).
+    assert!((endpoint_cut - endpoint_first).abs() < 1e-5 * endpoint_first.abs().max(1.0));
+    assert!(
+        (endpoint_full - endpoint_first).abs() > 1e-4,
+        "the two samples differ"
+    );
+    assert!((regression_cut - regression_full).abs() > 1e-6);
+}

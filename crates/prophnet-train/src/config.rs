@@ -44,6 +44,12 @@ pub struct TrainConfig {
     /// Validation, `best/` and the returned metrics use the averaged weights; the run
     /// folder's checkpoint keeps the live ones (and the average, for resume). 0 = off.
     pub ema_decay: f64,
+    /// Real motion from AV1 in an AV2 run: the train split may hold AV1 sequence CSVs
+    /// beside the AV2 scenes (e.g. a sub-folder of them); they are placed on AV2's
+    /// timeline (`prophnet_data::av1::in_av2_timeline`: 2 s of history, 3 s of
+    /// future, the rest masked; no map) and trained on with the same loss, the anchor
+    /// endpoint term left out for them (their 6 s endpoint is unknown).
+    pub av1_in_av2_timeline: bool,
     /// Seed of shuffling and augmentation.
     pub seed: u64,
     /// Fine-tuning: a new run starts from the weights of this model folder (its
@@ -82,6 +88,7 @@ impl Default for TrainConfig {
             static_target_keep: 1.0,
             rotation_jitter_deg: 0.0,
             ema_decay: 0.0,
+            av1_in_av2_timeline: false,
             seed: 0,
             init_from: None,
             max_steps: None,

@@ -238,7 +238,11 @@ impl<'a> Trainer<'a> {
         if run.data.train.is_empty() {
             return Err(TrainError::Config("the training split is empty".into()));
         }
-        if run.data.train.config != run.model_config.features {
+        // The train split may take AV1 sequences on AV2's timeline (a training
+        // switch); every other feature setting must be the model's.
+        let mut model_features = run.model_config.features.clone();
+        model_features.av1_in_av2_timeline = run.config.av1_in_av2_timeline;
+        if run.data.train.config != model_features {
             return Err(TrainError::Config(
                 "the dataset's feature config differs from the model's".into(),
             ));
