@@ -8,6 +8,8 @@ use candle_nn::{Linear, VarBuilder};
 #[derive(Debug, Clone)]
 pub struct Dense {
     inner: Linear,
+    /// The weight packed for the tiled GEMM, kept once the weights are fixed.
+    packed: crate::cpu::Prepared<crate::cpu::matmul::PackedB>,
 }
 
 /// Same keys as `candle_nn::linear` (`weight`, `bias`); fresh parameters start as
@@ -15,6 +17,7 @@ pub struct Dense {
 pub fn dense(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Dense> {
     Ok(Dense {
         inner: crate::init::linear(in_dim, out_dim, true, vb)?,
+        packed: Default::default(),
     })
 }
 
@@ -22,6 +25,7 @@ pub fn dense(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Dense> {
 pub fn dense_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Dense> {
     Ok(Dense {
         inner: crate::init::linear(in_dim, out_dim, false, vb)?,
+        packed: Default::default(),
     })
 }
 
@@ -41,6 +45,7 @@ impl Dense {
         crate::cpu::LinearWeights {
             weight: self.inner.weight(),
             bias: self.inner.bias(),
+            packed: Some(&self.packed),
         }
     }
 

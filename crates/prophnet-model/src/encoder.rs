@@ -5,7 +5,8 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{conv1d, Conv1d, Conv1dConfig, VarBuilder};
 
 use crate::config::{EncoderKind, ModelConfig};
-use crate::cpu::{EncoderOutput, FoldedEncoderWeights};
+use crate::cpu::encoder::FusedEncoder;
+use crate::cpu::{EncoderOutput, FoldedEncoderWeights, Prepared};
 use crate::dense::{dense, Dense};
 use crate::gmlp::GmlpBlock;
 use crate::norm::{layer_norm, LayerNorm};
@@ -59,6 +60,8 @@ pub struct SequenceEncoder {
     input: Dense,
     blocks: Blocks,
     norm: LayerNorm,
+    /// The folded one-block kernel, kept once the weights are fixed.
+    folded: Prepared<FusedEncoder>,
 }
 
 /// Max over positions of `h` (N, S, D) where `mask` (N, S) ≥ 0.5; 0 for a sequence
@@ -122,6 +125,7 @@ impl SequenceEncoder {
             input: dense(input_features, d, vb.pp("input"))?,
             blocks,
             norm: layer_norm(d, 1e-5, vb.pp("norm"))?,
+            folded: Prepared::default(),
         })
     }
 
@@ -148,9 +152,15 @@ impl SequenceEncoder {
         train: bool,
     ) -> Result<Tensor> {
         let (_n, _s, _f) = x.dims3()?;
-        crate::cpu::folded_encoder(self.folded_weights(), x, mask, output, train, || {
-            self.encode_layers(x, mask, output, train)
-        })
+        crate::cpu::folded_encoder(
+            self.folded_weights(),
+            &self.folded,
+            x,
+            mask,
+            output,
+            train,
+            || self.encode_layers(x, mask, output, train),
+        )
     }
 
     /// Input projection, blocks, final norm; at one position the last gMLP block

@@ -301,6 +301,24 @@ fn save_and_load_give_identical_outputs() {
     let loaded = load_model(dir.path(), &Device::Cpu).unwrap();
     assert_eq!(loaded.hydra_subsets(), model.hydra_subsets());
     assert_eq!(outputs(&model, &batch), outputs(&loaded, &batch));
+    // A loaded model's weights are fixed: its layers keep their packed and folded
+    // forms from the first call (cpu::Prepared); later calls, other batch shapes and
+    // clones compute the same.
+    let other = Batch::collate(&samples(&config, 3), &config.features, &Device::Cpu).unwrap();
+    assert_eq!(outputs(&model, &batch), outputs(&loaded, &batch));
+    assert_eq!(outputs(&model, &other), outputs(&loaded, &other));
+    assert_eq!(outputs(&model, &other), outputs(&loaded.clone(), &other));
+    // A trainable model's weights change in place: it never keeps a stale form.
+    for var in varmap.all_vars() {
+        var.set(&(var.as_tensor() * 0.9).unwrap()).unwrap();
+    }
+    let changed = outputs(&model, &batch);
+    assert_ne!(changed, outputs(&loaded, &batch));
+    save_model(dir.path(), &config, &varmap, model.hydra_subsets()).unwrap();
+    assert_eq!(
+        changed,
+        outputs(&load_model(dir.path(), &Device::Cpu).unwrap(), &batch)
+    );
     // A corrupt weights file is a clear error.
     std::fs::write(dir.path().join("model.safetensors"), b"garbage").unwrap();
     let err = load_model(dir.path(), &Device::Cpu)

@@ -31,7 +31,7 @@ use super::matmul::{gemm_rows, PackedB};
 use super::spatial_gate::GatingParams;
 use super::{
     contiguous_f32, count_fast_kernel_call, f32_values, runs, with_simd, BlockWeights, Kernel,
-    LinearWeights, NormWeights,
+    LinearWeights, NormWeights, Prepared,
 };
 
 /// The parameters of a one-block gMLP encoder, as the folded kernel takes them: the
@@ -43,11 +43,24 @@ pub struct FoldedEncoderWeights<'a> {
     pub norm: NormWeights<'a>,
 }
 
+impl<'a> FoldedEncoderWeights<'a> {
+    /// Every tensor the folded kernel is made from.
+    pub fn tensors(&self) -> Vec<&'a Tensor> {
+        let mut all: Vec<&Tensor> = self.input.tensors().collect();
+        all.extend(self.block.tensors());
+        all.extend(self.norm.tensors());
+        all
+    }
+}
+
 /// A sequence encoder's output at `output` (all positions, one, or the max-pool):
 /// in evaluation, for a one-block gMLP encoder (`weights`), the folded kernel
-/// ([`FusedEncoder`]) where it runs; otherwise `reference` (the encoder's layers).
+/// ([`FusedEncoder`]) where it runs — folded once and kept in `prepared` where the
+/// weights are fixed (a loaded model), else folded per call; otherwise `reference`
+/// (the encoder's layers).
 pub fn folded_encoder(
     weights: Option<FoldedEncoderWeights>,
+    prepared: &Prepared<FusedEncoder>,
     x: &Tensor,
     mask: &Tensor,
     output: EncoderOutput,
@@ -55,9 +68,11 @@ pub fn folded_encoder(
     reference: impl FnOnce() -> Result<Tensor>,
 ) -> Result<Tensor> {
     match weights {
-        Some(weights) if !train && runs(Kernel::FoldedEncoder, x) => {
-            FusedEncoder::new(weights.input, weights.block, weights.norm)?.forward(x, mask, output)
-        }
+        Some(weights) if !train && runs(Kernel::FoldedEncoder, x) => prepared.with(
+            &weights.tensors(),
+            || FusedEncoder::new(weights.input, weights.block, weights.norm),
+            |encoder| encoder.forward(x, mask, output),
+        ),
         _ => reference(),
     }
 }

@@ -5,9 +5,12 @@
 //! reshape, a transpose, a matmul and a bias add, each with its own zero-filled
 //! gradient buffer in backward.)
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Module, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Module, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
+use super::matmul::PackedB;
 use super::{
     add_partials, contiguous_f32, count_fast_kernel_call, rows_per_task, runs, with_simd, Kernel,
     LinearWeights,
@@ -22,9 +25,27 @@ use super::{
 /// `Linear` on a rank-3/4 input broadcasts the weight and runs one small GEMM per
 /// batch row; one large GEMM is several times faster for the encoders' (A·B·T, D)
 /// activations).
+///
+/// In evaluation with fixed weights (a loaded model) the packed weight is kept in the
+/// layer ([`LinearWeights::packed`], [`super::Prepared`]) instead of being packed again
+/// on every call: the same sums in the same order, so the same outputs.
 pub fn linear(x: &Tensor, weights: LinearWeights) -> Result<Tensor> {
     if let Some(bias) = weights.bias {
         if runs(Kernel::Training, x) {
+            if let Some(packed) = weights.packed {
+                if !x.track_op() && super::prepared::fixed(&[weights.weight, bias]) {
+                    return packed.with(
+                        &[weights.weight, bias],
+                        || pack_weight(weights.weight),
+                        |packed| {
+                            x.contiguous()?.apply_op2_no_bwd(
+                                &bias.contiguous()?,
+                                &PackedLinear { weight: packed },
+                            )
+                        },
+                    );
+                }
+            }
             return fused_linear(x, weights.weight, bias);
         }
     }
@@ -83,31 +104,9 @@ impl CustomOp3 for Linear {
         if bias.len() != out {
             candle_core::bail!("linear: bias of {} for {out} outputs", bias.len());
         }
-        let mut packed = super::matmul::PackedB::default();
+        let mut packed = PackedB::default();
         packed.pack_transposed(weight.chunks_exact(input), input);
-        let mut y = vec![0f32; rows * out];
-        y.par_chunks_mut(LINEAR_ROWS_PER_TASK * out)
-            .zip(x.par_chunks(LINEAR_ROWS_PER_TASK * input))
-            .for_each_init(Vec::new, |a_pack, (y, x)| {
-                with_simd(
-                    #[inline(always)]
-                    || {
-                        super::matmul::gemm_rows(
-                            |r| &x[r * input..(r + 1) * input],
-                            x.len() / input,
-                            &packed,
-                            Some(bias),
-                            y,
-                            out,
-                            0,
-                            a_pack,
-                        )
-                    },
-                )
-            });
-        let mut dims = xl.dims().to_vec();
-        *dims.last_mut().expect("rank ≥ 1") = out;
-        Ok((CpuStorage::F32(y), Shape::from(dims)))
+        Ok(forward_rows(&x, xl, &packed, &bias, rows, input, out))
     }
 
     fn bwd(
@@ -125,6 +124,84 @@ impl CustomOp3 for Linear {
         let grad_w = grad.t()?.matmul(&x2)?;
         let grad_b = grad.apply_op1_no_bwd(&ColumnSums)?;
         Ok((Some(grad_x), Some(grad_w), Some(grad_b)))
+    }
+}
+
+/// y = x·Wᵀ + b on the tiled GEMM over rayon row blocks, W packed (`packed`).
+fn forward_rows(
+    x: &[f32],
+    xl: &Layout,
+    packed: &PackedB,
+    bias: &[f32],
+    rows: usize,
+    input: usize,
+    out: usize,
+) -> (CpuStorage, Shape) {
+    let mut y = vec![0f32; rows * out];
+    y.par_chunks_mut(LINEAR_ROWS_PER_TASK * out)
+        .zip(x.par_chunks(LINEAR_ROWS_PER_TASK * input))
+        .for_each_init(Vec::new, |a_pack, (y, x)| {
+            with_simd(
+                #[inline(always)]
+                || {
+                    super::matmul::gemm_rows(
+                        |r| &x[r * input..(r + 1) * input],
+                        x.len() / input,
+                        packed,
+                        Some(bias),
+                        y,
+                        out,
+                        0,
+                        a_pack,
+                    )
+                },
+            )
+        });
+    let mut dims = xl.dims().to_vec();
+    *dims.last_mut().expect("rank ≥ 1") = out;
+    (CpuStorage::F32(y), Shape::from(dims))
+}
+
+/// W (out, in) packed as the tiled GEMM's B = Wᵀ.
+fn pack_weight(weight: &Tensor) -> Result<PackedB> {
+    let (_out, input) = weight.dims2()?;
+    let values = super::f32_values(weight)?;
+    let mut packed = PackedB::default();
+    packed.pack_transposed(values.chunks_exact(input), input);
+    Ok(packed)
+}
+
+/// Evaluation with a weight packed beforehand: `x` (…, in), `b` (out) → (…, out), no
+/// backward (the weights are fixed and `x` is not tracked).
+struct PackedLinear<'a> {
+    weight: &'a PackedB,
+}
+
+impl CustomOp2 for PackedLinear<'_> {
+    fn name(&self) -> &'static str {
+        "packed-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        count_fast_kernel_call();
+        let x = contiguous_f32(xs, xl, "linear")?;
+        let bias = contiguous_f32(bs, bl, "linear bias")?;
+        let (input, out) = (self.weight.depth(), self.weight.cols());
+        let last = xl.dims().last().copied().unwrap_or(0);
+        if last != input || input == 0 || bias.len() != out {
+            candle_core::bail!(
+                "linear: input width {last} and bias of {} for a packed ({out}, {input}) weight",
+                bias.len()
+            );
+        }
+        let rows = xl.shape().elem_count() / input;
+        Ok(forward_rows(&x, xl, self.weight, &bias, rows, input, out))
     }
 }
 

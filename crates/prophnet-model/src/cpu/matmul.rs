@@ -52,13 +52,23 @@ fn tile(a_pack: &[f32], b_panel: &[f32]) -> [[f32; NR]; MR] {
 /// The right-hand operand B (K × N) of a product, packed as ⌈N/NR⌉ panels of
 /// (K × NR), zero-padded. The buffer is reused across repacks.
 #[derive(Debug, Default)]
-pub(crate) struct PackedB {
+pub struct PackedB {
     data: Vec<f32>,
     depth: usize,
     cols: usize,
 }
 
 impl PackedB {
+    /// K: the depth of the product.
+    pub fn depth(&self) -> usize {
+        self.depth
+    }
+
+    /// N: the columns of B.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
     fn reset(&mut self, depth: usize, cols: usize) {
         self.depth = depth;
         self.cols = cols;

@@ -18,7 +18,8 @@
 //! - [`attention`]: the attention core over valid keys (evaluation, and training
 //!   with its backward);
 //! - [`encoder`]: the one-block gMLP encoders with the input projection folded in;
-//! - [`matmul`]: the register-blocked single-threaded GEMM core inside the kernels.
+//! - [`matmul`]: the register-blocked single-threaded GEMM core inside the kernels;
+//! - [`prepared`]: weights packed or folded once for a kernel, kept while fixed.
 //!
 //! The kernels know no layer of the paper: they take parameters as plain tensor
 //! views ([`LinearWeights`], [`NormWeights`], [`GatingWeights`], [`BlockWeights`])
@@ -35,6 +36,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod matmul;
 pub mod max_pool;
+pub mod prepared;
 pub mod spatial_gate;
 
 pub use adam::{adam_update, AdamHyper};
@@ -45,6 +47,7 @@ pub use gelu::gelu;
 pub use layer_norm::layer_norm;
 pub use linear::linear;
 pub use max_pool::masked_max_pool;
+pub use prepared::Prepared;
 pub use spatial_gate::{gelu_gate, gelu_gate_at};
 
 /// A dense layer's parameters as the kernels read them (`weight`: (out, in)).
@@ -52,6 +55,9 @@ pub use spatial_gate::{gelu_gate, gelu_gate_at};
 pub struct LinearWeights<'a> {
     pub weight: &'a Tensor,
     pub bias: Option<&'a Tensor>,
+    /// Where the layer keeps its weight packed for the tiled GEMM (evaluation with
+    /// fixed weights, [`Prepared`]); `None`: packed per call.
+    pub packed: Option<&'a Prepared<matmul::PackedB>>,
 }
 
 /// A LayerNorm's parameters.
@@ -77,6 +83,32 @@ pub struct BlockWeights<'a> {
     pub channel_in: LinearWeights<'a>,
     pub gating: GatingWeights<'a>,
     pub channel_out: LinearWeights<'a>,
+}
+
+impl<'a> LinearWeights<'a> {
+    /// The tensors (weight, bias).
+    pub fn tensors(&self) -> impl Iterator<Item = &'a Tensor> {
+        std::iter::once(self.weight).chain(self.bias)
+    }
+}
+
+impl<'a> NormWeights<'a> {
+    /// The tensors (weight, bias).
+    pub fn tensors(&self) -> [&'a Tensor; 2] {
+        [self.weight, self.bias]
+    }
+}
+
+impl<'a> BlockWeights<'a> {
+    /// Every tensor of the block.
+    pub fn tensors(&self) -> Vec<&'a Tensor> {
+        let mut all: Vec<&Tensor> = self.norm.tensors().into();
+        all.extend(self.channel_in.tensors());
+        all.extend(self.gating.norm.tensors());
+        all.extend([self.gating.spatial_weight, self.gating.spatial_bias]);
+        all.extend(self.channel_out.tensors());
+        all
+    }
 }
 
 /// A family of fast kernels, as [`runs`] checks it.

@@ -73,10 +73,12 @@ pub fn gelu_gate_at(
     let v_projection = LinearWeights {
         weight: &v_weight,
         bias: v_bias.as_ref(),
+        packed: None,
     };
     let u_projection = LinearWeights {
         weight: &u_weight,
         bias: u_bias.as_ref(),
+        packed: None,
     };
     let at_row = normed.narrow(1, at, 1)?.reshape((n, d))?;
     if fused_evaluation {
