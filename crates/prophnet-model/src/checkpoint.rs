@@ -167,8 +167,11 @@ pub fn model_from_bytes(
 }
 
 /// The same network with its parameters copied to `device` in `dtype`: a CUDA twin
-/// of a CPU model (the device check compares their outputs), or a half-precision
-/// copy for inference (`bench --dtype bf16`). `varmap` holds `model`'s parameters.
+/// of a CPU model (the device check compares their outputs), a half-precision copy
+/// for inference (`bench --dtype bf16`), or on the same device in the same dtype a
+/// copy with fixed weights, as a loaded model has (`bench` times that). `varmap`
+/// holds `model`'s parameters; the copy never shares their storage, so training them
+/// on leaves it unchanged.
 pub fn convert_model(
     model: &ProphNet,
     varmap: &VarMap,
@@ -179,7 +182,18 @@ pub fn convert_model(
     tensors.remove(SUBSETS_KEY);
     let converted = tensors
         .into_iter()
-        .map(|(name, tensor)| Ok((name, tensor.to_device(device)?.to_dtype(dtype)?)))
+        .map(|(name, tensor)| {
+            let converted = tensor.detach().to_device(device)?.to_dtype(dtype)?;
+            let unchanged = tensor.device().same_device(device) && tensor.dtype() == dtype;
+            Ok((
+                name,
+                if unchanged {
+                    converted.copy()?
+                } else {
+                    converted
+                },
+            ))
+        })
         .collect::<candle_core::Result<HashMap<_, _>>>()?;
     let vb = VarBuilder::from_tensors(converted, dtype, device);
     ProphNet::new(&model.config, Some(model.hydra_subsets().to_vec()), vb)

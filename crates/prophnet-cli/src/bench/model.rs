@@ -178,13 +178,14 @@ fn measure(args: &BenchArgs, cfg: &ModelConfig, device: &Device) -> Result<Model
     let samples = random_samples(cfg, args.agents, args.neighbors, args.polylines, 7);
     let cpu_batch = Batch::collate(&samples, &cfg.features, &Device::Cpu)?;
     let on_cpu_in_f32 = device.is_cpu() && dtype == DType::F32;
-    let (model, batch) = if on_cpu_in_f32 {
-        (cpu_model.clone(), cpu_batch.clone())
+    // The model as `predict` runs it: fixed (loaded) weights, whose layers keep
+    // their packed and folded forms (`prophnet_model::cpu::Prepared`); elsewhere a
+    // copy on the device in the precision benchmarked.
+    let model = convert_model(&cpu_model, &varmap, dtype, device)?;
+    let batch = if on_cpu_in_f32 {
+        cpu_batch.clone()
     } else {
-        (
-            convert_model(&cpu_model, &varmap, dtype, device)?,
-            cpu_batch.to_device(device)?.to_dtype(dtype)?,
-        )
+        cpu_batch.to_device(device)?.to_dtype(dtype)?
     };
     let fast = time_model(&model, &batch, args.runs)?;
     let gpu_memory_after = gpu_memory_json(device);
