@@ -762,6 +762,19 @@ fn converted_models_match_in_f32_and_run_in_half_precision() {
     let copy = convert_model(&model, &varmap, DType::F32, &Device::Cpu).unwrap();
     let copied = with_reference_path(|| copy.forward_t(&batch, false).unwrap());
     assert_eq!(outputs_of(&copied), outputs_of(&reference));
+    // The same-device f32 copy has fixed weights of its own (its layers keep their
+    // prepared forms): the fast path gives the trainable model's outputs, and still
+    // does after the variables it was copied from change.
+    let fast = outputs_of(&model.forward_t(&batch, false).unwrap());
+    assert_eq!(outputs_of(&copy.forward_t(&batch, false).unwrap()), fast);
+    for var in varmap.all_vars() {
+        var.set(&(var.as_tensor() * 1.1).unwrap()).unwrap();
+    }
+    assert_eq!(outputs_of(&copy.forward_t(&batch, false).unwrap()), fast);
+    assert_ne!(outputs_of(&model.forward_t(&batch, false).unwrap()), fast);
+    for var in varmap.all_vars() {
+        var.set(&(var.as_tensor() / 1.1).unwrap()).unwrap();
+    }
     for (dtype, tolerance) in [(DType::F16, 2e-2), (DType::BF16, 1e-1)] {
         let half = convert_model(&model, &varmap, dtype, &Device::Cpu).unwrap();
         let half_batch = batch.to_dtype(dtype).unwrap();
