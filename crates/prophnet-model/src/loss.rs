@@ -2,8 +2,8 @@
 //! nearest the ground truth is positive (hard assignment); the negative
 //! log-likelihood of the ground truth under that mode (masked mean over known
 //! future steps) plus the cross-entropy of the mode logits. Total = sum over heads
-//! plus the smooth-L1 anchor endpoint loss on the closest of the K endpoints (for
-//! samples whose endpoint at the horizon is known).
+//! plus the smooth-L1 anchor endpoint loss on the closest of the K endpoints. The
+//! mode cross-entropy and the anchor term count only samples known at the horizon.
 //! Samples without any known future (test split) get zero weight.
 
 use candle_core::{DType, Result, Tensor, D};
@@ -138,16 +138,23 @@ pub fn prophnet_loss(
     let ce_per = (log_softmax(&output.logits, 2)? * &positive)?
         .sum(2)?
         .neg()?; // (A, N)
+    // Samples known at the horizon (the last future step): only they rank the modes
+    // and supervise the anchors, which are about the whole horizon. A sample known
+    // over part of it (an AV1 sequence on AV2's timeline: 3 s of 6) trains the
+    // regression of its known steps only — ranked by its 3 s point, a mode with a
+    // good start and an unsupervised end would be learnt as the most probable.
+    let endpoint_weight = mask.narrow(1, h - 1, 1)?.squeeze(1)?; // (A)
+    let endpoint_weight_sum = endpoint_weight.sum_all()?.clamp(1f32, f32::MAX)?;
     let per_sample =
         |x: &Tensor| -> Result<Tensor> { x.sum(1)?.mul(&weight)?.sum_all()?.div(&weight_sum) };
     let regression = per_sample(&regression_per)?;
-    let classification = per_sample(&ce_per)?;
+    let classification = ce_per
+        .sum(1)?
+        .mul(&endpoint_weight)?
+        .sum_all()?
+        .div(&endpoint_weight_sum)?;
 
-    // Anchor endpoints: smooth-L1 to the closest of the K predictions. An anchor is
-    // an endpoint at the horizon, so only samples whose last future step is known
-    // supervise it (not e.g. an AV1 sequence on AV2's timeline, known 3 s of 6).
-    let endpoint_weight = mask.narrow(1, h - 1, 1)?.squeeze(1)?; // (A)
-    let endpoint_weight_sum = endpoint_weight.sum_all()?.clamp(1f32, f32::MAX)?;
+    // Anchor endpoints: smooth-L1 to the closest of the K predictions.
     let anchor_dist = output
         .anchor_endpoints
         .broadcast_sub(&gt_end.unsqueeze(1)?)?

@@ -811,7 +811,7 @@ fn outputs_of(output: &prophnet_model::model::ModelOutput) -> Vec<f32> {
 }
 
 #[test]
-fn only_samples_known_at_the_horizon_supervise_the_anchors() {
+fn only_samples_known_at_the_horizon_rank_modes_and_supervise_anchors() {
     let (config, _varmap, model) = tiny();
     let all = samples(&config, 2);
     let full = &all[..2];
@@ -828,16 +828,18 @@ fn only_samples_known_at_the_horizon_supervise_the_anchors() {
             .values()
             .unwrap()
     };
-    let [_, _, _, endpoint_cut] = loss(&cut);
-    let [_, _, _, endpoint_first] = loss(&full[..1]);
-    let [_, regression_full, _, endpoint_full] = loss(full);
-    let [_, regression_cut, _, _] = loss(&cut);
-    // The endpoint term is the first sample's alone; the half-known sample still
-    // counts in the regression (over its known steps).
-    assert!((endpoint_cut - endpoint_first).abs() < 1e-5 * endpoint_first.abs().max(1.0));
+    let [_, regression_cut, classification_cut, endpoint_cut] = loss(&cut);
+    let [_, _, classification_first, endpoint_first] = loss(&full[..1]);
+    let [_, regression_full, classification_full, endpoint_full] = loss(full);
+    // The endpoint and ranking terms are the first sample's alone; the half-known
+    // sample still counts in the regression (over its known steps).
+    let close = |a: f32, b: f32| (a - b).abs() < 1e-5 * b.abs().max(1.0);
+    assert!(close(endpoint_cut, endpoint_first));
+    assert!(close(classification_cut, classification_first));
     assert!(
         (endpoint_full - endpoint_first).abs() > 1e-4,
         "the two samples differ"
     );
+    assert!((classification_full - classification_first).abs() > 1e-4);
     assert!((regression_cut - regression_full).abs() > 1e-6);
 }
