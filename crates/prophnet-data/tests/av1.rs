@@ -524,8 +524,10 @@ fn av1_sequences_on_av2_timeline_join_an_av2_split() {
     let config = SynthConfig::default();
     prophnet_data::synth::write_split(&split, 2, 40, &config, &|| {}).unwrap();
     let av1 = write_av1_split(&split.join("av1"), 2, 7, 100, &config, &|| {}).unwrap();
-    let mut av2_features = FeatureConfig::default();
-    av2_features.include_scored_targets = true;
+    let av2_features = FeatureConfig {
+        include_scored_targets: true,
+        ..FeatureConfig::default()
+    };
     let mut mixed_features = av2_features.clone();
     mixed_features.av1_in_av2_timeline = true;
     // Off, the config JSON (and so every cache key) is what it was without the switch.

@@ -138,11 +138,11 @@ pub fn prophnet_loss(
     let ce_per = (log_softmax(&output.logits, 2)? * &positive)?
         .sum(2)?
         .neg()?; // (A, N)
-    // Samples known at the horizon (the last future step): only they rank the modes
-    // and supervise the anchors, which are about the whole horizon. A sample known
-    // over part of it (an AV1 sequence on AV2's timeline: 3 s of 6) trains the
-    // regression of its known steps only — ranked by its 3 s point, a mode with a
-    // good start and an unsupervised end would be learnt as the most probable.
+                 // Samples known at the horizon (the last future step): only they rank the modes
+                 // and supervise the anchors, which are about the whole horizon. A sample known
+                 // over part of it (an AV1 sequence on AV2's timeline: 3 s of 6) trains the
+                 // regression of its known steps only — ranked by its 3 s point, a mode with a
+                 // good start and an unsupervised end would be learnt as the most probable.
     let endpoint_weight = mask.narrow(1, h - 1, 1)?.squeeze(1)?; // (A)
     let endpoint_weight_sum = endpoint_weight.sum_all()?.clamp(1f32, f32::MAX)?;
     let per_sample =

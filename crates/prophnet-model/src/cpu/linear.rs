@@ -106,7 +106,7 @@ impl CustomOp3 for Linear {
         }
         let mut packed = PackedB::default();
         packed.pack_transposed(weight.chunks_exact(input), input);
-        Ok(forward_rows(&x, xl, &packed, &bias, rows, input, out))
+        Ok(forward_rows(x, xl, &packed, bias, rows, input, out))
     }
 
     fn bwd(
@@ -201,7 +201,7 @@ impl CustomOp2 for PackedLinear<'_> {
             );
         }
         let rows = xl.shape().elem_count() / input;
-        Ok(forward_rows(&x, xl, self.weight, &bias, rows, input, out))
+        Ok(forward_rows(x, xl, self.weight, bias, rows, input, out))
     }
 }
 
