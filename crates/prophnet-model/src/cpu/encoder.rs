@@ -352,8 +352,7 @@ impl FusedEncoder {
             );
         }
         let weight = f32_values(block.channel_out.weight)?;
-        let mut output_weight = PackedB::default();
-        output_weight.pack_transposed(weight.chunks_exact(ffn), ffn);
+        let output_weight = PackedB::transposed(&weight, ffn);
         Ok(Self {
             folded,
             output_weight,

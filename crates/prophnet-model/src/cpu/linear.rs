@@ -104,8 +104,7 @@ impl CustomOp3 for Linear {
         if bias.len() != out {
             candle_core::bail!("linear: bias of {} for {out} outputs", bias.len());
         }
-        let mut packed = PackedB::default();
-        packed.pack_transposed(weight.chunks_exact(input), input);
+        let packed = PackedB::transposed(weight, input);
         Ok(forward_rows(x, xl, &packed, bias, rows, input, out))
     }
 
@@ -165,10 +164,7 @@ fn forward_rows(
 /// W (out, in) packed as the tiled GEMM's B = Wᵀ.
 fn pack_weight(weight: &Tensor) -> Result<PackedB> {
     let (_out, input) = weight.dims2()?;
-    let values = super::f32_values(weight)?;
-    let mut packed = PackedB::default();
-    packed.pack_transposed(values.chunks_exact(input), input);
-    Ok(packed)
+    Ok(PackedB::transposed(&super::f32_values(weight)?, input))
 }
 
 /// Evaluation with a weight packed beforehand: `x` (…, in), `b` (out) → (…, out), no

@@ -76,6 +76,14 @@ impl PackedB {
         self.data.resize(cols.div_ceil(NR) * depth * NR, 0.0);
     }
 
+    /// A new B = Wᵀ from W stored row-major (N rows of `depth` = K values), e.g. a
+    /// dense layer's (out, in) weight.
+    pub(crate) fn transposed(weight: &[f32], depth: usize) -> Self {
+        let mut packed = Self::default();
+        packed.pack_transposed(weight.chunks_exact(depth), depth);
+        packed
+    }
+
     /// B = Wᵀ from the rows of W (N rows of K values): row `j` of W is column `j`.
     #[inline(always)]
     pub(crate) fn pack_transposed<'a>(
