@@ -874,3 +874,46 @@ fn a_reader_that_stops_early_is_not_a_crash() {
         out.status.code()
     );
 }
+
+#[test]
+fn the_program_runs_itself_with_a_longer_allocator_purge_delay() {
+    // mimalloc reads MIMALLOC_PURGE_DELAY once at process start; the program runs
+    // itself again with 10 s unless the caller chose a value (main.rs), with the same
+    // arguments, streams and exit status.
+    let bench = [
+        "bench",
+        "--stage",
+        "train",
+        "--preset",
+        "tiny",
+        "--batch-size",
+        "2",
+        "--runs",
+        "1",
+        "--no-reference",
+    ];
+    let out = common::bin()
+        .args(bench)
+        .env_remove("MIMALLOC_PURGE_DELAY")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("purge delay 10000 ms"), "{stderr}");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("training step (tiny"));
+    let out = common::bin()
+        .args(bench)
+        .env("MIMALLOC_PURGE_DELAY", "2000")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("purge delay 2000 ms"), "{stderr}");
+    // A failing command still fails, with its message, after the second start.
+    let out = common::bin()
+        .args(["bench", "--stage", "nonsense", "--runs", "1"])
+        .env_remove("MIMALLOC_PURGE_DELAY")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown stage `nonsense`"));
+}

@@ -159,6 +159,11 @@ pub(crate) fn matmul_gflops(device: &Device, dtype: DType) -> Result<f64> {
 }
 
 pub fn bench(args: BenchArgs) -> Result<()> {
+    // What mimalloc read at process start (`run_with_purge_delay` in main.rs).
+    eprintln!(
+        "allocator: mimalloc, purge delay {} ms",
+        std::env::var("MIMALLOC_PURGE_DELAY").unwrap_or_else(|_| "1000 (its default)".into())
+    );
     let threads = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
