@@ -19,6 +19,12 @@
 # motion is mixed into every fold's training split, placed on AV2's timeline
 # (`train --av1-in-av2-timeline`).
 #
+# With REAL_TRACKS=K, the real tracks of the *other* cities' shared scenes join every
+# fold's training split, each K times: every track observed over all 11 s that is
+# neither focal nor scored becomes the focal target of a derived scene
+# (scripts/real-track-scenes.py, written to OUT/<city>/real-tracks), so the held-out
+# city's scenes and every scene's focal and scored tracks stay out of training.
+#
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
 set -euo pipefail
 shared=$(realpath "$1")
@@ -50,6 +56,16 @@ for city in "${cities[@]}"; do
   if [ ! -d "$fold/data/train" ]; then
     "$cli" synth --maps "$shared" --leave-out-city "$city" --procedural-share "$share" \
       --scenes "$scenes" --split-val 200 --seed 29 --out "$fold/data"
+  fi
+  if [ -n "${REAL_TRACKS:-}" ]; then
+    python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$fold/real-tracks" \
+      --leave-out-city "$city" | tail -n 1
+    # One link per derived scene and copy (a split folder lists scene folders, one level).
+    for copy in $(seq -w 1 "$REAL_TRACKS"); do
+      for scene in "$(realpath "$fold/real-tracks")"/*/; do
+        ln -sfn "$scene" "$fold/data/train/real-$copy-$(basename "$scene")"
+      done
+    done
   fi
   if [ -n "$av1_dir" ]; then
     ln -sfn "$(realpath "$av1_dir")" "$fold/data/train/av1"

@@ -15,6 +15,13 @@
 # With AV1_DIR (a folder of AV1 sequence CSVs) their real motion is mixed into the
 # training split on AV2's timeline (`train --av1-in-av2-timeline`), as the folds do.
 #
+# With REAL_TRACKS=K (the shipped model: 40) the real tracks of the shared AV2 scenes
+# join the training split, each K times, as in the folds: every track observed over
+# all 11 s that is neither focal nor scored becomes the target of a derived scene
+# (scripts/real-track-scenes.py, written to OUT/real-tracks). No focal or scored
+# track is ever a target, so the shared scenes' focal and scored tracks still score
+# the model (though it has seen their scenes' other tracks and maps).
+#
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
 # The recipe of the leave-one-city-out folds (scripts/real-roads-loco.sh) on every
 # map; about 15 minutes on the 2-core machine.
@@ -35,6 +42,16 @@ if [ ! -d "$out/data/train" ]; then
   "$cli" synth --maps "$shared" --procedural-share "$share" --scenes "$scenes" \
     --split-val 200 --seed 2029 --out "$out/data"
 fi
+real_tracks=${REAL_TRACKS:-}
+if [ -n "$real_tracks" ]; then
+  python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$out/real-tracks" | tail -n 1
+  # One link per derived scene and copy (a split folder lists scene folders, one level).
+  for copy in $(seq -w 1 "$real_tracks"); do
+    for scene in "$(realpath "$out/real-tracks")"/*/; do
+      ln -sfn "$scene" "$out/data/train/real-$copy-$(basename "$scene")"
+    done
+  done
+fi
 if [ -n "$av1_dir" ]; then
   ln -sfn "$(realpath "$av1_dir")" "$out/data/train/av1"
   mix=(--av1-in-av2-timeline)
@@ -49,8 +66,11 @@ fi
 "$cli" compare "$shared/av2" --model "before=$init" --model "after=$out/run/best" | tee "$out/compare-shared.txt"
 if [ "$install" = "--install" ]; then
   real_motion=""
+  if [ -n "$real_tracks" ]; then
+    real_motion=", plus $(ls "$out/real-tracks" | wc -l) real tracks of the shared AV2 scenes (observed over all 11 s, never a focal or scored one) as targets, each $real_tracks times"
+  fi
   if [ -n "$av1_dir" ]; then
-    real_motion=", plus the real motion of $(ls "$av1_dir" | grep -c '\.csv$') AV1 sequences ($(basename "$(realpath "$av1_dir")")) on AV2's timeline"
+    real_motion="$real_motion, plus the real motion of $(ls "$av1_dir" | grep -c '\.csv$') AV1 sequences ($(basename "$(realpath "$av1_dir")")) on AV2's timeline"
   fi
   target=fixtures/model
   best=$out/run/best

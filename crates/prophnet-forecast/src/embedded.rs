@@ -22,7 +22,7 @@ struct EmbeddedModel {
 include!(concat!(env!("OUT_DIR"), "/embedded_models.rs"));
 
 /// What the embedded default models were trained on (shown by `predict`).
-pub const DEFAULT_AV2_ORIGIN: &str = "the default AV2 model shipped in fixtures/model (small preset: the procedural model fine-tuned on traffic simulated on 11 real AV2 road networks, scripts/train-real-roads.sh)";
+pub const DEFAULT_AV2_ORIGIN: &str = "the default AV2 model shipped in fixtures/model (small preset: the procedural model fine-tuned on traffic simulated on 11 real AV2 road networks and on 31 real tracks of the shared scenes, scripts/train-real-roads.sh)";
 pub const DEFAULT_AV1_ORIGIN: &str = "the default AV1 model shipped in fixtures/model-av1 (av1-small preset, map-free, trained on 2,888 real Argoverse 1 sequences)";
 
 /// Whether this build embeds a default model for `dataset`.

@@ -1,0 +1,98 @@
+#!/usr/bin/env python3
+"""Real AV2 tracks as training targets (issue #29, item 3: "fine-tuning on real tracks").
+
+    python3 scripts/real-track-scenes.py AV2_SCENES OUT [--leave-out-city CITY ...]
+
+For every real AV2 scene under AV2_SCENES (e.g. ../shared/fixtures/av2) outside the
+left-out cities, and every track of it that is observed over all 110 steps and is
+neither the focal track nor a scored one, this writes one derived scene into OUT: the
+same scene with that track made the focal track (category 3) and the scene's own focal
+and scored tracks made unscored (category 1), so that training's targets (focal +
+scored) are exactly the new track. The scene's focal and scored tracks stay in as
+neighbours (their history only); their futures are never a target, so a model trained
+on OUT may still be scored on these scenes' focal and scored tracks.
+
+The map is a symbolic link to the original (read in place). The derived parquet is
+licensed data: OUT must lie outside the repository, like every scene made from the
+real files. Prints one JSON line per scene and a summary line.
+"""
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+STEPS = 110
+DYNAMIC = {"vehicle", "bus", "cyclist", "motorcyclist", "pedestrian"}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("scenes", type=Path)
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--leave-out-city", action="append", default=[])
+    args = parser.parse_args()
+    repo = Path(__file__).resolve().parent.parent
+    out = args.out.resolve()
+    if out == repo or repo in out.parents:
+        print(f"error: {out} is inside the repository; derived real scenes are licensed data", file=sys.stderr)
+        return 2
+    parquets = sorted(args.scenes.rglob("scenario_*.parquet"))
+    if not parquets:
+        print(f"error: no scenario_*.parquet under {args.scenes}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    written = 0
+    for parquet in parquets:
+        scene_id = parquet.stem[len("scenario_"):]
+        map_file = parquet.with_name(f"log_map_archive_{scene_id}.json")
+        table = pq.read_table(parquet)
+        city = table.column("city")[0].as_py()
+        if city in args.leave_out_city:
+            continue
+        tracks = table.column("track_id").to_pylist()
+        categories = table.column("object_category").to_pylist()
+        types = table.column("object_type").to_pylist()
+        steps: dict[str, int] = {}
+        for track in tracks:
+            steps[track] = steps.get(track, 0) + 1
+        category_of = dict(zip(tracks, categories))
+        type_of = dict(zip(tracks, types))
+        targets = [
+            t for t in sorted(steps)
+            if steps[t] == STEPS and category_of[t] < 2 and type_of[t] in DYNAMIC
+        ]
+        for target in targets:
+            new_id = f"{scene_id}-track-{target}"
+            folder = out / new_id
+            folder.mkdir(exist_ok=True)
+            new_categories = [
+                3 if t == target else (1 if c >= 2 else c) for t, c in zip(tracks, categories)
+            ]
+            derived = table.set_column(
+                table.schema.get_field_index("object_category"),
+                "object_category",
+                pa.array(new_categories, pa.int64()),
+            )
+            for name, value in (("focal_track_id", target), ("scenario_id", new_id)):
+                derived = derived.set_column(
+                    derived.schema.get_field_index(name),
+                    name,
+                    pa.array([value] * derived.num_rows, pa.string()),
+                )
+            pq.write_table(derived, folder / f"scenario_{new_id}.parquet")
+            link = folder / f"log_map_archive_{new_id}.json"
+            if link.is_symlink() or link.exists():
+                link.unlink()
+            os.symlink(map_file.resolve(), link)
+            print(json.dumps({"scene": scene_id, "city": city, "track": target, "type": type_of[target]}))
+            written += 1
+    print(json.dumps({"derived_scenes": written, "out": str(out)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
