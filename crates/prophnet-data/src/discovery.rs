@@ -139,13 +139,56 @@ fn scene_files_in(folder: &Path) -> Result<Vec<PathBuf>> {
     Ok(found)
 }
 
+/// How many folder levels below a split folder scenes are looked for.
+pub const MAX_SPLIT_DEPTH: usize = 4;
+
+/// Appends the scene files of the sub-folders of `folder`, in path order. A
+/// sub-folder named after its scenario costs one `stat` (the AV2 layout, no listing);
+/// one without a scene file of its own is searched the same way, down to `depth`
+/// levels (e.g. `train/extra/<id>/…`: a batch of scenes linked into a split). Hidden
+/// folders (`.prophnet-cache`) are passed over.
+fn scene_files_below(folder: &Path, depth: usize, found: &mut Vec<PathBuf>) -> Result<()> {
+    let mut folders: Vec<PathBuf> = std::fs::read_dir(folder)
+        .map_err(|e| DataError::io(folder, e))?
+        .filter_map(|entry| entry.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.is_dir()
+                && !p
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with('.'))
+        })
+        .collect();
+    folders.sort();
+    for sub in folders {
+        let named = sub
+            .file_name()
+            .and_then(|n| n.to_str())
+            .map(|id| sub.join(format!("scenario_{id}.parquet")));
+        match named {
+            Some(parquet) if parquet.is_file() => found.push(parquet),
+            _ => {
+                let files = scene_files_in(&sub)?;
+                if files.is_empty() && depth > 1 {
+                    scene_files_below(&sub, depth - 1, found)?;
+                } else {
+                    found.extend(files);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Every scene under `root`, sorted by path:
 /// - a scenario parquet or an AV1 sequence CSV: that scene;
 /// - a folder that directly holds AV1 `<sequence id>.csv` files: each is a scene;
 /// - a folder that directly holds `scenario_<id>.parquet` files: each of them is a
 ///   scene (several in one folder are several scenes, never one);
 /// - a split folder (the AV2 layout `<split>/<id>/scenario_<id>.parquet`): the
-///   scenes of its sub-folders; sub-folders without a scenario file are passed over.
+///   scenes of its sub-folders; a sub-folder without a scene file of its own is
+///   searched the same way ([`MAX_SPLIT_DEPTH`] levels in all: `<split>/<group>/<id>/…`
+///   works too), hidden folders and folders without scenes are passed over.
 ///
 /// Each scene's map is `log_map_archive_<id>.json` beside its parquet, found by its
 /// own id; a missing map is an error naming both files. (Folder commands that skip
@@ -179,23 +222,7 @@ pub fn discover_scenes(root: &Path) -> Result<Discovery> {
     }
     let mut parquets = scene_files_in(root)?;
     if parquets.is_empty() {
-        let mut folders: Vec<PathBuf> = std::fs::read_dir(root)
-            .map_err(|e| DataError::io(root, e))?
-            .filter_map(|entry| entry.ok().map(|e| e.path()))
-            .filter(|p| p.is_dir())
-            .collect();
-        folders.sort();
-        for folder in folders {
-            // The AV2 layout names the folder after the scenario: one stat, no listing.
-            let named = folder
-                .file_name()
-                .and_then(|n| n.to_str())
-                .map(|id| folder.join(format!("scenario_{id}.parquet")));
-            match named {
-                Some(parquet) if parquet.is_file() => parquets.push(parquet),
-                _ => parquets.extend(scene_files_in(&folder)?),
-            }
-        }
+        scene_files_below(root, MAX_SPLIT_DEPTH, &mut parquets)?;
     }
     if parquets.is_empty() {
         return Err(DataError::NoScenario {

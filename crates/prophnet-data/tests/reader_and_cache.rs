@@ -255,6 +255,42 @@ fn discovery_pairs_each_scene_with_its_own_map() {
     assert!(err.contains("scenario_<id>.parquet"), "{err}");
     // The split folder finds both scenes.
     assert_eq!(scenario_files(&split).unwrap().len(), 2);
+    // Scene folders grouped one level deeper (`<split>/<group>/<id>/…`, e.g. a batch
+    // linked into a split) are found too; a hidden folder is not.
+    let grouped = dir.path().join("grouped");
+    std::fs::create_dir_all(grouped.join("extra")).unwrap();
+    std::fs::create_dir_all(grouped.join(".hidden")).unwrap();
+    for (folder, id) in [(&a, &id_a), (&b, &id_b)] {
+        let target = if *id == id_a {
+            grouped.join(id)
+        } else {
+            grouped.join("extra").join(id)
+        };
+        std::fs::create_dir_all(&target).unwrap();
+        for name in [
+            format!("scenario_{id}.parquet"),
+            format!("log_map_archive_{id}.json"),
+        ] {
+            std::fs::copy(folder.join(&name), target.join(&name)).unwrap();
+        }
+    }
+    let hidden = grouped.join(".hidden").join(&id_a);
+    std::fs::create_dir_all(&hidden).unwrap();
+    std::fs::copy(
+        a.join(format!("scenario_{id_a}.parquet")),
+        hidden.join(format!("scenario_{id_a}.parquet")),
+    )
+    .unwrap();
+    let found = scenario_files(&grouped).unwrap();
+    assert_eq!(found.len(), 2, "{found:?}");
+    let nested = grouped
+        .join("extra")
+        .join(&id_b)
+        .join(format!("scenario_{id_b}.parquet"));
+    assert!(found.iter().any(|f| f.scenario == nested), "{found:?}");
+    assert!(found
+        .iter()
+        .all(|f| !f.scenario.starts_with(grouped.join(".hidden"))));
 }
 
 #[test]
