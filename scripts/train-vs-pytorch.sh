@@ -73,8 +73,10 @@ for i, row in enumerate(rows):
     for p in peers:
         ratios[p] = sorted(figure(r, "ours") / figure(r, p) for r in range(1, rounds + 1))
     line = f"| {name} | {cells['ours']:.1f} {unit} | " + " | ".join(f"{cells[p]:.1f} {unit}" for p in peers)
+    # Inference ratios get three decimals: issue #30's bar (0.18×) sits at the second.
+    digits = 2 if kind == "train" else 3
     line += " | " + " | ".join(
-        f"**{statistics.median(ratios[p]):.2f}×**; " + " ".join(f"{x:.2f}" for x in ratios[p]) for p in peers) + " |"
+        f"**{statistics.median(ratios[p]):.{digits}f}×**; " + " ".join(f"{x:.{digits}f}" for x in ratios[p]) for p in peers) + " |"
     print(line)
 print()
 print("Training: ratio above 1 = ProphNet-rs faster. Inference: ratio below 1 = ProphNet-rs faster.")

@@ -26,7 +26,10 @@ use clap::{Parser, Subcommand};
 
 /// mimalloc keeps freed pages for reuse: a training step allocates and frees hundreds
 /// of tensors of 100 kB–10 MB, which glibc's malloc hands back to the OS and
-/// page-faults in again (≈ 7 % of a small-preset step; docs/dependencies.md).
+/// page-faults in again (≈ 7 % of a small-preset step; docs/dependencies.md). It still
+/// purges what has been free for 1 s; `MIMALLOC_PURGE_DELAY=10000` in the environment
+/// (read before `main`) makes paper-preset training steps ≈ 4 % faster for ≈ 9 MB more
+/// peak memory (docs/benchmarks.md, round 5 of #30), so it is left to the user.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -90,45 +93,7 @@ fn exit_quietly_on_broken_pipe() {
     }));
 }
 
-/// mimalloc's purge delay, in ms, unless the caller set `MIMALLOC_PURGE_DELAY`.
-///
-/// mimalloc hands the free pages of an arena back to the OS (`MADV_DONTNEED`) when
-/// the delay expires, counted from the first free after the last purge, so with its
-/// default of 1 s whatever a training step had just freed is purged every few steps
-/// and page-faulted (and zeroed by the kernel) in again: 39,000 page faults in 20
-/// paper-8 steps, clear_page 8 % of the profile. 10 s purges once per ~30 steps
-/// (docs/benchmarks.md, "The allocator's purge delay").
-const PURGE_DELAY_MS: &str = "10000";
-
-/// mimalloc reads its options from the environment once, before `main`, and setting
-/// one at run time needs its C API (`unsafe`, which the workspace forbids), so the
-/// program runs itself again with the variable set: `exec` keeps the process id,
-/// the arguments (argv[0] included) and the standard streams. Where that fails the
-/// program carries on with mimalloc's default.
-#[cfg(unix)]
-fn run_with_purge_delay() {
-    use std::os::unix::process::CommandExt;
-    const VAR: &str = "MIMALLOC_PURGE_DELAY";
-    if std::env::var_os(VAR).is_some() {
-        return;
-    }
-    let Ok(exe) = std::env::current_exe() else {
-        return;
-    };
-    let mut args = std::env::args_os();
-    let mut command = std::process::Command::new(exe);
-    if let Some(arg0) = args.next() {
-        command.arg0(arg0);
-    }
-    // `exec` returns only when it failed.
-    let _failed = command.args(args).env(VAR, PURGE_DELAY_MS).exec();
-}
-
-#[cfg(not(unix))]
-fn run_with_purge_delay() {}
-
 fn main() -> ExitCode {
-    run_with_purge_delay();
     exit_quietly_on_broken_pipe();
     let cli = Cli::parse();
     // Deep stacks for the parquet reader/writer on rayon workers; thread count from
@@ -142,6 +107,14 @@ fn main() -> ExitCode {
     }
     if std::env::var_os("POLARS_MAX_THREADS").is_none() {
         std::env::set_var("POLARS_MAX_THREADS", "1");
+    }
+    // candle runs its own element-wise ops (broadcast binary ops, strided copies) on a
+    // barrier pool of CANDLE_NUM_THREADS − 1 workers that spin for a while after each
+    // op, beside rayon's pool that runs our kernels and gemm: they compete for the
+    // same cores. With those ops on the calling thread alone, training and inference
+    // were faster at every measured shape (docs/benchmarks.md, round 5 of #30).
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
     let mut pool = rayon::ThreadPoolBuilder::new().stack_size(64 << 20);
     if let Some(n) = threads {

@@ -876,10 +876,9 @@ fn a_reader_that_stops_early_is_not_a_crash() {
 }
 
 #[test]
-fn the_program_runs_itself_with_a_longer_allocator_purge_delay() {
-    // mimalloc reads MIMALLOC_PURGE_DELAY once at process start; the program runs
-    // itself again with 10 s unless the caller chose a value (main.rs), with the same
-    // arguments, streams and exit status.
+fn bench_reports_the_allocator_purge_delay_and_candle_threads() {
+    // candle's element-wise ops run on the calling thread unless the caller chose a
+    // thread count (main.rs); bench says so, and the mimalloc purge delay in force.
     let bench = [
         "bench",
         "--stage",
@@ -895,25 +894,31 @@ fn the_program_runs_itself_with_a_longer_allocator_purge_delay() {
     let out = common::bin()
         .args(bench)
         .env_remove("MIMALLOC_PURGE_DELAY")
+        .env_remove("CANDLE_NUM_THREADS")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("purge delay 1000 (its default) ms"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("element-wise ops on 1 thread(s)"),
+        "{stderr}"
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("training step (tiny"));
+    let out = common::bin()
+        .args(bench)
+        .env("MIMALLOC_PURGE_DELAY", "10000")
+        .env("CANDLE_NUM_THREADS", "2")
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("purge delay 10000 ms"), "{stderr}");
-    assert!(String::from_utf8_lossy(&out.stdout).contains("training step (tiny"));
-    let out = common::bin()
-        .args(bench)
-        .env("MIMALLOC_PURGE_DELAY", "2000")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("purge delay 2000 ms"), "{stderr}");
-    // A failing command still fails, with its message, after the second start.
-    let out = common::bin()
-        .args(["bench", "--stage", "nonsense", "--runs", "1"])
-        .env_remove("MIMALLOC_PURGE_DELAY")
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown stage `nonsense`"));
+    assert!(
+        stderr.contains("element-wise ops on 2 thread(s)"),
+        "{stderr}"
+    );
 }
