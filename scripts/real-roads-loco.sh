@@ -60,7 +60,7 @@ for city in "${cities[@]}"; do
   if [ -n "${REAL_TRACKS:-}" ]; then
     python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$fold/real-tracks" \
       --leave-out-city "$city" | tail -n 1
-    # One link per derived scene and copy (a split folder lists scene folders, one level).
+    # One link per derived scene and copy: each copy is its own scene (and cache entry).
     for copy in $(seq -w 1 "$REAL_TRACKS"); do
       for scene in "$(realpath "$fold/real-tracks")"/*/; do
         ln -sfn "$scene" "$fold/data/train/real-$copy-$(basename "$scene")"

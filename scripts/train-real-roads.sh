@@ -45,7 +45,7 @@ fi
 real_tracks=${REAL_TRACKS:-}
 if [ -n "$real_tracks" ]; then
   python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$out/real-tracks" | tail -n 1
-  # One link per derived scene and copy (a split folder lists scene folders, one level).
+  # One link per derived scene and copy: each copy is its own scene (and cache entry).
   for copy in $(seq -w 1 "$real_tracks"); do
     for scene in "$(realpath "$out/real-tracks")"/*/; do
       ln -sfn "$scene" "$out/data/train/real-$copy-$(basename "$scene")"

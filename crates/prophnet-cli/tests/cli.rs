@@ -900,7 +900,7 @@ fn bench_reports_the_allocator_purge_delay_and_candle_threads() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(
-        stderr.contains("purge delay 1000 (its default) ms"),
+        stderr.contains("purge delay 1000 ms (its default)"),
         "{stderr}"
     );
     assert!(

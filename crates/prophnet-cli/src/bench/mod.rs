@@ -160,9 +160,10 @@ pub(crate) fn matmul_gflops(device: &Device, dtype: DType) -> Result<f64> {
 
 pub fn bench(args: BenchArgs) -> Result<()> {
     // What mimalloc read at process start, and candle's element-wise thread count.
+    let purge_delay = std::env::var("MIMALLOC_PURGE_DELAY")
+        .map_or_else(|_| "1000 ms (its default)".into(), |ms| format!("{ms} ms"));
     eprintln!(
-        "allocator: mimalloc, purge delay {} ms; candle's element-wise ops on {} thread(s) (CANDLE_NUM_THREADS)",
-        std::env::var("MIMALLOC_PURGE_DELAY").unwrap_or_else(|_| "1000 (its default)".into()),
+        "allocator: mimalloc, purge delay {purge_delay}; candle's element-wise ops on {} thread(s) (CANDLE_NUM_THREADS)",
         std::env::var("CANDLE_NUM_THREADS").unwrap_or_else(|_| "all".into())
     );
     let threads = args
