@@ -59,13 +59,7 @@ for city in "${cities[@]}"; do
   fi
   if [ -n "${REAL_TRACKS:-}" ]; then
     python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$fold/real-tracks" \
-      --leave-out-city "$city" | tail -n 1
-    # One link per derived scene and copy: each copy is its own scene (and cache entry).
-    for copy in $(seq -w 1 "$REAL_TRACKS"); do
-      for scene in "$(realpath "$fold/real-tracks")"/*/; do
-        ln -sfn "$scene" "$fold/data/train/real-$copy-$(basename "$scene")"
-      done
-    done
+      --leave-out-city "$city" --link-into "$fold/data/train" --copies "$REAL_TRACKS" | tail -n 1
   fi
   if [ -n "$av1_dir" ]; then
     ln -sfn "$(realpath "$av1_dir")" "$fold/data/train/av1"

@@ -2,6 +2,7 @@
 """Real AV2 tracks as training targets (issue #29, item 3: "fine-tuning on real tracks").
 
     python3 scripts/real-track-scenes.py AV2_SCENES OUT [--leave-out-city CITY ...]
+        [--link-into SPLIT --copies K]
 
 For every real AV2 scene under AV2_SCENES (e.g. ../shared/fixtures/av2) outside the
 left-out cities, and every track of it that is observed over all 110 steps and is
@@ -14,7 +15,10 @@ on OUT may still be scored on these scenes' focal and scored tracks.
 
 The map is a symbolic link to the original (read in place). The derived parquet is
 licensed data: OUT must lie outside the repository, like every scene made from the
-real files. Prints one JSON line per scene and a summary line.
+real files. With --link-into, each derived scene is also linked K times into the
+training split folder SPLIT (`real-<copy>-<id>`: each copy its own scene and cache
+entry), as scripts/real-roads-loco.sh and scripts/train-real-roads.sh do with
+REAL_TRACKS=K. Prints one JSON line per scene and a summary line.
 """
 import argparse
 import json
@@ -29,11 +33,24 @@ STEPS = 110
 DYNAMIC = {"vehicle", "bus", "cyclist", "motorcyclist", "pedestrian"}
 
 
+def link_copies(scene: Path, split: Path, copies: int) -> None:
+    """`copies` links to `scene` in `split`, named `real-<copy>-<id>` (the copy
+    zero-padded to the width of `copies`, as `seq -w` does)."""
+    width = len(str(copies))
+    for copy in range(1, copies + 1):
+        link = split / f"real-{copy:0{width}d}-{scene.name}"
+        if link.is_symlink() or link.exists():
+            link.unlink()
+        os.symlink(scene, link)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("scenes", type=Path)
     parser.add_argument("out", type=Path)
     parser.add_argument("--leave-out-city", action="append", default=[])
+    parser.add_argument("--link-into", type=Path, help="a training split folder")
+    parser.add_argument("--copies", type=int, default=1, help="links per derived scene")
     args = parser.parse_args()
     repo = Path(__file__).resolve().parent.parent
     out = args.out.resolve()
@@ -90,6 +107,8 @@ def main() -> int:
             os.symlink(map_file.resolve(), link)
             print(json.dumps({"scene": scene_id, "city": city, "track": target, "type": type_of[target]}))
             written += 1
+            if args.link_into:
+                link_copies(folder, args.link_into, args.copies)
     print(json.dumps({"derived_scenes": written, "out": str(out)}))
     return 0
 

@@ -44,13 +44,8 @@ if [ ! -d "$out/data/train" ]; then
 fi
 real_tracks=${REAL_TRACKS:-}
 if [ -n "$real_tracks" ]; then
-  python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$out/real-tracks" | tail -n 1
-  # One link per derived scene and copy: each copy is its own scene (and cache entry).
-  for copy in $(seq -w 1 "$real_tracks"); do
-    for scene in "$(realpath "$out/real-tracks")"/*/; do
-      ln -sfn "$scene" "$out/data/train/real-$copy-$(basename "$scene")"
-    done
-  done
+  python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$out/real-tracks" \
+    --link-into "$out/data/train" --copies "$real_tracks" | tail -n 1
 fi
 if [ -n "$av1_dir" ]; then
   ln -sfn "$(realpath "$av1_dir")" "$out/data/train/av1"
