@@ -330,8 +330,11 @@ impl ProphNet {
     }
 
     /// Full forward pass. `train` enables dropout and the differentiable norm path.
+    /// It runs on the rayon pool's threads ([`crate::cpu::on_compute_pool`]).
     pub fn forward_t(&self, batch: &Batch, train: bool) -> Result<ModelOutput> {
-        self.run_stages(batch, train, &mut |_| Ok(()))
+        crate::cpu::on_compute_pool(batch.history.device(), || {
+            self.run_stages(batch, train, &mut |_| Ok(()))
+        })
     }
 
     /// The forward pass; `stage_done` sees the output of each stage (encoders,
@@ -394,6 +397,10 @@ impl ProphNet {
     /// Inference with wall-clock seconds per stage (for `prophnet-cli bench`):
     /// encoders + AcSR, proposals, anchors (self-attention), AiP + heads, decode/NMS.
     pub fn predict_timed(&self, batch: &Batch) -> Result<(Vec<AgentPrediction>, StageTimes)> {
+        crate::cpu::on_compute_pool(batch.history.device(), || self.predict_timed_here(batch))
+    }
+
+    fn predict_timed_here(&self, batch: &Batch) -> Result<(Vec<AgentPrediction>, StageTimes)> {
         let clock = std::time::Instant::now();
         let mut marks = Vec::with_capacity(4);
         let output = self.run_stages(batch, false, &mut |t| {

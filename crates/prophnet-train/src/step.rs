@@ -66,6 +66,26 @@ pub fn train_step_synced(
     grad_clip: f64,
     sync: Option<GradientSync>,
 ) -> Result<StepStats> {
+    match sync {
+        // On the rayon pool's threads (`prophnet_model::cpu::on_compute_pool`): the
+        // step's serial ops then run on a thread that also takes part in every split.
+        None => prophnet_model::cpu::on_compute_pool(batch.history.device(), || {
+            step_here(model, optimizer, batch, lr, grad_clip, None)
+        }),
+        // A replica waits for the others in the all-reduce: that wait must not hold a
+        // pool thread (the others' steps may need it), so its step stays where it is.
+        Some(sync) => step_here(model, optimizer, batch, lr, grad_clip, Some(sync)),
+    }
+}
+
+fn step_here(
+    model: &ProphNet,
+    optimizer: &mut Adam,
+    batch: &Batch,
+    lr: f64,
+    grad_clip: f64,
+    sync: Option<GradientSync>,
+) -> Result<StepStats> {
     let clock = std::time::Instant::now();
     let output = model.forward_t(batch, true)?;
     let loss = prophnet_loss(&output, batch, &model.config)?;

@@ -25,7 +25,7 @@
 //! views ([`LinearWeights`], [`NormWeights`], [`GatingWeights`], [`BlockWeights`])
 //! that the layers hand them.
 
-use candle_core::{CpuStorage, DType, Layout, Result, Tensor};
+use candle_core::{CpuStorage, DType, Device, Layout, Result, Tensor};
 
 pub mod adam;
 pub mod attention;
@@ -234,6 +234,39 @@ pub(crate) fn count_fast_kernel_call() {
     FAST_KERNEL_CALLS.with(|calls| calls.set(calls.get() + 1));
 }
 
+/// Runs `work` on a thread of the current rayon pool — the global one unless the
+/// caller is already inside a pool, in which case `work` runs where it is — with the
+/// caller's kernel set ([`with_kernels`]), and counts its kernel launches
+/// ([`fast_kernel_calls`]) as the caller's.
+///
+/// Why: the kernels and candle's GEMM split their work over the pool's threads, and
+/// the caller waits for them between its own (serial) ops. Called from outside the
+/// pool, that is one thread more than the pool has: on 2 cores the main thread and
+/// 2 workers spinning for work took turns (`sched_yield` and the scheduler ≈ 8 % of
+/// a small-32 training step in `perf`). Run from a worker, the caller's own thread
+/// takes part in every split, and the process has as many busy threads as the pool
+/// (docs/design.md, "Threads").
+///
+/// Only for work that does not wait on other threads that need the pool (a
+/// data-parallel replica's all-reduce does; its steps stay where they are): a
+/// blocked worker runs nothing else, so on a one-thread pool such a wait would never end.
+/// Work on another `device` (a GPU, whose driver state is per thread) runs in place.
+pub fn on_compute_pool<R: Send>(device: &Device, work: impl FnOnce() -> R + Send) -> R {
+    if !device.is_cpu() || rayon::current_thread_index().is_some() {
+        return work();
+    }
+    let kernels = KERNELS.with(std::cell::Cell::get);
+    let (result, calls) = rayon::scope(move |_| {
+        with_kernels(kernels, || {
+            let before = fast_kernel_calls();
+            let result = work();
+            (result, fast_kernel_calls() - before)
+        })
+    });
+    FAST_KERNEL_CALLS.with(|count| count.set(count.get() + calls));
+    result
+}
+
 /// Whether this CPU runs the fast kernels at all (FMA); where it does not, the
 /// kernel-equivalence tests say so and compare nothing.
 pub fn fast_kernels_available() -> bool {
@@ -390,5 +423,45 @@ pub(crate) mod test_support {
             return true;
         }
         false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{
+        count_fast_kernel_call, enabled_kernels, fast_kernel_calls, on_compute_pool, with_kernels,
+        Device, Kernels,
+    };
+
+    /// The work runs on a pool thread with the caller's kernel set, its kernel launches
+    /// count as the caller's, and a call from inside the pool runs in place.
+    #[test]
+    fn compute_pool_work_keeps_the_callers_kernels_and_counts() {
+        let before = fast_kernel_calls();
+        let (on_worker, kernels, nested_same_thread) = with_kernels(Kernels::NONE, || {
+            on_compute_pool(&Device::Cpu, || {
+                count_fast_kernel_call();
+                count_fast_kernel_call();
+                let outer = std::thread::current().id();
+                let inner = on_compute_pool(&Device::Cpu, || std::thread::current().id());
+                (
+                    rayon::current_thread_index().is_some(),
+                    enabled_kernels(),
+                    inner == outer,
+                )
+            })
+        });
+        assert!(on_worker, "the work ran outside the rayon pool");
+        assert_eq!(
+            kernels,
+            Kernels::NONE,
+            "the caller's kernel set was not carried over"
+        );
+        assert!(nested_same_thread, "a nested call moved to another thread");
+        assert_eq!(
+            fast_kernel_calls() - before,
+            2,
+            "kernel launches not counted"
+        );
     }
 }
