@@ -10,6 +10,7 @@ use candle_core::{DType, Device, Tensor};
 use clap::Args;
 use prophnet_data::features::{AgentSample, SampleMeta};
 use prophnet_data::{ObjectCategory, ObjectType};
+use prophnet_model::cpu::on_compute_pool;
 use prophnet_model::device::{device_from_name, gpu_memory};
 use prophnet_model::ModelConfig;
 use rand::rngs::StdRng;
@@ -182,9 +183,18 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         }
         cfg.dropout = dropout;
     }
+    // The model and training stages run whole on the pool's first thread, as every
+    // forward and step does (`on_compute_pool`): the weights, the batch and the
+    // optimizer state are then allocated by the thread that later frees them. Built
+    // on this thread instead, what a step replaced stayed in this thread's allocator
+    // heap, which an idle thread never hands back (small-32 peak memory +10 MB).
     match args.stage.as_str() {
-        "model" => model::bench_model(&args, &cfg, &device, threads),
-        "train" => train::bench_train(&args, &cfg, &device, threads),
+        "model" => on_compute_pool(&device, || {
+            model::bench_model(&args, &cfg, &device, threads)
+        }),
+        "train" => on_compute_pool(&device, || {
+            train::bench_train(&args, &cfg, &device, threads)
+        }),
         "data" => data::bench_data(&args, &cfg, threads),
         other => bail!("unknown stage `{other}` (model, data, train)"),
     }

@@ -234,7 +234,7 @@ pub(crate) fn count_fast_kernel_call() {
     FAST_KERNEL_CALLS.with(|calls| calls.set(calls.get() + 1));
 }
 
-/// Runs `work` on a thread of the current rayon pool — the global one unless the
+/// Runs `work` on the first thread of the current rayon pool — the global one unless the
 /// caller is already inside a pool, in which case `work` runs where it is — with the
 /// caller's kernel set ([`with_kernels`]), and counts its kernel launches
 /// ([`fast_kernel_calls`]) as the caller's.
@@ -256,13 +256,28 @@ pub fn on_compute_pool<R: Send>(device: &Device, work: impl FnOnce() -> R + Send
         return work();
     }
     let kernels = KERNELS.with(std::cell::Cell::get);
-    let (result, calls) = rayon::scope(move |_| {
-        with_kernels(kernels, || {
+    // Always the pool's first thread, not whichever is free: the allocator keeps a
+    // heap per thread, and memory is best reused by the thread that freed it — so
+    // every step, and what the caller built on the pool before (`bench` builds its
+    // model there), share one heap.
+    let work = std::sync::Mutex::new(Some(work));
+    let mut results = rayon::broadcast(|context| {
+        if context.index() != 0 {
+            return None;
+        }
+        let work = work
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .take()?;
+        Some(with_kernels(kernels, || {
             let before = fast_kernel_calls();
             let result = work();
             (result, fast_kernel_calls() - before)
-        })
+        }))
     });
+    let (result, calls) = results
+        .swap_remove(0)
+        .expect("a rayon pool has a thread 0, which ran the work");
     FAST_KERNEL_CALLS.with(|count| count.set(count.get() + calls));
     result
 }
@@ -433,7 +448,7 @@ mod tests {
         Device, Kernels,
     };
 
-    /// The work runs on a pool thread with the caller's kernel set, its kernel launches
+    /// The work runs on the pool's first thread with the caller's kernel set, its kernel launches
     /// count as the caller's, and a call from inside the pool runs in place.
     #[test]
     fn compute_pool_work_keeps_the_callers_kernels_and_counts() {
@@ -445,13 +460,17 @@ mod tests {
                 let outer = std::thread::current().id();
                 let inner = on_compute_pool(&Device::Cpu, || std::thread::current().id());
                 (
-                    rayon::current_thread_index().is_some(),
+                    rayon::current_thread_index(),
                     enabled_kernels(),
                     inner == outer,
                 )
             })
         });
-        assert!(on_worker, "the work ran outside the rayon pool");
+        assert_eq!(
+            on_worker,
+            Some(0),
+            "the work did not run on the pool's first thread"
+        );
         assert_eq!(
             kernels,
             Kernels::NONE,
