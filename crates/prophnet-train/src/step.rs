@@ -67,18 +67,19 @@ pub fn train_step_synced(
     sync: Option<GradientSync>,
 ) -> Result<StepStats> {
     match sync {
-        // On the rayon pool's threads (`prophnet_model::cpu::on_compute_pool`): the
-        // step's serial ops then run on a thread that also takes part in every split.
+        // On the rayon pool's first thread (`prophnet_model::cpu::on_compute_pool`):
+        // the step's serial ops then run on a thread that takes part in every split.
         None => prophnet_model::cpu::on_compute_pool(batch.history.device(), || {
-            step_here(model, optimizer, batch, lr, grad_clip, None)
+            step_on_this_thread(model, optimizer, batch, lr, grad_clip, None)
         }),
         // A replica waits for the others in the all-reduce: that wait must not hold a
         // pool thread (the others' steps may need it), so its step stays where it is.
-        Some(sync) => step_here(model, optimizer, batch, lr, grad_clip, Some(sync)),
+        Some(sync) => step_on_this_thread(model, optimizer, batch, lr, grad_clip, Some(sync)),
     }
 }
 
-fn step_here(
+/// The step itself, on the calling thread.
+fn step_on_this_thread(
     model: &ProphNet,
     optimizer: &mut Adam,
     batch: &Batch,
