@@ -330,7 +330,7 @@ impl ProphNet {
     }
 
     /// Full forward pass. `train` enables dropout and the differentiable norm path.
-    /// It runs on the rayon pool's threads ([`crate::cpu::on_compute_pool`]).
+    /// It runs on the rayon pool's first thread ([`crate::cpu::on_compute_pool`]).
     pub fn forward_t(&self, batch: &Batch, train: bool) -> Result<ModelOutput> {
         crate::cpu::on_compute_pool(batch.history.device(), || {
             self.run_stages(batch, train, &mut |_| Ok(()))

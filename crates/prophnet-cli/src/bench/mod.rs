@@ -187,7 +187,8 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     // forward and step does (`on_compute_pool`): the weights, the batch and the
     // optimizer state are then allocated by the thread that later frees them. Built
     // on this thread instead, what a step replaced stayed in this thread's allocator
-    // heap, which an idle thread never hands back (small-32 peak memory +10 MB).
+    // heap, which an idle thread never hands back (small-32 peak memory +9 MB with
+    // immediate purging, `MIMALLOC_PURGE_DELAY=0`).
     match args.stage.as_str() {
         "model" => on_compute_pool(&device, || {
             model::bench_model(&args, &cfg, &device, threads)

@@ -251,6 +251,8 @@ pub(crate) fn count_fast_kernel_call() {
 /// data-parallel replica's all-reduce does; its steps stay where they are): a
 /// blocked worker runs nothing else, so on a one-thread pool such a wait would never end.
 /// Work on another `device` (a GPU, whose driver state is per thread) runs in place.
+/// Every pool thread runs a no-op first (`rayon::broadcast`), so a call may wait for
+/// the job another thread is running (e.g. a data loader's scene) to finish.
 pub fn on_compute_pool<R: Send>(device: &Device, work: impl FnOnce() -> R + Send) -> R {
     if !device.is_cpu() || rayon::current_thread_index().is_some() {
         return work();
