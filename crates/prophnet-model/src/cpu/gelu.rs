@@ -106,7 +106,7 @@ impl CustomOp1 for ParallelGelu {
 /// GELU′(x) (tanh form): ½(1 + t) + ½x(1 − t²)·√(2/π)(1 + 3·0.044715·x²),
 /// t = tanh(√(2/π)(x + 0.044715x³)).
 #[inline(always)]
-fn gelu_derivative(x: f32) -> f32 {
+pub(crate) fn gelu_derivative(x: f32) -> f32 {
     let x2 = x * x;
     let t = tanh_rational(SQRT_2_OVER_PI * x * COEFF.mul_add(x2, 1.0));
     let du = SQRT_2_OVER_PI * (3.0 * COEFF).mul_add(x2, 1.0);

@@ -17,11 +17,14 @@ use super::{
 
 pub mod training;
 
+use training::GateInput;
+
 /// SGU(GELU(z)) at every position: `z` (N, S, 2·D_ffn) the channel projection before
 /// GELU, `mask` (N, S) → (N, S, D_ffn). In evaluation the fused pass ([`gating`])
-/// where the encoder kernels run; otherwise GELU, then the training op
-/// ([`training::spatial_gate`]) where the training kernels run, else `reference`
-/// on GELU(z) (the composed ops).
+/// where the encoder kernels run; in training the training op
+/// ([`training::spatial_gate`]) where the training kernels run — with the GELU
+/// inside it where the activation kernel runs too, so GELU(z) is never kept for the
+/// backward — else `reference` on GELU(z) (the composed ops).
 pub fn gelu_gate(
     z: &Tensor,
     mask: &Tensor,
@@ -32,9 +35,12 @@ pub fn gelu_gate(
     if !train && runs(Kernel::Encoders, z) {
         return gating(weights, z, mask);
     }
+    if runs(Kernel::Training, z) && runs(Kernel::Activation, z) {
+        return training::spatial_gate(z, mask, weights, None, GateInput::PreActivation);
+    }
     let activated = gelu(z)?;
     if runs(Kernel::Training, &activated) {
-        return training::spatial_gate(&activated, mask, weights, None);
+        return training::spatial_gate(&activated, mask, weights, None, GateInput::Activated);
     }
     reference(&activated)
 }
@@ -86,9 +92,19 @@ pub fn gelu_gate_at(
         let u = linear(&at_row, u_projection)?;
         return gating_at(weights, &u, &v, mask, at);
     }
-    let v = gelu(&linear(normed, v_projection)?)?;
-    let u = gelu(&linear(&at_row, u_projection)?)?;
-    training::spatial_gate_at(&u, &v, mask, weights, at)
+    let v = linear(normed, v_projection)?;
+    let u = linear(&at_row, u_projection)?;
+    if runs(Kernel::Activation, normed) {
+        return training::spatial_gate_at(&u, &v, mask, weights, at, GateInput::PreActivation);
+    }
+    training::spatial_gate_at(
+        &gelu(&u)?,
+        &gelu(&v)?,
+        mask,
+        weights,
+        at,
+        GateInput::Activated,
+    )
 }
 
 /// A spatial gating unit's parameters as plain values.

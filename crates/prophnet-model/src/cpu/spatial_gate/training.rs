@@ -1,10 +1,12 @@
 //! The gMLP spatial gating unit for training: one op with a fused backward,
 //! u ⊙ (W_masked · LN(v) + b) at every position or at one, u and v together (z) or
-//! apart (u only at the output position).
+//! apart (u only at the output position), on GELU's output or with the GELU before
+//! it inside the op (recomputed in the backward instead of kept for it).
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::cpu::gelu::{gelu_derivative, gelu_scalar};
 use crate::cpu::layer_norm::{layer_norm_row, layer_norm_row_backward, row_moments};
 use crate::cpu::{
     add_partials, contiguous_f32, count_fast_kernel_call, lane_sum_by_pair, with_simd,
@@ -24,6 +26,19 @@ struct SpatialGate {
     ffn: usize,
     at: Option<usize>,
     eps: f32,
+    input: GateInput,
+}
+
+/// What the op's u and v inputs are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GateInput {
+    /// GELU's output: the unit alone.
+    Activated,
+    /// The channel projection before GELU: the op applies GELU to each sequence's
+    /// rows as it reads them, and its backward recomputes them and chains GELU′.
+    /// The activation (as large as the projection, the widest tensor of a gMLP
+    /// block) is then neither kept for the backward nor written at all.
+    PreActivation,
 }
 
 /// One sequence's u and v rows, in either input layout.
@@ -63,6 +78,30 @@ impl<'a> GateRows<'a> {
             v_offset: 0,
             u_first: at,
             ffn,
+        }
+    }
+
+    /// These rows after GELU, written into `buffer` (one sequence's u and v values;
+    /// `len` = S).
+    #[inline(always)]
+    fn activated<'b>(&self, len: usize, buffer: &'b mut Vec<f32>) -> GateRows<'b> {
+        let f = self.ffn;
+        let activate = |out: &mut [f32], input: &[f32]| {
+            for (o, &x) in out.iter_mut().zip(input) {
+                *o = gelu_scalar(x);
+            }
+        };
+        if self.u_stride == 2 * f {
+            buffer.resize(len * 2 * f, 0.0);
+            activate(buffer, &self.u[..len * 2 * f]);
+            GateRows::combined(buffer, f)
+        } else {
+            buffer.resize(f + len * f, 0.0);
+            let (u, v) = buffer.split_at_mut(f);
+            activate(u, &self.u[..f]);
+            activate(v, &self.v[..len * f]);
+            let (u, v) = buffer.split_at(f);
+            GateRows::split(u, v, self.u_first, f)
         }
     }
 
@@ -220,16 +259,39 @@ impl SpatialGate {
         let outputs = self.positions().len();
         let mut out = vec![0f32; n * outputs * f];
         out.par_chunks_mut(outputs * f).enumerate().for_each_init(
-            || (vec![0f32; len * f], vec![(0f32, 0f32); len]),
-            |(normed, moments), (i, out)| {
+            || (vec![0f32; len * f], vec![(0f32, 0f32); len], Vec::new()),
+            |(normed, moments, activated), (i, out)| {
                 let mask = &self.mask[i * len..(i + 1) * len];
                 with_simd(
                     #[inline(always)]
-                    || self.forward_sequence(rows(i), p, mask, out, normed, moments),
+                    || {
+                        let rows = self.input_rows(rows(i), activated);
+                        self.forward_sequence(rows, p, mask, out, normed, moments)
+                    },
                 )
             },
         );
         out
+    }
+
+    /// The rows the unit reads: `rows` as they are, or after GELU (in `buffer`).
+    #[inline(always)]
+    fn input_rows<'b>(&self, rows: GateRows<'b>, buffer: &'b mut Vec<f32>) -> GateRows<'b> {
+        match self.input {
+            GateInput::Activated => rows,
+            GateInput::PreActivation => rows.activated(self.sequence, buffer),
+        }
+    }
+
+    /// Chains GELU′ into the gradient `grad` of the activated `input` values, where
+    /// the op applied GELU itself.
+    #[inline(always)]
+    fn chain_activation(&self, grad: &mut [f32], input: &[f32]) {
+        if self.input == GateInput::PreActivation {
+            for (g, &x) in grad.iter_mut().zip(input) {
+                *g *= gelu_derivative(x);
+            }
+        }
     }
 
     fn scratch(&self) -> GateScratch {
@@ -488,6 +550,7 @@ impl CustomOp3 for SpatialGateBackward<'_> {
                         || {
                             let mut partial = vec![0f32; params.len()];
                             let mut scratch = gate.scratch();
+                            let mut activated = Vec::new();
                             for (((grad_z, z), grad), mask) in grad_z
                                 .chunks_exact_mut(len * 2 * f)
                                 .zip(z.chunks_exact(len * 2 * f))
@@ -495,7 +558,7 @@ impl CustomOp3 for SpatialGateBackward<'_> {
                                 .zip(mask.chunks_exact(len))
                             {
                                 gate.backward_sequence(
-                                    GateRows::combined(z, f),
+                                    gate.input_rows(GateRows::combined(z, f), &mut activated),
                                     &p,
                                     mask,
                                     grad,
@@ -510,6 +573,7 @@ impl CustomOp3 for SpatialGateBackward<'_> {
                                 for (t, grad_v) in scratch.grad_v.chunks_exact(f).enumerate() {
                                     grad_z[t * 2 * f + f..(t + 1) * 2 * f].copy_from_slice(grad_v);
                                 }
+                                gate.chain_activation(grad_z, z);
                             }
                             partial
                         },
@@ -537,6 +601,7 @@ impl CustomOp3 for SpatialGateBackward<'_> {
                         || {
                             let mut partial = vec![0f32; params.len()];
                             let mut scratch = gate.scratch();
+                            let mut activated = Vec::new();
                             for (((grad_u, grad_v), (u, v)), (grad, mask)) in grad_u
                                 .chunks_exact_mut(f)
                                 .zip(grad_v.chunks_exact_mut(len * f))
@@ -544,7 +609,7 @@ impl CustomOp3 for SpatialGateBackward<'_> {
                                 .zip(grad.chunks_exact(f).zip(mask.chunks_exact(len)))
                             {
                                 gate.backward_sequence(
-                                    GateRows::split(u, v, at, f),
+                                    gate.input_rows(GateRows::split(u, v, at, f), &mut activated),
                                     &p,
                                     mask,
                                     grad,
@@ -553,6 +618,8 @@ impl CustomOp3 for SpatialGateBackward<'_> {
                                 );
                                 grad_u.copy_from_slice(&scratch.grad_u);
                                 grad_v.copy_from_slice(&scratch.grad_v);
+                                gate.chain_activation(grad_u, u);
+                                gate.chain_activation(grad_v, v);
                             }
                             partial
                         },
@@ -567,16 +634,17 @@ impl CustomOp3 for SpatialGateBackward<'_> {
 }
 
 /// The whole spatial gating unit as one op with a fused backward: `z` (N, S, 2F)
-/// = [u | v], `mask` (N, S), the unit's parameters → u ⊙ (W_masked·LN(v) + b):
-/// (N, S, F), or (N, F) at position `at` only.
+/// = [u | v] (GELU's output, or its input: `input`), `mask` (N, S), the unit's
+/// parameters → u ⊙ (W_masked·LN(v) + b): (N, S, F), or (N, F) at position `at` only.
 pub fn spatial_gate(
     z: &Tensor,
     mask: &Tensor,
     weights: super::GatingWeights,
     at: Option<usize>,
+    input: GateInput,
 ) -> Result<Tensor> {
     let (n, s, width) = z.dims3()?;
-    let gate = spatial_gate_op(weights, mask, n, s, width / 2, at)?;
+    let gate = spatial_gate_op(weights, mask, n, s, width / 2, at, input)?;
     z.contiguous()?.apply_op2(&gate_params(weights)?, gate)
 }
 
@@ -588,9 +656,10 @@ pub fn spatial_gate_at(
     mask: &Tensor,
     weights: super::GatingWeights,
     at: usize,
+    input: GateInput,
 ) -> Result<Tensor> {
     let (n, s, f) = v.dims3()?;
-    let gate = spatial_gate_op(weights, mask, n, s, f, Some(at))?;
+    let gate = spatial_gate_op(weights, mask, n, s, f, Some(at), input)?;
     u.contiguous()?
         .apply_op3(&v.contiguous()?, &gate_params(weights)?, gate)
 }
@@ -615,6 +684,7 @@ fn spatial_gate_op(
     s: usize,
     ffn: usize,
     at: Option<usize>,
+    input: GateInput,
 ) -> Result<SpatialGate> {
     let mask = mask.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
     if mask.len() != n * s {
@@ -632,6 +702,7 @@ fn spatial_gate_op(
         ffn,
         at,
         eps: weights.norm.eps as f32,
+        input,
     })
 }
 
@@ -669,32 +740,46 @@ mod tests {
             weight.clone(),
             bias.clone(),
         );
-        // u and v together (every position, one position) and apart (one position).
-        let run = |args: [&Tensor; 5], at: Option<usize>, apart: bool| -> Tensor {
-            let weights = crate::cpu::GatingWeights {
-                norm: crate::cpu::NormWeights {
-                    weight: args[3],
-                    bias: args[4],
-                    eps,
-                },
-                spatial_weight: args[1],
-                spatial_bias: args[2],
-            };
-            match (at, apart) {
-                (Some(at), true) => {
-                    let u = args[0].narrow(1, at, 1).unwrap().narrow(2, 0, f).unwrap();
-                    let v = args[0].narrow(2, f, f).unwrap();
-                    spatial_gate_at(&u.squeeze(1).unwrap(), &v, &mask, weights, at).unwrap()
+        // u and v together (every position, one position) and apart (one position);
+        // on GELU's output or with the GELU inside the op.
+        let run =
+            |args: [&Tensor; 5], at: Option<usize>, apart: bool, input: GateInput| -> Tensor {
+                let weights = crate::cpu::GatingWeights {
+                    norm: crate::cpu::NormWeights {
+                        weight: args[3],
+                        bias: args[4],
+                        eps,
+                    },
+                    spatial_weight: args[1],
+                    spatial_bias: args[2],
+                };
+                match (at, apart) {
+                    (Some(at), true) => {
+                        let u = args[0].narrow(1, at, 1).unwrap().narrow(2, 0, f).unwrap();
+                        let v = args[0].narrow(2, f, f).unwrap();
+                        spatial_gate_at(&u.squeeze(1).unwrap(), &v, &mask, weights, at, input)
+                            .unwrap()
+                    }
+                    _ => spatial_gate(args[0], &mask, weights, at, input).unwrap(),
                 }
-                _ => spatial_gate(args[0], &mask, weights, at).unwrap(),
-            }
-        };
-        for (at, apart) in [(None, false), (Some(2), false), (Some(2), true)] {
+            };
+        let cases = [(None, false), (Some(2), false), (Some(2), true)];
+        let inputs_kinds = [GateInput::Activated, GateInput::PreActivation];
+        for ((at, apart), input) in cases
+            .into_iter()
+            .flat_map(|case| inputs_kinds.map(|input| (case, input)))
+        {
             let inputs = [&z, &weight, &bias, &gamma, &beta];
-            let fused = run(inputs, at, apart);
-            let reference = crate::cpu::with_reference_path(|| match at {
-                None => unit.reference(&z, &mask, true).unwrap(),
-                Some(at) => unit.reference_at(&z, &mask, at, true).unwrap(),
+            let fused = run(inputs, at, apart, input);
+            let reference = crate::cpu::with_reference_path(|| {
+                let z = match input {
+                    GateInput::Activated => z.clone(),
+                    GateInput::PreActivation => z.gelu().unwrap(),
+                };
+                match at {
+                    None => unit.reference(&z, &mask, true).unwrap(),
+                    Some(at) => unit.reference_at(&z, &mask, at, true).unwrap(),
+                }
             });
             assert!(crate::compare::max_abs_diff(&fused, &reference).unwrap() < 1e-5);
             let probe = Tensor::randn(0f32, 1.0, fused.shape(), &device).unwrap();
@@ -704,7 +789,7 @@ mod tests {
                 .collect();
             let before = crate::cpu::fast_kernel_calls();
             let var_args = [0, 1, 2, 3, 4].map(|i| vars[i].as_tensor());
-            let grads = (run(var_args, at, apart) * &probe)
+            let grads = (run(var_args, at, apart, input) * &probe)
                 .unwrap()
                 .sum_all()
                 .unwrap()
@@ -719,13 +804,13 @@ mod tests {
                 let loss = |t: &Tensor| {
                     let mut args = inputs;
                     args[which] = t;
-                    weighted_sum(&run(args, at, apart), &probe)
+                    weighted_sum(&run(args, at, apart, input), &probe)
                 };
                 let analytic = values(grads.get(var.as_tensor()).unwrap());
                 let numeric =
                     finite_difference(&values(inputs[which]), inputs[which].dims(), &loss);
                 assert_close(
-                    &format!("{name} at {at:?}, u apart {apart}"),
+                    &format!("{name} at {at:?}, u apart {apart}, {input:?}"),
                     &analytic,
                     &numeric,
                     2e-2,
