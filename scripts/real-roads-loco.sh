@@ -25,6 +25,9 @@
 # (scripts/real-track-scenes.py, written to OUT/<city>/real-tracks), so the held-out
 # city's scenes and every scene's focal and scored tracks stay out of training.
 #
+# With FOLD_CONFIG=FILE, each fold trains with that model config.json instead of
+# $INIT's (the same architecture, e.g. another `mode_target`: docs/design.md).
+#
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
 set -euo pipefail
 shared=$(realpath "$1")
@@ -39,6 +42,7 @@ seconds=${FOLD_SECONDS:-900}
 epochs=${FOLD_EPOCHS:-4}
 lr=${FOLD_LR:-1e-4}
 init=${INIT:-fixtures/model-procedural}
+config=${FOLD_CONFIG:-$init/config.json}
 av1_dir=${AV1_DIR:-}
 mix=()
 [ -n "$av1_dir" ] && mix=(--av1-in-av2-timeline)
@@ -65,7 +69,7 @@ for city in "${cities[@]}"; do
     ln -sfn "$(realpath "$av1_dir")" "$fold/data/train/av1"
   fi
   if [ ! -f "$fold/run/best/model.safetensors" ]; then
-    "$cli" train --data "$fold/data" --out "$fold/run" --config "$init/config.json" \
+    "$cli" train --data "$fold/data" --out "$fold/run" --config "$config" \
       --init-from "$init" --epochs "$epochs" --lr "$lr" --schedule cosine \
       --max-seconds "$seconds" --val-scenes 200 "${mix[@]}"
   fi

@@ -45,6 +45,20 @@ pub enum QueryInit {
     Random,
 }
 
+/// What the mode classifier is trained towards (the cross-entropy's target per hydra
+/// head). The regression always trains the nearest mode.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModeTarget {
+    /// One-hot on the mode whose endpoint is nearest the ground truth (SPEC, the paper).
+    #[default]
+    Nearest,
+    /// softmax(−d_m / τ) over the modes' endpoint distances d_m in metres (τ =
+    /// `temperature`): modes that end near the truth share the target, so the scores
+    /// learn how likely each mode is, not only which one is closest.
+    Soft { temperature: f64 },
+}
+
 /// Per-step output distribution of a trajectory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -130,6 +144,10 @@ pub struct ModelConfig {
     /// saved before AV1 support have no such field and 10 rows.
     #[serde(default = "legacy_object_types")]
     pub num_object_types: usize,
+    /// The mode classifier's training target; configs without the field train
+    /// towards the nearest mode.
+    #[serde(default)]
+    pub mode_target: ModeTarget,
 }
 
 fn legacy_object_types() -> usize {
@@ -171,6 +189,7 @@ impl ModelConfig {
             trajectory_prior: TrajectoryPrior::None,
             num_object_types: prophnet_data::config::NUM_OBJECT_TYPES,
             trajectory_basis: 0,
+            mode_target: ModeTarget::Nearest,
         }
     }
 

@@ -4,13 +4,15 @@
 //! future steps) plus the cross-entropy of the mode logits. Total = sum over heads
 //! plus the smooth-L1 anchor endpoint loss on the closest of the K endpoints. The
 //! mode cross-entropy and the anchor term count only samples known at the horizon.
+//! The cross-entropy's target is that nearest mode, or with `ModeTarget::Soft` a
+//! softmax over the modes' endpoint distances (no gradient through the target).
 //! Samples without any known future (test split) get zero weight.
 
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::ops::log_softmax;
 use prophnet_data::Batch;
 
-use crate::config::{ModelConfig, OutputDistribution};
+use crate::config::{ModeTarget, ModelConfig, OutputDistribution};
 use crate::model::ModelOutput;
 
 /// Loss parts, each a scalar tensor, so training can log them separately.
@@ -135,7 +137,17 @@ pub fn prophnet_loss(
     let nll = nll.broadcast_mul(&mask.reshape((a, 1, 1, h))?)?.sum(3)?; // (A, N, M)
     let nll = nll.broadcast_div(&known_steps.clamp(1f32, f32::MAX)?.reshape((a, 1, 1))?)?;
     let regression_per = (nll * &positive)?.sum(2)?; // (A, N)
-    let ce_per = (log_softmax(&output.logits, 2)? * &positive)?
+    let mode_target = match config.mode_target {
+        ModeTarget::Nearest => positive.clone(),
+        ModeTarget::Soft { temperature } => {
+            if !(temperature > 0.0 && temperature.is_finite()) {
+                candle_core::bail!("mode_target soft: temperature must be > 0, got {temperature}");
+            }
+            let distance = end_dist.detach().sqrt()?; // (A, N, M) metres
+            candle_nn::ops::softmax(&(distance * (-1.0 / temperature))?, 2)?
+        }
+    };
+    let ce_per = (log_softmax(&output.logits, 2)? * &mode_target)?
         .sum(2)?
         .neg()?; // (A, N)
                  // Samples known at the horizon (the last future step): only they rank the modes

@@ -693,6 +693,35 @@ fn loss_by_hand() {
         (classification - expected).abs() < 1e-5,
         "{classification} vs {expected}"
     );
+    // Soft mode targets: softmax(−d / τ) over the endpoint distances (0 and √34 m),
+    // constants of the loss — its classification part sends no gradient to the means.
+    let mut soft = config.clone();
+    soft.mode_target = prophnet_model::config::ModeTarget::Soft { temperature: 2.0 };
+    let means = candle_core::Var::from_tensor(&out.means).unwrap();
+    out.means = means.as_tensor().clone();
+    let parts = prophnet_loss(&out, &batch, &soft).unwrap();
+    let [_, _, classification, _] = parts.values().unwrap();
+    let target_exact = 1.0 / (1.0 + (-34f32.sqrt() / 2.0).exp());
+    let log_q_exact = -(1.0 + (-3f32).exp()).ln();
+    let log_q_far = -(1.0 + 3f32.exp()).ln();
+    let expected = -(target_exact * log_q_exact + (1.0 - target_exact) * log_q_far);
+    assert!(
+        (classification - expected).abs() < 1e-5,
+        "soft: {classification} vs {expected}"
+    );
+    let grads = parts.classification.backward().unwrap();
+    let to_means = grads.get(means.as_tensor()).map(|g| {
+        g.abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    });
+    assert!(to_means.unwrap_or(0.0) == 0.0, "{to_means:?}");
+    let mut bad = soft.clone();
+    bad.mode_target = prophnet_model::config::ModeTarget::Soft { temperature: 0.0 };
+    assert!(prophnet_loss(&out, &batch, &bad).is_err());
     // No future anywhere: no loss.
     batch.future_mask = Tensor::zeros((a, h), DType::F32, &device).unwrap();
     let [total, ..] = prophnet_loss(&output([exact, far]), &batch, &config)
