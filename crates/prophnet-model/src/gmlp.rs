@@ -139,9 +139,16 @@ impl GmlpBlock {
     /// `x`: (N, S, D), `mask`: (N, S) → (N, S, D).
     pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (_n, _s, _d) = x.dims3()?;
-        let z = self
-            .channel_in
-            .forward_t(&self.norm.forward_t(x, train)?, train)?;
+        let z = crate::cpu::norm_linear(
+            x,
+            self.norm.weights(),
+            self.channel_in.weights(),
+            train,
+            || {
+                self.channel_in
+                    .forward_t(&self.norm.forward_t(x, train)?, train)
+            },
+        )?;
         let gated = crate::cpu::gelu_gate(&z, mask, self.gating.weights(), train, |z| {
             self.gating.reference(z, mask, train)
         })?;
@@ -151,15 +158,16 @@ impl GmlpBlock {
     /// The block's output at position `at` only: `x`: (N, S, D) → (N, D).
     pub fn forward_at(&self, x: &Tensor, mask: &Tensor, at: usize, train: bool) -> Result<Tensor> {
         let (n, _s, d) = x.dims3()?;
-        let normed = self.norm.forward_t(x, train)?;
         let gated = crate::cpu::gelu_gate_at(
-            &normed,
+            x,
+            self.norm.weights(),
             mask,
             self.channel_in.weights(),
             self.gating.weights(),
             at,
             train,
             || {
+                let normed = self.norm.forward_t(x, train)?;
                 let z = crate::cpu::gelu(&self.channel_in.forward_t(&normed, train)?)?;
                 self.gating.reference_at(&z, mask, at, train)
             },

@@ -22,13 +22,18 @@ pub fn layer_norm(
     reference: impl FnOnce() -> Result<Tensor>,
 ) -> Result<Tensor> {
     if !train {
-        let x = x.contiguous()?;
-        return candle_nn::ops::layer_norm(&x, weights.weight, weights.bias, weights.eps as f32);
+        return evaluation_layer_norm(x, weights);
     }
     if runs(Kernel::Training, x) {
         return fused_layer_norm(x, weights.weight, weights.bias, weights.eps);
     }
     reference()
+}
+
+/// LN(x) in evaluation: candle's fused single-pass kernel (no backward pass).
+pub(crate) fn evaluation_layer_norm(x: &Tensor, weights: NormWeights) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    candle_nn::ops::layer_norm(&x, weights.weight, weights.bias, weights.eps as f32)
 }
 
 /// In-place LayerNorm of one row (mean, then variance of the centred row).
@@ -153,18 +158,28 @@ impl CustomOp3 for LayerNormOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let width = weight.dim(0)?;
-        let rows = x.elem_count() / width;
-        let packed = x.contiguous()?.apply_op3_no_bwd(
-            &weight.contiguous()?,
-            &grad.contiguous()?,
-            &LayerNormBackward { eps: self.eps },
-        )?;
-        let grad_x = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
-        let grad_weight = packed.get(rows)?;
-        let grad_bias = packed.get(rows + 1)?;
+        let (grad_x, grad_weight, grad_bias) = layer_norm_backward(x, weight, grad, self.eps)?;
         Ok((Some(grad_x), Some(grad_weight), Some(grad_bias)))
     }
+}
+
+/// The LayerNorm backward in one pass over the rows: `x` (…, D), `weight` γ (D) and
+/// the output's gradient `grad` (…, D) → (dx (…, D), dγ (D), dβ (D)).
+pub(crate) fn layer_norm_backward(
+    x: &Tensor,
+    weight: &Tensor,
+    grad: &Tensor,
+    eps: f32,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let width = weight.dim(0)?;
+    let rows = x.elem_count() / width;
+    let packed = x.contiguous()?.apply_op3_no_bwd(
+        &weight.contiguous()?,
+        &grad.contiguous()?,
+        &LayerNormBackward { eps },
+    )?;
+    let grad_x = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
+    Ok((grad_x, packed.get(rows)?, packed.get(rows + 1)?))
 }
 
 /// (x, γ, grad) → (rows + 2, width): dx row by row, then dγ, then dβ.

@@ -71,7 +71,7 @@ pub fn linear(x: &Tensor, weights: LinearWeights) -> Result<Tensor> {
 struct Linear;
 
 /// Rows per rayon task of the forward GEMM (a multiple of its 6-row tile).
-const LINEAR_ROWS_PER_TASK: usize = 96;
+pub(crate) const LINEAR_ROWS_PER_TASK: usize = 96;
 
 fn linear_dims(x: &Shape, w: &Shape) -> Result<(usize, usize, usize)> {
     let (out, input) = w.dims2()?;
@@ -121,7 +121,7 @@ impl CustomOp3 for Linear {
         let x2 = x.detach().reshape((rows, input))?;
         let grad_x = grad.matmul(&weight.detach())?.reshape(x.shape())?;
         let grad_w = grad.t()?.matmul(&x2)?;
-        let grad_b = grad.apply_op1_no_bwd(&ColumnSums)?;
+        let grad_b = column_sums(&grad)?;
         Ok((Some(grad_x), Some(grad_w), Some(grad_b)))
     }
 }
@@ -204,6 +204,11 @@ impl CustomOp2 for PackedLinear<'_> {
 /// (…, W) → (W): the sum over all leading dimensions in one pass (candle reduces a
 /// leading dimension with a strided scalar loop).
 struct ColumnSums;
+
+/// [`ColumnSums`] of `grad` (…, W) → (W), no backward: a dense layer's db.
+pub(crate) fn column_sums(grad: &Tensor) -> Result<Tensor> {
+    grad.apply_op1_no_bwd(&ColumnSums)
+}
 
 impl CustomOp1 for ColumnSums {
     fn name(&self) -> &'static str {

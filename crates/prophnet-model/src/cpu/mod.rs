@@ -4,7 +4,7 @@
 //! A reader of the paper reads `src/` (encoders, gMLP, attention, proposals,
 //! anchors, AiP, hydra heads, NMS, loss): those layers are written with candle's
 //! ops, which are also the *reference path*. Each op a layer uses is one call into
-//! this module — [`layer_norm`], [`linear`], [`gelu`], [`gelu_gate`] /
+//! this module — [`layer_norm`], [`linear`], [`norm_linear`], [`gelu`], [`gelu_gate`] /
 //! [`gelu_gate_at`] (the gMLP gating unit), [`attention`], [`masked_max_pool`],
 //! [`dropout`], [`folded_encoder`], and [`adam_update`] for the optimizer — which
 //! runs the op's fast kernel where [`runs`] allows it (CPU, f32, a CPU with FMA, and
@@ -13,6 +13,7 @@
 //! dispatch, its inference kernel, its training forward and backward, and its tests:
 //!
 //! - [`layer_norm`], [`linear`], [`gelu`], [`dropout`], [`max_pool`], [`adam`];
+//! - [`norm_linear`]: a LayerNorm and the dense layer after it as one training node;
 //! - [`spatial_gate`]: the gating unit (evaluation kernel; `training`: the op with
 //!   its fused backward);
 //! - [`attention`]: the attention core over valid keys (evaluation, and training
@@ -36,6 +37,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod matmul;
 pub mod max_pool;
+pub mod norm_linear;
 pub mod prepared;
 pub mod spatial_gate;
 
@@ -47,6 +49,7 @@ pub use gelu::gelu;
 pub use layer_norm::layer_norm;
 pub use linear::linear;
 pub use max_pool::masked_max_pool;
+pub use norm_linear::norm_linear;
 pub use prepared::Prepared;
 pub use spatial_gate::{gelu_gate, gelu_gate_at};
 

@@ -8,11 +8,12 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::gelu::{gelu, gelu_scalar};
-use super::layer_norm::normalize_row;
+use super::layer_norm::{evaluation_layer_norm, fused_layer_norm, normalize_row};
 use super::linear::linear;
+use super::norm_linear::fused_norm_linear;
 use super::{
     contiguous_f32, count_fast_kernel_call, f32_values, runs, with_simd, GatingWeights, Kernel,
-    LinearWeights,
+    LinearWeights, NormWeights,
 };
 
 pub mod training;
@@ -45,13 +46,16 @@ pub fn gelu_gate(
     reference(&activated)
 }
 
-/// SGU(GELU(·)) at position `at` only, from the block's pre-normed input `normed`
-/// (N, S, D) and its channel projection `channel_in` (2·D_ffn, D) → (N, D_ffn). On
-/// the fast paths the v half of the projection is computed everywhere and the u half
-/// at `at` only (evaluation: [`gating_at`]; training: [`training::spatial_gate_at`]);
-/// otherwise `reference` (the whole projection, then the composed unit at `at`).
+/// SGU(GELU(·)) at position `at` only, from the block's input `x` (N, S, D), its
+/// LayerNorm `norm` and its channel projection `channel_in` (2·D_ffn, D) → (N, D_ffn).
+/// On the fast paths the v half of the projection is computed everywhere and the u
+/// half at `at` only (evaluation: [`gating_at`]; training: [`training::spatial_gate_at`],
+/// each half of LN + projection one node, [`super::norm_linear`]); otherwise
+/// `reference` (the norm, the whole projection, then the composed unit at `at`).
+#[allow(clippy::too_many_arguments)]
 pub fn gelu_gate_at(
-    normed: &Tensor,
+    x: &Tensor,
+    norm: NormWeights,
     mask: &Tensor,
     channel_in: LinearWeights,
     weights: GatingWeights,
@@ -59,11 +63,11 @@ pub fn gelu_gate_at(
     train: bool,
     reference: impl FnOnce() -> Result<Tensor>,
 ) -> Result<Tensor> {
-    let fused_evaluation = !train && runs(Kernel::Encoders, normed);
-    if !fused_evaluation && !runs(Kernel::Training, normed) {
+    let fused_evaluation = !train && runs(Kernel::Encoders, x);
+    if !fused_evaluation && !runs(Kernel::Training, x) {
         return reference();
     }
-    let (n, _s, d) = normed.dims3()?;
+    let (n, _s, d) = x.dims3()?;
     let ffn = weights.norm.weight.dims1()?;
     let half = |start: usize| -> Result<(Tensor, Option<Tensor>)> {
         Ok((
@@ -86,15 +90,31 @@ pub fn gelu_gate_at(
         bias: u_bias.as_ref(),
         packed: None,
     };
-    let at_row = normed.narrow(1, at, 1)?.reshape((n, d))?;
+    let (u, v) = match (train, u_projection.bias, v_projection.bias) {
+        // In training each half is LN + projection in one node: LN(x) is not kept.
+        (true, Some(u_bias), Some(v_bias)) => {
+            let x_at = x.narrow(1, at, 1)?.reshape((n, d))?;
+            (
+                fused_norm_linear(&x_at, norm, u_projection.weight, u_bias)?,
+                fused_norm_linear(x, norm, v_projection.weight, v_bias)?,
+            )
+        }
+        _ => {
+            let normed = match train {
+                true => fused_layer_norm(x, norm.weight, norm.bias, norm.eps)?,
+                false => evaluation_layer_norm(x, norm)?,
+            };
+            let at_row = normed.narrow(1, at, 1)?.reshape((n, d))?;
+            (
+                linear(&at_row, u_projection)?,
+                linear(&normed, v_projection)?,
+            )
+        }
+    };
     if fused_evaluation {
-        let v = linear(normed, v_projection)?;
-        let u = linear(&at_row, u_projection)?;
         return gating_at(weights, &u, &v, mask, at);
     }
-    let v = linear(normed, v_projection)?;
-    let u = linear(&at_row, u_projection)?;
-    if runs(Kernel::Activation, normed) {
+    if runs(Kernel::Activation, x) {
         return training::spatial_gate_at(&u, &v, mask, weights, at, GateInput::PreActivation);
     }
     training::spatial_gate_at(
