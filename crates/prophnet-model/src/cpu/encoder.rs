@@ -30,8 +30,8 @@ use super::layer_norm::normalize_row;
 use super::matmul::{gemm_rows, PackedB};
 use super::spatial_gate::GatingParams;
 use super::{
-    contiguous_f32, count_fast_kernel_call, f32_values, runs, with_simd, BlockWeights, Kernel,
-    LinearWeights, NormWeights, Prepared,
+    block_of, contiguous_f32, count_fast_kernel_call, f32_values, for_each_channel_block, runs,
+    with_simd, BlockWeights, ChannelBlock, Kernel, LinearWeights, NormWeights, Prepared,
 };
 
 /// The parameters of a one-block gMLP encoder, as the folded kernel takes them: the
@@ -205,20 +205,23 @@ impl FoldedFirstBlock {
         (1.0 / (q.max(0.0) / self.d_model as f64 + self.norm_eps).sqrt()) as f32
     }
 
-    /// GELU((M·x + m)/σ + k) for the output channels `range` (u: 0..F, v: F..2F).
+    /// GELU((M·x + m)/σ + k) for the output channels from `start` (u: 0..F,
+    /// v: F..2F): the projection one register block of channels at a time
+    /// ([`ProjectBlock`]), then GELU over the row (in a pass of its own its constants
+    /// stay in registers).
     #[inline(always)]
     fn project(&self, x: &[f32], inv_sigma: f32, start: usize, out: &mut [f32]) {
-        let width = 2 * self.ffn;
-        out.copy_from_slice(&self.projection_scaled_bias[start..start + out.len()]);
-        for (i, &xi) in x.iter().enumerate() {
-            let column = &self.projection_t[i * width + start..i * width + start + out.len()];
-            for (o, m) in out.iter_mut().zip(column) {
-                *o = m.mul_add(xi, *o);
-            }
-        }
-        let offset = &self.projection_offset[start..start + out.len()];
-        for (o, k) in out.iter_mut().zip(offset) {
-            *o = gelu_scalar(*o * inv_sigma + k);
+        for_each_channel_block(
+            out,
+            &mut ProjectBlock {
+                folded: self,
+                x,
+                inv_sigma,
+                start,
+            },
+        );
+        for o in out.iter_mut() {
+            *o = gelu_scalar(*o);
         }
     }
 
@@ -256,6 +259,38 @@ impl FoldedFirstBlock {
     }
 }
 
+/// [`FoldedFirstBlock::project`] on one block of channels: m + Σ_i M_i·x_i in
+/// registers (the same sums in the same order as a pass over the row per input
+/// feature), then the scale and offset before the one store.
+struct ProjectBlock<'a> {
+    folded: &'a FoldedFirstBlock,
+    x: &'a [f32],
+    inv_sigma: f32,
+    start: usize,
+}
+
+impl ChannelBlock for ProjectBlock<'_> {
+    // Indexed loops over the fixed-size blocks: they vectorise as the GEMM tile does.
+    #[allow(clippy::needless_range_loop)]
+    #[inline(always)]
+    fn block<const W: usize>(&mut self, first: usize, out: &mut [f32; W]) {
+        let folded = self.folded;
+        let width = 2 * folded.ffn;
+        let column0 = self.start + first;
+        let mut acc = *block_of::<W>(&folded.projection_scaled_bias, column0);
+        for (i, &xi) in self.x.iter().enumerate() {
+            let column = block_of::<W>(&folded.projection_t, i * width + column0);
+            for j in 0..W {
+                acc[j] = column[j].mul_add(xi, acc[j]);
+            }
+        }
+        let offset = block_of::<W>(&folded.projection_offset, column0);
+        for j in 0..W {
+            out[j] = acc[j] * self.inv_sigma + offset[j];
+        }
+    }
+}
+
 /// Per-task buffers of [`FoldedFirstBlock::sequence`].
 struct Scratch {
     /// (S × D_ffn): LN(v) at the valid steps.
@@ -264,6 +299,18 @@ struct Scratch {
     u: Vec<f32>,
     /// (S)
     inv_sigma: Vec<f32>,
+}
+
+/// A rayon worker's buffers for [`FusedEncoderOp`]'s tasks (sized for the largest task).
+struct TaskBuffers {
+    scratch: Scratch,
+    /// (rows × D_ffn): the gated rows of the task's sequences.
+    gated: Vec<f32>,
+    /// (rows × D): their output projection.
+    projected: Vec<f32>,
+    a_pack: Vec<f32>,
+    /// (D): one position's residual + final norm, before the max-pool.
+    row: Vec<f32>,
 }
 
 /// The encoder's output after a single gMLP block: LN_final(A·x + c + y).
@@ -301,19 +348,49 @@ impl ResidualNorm {
         })
     }
 
-    /// One position: row = LN(y + A·x + c).
+    /// One position: row = LN(y + A·x + c), y + A·x + c one register block of
+    /// channels at a time ([`ResidualBlock`]).
     #[inline(always)]
     fn row(&self, y: &[f32], x: &[f32], row: &mut [f32]) {
-        let d = self.d_model;
-        for ((r, yv), c) in row.iter_mut().zip(y).zip(&self.input_bias) {
-            *r = yv + c;
+        for_each_channel_block(
+            row,
+            &mut ResidualBlock {
+                residual: self,
+                y,
+                x,
+            },
+        );
+        normalize_row(row, &self.norm_weight, &self.norm_bias, self.norm_eps);
+    }
+}
+
+/// y + c + Σ_i A_i·x_i on one block of channels, in registers (the same order of
+/// operations as a pass over the row per input feature).
+struct ResidualBlock<'a> {
+    residual: &'a ResidualNorm,
+    y: &'a [f32],
+    x: &'a [f32],
+}
+
+impl ChannelBlock for ResidualBlock<'_> {
+    // Indexed loops over the fixed-size blocks: they vectorise as the GEMM tile does.
+    #[allow(clippy::needless_range_loop)]
+    #[inline(always)]
+    fn block<const W: usize>(&mut self, first: usize, out: &mut [f32; W]) {
+        let d = self.residual.d_model;
+        let y = block_of::<W>(self.y, first);
+        let bias = block_of::<W>(&self.residual.input_bias, first);
+        let mut acc = [0f32; W];
+        for j in 0..W {
+            acc[j] = y[j] + bias[j];
         }
-        for (i, &xi) in x.iter().enumerate() {
-            for (r, a) in row.iter_mut().zip(&self.input_t[i * d..(i + 1) * d]) {
-                *r = a.mul_add(xi, *r);
+        for (i, &xi) in self.x.iter().enumerate() {
+            let column = block_of::<W>(&self.residual.input_t, i * d + first);
+            for j in 0..W {
+                acc[j] = column[j].mul_add(xi, acc[j]);
             }
         }
-        normalize_row(row, &self.norm_weight, &self.norm_bias, self.norm_eps);
+        *out = acc;
     }
 }
 
@@ -432,44 +509,60 @@ impl CustomOp2 for FusedEncoderOp<'_> {
         // About 96 rows per task: enough for the GEMM tiles, small enough for L2.
         let chunk = (96 / positions.len()).max(1);
         let mut output = vec![0f32; n * per_sequence_out];
+        let task_rows = chunk * positions.len();
+        // One set of buffers per rayon worker, reused by its tasks: every value a task
+        // reads from them it has written first (a fresh zero-filled set per task was
+        // ≈ 0.3 MB of memset per task of nine polylines).
+        let task_buffers = || TaskBuffers {
+            scratch: Scratch {
+                normed: vec![0f32; s_len * ffn],
+                u: vec![0f32; ffn],
+                inv_sigma: vec![0f32; s_len],
+            },
+            gated: vec![0f32; task_rows * ffn],
+            projected: vec![0f32; task_rows * d],
+            a_pack: Vec::new(),
+            row: vec![0f32; d],
+        };
         output
             .par_chunks_mut(chunk * per_sequence_out)
             .enumerate()
-            .for_each(|(task, out_chunk)| {
+            .for_each_init(task_buffers, |buffers, (task, out_chunk)| {
                 with_simd(
                     #[inline(always)]
                     || {
                         let sequences = out_chunk.len() / per_sequence_out;
                         let rows = sequences * positions.len();
-                        let mut scratch = Scratch {
-                            normed: vec![0f32; s_len * ffn],
-                            u: vec![0f32; ffn],
-                            inv_sigma: vec![0f32; s_len],
-                        };
-                        let mut gated = vec![0f32; rows * ffn];
+                        let TaskBuffers {
+                            scratch,
+                            gated,
+                            projected,
+                            a_pack,
+                            row,
+                        } = buffers;
+                        let gated = &mut gated[..rows * ffn];
+                        let projected = &mut projected[..rows * d];
                         for (i, gated_rows) in gated.chunks_mut(positions.len() * ffn).enumerate() {
                             let seq = task * chunk + i;
                             folded.sequence(
                                 &x[seq * s_len * f_in..(seq + 1) * s_len * f_in],
                                 &mask[seq * s_len..(seq + 1) * s_len],
                                 positions.clone(),
-                                &mut scratch,
+                                scratch,
                                 gated_rows,
                             );
                         }
-                        let mut projected = vec![0f32; rows * d];
-                        let mut a_pack = Vec::new();
+                        let gated: &[f32] = gated;
                         gemm_rows(
                             |r| &gated[r * ffn..(r + 1) * ffn],
                             rows,
                             output_weight,
                             Some(output_bias),
-                            &mut projected,
+                            projected,
                             d,
                             0,
-                            &mut a_pack,
+                            a_pack,
                         );
-                        let mut row = vec![0f32; d];
                         for (i, out) in out_chunk.chunks_mut(per_sequence_out).enumerate() {
                             let seq = task * chunk + i;
                             let x_seq = &x[seq * s_len * f_in..(seq + 1) * s_len * f_in];
@@ -491,11 +584,13 @@ impl CustomOp2 for FusedEncoderOp<'_> {
                                     // (f32::max would hide it).
                                     EncoderOutput::MaxPool if seq_mask[s] >= 0.5 => {
                                         pooled_any = true;
-                                        residual.row(y, x_row, &mut row);
-                                        for (o, r) in out.iter_mut().zip(&row) {
-                                            if *r > *o || r.is_nan() {
-                                                *o = *r;
-                                            }
+                                        residual.row(y, x_row, row);
+                                        // max, then NaN where either is NaN (as a
+                                        // select of r it compiled to masked stores,
+                                        // microcoded on AMD CPUs).
+                                        for (o, r) in out.iter_mut().zip(row.iter()) {
+                                            let nan = r.is_nan() || o.is_nan();
+                                            *o = if nan { f32::NAN } else { o.max(*r) };
                                         }
                                     }
                                     EncoderOutput::MaxPool => {}

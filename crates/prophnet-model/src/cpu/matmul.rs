@@ -135,14 +135,26 @@ pub(crate) fn gemm_rows<'a>(
 ) {
     let (k, n) = (b.depth, b.cols);
     let micro_blocks = rows.div_ceil(MR);
-    // A as [micro block][k][i], zero-padded.
+    // A as [micro block][k][i], zero-padded. A full micro block is written in order,
+    // MR rows' k-th values at a time (a scattered store per value was 3–10 % of a
+    // kernel's time).
     a_pack.clear();
     a_pack.resize(micro_blocks * k * MR, 0.0);
-    for r in 0..rows {
-        let (micro, i) = (r / MR, r % MR);
-        let target = &mut a_pack[micro * k * MR..(micro + 1) * k * MR];
-        for (kk, &value) in a_row(r)[..k].iter().enumerate() {
-            target[kk * MR + i] = value;
+    for (micro, target) in a_pack.chunks_exact_mut(k * MR).enumerate() {
+        let first = micro * MR;
+        if rows - first >= MR {
+            let sources: [&[f32]; MR] = std::array::from_fn(|i| &a_row(first + i)[..k]);
+            for (kk, column) in target.chunks_exact_mut(MR).enumerate() {
+                for (value, source) in column.iter_mut().zip(&sources) {
+                    *value = source[kk];
+                }
+            }
+        } else {
+            for r in first..rows {
+                for (kk, &value) in a_row(r)[..k].iter().enumerate() {
+                    target[kk * MR + r - first] = value;
+                }
+            }
         }
     }
     for p in 0..n.div_ceil(NR) {

@@ -321,29 +321,70 @@ pub(crate) fn contiguous_f32<'a>(
     Ok(&values[start..end])
 }
 
+/// Channels a row kernel keeps in registers at once: 32 f32 (four AVX2 vectors, two
+/// AVX-512 ones).
+pub(crate) const CHANNEL_BLOCK: usize = 32;
+
+/// A row operation written once for a block of `W` channels starting at column
+/// `first`, so that its accumulators stay in registers across an inner loop (an
+/// input-feature or sequence-step loop) instead of a load and store of the whole row
+/// per iteration. [`for_each_channel_block`] runs it over a row.
+pub(crate) trait ChannelBlock {
+    fn block<const W: usize>(&mut self, first: usize, out: &mut [f32; W]);
+}
+
+/// Runs `op` over `out` in [`CHANNEL_BLOCK`]-wide blocks, then one channel at a time
+/// for the remainder. Each channel's arithmetic is whatever `op` does for it, the same
+/// in either kind of block.
+#[inline(always)]
+pub(crate) fn for_each_channel_block(out: &mut [f32], op: &mut impl ChannelBlock) {
+    let wide = out.len() - out.len() % CHANNEL_BLOCK;
+    let (head, tail) = out.split_at_mut(wide);
+    for (b, chunk) in head.chunks_exact_mut(CHANNEL_BLOCK).enumerate() {
+        let chunk: &mut [f32; CHANNEL_BLOCK] = chunk.try_into().expect("a full block");
+        op.block(b * CHANNEL_BLOCK, chunk);
+    }
+    for (c, value) in tail.iter_mut().enumerate() {
+        op.block(wide + c, std::array::from_mut(value));
+    }
+}
+
+/// `W` consecutive values of `values` from `first`, as an array reference.
+#[inline(always)]
+pub(crate) fn block_of<const W: usize>(values: &[f32], first: usize) -> &[f32; W] {
+    values[first..first + W].try_into().expect("W values")
+}
+
 /// Σ f(v) over `values`, accumulated in 16 lanes so that it vectorises (the order
 /// differs from a sequential sum only by rounding).
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 pub(crate) fn lane_sum_by(values: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut lanes = [0f32; 16];
     let mut chunks = values.chunks_exact(16);
+    // Indexed loops over fixed-size arrays: written with iterators the lanes stayed
+    // sixteen scalars (vmulss/vaddss in `perf annotate`).
     for chunk in &mut chunks {
-        for (lane, &v) in lanes.iter_mut().zip(chunk) {
-            *lane += f(v);
+        let chunk: &[f32; 16] = chunk.try_into().expect("16-wide chunk");
+        for j in 0..16 {
+            lanes[j] += f(chunk[j]);
         }
     }
     lanes.iter().sum::<f32>() + chunks.remainder().iter().map(|&v| f(v)).sum::<f32>()
 }
 
 /// Σ a_i·b_i in 16 lanes (vectorises).
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 pub(crate) fn lane_sum_by_pair(a: &[f32], b: &[f32]) -> f32 {
     let mut lanes = [0f32; 16];
     let mut chunks_a = a.chunks_exact(16);
     let mut chunks_b = b.chunks_exact(16);
     for (ca, cb) in (&mut chunks_a).zip(&mut chunks_b) {
-        for ((lane, &x), &y) in lanes.iter_mut().zip(ca).zip(cb) {
-            *lane = x.mul_add(y, *lane);
+        let ca: &[f32; 16] = ca.try_into().expect("16-wide chunk");
+        let cb: &[f32; 16] = cb.try_into().expect("16-wide chunk");
+        for j in 0..16 {
+            lanes[j] = ca[j].mul_add(cb[j], lanes[j]);
         }
     }
     let tail: f32 = chunks_a
@@ -449,9 +490,37 @@ pub(crate) mod test_support {
 #[cfg(test)]
 mod tests {
     use super::{
-        count_fast_kernel_call, enabled_kernels, fast_kernel_calls, on_compute_pool, with_kernels,
-        Device, Kernels,
+        block_of, count_fast_kernel_call, enabled_kernels, fast_kernel_calls,
+        for_each_channel_block, on_compute_pool, with_kernels, ChannelBlock, Device, Kernels,
+        CHANNEL_BLOCK,
     };
+
+    /// Every channel of a row is visited once, with its own column, in the wide blocks
+    /// and in the remainder (a width that is not a multiple of the block).
+    #[test]
+    fn channel_blocks_cover_every_channel_once() {
+        struct Scaled<'a>(&'a [f32]);
+        impl ChannelBlock for Scaled<'_> {
+            fn block<const W: usize>(&mut self, first: usize, out: &mut [f32; W]) {
+                for (o, v) in out.iter_mut().zip(block_of::<W>(self.0, first)) {
+                    *o += 2.0 * v;
+                }
+            }
+        }
+        for width in [
+            0,
+            1,
+            CHANNEL_BLOCK - 1,
+            CHANNEL_BLOCK,
+            2 * CHANNEL_BLOCK + 7,
+        ] {
+            let source: Vec<f32> = (0..width).map(|c| c as f32).collect();
+            let mut out = vec![1f32; width];
+            for_each_channel_block(&mut out, &mut Scaled(&source));
+            let expected: Vec<f32> = source.iter().map(|v| 1.0 + 2.0 * v).collect();
+            assert_eq!(out, expected, "width {width}");
+        }
+    }
 
     /// The work runs on the pool's first thread with the caller's kernel set, its kernel launches
     /// count as the caller's, and a call from inside the pool runs in place.

@@ -12,8 +12,8 @@ use super::layer_norm::{evaluation_layer_norm, fused_layer_norm, normalize_row};
 use super::linear::linear;
 use super::norm_linear::fused_norm_linear;
 use super::{
-    contiguous_f32, count_fast_kernel_call, f32_values, runs, with_simd, GatingWeights, Kernel,
-    LinearWeights, NormWeights,
+    block_of, contiguous_f32, count_fast_kernel_call, f32_values, for_each_channel_block, runs,
+    with_simd, ChannelBlock, GatingWeights, Kernel, LinearWeights, NormWeights,
 };
 
 pub mod training;
@@ -179,22 +179,53 @@ impl GatingParams {
             }
         }
         for (slot, s_out) in outputs.enumerate() {
-            let acc = &mut out[slot * ffn..(slot + 1) * ffn];
-            acc.fill(self.spatial_bias[s_out]);
-            let weights = &self.spatial_weight[s_out * s_len..(s_out + 1) * s_len];
-            for s in 0..s_len {
-                if mask[s] == 0.0 {
-                    continue;
-                }
-                let w = weights[s] * mask[s];
-                for (a, v) in acc.iter_mut().zip(&normed[s * ffn..(s + 1) * ffn]) {
-                    *a = w.mul_add(*v, *a);
-                }
-            }
             u_row(s_out, u);
-            for (a, g) in acc.iter_mut().zip(u.iter()) {
-                *a *= g;
+            for_each_channel_block(
+                &mut out[slot * ffn..(slot + 1) * ffn],
+                &mut MixBlock {
+                    normed,
+                    mask: &mask[..s_len],
+                    weights: &self.spatial_weight[s_out * s_len..(s_out + 1) * s_len],
+                    bias: self.spatial_bias[s_out],
+                    ffn,
+                    gate: u,
+                },
+            );
+        }
+    }
+}
+
+/// One output position's gated row on one block of channels:
+/// u ⊙ (b + Σ_s w_s·mask_s·LN(v)_s), the sum in registers over the valid steps (the
+/// same order of operations as a pass over the row per step).
+struct MixBlock<'a> {
+    normed: &'a [f32],
+    mask: &'a [f32],
+    weights: &'a [f32],
+    bias: f32,
+    ffn: usize,
+    gate: &'a [f32],
+}
+
+impl ChannelBlock for MixBlock<'_> {
+    // Indexed loops over the fixed-size blocks: they vectorise as the GEMM tile does.
+    #[allow(clippy::needless_range_loop)]
+    #[inline(always)]
+    fn block<const W: usize>(&mut self, first: usize, out: &mut [f32; W]) {
+        let mut acc = [self.bias; W];
+        for (s, (&m, &weight)) in self.mask.iter().zip(self.weights).enumerate() {
+            if m == 0.0 {
+                continue;
             }
+            let w = weight * m;
+            let normed = block_of::<W>(self.normed, s * self.ffn + first);
+            for j in 0..W {
+                acc[j] = w.mul_add(normed[j], acc[j]);
+            }
+        }
+        let gate = block_of::<W>(self.gate, first);
+        for j in 0..W {
+            out[j] = acc[j] * gate[j];
         }
     }
 }
