@@ -186,6 +186,28 @@ impl FeedForward {
         let hidden = crate::cpu::gelu(&self.fc1.forward_t(x, train)?)?;
         self.fc2.forward_t(&hidden, train)
     }
+
+    /// `residual + forward_t(normed)` (both (…, D)), the pre-norm layer's residual
+    /// branch without dropout: in evaluation one fused kernel where it runs
+    /// ([`crate::cpu::feed_forward_residual`]), otherwise the layers one by one.
+    pub fn forward_residual(
+        &self,
+        residual: &Tensor,
+        normed: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
+        let op_by_op = || residual + self.forward_t(normed, train)?;
+        if train {
+            return op_by_op();
+        }
+        crate::cpu::feed_forward_residual(
+            residual,
+            normed,
+            self.fc1.weights(),
+            self.fc2.weights(),
+            op_by_op,
+        )
+    }
 }
 
 /// The source of a model's dropout masks: one seed per training step (set by the
@@ -314,9 +336,17 @@ impl AttentionLayer {
             (None, _) => self.attention.forward(&q, &q, key_mask, train)?,
         };
         let x = (x + self.dropout.forward(&attended, train)?)?;
-        let h = self
-            .ffn
-            .forward_t(&self.ffn_norm.forward_t(&x, train)?, train)?;
+        self.feed_forward_branch(&x, train)
+    }
+
+    /// x + dropout(FFN(LN(x))); in evaluation (no dropout) the FFN and the residual
+    /// are one fused kernel where it runs ([`FeedForward::forward_residual`]).
+    fn feed_forward_branch(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let normed = self.ffn_norm.forward_t(x, train)?;
+        if !train {
+            return self.ffn.forward_residual(x, &normed, train);
+        }
+        let h = self.ffn.forward_t(&normed, train)?;
         x + self.dropout.forward(&h, train)?
     }
 }
@@ -337,10 +367,7 @@ impl AttentionLayer {
             .attention
             .forward_single_query(&query, &normed, key_mask, train)?;
         let first = (x.narrow(1, 0, 1)? + self.dropout.forward(&attended, train)?)?;
-        let h = self
-            .ffn
-            .forward_t(&self.ffn_norm.forward_t(&first, train)?, train)?;
-        first + self.dropout.forward(&h, train)?
+        self.feed_forward_branch(&first, train)
     }
 }
 

@@ -162,7 +162,7 @@ fn forward_rows(
 }
 
 /// W (out, in) packed as the tiled GEMM's B = Wᵀ.
-fn pack_weight(weight: &Tensor) -> Result<PackedB> {
+pub(crate) fn pack_weight(weight: &Tensor) -> Result<PackedB> {
     let (_out, input) = weight.dims2()?;
     Ok(PackedB::transposed(&super::f32_values(weight)?, input))
 }
