@@ -12,8 +12,9 @@
 //! `PROPHNET_BLESS_GOLDEN=1 cargo test -p prophnet-cli --test golden`, committed
 //! with a note saying why the numbers moved. Floating-point results depend on the
 //! CPU's vector instructions (the GEMM kernels differ with AVX-512), so on a CPU
-//! without a blessing of its own (the file keeps one per CPU feature set) the test
-//! says SKIPPED and compares nothing.
+//! without a blessing of its own (the file keeps them per CPU feature set, with the
+//! known variants of one feature set beside each other) the test says SKIPPED and
+//! compares nothing.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -276,6 +277,73 @@ fn compute(dir: &Path) -> BTreeMap<String, Value> {
     golden
 }
 
+/// The machine, in words, for a blessing: the CPU model, its cache sizes and the C
+/// library (what varies between VMs of one CPU feature set).
+fn machine() -> String {
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|text| {
+            text.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let caches: Vec<String> = (0..4)
+        .filter_map(|i| {
+            let dir = format!("/sys/devices/system/cpu/cpu0/cache/index{i}");
+            let read = |name: &str| std::fs::read_to_string(format!("{dir}/{name}")).ok();
+            Some(format!(
+                "L{} {} {}",
+                read("level")?.trim(),
+                read("type")?.trim(),
+                read("size")?.trim()
+            ))
+        })
+        .collect();
+    // The C library's maths functions (expf, logf) are what the binary links at run time.
+    let libc = Command::new("getconf")
+        .arg("GNU_LIBC_VERSION")
+        .output()
+        .ok()
+        .filter(|out| out.status.success())
+        .map(|out| String::from_utf8_lossy(&out.stdout).trim().to_string())
+        .unwrap_or_else(|| "C library unknown".into());
+    format!(
+        "{model}, {} threads available, caches: {}, {libc}",
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        caches.join(", ")
+    )
+}
+
+/// The keys of `computed` that differ from `expected` (or are missing on either side).
+fn differences(computed: &BTreeMap<String, Value>, expected: &Value) -> Vec<String> {
+    let expected = expected.as_object().unwrap();
+    let mut found = Vec::new();
+    for (key, value) in computed {
+        match expected.get(key) {
+            Some(blessed) if blessed == value => {}
+            Some(blessed) => found.push(format!("{key}: blessed {blessed}, now {value}")),
+            None => found.push(format!("{key}: not in the golden file")),
+        }
+    }
+    for key in expected.keys() {
+        if !computed.contains_key(key) {
+            found.push(format!("{key}: no longer computed"));
+        }
+    }
+    found
+}
+
+/// Blessings are per CPU feature set; a feature set may hold several variants. Two VMs
+/// with the same features (AMD EPYC Zen 3, AVX2 + FMA) train the 20 steps to results
+/// one ulp apart (grad norm 1e-12 relative from step 1; predictions and metrics
+/// equal), and which one a machine gives is stable (docs/design.md, "Determinism":
+/// "The golden test"). The test passes when every value equals one variant's.
+/// `PROPHNET_BLESS_GOLDEN=1` replaces all variants of this feature set (a deliberate
+/// numerical change: the other variants are stale until re-blessed on their
+/// machines); `PROPHNET_BLESS_GOLDEN=variant` adds this machine's results beside them
+/// (only on a commit that passes on a machine of an existing variant).
 #[test]
 fn the_default_path_computes_what_it_computed_when_blessed() {
     let dir = tempfile::tempdir().unwrap();
@@ -286,7 +354,6 @@ fn the_default_path_computes_what_it_computed_when_blessed() {
         Ok(text) => serde_json::from_str(&text).unwrap(),
         Err(_) => json!({}),
     };
-    // One blessing per CPU feature set: results differ between them.
     let blessings = document
         .as_object_mut()
         .unwrap()
@@ -294,14 +361,16 @@ fn the_default_path_computes_what_it_computed_when_blessed() {
         .or_insert_with(|| json!([]))
         .as_array_mut()
         .unwrap();
-    let blessed = blessings.iter().position(|b| b["cpu"] == features);
-    if std::env::var_os("PROPHNET_BLESS_GOLDEN").is_some() {
-        let entry = json!({ "cpu": features, "values": computed });
-        match blessed {
-            Some(i) => blessings[i] = entry,
-            None => blessings.push(entry),
+    if let Some(mode) = std::env::var_os("PROPHNET_BLESS_GOLDEN") {
+        let machine = machine();
+        let entry = json!({ "cpu": features, "machine": machine, "values": computed });
+        if mode == "variant" {
+            blessings.retain(|b| !(b["cpu"] == features && b["machine"] == machine.as_str()));
+        } else {
+            blessings.retain(|b| b["cpu"] != features);
         }
-        document["about"] = json!("Fingerprints of the default path (crates/prophnet-cli/tests/golden.rs), one blessing per CPU feature set; re-bless with PROPHNET_BLESS_GOLDEN=1 only for a deliberate numerical change, and say why in the commit");
+        blessings.push(entry);
+        document["about"] = json!("Fingerprints of the default path (crates/prophnet-cli/tests/golden.rs), blessed per CPU feature set, with the known variants of one feature set beside each other; re-bless with PROPHNET_BLESS_GOLDEN=1 only for a deliberate numerical change, and say why in the commit");
         document["threads"] = json!(THREADS);
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
         std::fs::write(
@@ -309,32 +378,44 @@ fn the_default_path_computes_what_it_computed_when_blessed() {
             serde_json::to_string_pretty(&document).unwrap() + "\n",
         )
         .unwrap();
-        eprintln!("blessed {} for the CPU {features}", path.display());
+        eprintln!(
+            "blessed {} for the CPU {features} on {machine}",
+            path.display()
+        );
         return;
     }
-    let Some(blessed) = blessed else {
+    let variants: Vec<&Value> = blessings.iter().filter(|b| b["cpu"] == features).collect();
+    if variants.is_empty() {
         eprintln!(
             "SKIPPED the_default_path_computes_what_it_computed_when_blessed: {GOLDEN} has no blessing for this CPU ({features}); floating-point results differ between CPU feature sets, so nothing is compared. Bless it on a known-good commit with PROPHNET_BLESS_GOLDEN=1"
         );
         return;
-    };
-    let expected = blessings[blessed]["values"].as_object().unwrap();
-    let mut differences = Vec::new();
-    for (key, value) in &computed {
-        match expected.get(key) {
-            Some(blessed) if blessed == value => {}
-            Some(blessed) => differences.push(format!("{key}: blessed {blessed}, now {value}")),
-            None => differences.push(format!("{key}: not in the golden file")),
+    }
+    let mut closest: Option<(Vec<String>, &Value)> = None;
+    for variant in &variants {
+        let found = differences(&computed, &variant["values"]);
+        if found.is_empty() {
+            if variants.len() > 1 {
+                eprintln!(
+                    "the default path equals the variant blessed on {} ({} variants for this CPU feature set)",
+                    variant["machine"], variants.len()
+                );
+            }
+            return;
+        }
+        if closest
+            .as_ref()
+            .is_none_or(|(best, _)| found.len() < best.len())
+        {
+            closest = Some((found, variant));
         }
     }
-    for key in expected.keys() {
-        if !computed.contains_key(key) {
-            differences.push(format!("{key}: no longer computed"));
-        }
-    }
-    assert!(
-        differences.is_empty(),
-        "the default path computes something else than when {GOLDEN} was blessed:\n{}",
-        differences.join("\n")
+    let (found, variant) = closest.expect("at least one variant");
+    panic!(
+        "the default path computes something else than when {GOLDEN} was blessed (none of its {} variants for this CPU feature set; the closest, blessed on {}):\n{}\nthis machine: {}",
+        variants.len(),
+        variant["machine"],
+        found.join("\n"),
+        machine()
     );
 }
