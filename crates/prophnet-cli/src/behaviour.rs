@@ -1,6 +1,6 @@
 //! `behaviour`: how the road users of a folder of scenes move (speed at t0 by type,
-//! acceleration, yaw rate, time stopped, turning focal agents, lateral offset from
-//! the lanes), for comparing the synthetic world with real data.
+//! acceleration, yaw rate, time stopped, turning focal agents, slowing vehicles that
+//! stop, lateral offset from the lanes), for comparing the synthetic world with real data.
 
 use std::path::PathBuf;
 
@@ -89,6 +89,14 @@ pub fn behaviour(args: BehaviourArgs) -> Result<()> {
     for (kind, k) in &measured.by_type {
         row(kind, k);
     }
+    println!(
+        "  vehicles slowing at t0 (≥ 3 m/s, ≥ 1 m/s slower than 1 s before): {}, {:.1} % of them stop within 2.5 s; speed 2.5 s on ÷ speed at t0: p10 {:.2}, median {:.2}, p90 {:.2}",
+        measured.slowing_vehicles,
+        100.0 * measured.slowing_vehicles_stopping_share,
+        measured.slowing_vehicles_speed_ratio.p10,
+        measured.slowing_vehicles_speed_ratio.median,
+        measured.slowing_vehicles_speed_ratio.p90
+    );
     let lateral = &measured.vehicle_lateral_offset;
     if lateral.count > 0 {
         println!(

@@ -1,7 +1,8 @@
 //! How road users move, measured on scenes: the distributions that matter for
 //! forecasting — speed at t0 by object type, longitudinal acceleration, yaw rate,
-//! time stopped, the share of focal agents that turn, and (with a map) the lateral
-//! offset from the nearest lane centerline. Measured the same way on real and on
+//! time stopped, the share of focal agents that turn, the share of slowing vehicles
+//! that come to a stop, and (with a map) the lateral offset from the nearest lane
+//! centerline. Measured the same way on real and on
 //! synthetic scenes, so the synthetic drivers can be calibrated against the real ones
 //! (`prophnet-cli behaviour DATA --json`, docs/data.md).
 //!
@@ -30,6 +31,15 @@ pub const YAW_MIN_SPEED: f64 = 2.0;
 /// A focal agent turns when its heading changes by more than this between t0 and
 /// the end of its future (degrees).
 pub const TURN_DEGREES: f64 = 30.0;
+
+/// A vehicle is slowing at t0 when it moves at least this fast (m/s) then …
+pub const SLOWING_MIN_SPEED: f64 = 3.0;
+/// … and its speed fell by at least this much (m/s) over the second before t0.
+pub const SLOWING_DROP: f64 = 1.0;
+/// Steps after t0 within which a slowing vehicle that stops counts as stopping
+/// (2.5 s: the smoothed speed then needs positions up to 3 s after t0, which AV1's
+/// sequences have).
+pub const STOP_HORIZON: usize = 25;
 
 /// A distribution summarised by its quantiles.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
@@ -95,6 +105,20 @@ pub struct Behaviour {
     /// Distance (m) from a moving vehicle's position at t0 to the nearest lane
     /// centerline of the scene's map (AV2 only; empty without maps).
     pub vehicle_lateral_offset: Summary,
+    /// Vehicles slowing at t0 (at least [`SLOWING_MIN_SPEED`], [`SLOWING_DROP`] slower
+    /// than a second before) and observed [`STOP_HORIZON`] steps on: every vehicle
+    /// track on AV2, the focal agent on AV1 (its other road users have no type).
+    #[serde(default)]
+    pub slowing_vehicles: usize,
+    /// The share of those that stop (smoothed speed below [`STOPPED_SPEED`]) within
+    /// [`STOP_HORIZON`] steps: does slowing down mean stopping, or slowing to turn
+    /// and going on?
+    #[serde(default)]
+    pub slowing_vehicles_stopping_share: f64,
+    /// Their speed [`STOP_HORIZON`] steps after t0 over their speed at t0: below 1,
+    /// they go on slowing; near 1, they hold the speed they slowed to.
+    #[serde(default)]
+    pub slowing_vehicles_speed_ratio: Summary,
 }
 
 /// Speeds and headings of a track's consecutive steps (runs without gaps), each from
@@ -122,6 +146,32 @@ fn motion_of(track: &Track) -> Vec<Vec<(f64, f64)>> {
                 .collect()
         })
         .collect()
+}
+
+/// The speed at step `t` from the displacement over the second around it (None when
+/// the track is not observed at both ends).
+fn smoothed_speed(track: &Track, t: usize) -> Option<f64> {
+    let a = track.state_at(t.checked_sub(HALF_WINDOW)?)?.position;
+    let b = track.state_at(t + HALF_WINDOW)?.position;
+    Some((b[0] - a[0]).hypot(b[1] - a[1]) / (2.0 * HALF_WINDOW as f64 * DT))
+}
+
+/// For a vehicle slowing at `t0`: whether it stops within [`STOP_HORIZON`] steps, and
+/// its speed then over its speed at t0 (None: not slowing, or not observed long
+/// enough to say).
+fn slowing_then_stops(track: &Track, t0: usize) -> Option<(bool, f64)> {
+    let now = smoothed_speed(track, t0)?;
+    let before = smoothed_speed(track, t0.checked_sub(10)?)?;
+    if now < SLOWING_MIN_SPEED || before - now < SLOWING_DROP {
+        return None;
+    }
+    let mut stops = false;
+    let mut last = now;
+    for t in t0 + 1..=t0 + STOP_HORIZON {
+        last = smoothed_speed(track, t)?;
+        stops |= last < STOPPED_SPEED;
+    }
+    Some((stops, last / now))
 }
 
 /// Samples of one group, before they are summarised.
@@ -192,6 +242,9 @@ pub struct BehaviourMeter {
     turning: usize,
     focal_with_future: usize,
     lateral: Vec<f64>,
+    slowing: usize,
+    slowing_stopped: usize,
+    slowing_speed_ratio: Vec<f64>,
 }
 
 /// Road users that are not moving objects of the scene (AV2's static objects and the
@@ -237,6 +290,15 @@ impl BehaviourMeter {
                     self.focal_vehicles.add(track, t0);
                 }
                 self.add_turn(scenario, track, t0);
+            }
+            let av1_focal =
+                track.object_type == ObjectType::Others && track.category == ObjectCategory::Focal;
+            if track.object_type == ObjectType::Vehicle || av1_focal {
+                if let Some((stops, ratio)) = slowing_then_stops(track, t0) {
+                    self.slowing += 1;
+                    self.slowing_stopped += usize::from(stops);
+                    self.slowing_speed_ratio.push(ratio);
+                }
             }
             if track.object_type == ObjectType::Vehicle && !centerlines.is_empty() {
                 if let Some(state) = track.state_at(t0) {
@@ -287,6 +349,10 @@ impl BehaviourMeter {
             focal_turning_share: self.turning as f64 / self.focal_with_future.max(1) as f64,
             focal_with_future: self.focal_with_future,
             vehicle_lateral_offset: Summary::of(self.lateral),
+            slowing_vehicles: self.slowing,
+            slowing_vehicles_stopping_share: self.slowing_stopped as f64
+                / self.slowing.max(1) as f64,
+            slowing_vehicles_speed_ratio: Summary::of(self.slowing_speed_ratio),
         }
     }
 }
@@ -302,4 +368,63 @@ fn distance_to_centerlines(p: [f64; 2], lines: &[Vec<[f64; 2]>]) -> f64 {
         }
     }
     best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{slowing_then_stops, DT};
+    use crate::scenario::{ObjectCategory, ObjectType, Track, TrackState};
+
+    /// A straight track along x at `speed(t)` (m/s) for steps 0..110.
+    fn track(speed: impl Fn(usize) -> f64) -> Track {
+        let mut x = 0.0;
+        let states = (0..110)
+            .map(|t| {
+                x += speed(t) * DT;
+                TrackState {
+                    timestep: t,
+                    observed: t <= 49,
+                    position: [x, 0.0],
+                    heading: 0.0,
+                    velocity: [speed(t), 0.0],
+                }
+            })
+            .collect();
+        Track {
+            track_id: "1".into(),
+            object_type: ObjectType::Vehicle,
+            category: ObjectCategory::Focal,
+            states,
+        }
+    }
+
+    /// 3 m/s² from 10 m/s at step 39 (standstill 3.3 s later, 2.3 s after t0 = 49),
+    /// down to `floor`.
+    fn braking(floor: f64) -> impl Fn(usize) -> f64 {
+        move |t| (10.0 - 3.0 * (t.saturating_sub(39) as f64 * DT)).max(floor)
+    }
+
+    #[test]
+    fn a_slowing_vehicle_that_stops_and_one_that_goes_on() {
+        let (stops, ratio) = slowing_then_stops(&track(braking(0.0)), 49).unwrap();
+        assert!(stops && ratio < 0.05, "stops: {stops}, speed ratio {ratio}");
+        let (stops, ratio) = slowing_then_stops(&track(braking(5.0)), 49).unwrap();
+        // 7 m/s at t0 (smoothed), 5 m/s from 1.7 s on.
+        assert!(
+            !stops && (ratio - 5.0 / 7.0).abs() < 0.02,
+            "stops: {stops}, speed ratio {ratio}"
+        );
+        assert_eq!(
+            slowing_then_stops(&track(|_| 10.0), 49),
+            None,
+            "steady: not slowing"
+        );
+        let mut short = track(braking(0.0));
+        short.states.truncate(70);
+        assert_eq!(
+            slowing_then_stops(&short, 49),
+            None,
+            "not observed 3 s after t0"
+        );
+    }
 }
