@@ -1,9 +1,9 @@
 //! How road users move, measured on scenes: the distributions that matter for
 //! forecasting — speed at t0 by object type, longitudinal acceleration, yaw rate,
-//! time stopped, the share of focal agents that turn, the share of slowing vehicles
-//! that come to a stop, and (with a map) the lateral offset from the nearest lane
-//! centerline. Measured the same way on real and on
-//! synthetic scenes, so the synthetic drivers can be calibrated against the real ones
+//! time stopped, the share of focal agents that turn, what slowing vehicles do next
+//! (stop, or go on at what share of their speed), and (with a map) the lateral offset
+//! from the nearest lane centerline. Measured the same way on real and on synthetic
+//! scenes, so the synthetic drivers can be calibrated against the real ones
 //! (`prophnet-cli behaviour DATA --json`, docs/data.md).
 //!
 //! Kinematics come from positions, smoothed over one second (speed and heading from
