@@ -165,13 +165,11 @@ fn slowing_then_stops(track: &Track, t0: usize) -> Option<(bool, f64)> {
     if now < SLOWING_MIN_SPEED || before - now < SLOWING_DROP {
         return None;
     }
-    let mut stops = false;
-    let mut last = now;
-    for t in t0 + 1..=t0 + STOP_HORIZON {
-        last = smoothed_speed(track, t)?;
-        stops |= last < STOPPED_SPEED;
-    }
-    Some((stops, last / now))
+    let after: Vec<f64> = (t0 + 1..=t0 + STOP_HORIZON)
+        .map(|t| smoothed_speed(track, t))
+        .collect::<Option<_>>()?;
+    let stops = after.iter().any(|&speed| speed < STOPPED_SPEED);
+    Some((stops, after[after.len() - 1] / now))
 }
 
 /// Samples of one group, before they are summarised.
