@@ -4,7 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use prophnet_data::synth::{write_av1_split, write_world, RoadNetwork, SynthConfig, World};
+use prophnet_data::synth::{
+    write_av1_split, write_world, CrosswalkTraffic, RoadNetwork, SynthConfig, World,
+};
 use prophnet_data::Dataset;
 
 use crate::progress::progress_bar;
@@ -38,6 +40,19 @@ pub struct SynthArgs {
     /// training map may overlap the held-out city's scenes.
     #[arg(long)]
     leave_out_city: Vec<String>,
+    /// With --maps: how drivers and pedestrians meet at crosswalks. `calibrated`: many
+    /// pedestrians wait at the kerb and drivers yield to one in their path (the world
+    /// the behaviour test holds); `any-pedestrian`: drivers stop for anyone on the
+    /// crosswalk (the world the shipped AV2 model was fine-tuned on).
+    #[arg(long, value_enum, default_value_t = Crosswalks::Calibrated)]
+    crosswalks: Crosswalks,
+}
+
+/// `--crosswalks`: [`CrosswalkTraffic`] on the command line.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Crosswalks {
+    Calibrated,
+    AnyPedestrian,
 }
 
 /// The git work tree that holds `path` (or would, once created), if any.
@@ -92,7 +107,13 @@ fn world(args: &SynthArgs) -> Result<World> {
 }
 
 pub fn synth(args: SynthArgs) -> Result<()> {
-    let config = SynthConfig::default();
+    let config = SynthConfig {
+        real_map_crosswalks: match args.crosswalks {
+            Crosswalks::Calibrated => CrosswalkTraffic::Calibrated,
+            Crosswalks::AnyPedestrian => CrosswalkTraffic::AnyPedestrian,
+        },
+        ..SynthConfig::default()
+    };
     let world = world(&args)?;
     let splits: Vec<(PathBuf, usize, u64)> = match args.split_val {
         Some(val) => vec![

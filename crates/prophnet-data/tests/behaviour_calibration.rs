@@ -1,5 +1,6 @@
-//! The synthetic drivers of the real-map world against real road users: traffic
-//! simulated on the real maps of ../shared must move like the real tracks
+//! The synthetic drivers of the real-map world (its default, calibrated crosswalks)
+//! against real road users: traffic simulated on the real maps of ../shared must move
+//! like the real tracks
 //! (`fixtures/behaviour/real-reference.json`: AV1's 2,888 focal agents for speed and
 //! turning, the real AV2 scenes' vehicles for acceleration, yaw rate and lateral
 //! offset). Fails when a synthetic median or 90th percentile drifts more than 25 %
@@ -11,7 +12,9 @@ use prophnet_data::test_support::real_data::real_data_root;
 
 /// The largest drift allowed from a real figure (relative).
 const TOLERANCE: f64 = 0.25;
-const SCENES: u64 = 400;
+/// Scenes simulated: enough that a share of ~13 % is known to about ±1 point (at 400
+/// the turning share moved by 4 points with the seeds).
+const SCENES: u64 = 1500;
 
 /// The synthetic counterpart of a reference figure, by its name.
 fn synthetic_figure(name: &str, measured: &Behaviour) -> f64 {

@@ -8,7 +8,7 @@ use rand_distr::{Distribution, Normal};
 
 use super::geometry::*;
 use super::roads::SynthMap;
-use super::traffic::{kinematics, Route, Vehicle, PARKED_SCORED_RADIUS};
+use super::traffic::{kinematics, CrosswalkUsers, Route, Vehicle, PARKED_SCORED_RADIUS};
 use super::{FocalKind, SensorNoise, SynthConfig, DT, OBSERVED_STEPS, STEPS};
 use crate::scenario::{ObjectCategory, ObjectType, Track, TrackState};
 
@@ -59,6 +59,9 @@ impl TrackNoise {
     }
 }
 
+/// How far before a crosswalk a pedestrian headed for it starts (m, along the kerb).
+const KERB_APPROACH: f64 = 4.0;
+
 /// A pedestrian's walk: positions per step (true) and its walking direction.
 pub(super) struct Walker {
     pub(super) positions: Vec<[f64; 2]>,
@@ -66,8 +69,18 @@ pub(super) struct Walker {
     pub(super) speeds: Vec<f64>,
 }
 
-pub(super) fn walk(route: &Route, speed: f64, start: f64, stops_at: usize) -> Walker {
+/// A pedestrian walking `route` at `speed` from arc length `start` until step
+/// `stops_at` (or the route's end); with `kerb_wait` (arc length, steps) it stands that
+/// many steps on reaching that point first.
+pub(super) fn walk(
+    route: &Route,
+    speed: f64,
+    start: f64,
+    stops_at: usize,
+    kerb_wait: Option<(f64, usize)>,
+) -> Walker {
     let mut s = start;
+    let mut waited = 0;
     let mut walker = Walker {
         positions: Vec::with_capacity(STEPS),
         headings: Vec::with_capacity(STEPS),
@@ -75,7 +88,14 @@ pub(super) fn walk(route: &Route, speed: f64, start: f64, stops_at: usize) -> Wa
     };
     for step in 0..STEPS {
         let (p, h) = route.pose(s);
-        let moving = step < stops_at && s < route.length();
+        let waiting = kerb_wait.is_some_and(|(at, steps)| {
+            let at_kerb = start <= at && s >= at && waited < steps;
+            if at_kerb {
+                waited += 1;
+            }
+            at_kerb
+        });
+        let moving = !waiting && step < stops_at && s < route.length();
         if moving {
             s += speed * DT;
         }
@@ -111,33 +131,47 @@ pub(super) fn place_pedestrians(
     }
     for k in 0..pedestrian_count {
         let focal = focal_kind == FocalKind::Pedestrian && k == 0;
-        let route = if !map.crossings.is_empty()
-            && (map.sidewalks.is_empty() || rng.random_bool(0.45))
-        {
+        let crosses =
+            !map.crossings.is_empty() && (map.sidewalks.is_empty() || rng.random_bool(0.45));
+        let route = if crosses {
             let (a, b) = crossing_axis(&map.crossings[rng.random_range(0..map.crossings.len())]);
             // Walk up to the crosswalk along the kerb, then across.
             let (a, b) = if rng.random_bool(0.5) { (a, b) } else { (b, a) };
             let d = [b[0] - a[0], b[1] - a[1]];
             let len = d[0].hypot(d[1]).max(1e-9);
-            let back = [a[0] - d[0] / len * 4.0, a[1] - d[1] / len * 4.0];
+            let back = [
+                a[0] - d[0] / len * KERB_APPROACH,
+                a[1] - d[1] / len * KERB_APPROACH,
+            ];
             Route::new(vec![back, a, b])
         } else {
             Route::new(map.sidewalks[rng.random_range(0..map.sidewalks.len())].clone())
         };
         let speed = rng.random_range(0.8..1.6);
-        let start = rng.random_range(0.0..route.length() * if focal { 0.3 } else { 0.5 });
+        // Some wait at the kerb before crossing (they start on the approach); the focal
+        // pedestrian walks.
+        let kerb_wait = (!focal
+            && crosses
+            && map.rules.kerb_wait_share > 0.0
+            && rng.random_bool(map.rules.kerb_wait_share))
+        .then(|| (KERB_APPROACH, rng.random_range(20..120)));
+        let start = if kerb_wait.is_some() {
+            rng.random_range(0.0..KERB_APPROACH)
+        } else {
+            rng.random_range(0.0..route.length() * if focal { 0.3 } else { 0.5 })
+        };
         let stops_at = if focal {
             rng.random_range(70..STEPS + 40)
         } else {
             rng.random_range(40..STEPS + 40)
         };
-        walkers.push(walk(&route, speed, start, stops_at));
+        walkers.push(walk(&route, speed, start, stops_at, kerb_wait));
     }
     walkers
 }
 
-/// `occupied[step][c]`: whether a pedestrian is on crosswalk `c` at `step`.
-pub(super) fn crosswalk_occupancy(map: &SynthMap, walkers: &[Walker]) -> Vec<Vec<bool>> {
+/// Who is on each crosswalk at each step (positions of the pedestrians on it).
+pub(super) fn crosswalk_users(map: &SynthMap, walkers: &[Walker]) -> CrosswalkUsers {
     (0..STEPS)
         .map(|step| {
             map.crossings
@@ -146,7 +180,9 @@ pub(super) fn crosswalk_occupancy(map: &SynthMap, walkers: &[Walker]) -> Vec<Vec
                     let (a, b) = crossing_axis(c);
                     walkers
                         .iter()
-                        .any(|w| distance_to_segment(w.positions[step], a, b) < 1.3)
+                        .map(|w| w.positions[step])
+                        .filter(|&p| distance_to_segment(p, a, b) < 1.3)
+                        .collect()
                 })
                 .collect()
         })

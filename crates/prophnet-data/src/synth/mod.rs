@@ -85,6 +85,23 @@ pub struct SynthConfig {
     /// Scenes on real maps: the map is cropped to the lanes, crosswalks and drivable
     /// areas within this many metres (per axis) of the focal and scored tracks.
     pub map_crop_radius: f64,
+    /// Scenes on real maps: how drivers and pedestrians meet at crosswalks (the
+    /// procedural world keeps its own rule: anyone on a crosswalk stops traffic).
+    pub real_map_crosswalks: CrosswalkTraffic,
+}
+
+/// How traffic on real maps meets crosswalks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CrosswalkTraffic {
+    /// Calibrated against real tracks (docs/data.md): 60 % of the pedestrians headed
+    /// for a crosswalk first stand 2–12 s at the kerb, and drivers yield only to a
+    /// pedestrian within 3.5 m of where their path crosses.
+    #[default]
+    Calibrated,
+    /// Pedestrians cross without waiting and drivers stop for anyone on the crosswalk:
+    /// the world the shipped AV2 model was fine-tuned on (its slowing drivers keep
+    /// slowing, and fewer focal agents turn, than real ones: docs/data.md).
+    AnyPedestrian,
 }
 
 impl Default for SynthConfig {
@@ -101,6 +118,7 @@ impl Default for SynthConfig {
             focal_cyclist: 0.07,
             focal_motorcyclist: 0.04,
             map_crop_radius: 60.0,
+            real_map_crosswalks: CrosswalkTraffic::default(),
         }
     }
 }
@@ -166,9 +184,13 @@ fn populate(map: &SynthMap, config: &SynthConfig, rng: &mut StdRng) -> (String, 
     };
     let focal_kind = FocalKind::draw(config, rng);
     let walkers = place_pedestrians(map, config, focal_kind, rng);
-    let occupied = crosswalk_occupancy(map, &walkers);
+    let on_crosswalks = crosswalk_users(map, &walkers);
     let mut vehicles = place_vehicles(map, config, focal_kind, rng);
-    simulate(&mut vehicles, &occupied);
+    simulate(
+        &mut vehicles,
+        &on_crosswalks,
+        map.rules.crosswalk_yield_radius,
+    );
     let mut track_ids = TrackIds(rng.random_range(10_000..200_000));
     let focal_id = track_ids.next();
     let mut tracks = Vec::new();

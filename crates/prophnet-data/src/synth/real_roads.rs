@@ -370,7 +370,8 @@ pub fn generate_on_network(
     for _ in 0..START_ATTEMPTS {
         let lane = &network.graph.lanes[&network.starts[rng.random_range(0..network.starts.len())]];
         let center = lane.points[rng.random_range(0..lane.points.len())];
-        let map = network.around(center, &mut rng);
+        let mut map = network.around(center, &mut rng);
+        map.rules = map.rules.with_crosswalks(config.real_map_crosswalks);
         let (focal_id, tracks) = populate(&map, config, &mut rng);
         let focal_complete = tracks
             .iter()

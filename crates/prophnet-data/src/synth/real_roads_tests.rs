@@ -177,7 +177,7 @@ fn vehicles_whose_paths_cross_in_a_real_intersection_take_turns() {
                     if !yielding {
                         fleet.iter_mut().for_each(|v| v.conflicts.clear());
                     }
-                    simulate(&mut fleet, &vec![vec![]; STEPS]);
+                    simulate(&mut fleet, &vec![vec![]; STEPS], None);
                     // How close both come to the crossing point at the same time.
                     let point = fleet[0].route.position(conflict.at);
                     (0..STEPS)

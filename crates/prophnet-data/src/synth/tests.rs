@@ -33,28 +33,52 @@ fn straight_vehicle(y: f64) -> Vehicle {
 
 #[test]
 fn vehicles_yield_to_pedestrians_on_crosswalks_and_stop_at_stop_lines() {
-    // A crosswalk whose near edge is at 80 m: occupied the whole time, the vehicle
-    // stops before it and stays; free, it drives on.
-    for occupied in [true, false] {
+    // A crosswalk whose near edge is at 80 m (its axis at 82 m, across the road):
+    // with a pedestrian in the vehicle's path the whole time, the vehicle stops before
+    // it and stays; free, it drives on. A pedestrian 8 m to the side, on the far part
+    // of the crosswalk, stops it only where drivers yield to anyone on the crosswalk.
+    let in_path = [82.0, 0.5];
+    let far_side = [82.0, 8.0];
+    for (pedestrians, yield_radius, stops) in [
+        (vec![in_path], None, true),
+        (vec![in_path], Some(3.5), true),
+        (vec![], Some(3.5), false),
+        (vec![far_side], None, true),
+        (vec![far_side], Some(3.5), false),
+    ] {
         let mut vehicle = straight_vehicle(0.0);
-        vehicle.crossings = vec![(0, 80.0)];
+        vehicle.crossings = vec![CrosswalkAhead {
+            crossing: 0,
+            at: 80.0,
+            meets: [82.0, 0.0],
+        }];
         simulate(
             std::slice::from_mut(&mut vehicle),
-            &vec![vec![occupied]; STEPS],
+            &vec![vec![pedestrians.clone()]; STEPS],
+            yield_radius,
         );
         let front = vehicle.s + VEHICLE_LENGTH / 2.0;
-        if occupied {
+        let case = format!("pedestrians {pedestrians:?}, yield radius {yield_radius:?}");
+        if stops {
             // IDM's approach creeps: slow at the end, never past the edge.
-            assert!(front < 80.0 && front > 70.0, "stopped at {front}");
-            assert!(vehicle.speed < 1.5, "still at {} m/s", vehicle.speed);
+            assert!(front < 80.0 && front > 70.0, "{case}: stopped at {front}");
+            assert!(
+                vehicle.speed < 1.5,
+                "{case}: still at {} m/s",
+                vehicle.speed
+            );
         } else {
-            assert!(vehicle.s > 100.0, "only {} m", vehicle.s);
+            assert!(vehicle.s > 100.0, "{case}: only {} m", vehicle.s);
         }
     }
     // A stop line at 35 m: the vehicle halts before it, waits, then goes on.
     let mut vehicle = straight_vehicle(0.0);
     vehicle.stop_line = Some(35.0);
-    simulate(std::slice::from_mut(&mut vehicle), &vec![vec![]; STEPS]);
+    simulate(
+        std::slice::from_mut(&mut vehicle),
+        &vec![vec![]; STEPS],
+        None,
+    );
     let stopped_at = vehicle.stopped_at.expect("the vehicle stopped at the line");
     let halt = vehicle.positions[stopped_at][0] + VEHICLE_LENGTH / 2.0;
     assert!(
@@ -74,7 +98,11 @@ fn a_lane_change_ends_on_the_neighbour_route_with_consistent_motion() {
     let mut vehicle = straight_vehicle(0.0);
     let neighbour = Route::new(line([0.0, LANE_WIDTH], [300.0, LANE_WIDTH], 2.0));
     vehicle.lane_change = Some((neighbour, 10, 30));
-    simulate(std::slice::from_mut(&mut vehicle), &vec![vec![]; STEPS]);
+    simulate(
+        std::slice::from_mut(&mut vehicle),
+        &vec![vec![]; STEPS],
+        None,
+    );
     let last = *vehicle.positions.last().unwrap();
     assert!(
         (last[1] - LANE_WIDTH).abs() < 1e-9,
@@ -212,4 +240,48 @@ fn the_leader_is_the_nearest_vehicle_ahead() {
     assert_eq!(speed, 3.0);
     assert!((gap - (17.0 - super::VEHICLE_LENGTH)).abs() < 1e-12);
     assert!(leader(&snapshot[..1], 0, [0.0, 0.0], 0.0).is_none());
+}
+
+#[test]
+fn a_pedestrian_waiting_at_the_kerb_stands_then_crosses() {
+    // 4 m of kerb, then a 10 m crosswalk, at 1 m/s: at the kerb after 40 steps,
+    // standing for 30, then across.
+    let route = Route::new(vec![[0.0, 0.0], [4.0, 0.0], [14.0, 0.0]]);
+    let walker = actors::walk(&route, 1.0, 0.0, STEPS + 40, Some((4.0, 30)));
+    assert!(walker.speeds[20] > 0.9, "walking up to the kerb");
+    for step in 45..65 {
+        assert_eq!(walker.speeds[step], 0.0, "waiting at step {step}");
+        assert!((walker.positions[step][0] - 4.0).abs() < 0.15);
+    }
+    assert!(walker.speeds[80] > 0.9, "crossing after the wait");
+    assert!(
+        walker.positions[100][0] > 6.0,
+        "at {:?}",
+        walker.positions[100]
+    );
+    // Starting past the kerb: no wait.
+    let walker = actors::walk(&route, 1.0, 5.0, STEPS + 40, Some((4.0, 30)));
+    assert!(walker.speeds.iter().take(60).all(|&v| v > 0.9));
+}
+
+#[test]
+fn crosswalk_traffic_picks_the_real_map_crosswalk_rules() {
+    let calibrated = TrafficRules::real_roads();
+    assert_eq!(
+        calibrated.with_crosswalks(CrosswalkTraffic::Calibrated),
+        calibrated
+    );
+    assert!(calibrated.crosswalk_yield_radius.is_some() && calibrated.kerb_wait_share > 0.0);
+    let any = calibrated.with_crosswalks(CrosswalkTraffic::AnyPedestrian);
+    assert_eq!(any.crosswalk_yield_radius, None);
+    assert_eq!(any.kerb_wait_share, 0.0);
+    // The procedural world's rules are the any-pedestrian ones.
+    let procedural = TrafficRules::default();
+    assert_eq!(
+        (
+            procedural.crosswalk_yield_radius,
+            procedural.kerb_wait_share
+        ),
+        (None, 0.0)
+    );
 }

@@ -7,7 +7,7 @@ use rand::Rng;
 
 use super::geometry::*;
 use super::roads::SynthMap;
-use super::{FocalKind, SynthConfig, DT, STEPS, VEHICLE_LENGTH};
+use super::{CrosswalkTraffic, FocalKind, SynthConfig, DT, STEPS, VEHICLE_LENGTH};
 use crate::scenario::ObjectType;
 
 /// How the drivers of a map behave beyond car following. The procedural world keeps
@@ -39,7 +39,19 @@ pub(super) struct TrafficRules {
     /// [`PARKED_SCORED_RADIUS`] of the focal agent that are scored tracks (AV2 scores
     /// parked cars too: 17 of the 31 scored tracks of the shared real scenes stand still).
     pub(super) parked_scored_share: f64,
+    /// Drivers yield only to a pedestrian within this distance (m) of where their
+    /// path crosses the crosswalk — in their lane or about to step into it. None: to
+    /// any pedestrian anywhere on the crosswalk.
+    pub(super) crosswalk_yield_radius: Option<f64>,
+    /// The share of pedestrians headed for a crosswalk that stand at the kerb for a
+    /// while (2–12 s, often past the scene's end) before they cross.
+    pub(super) kerb_wait_share: f64,
 }
+
+/// [`TrafficRules::crosswalk_yield_radius`] on real maps: a lane's width.
+pub(super) const CROSSWALK_YIELD_RADIUS: f64 = 3.5;
+/// [`TrafficRules::kerb_wait_share`] on real maps.
+pub(super) const KERB_WAIT_SHARE: f64 = 0.6;
 
 /// Parked vehicles farther than this (m) from the focal agent at t0 are never scored.
 pub(super) const PARKED_SCORED_RADIUS: f64 = 50.0;
@@ -56,6 +68,8 @@ impl Default for TrafficRules {
             extend_dead_ends: false,
             placement_headway: None,
             parked_scored_share: 0.0,
+            crosswalk_yield_radius: None,
+            kerb_wait_share: 0.0,
         }
     }
 }
@@ -74,6 +88,20 @@ impl TrafficRules {
             extend_dead_ends: true,
             placement_headway: Some(1.2),
             parked_scored_share: 1.0,
+            crosswalk_yield_radius: Some(CROSSWALK_YIELD_RADIUS),
+            kerb_wait_share: KERB_WAIT_SHARE,
+        }
+    }
+    /// These rules with crosswalks met as `crosswalks` says.
+    pub(super) fn with_crosswalks(self, crosswalks: CrosswalkTraffic) -> Self {
+        let (crosswalk_yield_radius, kerb_wait_share) = match crosswalks {
+            CrosswalkTraffic::Calibrated => (Some(CROSSWALK_YIELD_RADIUS), KERB_WAIT_SHARE),
+            CrosswalkTraffic::AnyPedestrian => (None, 0.0),
+        };
+        Self {
+            crosswalk_yield_radius,
+            kerb_wait_share,
+            ..self
         }
     }
 }
@@ -276,8 +304,8 @@ pub(super) struct Vehicle {
     /// (step, new desired speed): a random change of plan.
     pub(super) speed_change: Option<(usize, f64)>,
     pub(super) object_type: ObjectType,
-    /// Where the path meets each crosswalk: (crossing index, arc length of its near edge).
-    pub(super) crossings: Vec<(usize, f64)>,
+    /// The crosswalks the path crosses, in no particular order.
+    pub(super) crossings: Vec<CrosswalkAhead>,
     /// The stop line of an all-way stop ahead (arc length), until the stop is done.
     pub(super) stop_line: Option<f64>,
     /// Steps to wait at the stop line, and when the vehicle came to a halt there.
@@ -293,6 +321,21 @@ pub(super) struct Vehicle {
     /// intersection ([`TrafficRules::yield_at_conflicts`]).
     pub(super) conflicts: Vec<Conflict>,
 }
+
+/// Where a vehicle's path meets a crosswalk.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct CrosswalkAhead {
+    /// The crosswalk (index into the map's crossings).
+    pub(super) crossing: usize,
+    /// Arc length of the crosswalk's near edge along the path.
+    pub(super) at: f64,
+    /// The point of the path on the crosswalk's axis.
+    pub(super) meets: [f64; 2],
+}
+
+/// Pedestrians on each crosswalk per step: `crosswalk_users[step][c]` holds the
+/// positions of those on crosswalk `c`.
+pub(super) type CrosswalkUsers = Vec<Vec<Vec<[f64; 2]>>>;
 
 /// A point inside an intersection that two vehicles' paths share.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -354,11 +397,16 @@ impl Vehicle {
     }
 }
 
-/// Simulates vehicles with IDM car following over `STEPS` steps; `occupied[step][c]`
-/// says whether a pedestrian is on crosswalk `c` (vehicles yield to them).
-pub(super) fn simulate(vehicles: &mut [Vehicle], occupied: &[Vec<bool>]) {
+/// Simulates vehicles with IDM car following over `STEPS` steps; `crosswalk_users`
+/// says who is on each crosswalk at each step: vehicles yield to them (to those within
+/// `yield_radius` of their path, if given).
+pub(super) fn simulate(
+    vehicles: &mut [Vehicle],
+    crosswalk_users: &[Vec<Vec<[f64; 2]>>],
+    yield_radius: Option<f64>,
+) {
     let (a_max, b_comf, s0, headway): (f64, f64, f64, f64) = (1.5, 2.0, 2.0, 1.2);
-    for (step, occupied) in occupied.iter().enumerate().take(STEPS) {
+    for (step, on_crosswalks) in crosswalk_users.iter().enumerate().take(STEPS) {
         let snapshot: Vec<([f64; 2], f64, f64)> = vehicles
             .iter()
             .map(|v| {
@@ -404,13 +452,14 @@ pub(super) fn simulate(vehicles: &mut [Vehicle], occupied: &[Vec<bool>]) {
                     v.stop_line = None;
                 }
             }
-            for &(crossing, at) in &v.crossings {
-                let distance = at - v.s - VEHICLE_LENGTH / 2.0;
-                if occupied[crossing]
-                    && distance > -1.0
-                    && (distance > comfortable || v.speed < 2.0)
-                {
-                    obstacle(at, &mut gap, &mut leader_speed);
+            for crosswalk in &v.crossings {
+                let distance = crosswalk.at - v.s - VEHICLE_LENGTH / 2.0;
+                let in_path = on_crosswalks[crosswalk.crossing].iter().any(|&p| {
+                    yield_radius
+                        .is_none_or(|radius| crate::geometry::distance(p, crosswalk.meets) < radius)
+                });
+                if in_path && distance > -1.0 && (distance > comfortable || v.speed < 2.0) {
+                    obstacle(crosswalk.at, &mut gap, &mut leader_speed);
                 }
             }
             for conflict in &v.conflicts {
@@ -826,23 +875,27 @@ fn plan_lane_change(
     })
 }
 
-/// What a vehicle at arc length `s` will meet on `path`: each crosswalk (index, arc
-/// length of its near edge) and, at an all-way stop, the stop line it can still stop at.
+/// What a vehicle at arc length `s` will meet on `path`: each crosswalk ahead and, at
+/// an all-way stop, the stop line it can still stop at.
 fn hazards_ahead(
     map: &SynthMap,
     path: &Route,
     s: f64,
     speed: f64,
-) -> (Vec<(usize, f64)>, Option<f64>) {
-    let crossings: Vec<(usize, f64)> = map
+) -> (Vec<CrosswalkAhead>, Option<f64>) {
+    let crossings: Vec<CrosswalkAhead> = map
         .crossings
         .iter()
         .enumerate()
-        .filter_map(|(c, quad)| {
+        .filter_map(|(crossing, quad)| {
             let (a, b) = crossing_axis(quad);
-            path.first_near(a, b, 1.2).map(|at| (c, at - 2.0))
+            path.first_near(a, b, 1.2).map(|on_axis| CrosswalkAhead {
+                crossing,
+                at: on_axis - 2.0,
+                meets: path.pose(on_axis).0,
+            })
         })
-        .filter(|(_, at)| *at > s)
+        .filter(|crosswalk| crosswalk.at > s)
         .collect();
     let stop_line = map
         .stop_controlled
