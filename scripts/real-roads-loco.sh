@@ -25,6 +25,12 @@
 # (scripts/real-track-scenes.py, written to OUT/<city>/real-tracks), so the held-out
 # city's scenes and every scene's focal and scored tracks stay out of training.
 #
+# With FOLD_SEED=S (default 29), the folds simulate their scenes from seed S (a
+# second seed tells how much of a difference between recipes is the draw of the world).
+#
+# With CROSSWALKS=calibrated the folds simulate the world the behaviour test holds
+# (`synth --crosswalks`; default any-pedestrian, the world the shipped model saw).
+#
 # With FOLD_CONFIG=FILE, each fold trains with that model config.json instead of
 # $INIT's (the same architecture, e.g. another `mode_target`: docs/design.md).
 #
@@ -37,6 +43,8 @@ cities=("$@")
 [ ${#cities[@]} -eq 0 ] && cities=(austin pittsburgh washington-dc)
 cli=${PROPHNET_CLI:-target/release/prophnet-cli}
 scenes=${FOLD_SCENES:-6000}
+seed=${FOLD_SEED:-29}
+crosswalks=${CROSSWALKS:-any-pedestrian}
 share=${PROCEDURAL_SHARE:-0.3}
 seconds=${FOLD_SECONDS:-900}
 epochs=${FOLD_EPOCHS:-4}
@@ -59,7 +67,7 @@ for city in "${cities[@]}"; do
   done
   if [ ! -d "$fold/data/train" ]; then
     "$cli" synth --maps "$shared" --leave-out-city "$city" --procedural-share "$share" \
-      --scenes "$scenes" --split-val 200 --seed 29 --out "$fold/data"
+      --scenes "$scenes" --crosswalks "$crosswalks" --split-val 200 --seed "$seed" --out "$fold/data"
   fi
   if [ -n "${REAL_TRACKS:-}" ]; then
     python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$fold/real-tracks" \

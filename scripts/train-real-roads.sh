@@ -22,6 +22,9 @@
 # track is ever a target, so the shared scenes' focal and scored tracks still score
 # the model (though it has seen their scenes' other tracks and maps).
 #
+# CROSSWALKS (default any-pedestrian: the world the shipped model saw and the folds
+# chose) is `synth --crosswalks`; `calibrated` is the world the behaviour test holds.
+#
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
 # The recipe of the leave-one-city-out folds (scripts/real-roads-loco.sh) on every
 # map; about 15 minutes on the 2-core machine.
@@ -36,11 +39,12 @@ epochs=${EPOCHS:-4}
 lr=${LR:-1e-4}
 init=${INIT:-fixtures/model-procedural}
 av1_dir=${AV1_DIR:-}
+crosswalks=${CROSSWALKS:-any-pedestrian}
 mix=()
 mkdir -p "$out"
 if [ ! -d "$out/data/train" ]; then
   "$cli" synth --maps "$shared" --procedural-share "$share" --scenes "$scenes" \
-    --split-val 200 --seed 2029 --out "$out/data"
+    --crosswalks "$crosswalks" --split-val 200 --seed 2029 --out "$out/data"
 fi
 real_tracks=${REAL_TRACKS:-}
 if [ -n "$real_tracks" ]; then
