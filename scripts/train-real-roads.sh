@@ -22,6 +22,9 @@
 # track is ever a target, so the shared scenes' focal and scored tracks still score
 # the model (though it has seen their scenes' other tracks and maps).
 #
+# SEED (default 2029, the shipped model's) is the data seed: several draws, averaged
+# with scripts/average-checkpoints.py, take the draw's noise out (docs/benchmarks.md).
+#
 # CROSSWALKS (default any-pedestrian: the world the shipped model saw and the folds
 # chose) is `synth --crosswalks`; `calibrated` is the world the behaviour test holds.
 #
@@ -40,11 +43,12 @@ lr=${LR:-1e-4}
 init=${INIT:-fixtures/model-procedural}
 av1_dir=${AV1_DIR:-}
 crosswalks=${CROSSWALKS:-any-pedestrian}
+seed=${SEED:-2029}
 mix=()
 mkdir -p "$out"
 if [ ! -d "$out/data/train" ]; then
   "$cli" synth --maps "$shared" --procedural-share "$share" --scenes "$scenes" \
-    --crosswalks "$crosswalks" --split-val 200 --seed 2029 --out "$out/data"
+    --crosswalks "$crosswalks" --split-val 200 --seed "$seed" --out "$out/data"
 fi
 real_tracks=${REAL_TRACKS:-}
 if [ -n "$real_tracks" ]; then
