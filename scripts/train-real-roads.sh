@@ -22,8 +22,9 @@
 # track is ever a target, so the shared scenes' focal and scored tracks still score
 # the model (though it has seen their scenes' other tracks and maps).
 #
-# SEED (default 2029, the shipped model's) is the data seed: several draws, averaged
-# with scripts/average-checkpoints.py, take the draw's noise out (docs/benchmarks.md).
+# SEED (default 2029, the shipped model's) is the data seed: another draw of the
+# simulated world (docs/benchmarks.md "Real roads" compares three, and their weights
+# averaged with scripts/average-checkpoints.py).
 #
 # CROSSWALKS (default any-pedestrian: the world the shipped model saw and the folds
 # chose) is `synth --crosswalks`; `calibrated` is the world the behaviour test holds.
