@@ -8,7 +8,7 @@ use rand_distr::{Distribution, Normal};
 
 use super::geometry::*;
 use super::roads::SynthMap;
-use super::traffic::{kinematics, CrosswalkUsers, Route, Vehicle, PARKED_SCORED_RADIUS};
+use super::traffic::{kinematics, OnCrosswalks, Route, Vehicle, PARKED_SCORED_RADIUS};
 use super::{FocalKind, SensorNoise, SynthConfig, DT, OBSERVED_STEPS, STEPS};
 use crate::scenario::{ObjectCategory, ObjectType, Track, TrackState};
 
@@ -80,7 +80,11 @@ pub(super) fn walk(
     kerb_wait: Option<(f64, usize)>,
 ) -> Walker {
     let mut s = start;
-    let mut waited = 0;
+    // Where to stand and for how many steps more (only a walker starting before it).
+    let (kerb, mut wait_left) = match kerb_wait {
+        Some((at, steps)) if start <= at => (at, steps),
+        _ => (f64::INFINITY, 0),
+    };
     let mut walker = Walker {
         positions: Vec::with_capacity(STEPS),
         headings: Vec::with_capacity(STEPS),
@@ -88,13 +92,10 @@ pub(super) fn walk(
     };
     for step in 0..STEPS {
         let (p, h) = route.pose(s);
-        let waiting = kerb_wait.is_some_and(|(at, steps)| {
-            let at_kerb = start <= at && s >= at && waited < steps;
-            if at_kerb {
-                waited += 1;
-            }
-            at_kerb
-        });
+        let waiting = s >= kerb && wait_left > 0;
+        if waiting {
+            wait_left -= 1;
+        }
         let moving = !waiting && step < stops_at && s < route.length();
         if moving {
             s += speed * DT;
@@ -171,7 +172,7 @@ pub(super) fn place_pedestrians(
 }
 
 /// Who is on each crosswalk at each step (positions of the pedestrians on it).
-pub(super) fn crosswalk_users(map: &SynthMap, walkers: &[Walker]) -> CrosswalkUsers {
+pub(super) fn crosswalk_users(map: &SynthMap, walkers: &[Walker]) -> Vec<OnCrosswalks> {
     (0..STEPS)
         .map(|step| {
             map.crossings

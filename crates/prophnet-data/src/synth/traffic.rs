@@ -88,9 +88,10 @@ impl TrafficRules {
             extend_dead_ends: true,
             placement_headway: Some(1.2),
             parked_scored_share: 1.0,
-            crosswalk_yield_radius: Some(CROSSWALK_YIELD_RADIUS),
-            kerb_wait_share: KERB_WAIT_SHARE,
+            crosswalk_yield_radius: None,
+            kerb_wait_share: 0.0,
         }
+        .with_crosswalks(CrosswalkTraffic::default())
     }
     /// These rules with crosswalks met as `crosswalks` says.
     pub(super) fn with_crosswalks(self, crosswalks: CrosswalkTraffic) -> Self {
@@ -333,9 +334,9 @@ pub(super) struct CrosswalkAhead {
     pub(super) meets: [f64; 2],
 }
 
-/// Pedestrians on each crosswalk per step: `crosswalk_users[step][c]` holds the
-/// positions of those on crosswalk `c`.
-pub(super) type CrosswalkUsers = Vec<Vec<Vec<[f64; 2]>>>;
+/// Pedestrians on the crosswalks at one step: `[c]` holds the positions of those on
+/// crosswalk `c`.
+pub(super) type OnCrosswalks = Vec<Vec<[f64; 2]>>;
 
 /// A point inside an intersection that two vehicles' paths share.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -402,7 +403,7 @@ impl Vehicle {
 /// `yield_radius` of their path, if given).
 pub(super) fn simulate(
     vehicles: &mut [Vehicle],
-    crosswalk_users: &[Vec<Vec<[f64; 2]>>],
+    crosswalk_users: &[OnCrosswalks],
     yield_radius: Option<f64>,
 ) {
     let (a_max, b_comf, s0, headway): (f64, f64, f64, f64) = (1.5, 2.0, 2.0, 1.2);
