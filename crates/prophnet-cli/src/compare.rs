@@ -40,6 +40,12 @@ pub struct CompareArgs {
     /// Print JSON.
     #[arg(long)]
     json: bool,
+    /// Also list every scored track: its speed at t0 and each model's minFDE_1 and
+    /// minFDE_6, the tracks that cost the last --model most against constant
+    /// velocity first, and each model's minFDE_1 without its costliest track (how
+    /// much of a figure on a few dozen tracks is one track).
+    #[arg(long)]
+    per_track: bool,
 }
 
 /// One scored track's figures for one model.
@@ -72,6 +78,26 @@ impl TrackFigures {
     }
 }
 
+/// Which track a row of figures is: the scene, the track and how it moved at t0.
+#[derive(Debug, Clone, Serialize)]
+struct TrackLabel {
+    scenario_id: String,
+    city: Option<String>,
+    track_id: String,
+    object_type: &'static str,
+    /// `focal` or `scored`.
+    role: &'static str,
+    /// Speed at t0 (m/s).
+    speed_t0: f64,
+}
+
+/// One scene's scored tracks: who they are and, per track and model (in the
+/// forecasters' order), their figures.
+struct SceneScores {
+    labels: Vec<TrackLabel>,
+    figures: Vec<Vec<TrackFigures>>,
+}
+
 /// A mean with its bootstrap interval.
 #[derive(Debug, Clone, Copy, Serialize)]
 struct Estimate {
@@ -102,6 +128,8 @@ struct Report {
     /// leave-one-city-out folds, `scripts/loco-pool.py`) with a bootstrap of their own.
     figure_names: [&'static str; 5],
     per_track: Vec<Vec<Vec<[f64; 5]>>>,
+    /// Per scene, per track: which track `per_track`'s row is (same nesting).
+    tracks_of_scenes: Vec<Vec<TrackLabel>>,
 }
 
 /// Whether `point` lies in one of the map's drivable areas.
@@ -148,10 +176,33 @@ fn forecasters(args: &CompareArgs, device: &Device) -> Result<Vec<(String, Forec
 /// model: the figures.
 type SceneFigures = Vec<Vec<Vec<TrackFigures>>>;
 
+/// The label of `track_id` in `scenario` (its speed at `t0`).
+fn label(
+    scenario: &prophnet_data::Scenario,
+    track: &prophnet_forecast::TrackForecast,
+    t0: Option<usize>,
+) -> TrackLabel {
+    let speed_t0 = t0
+        .and_then(|t| scenario.track(&track.track_id)?.state_at(t).copied())
+        .map_or(f64::NAN, |state| state.velocity[0].hypot(state.velocity[1]));
+    TrackLabel {
+        scenario_id: scenario.scenario_id.clone(),
+        city: scenario.city.clone(),
+        track_id: track.track_id.clone(),
+        object_type: track.object_type.as_str(),
+        role: if track.category == prophnet_data::ObjectCategory::Focal {
+            "focal"
+        } else {
+            "scored"
+        },
+        speed_t0,
+    }
+}
+
 fn score_scenes(
     args: &CompareArgs,
     forecasters: &[(String, Forecaster)],
-) -> Result<(SceneFigures, usize)> {
+) -> Result<(Vec<SceneScores>, usize)> {
     let mut skips = SkipLog::default();
     let (scenes, _) = discover(&args.data, OnBadScene::Skip, &mut skips)?;
     let selection = if args.focal_only {
@@ -163,8 +214,11 @@ fn score_scenes(
     for files in &scenes {
         let scenario = files.load_scenario()?;
         let map = files.load_map()?;
-        let mut by_track: std::collections::BTreeMap<String, Vec<Option<TrackFigures>>> =
-            Default::default();
+        let t0 = scenario.current_step();
+        let mut by_track: std::collections::BTreeMap<
+            String,
+            (TrackLabel, Vec<Option<TrackFigures>>),
+        > = Default::default();
         for (index, (name, forecaster)) in forecasters.iter().enumerate() {
             let forecast = forecaster
                 .forecast_scenario(&scenario, &map, &selection)
@@ -184,21 +238,24 @@ fn score_scenes(
                 };
                 by_track
                     .entry(track.track_id.clone())
-                    .or_insert_with(|| vec![None; forecasters.len()])[index] = Some(figures);
+                    .or_insert_with(|| (label(&scenario, track, t0), vec![None; forecasters.len()]))
+                    .1[index] = Some(figures);
             }
         }
-        let tracks: Vec<Vec<TrackFigures>> = by_track
+        let (labels, figures): (Vec<TrackLabel>, Vec<Vec<TrackFigures>>) = by_track
             .into_values()
-            .filter_map(|models| models.into_iter().collect::<Option<Vec<_>>>())
-            .collect();
-        if !tracks.is_empty() {
-            per_scene.push(tracks);
+            .filter_map(|(label, models)| {
+                Some((label, models.into_iter().collect::<Option<Vec<_>>>()?))
+            })
+            .unzip();
+        if !figures.is_empty() {
+            per_scene.push(SceneScores { labels, figures });
         }
     }
     if !skips.is_empty() {
         eprintln!("{}", skips.summary());
     }
-    let total = per_scene.iter().map(Vec::len).sum();
+    let total = per_scene.iter().map(|scene| scene.figures.len()).sum();
     if total == 0 {
         bail!(
             "{}: no focal or scored track with a full future to score",
@@ -241,7 +298,8 @@ fn interval(mut samples: Vec<f64>, mean: f64) -> Estimate {
 pub fn compare(args: CompareArgs) -> Result<()> {
     let device = Device::Cpu;
     let forecasters = forecasters(&args, &device)?;
-    let (per_scene, tracks) = score_scenes(&args, &forecasters)?;
+    let (scored, tracks) = score_scenes(&args, &forecasters)?;
+    let per_scene: SceneFigures = scored.iter().map(|s| s.figures.clone()).collect();
     let models = forecasters.len();
     let all: Vec<usize> = (0..per_scene.len()).collect();
     let point = means(&per_scene, &all, models);
@@ -295,6 +353,7 @@ pub fn compare(args: CompareArgs) -> Result<()> {
                     .collect()
             })
             .collect(),
+        tracks_of_scenes: scored.into_iter().map(|s| s.labels).collect(),
     };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
@@ -317,5 +376,100 @@ pub fn compare(args: CompareArgs) -> Result<()> {
         }
         println!("  {:>22}", cell(&model.min_fde_1_vs_constant_velocity));
     }
+    if args.per_track {
+        print_per_track(&report);
+    }
     Ok(())
+}
+
+/// One scored track of the report: its label and per model its figures.
+struct TrackRow<'a> {
+    label: &'a TrackLabel,
+    figures: &'a [[f64; 5]],
+}
+
+/// The rows, the tracks that cost `model` most against constant velocity (model 0)
+/// in minFDE_1 first.
+fn rows_by_cost(report: &Report, model: usize) -> Vec<TrackRow<'_>> {
+    let mut rows: Vec<TrackRow> = report
+        .tracks_of_scenes
+        .iter()
+        .zip(&report.per_track)
+        .flat_map(|(labels, tracks)| {
+            labels.iter().zip(tracks).map(|(label, figures)| TrackRow {
+                label,
+                figures: figures.as_slice(),
+            })
+        })
+        .collect();
+    let cost = |row: &TrackRow| row.figures[model][0] - row.figures[0][0];
+    rows.sort_by(|a, b| cost(b).total_cmp(&cost(a)));
+    rows
+}
+
+/// minFDE_1 of `model` and of constant velocity over `rows` without the one track
+/// that costs `model` most against constant velocity: (model, constant velocity,
+/// that track).
+fn without_costliest<'a>(
+    rows: &[TrackRow<'a>],
+    model: usize,
+) -> Option<(f64, f64, &'a TrackLabel)> {
+    let cost = |row: &TrackRow| row.figures[model][0] - row.figures[0][0];
+    let worst = (0..rows.len()).max_by(|&a, &b| cost(&rows[a]).total_cmp(&cost(&rows[b])))?;
+    let count = rows.len() - 1;
+    let sum_without = |m: usize| -> f64 {
+        let all: f64 = rows.iter().map(|row| row.figures[m][0]).sum();
+        all - rows[worst].figures[m][0]
+    };
+    (count > 0).then(|| {
+        (
+            sum_without(model) / count as f64,
+            sum_without(0) / count as f64,
+            rows[worst].label,
+        )
+    })
+}
+
+fn print_per_track(report: &Report) {
+    let last_model = report.models.len() - 1;
+    println!(
+        "\nper track (minFDE_1 / minFDE_6 in m), the tracks that cost {} most against constant velocity first:",
+        report.models[last_model].name
+    );
+    print!(
+        "  {:<10} {:<10} {:<13} {:<6} {:>6}",
+        "scene", "track", "type", "role", "v0"
+    );
+    for model in &report.models {
+        print!("  {:>18}", model.name);
+    }
+    println!();
+    let rows = rows_by_cost(report, last_model);
+    for row in &rows {
+        let label = row.label;
+        let scene: String = label.scenario_id.chars().take(8).collect();
+        print!(
+            "  {:<10} {:<10} {:<13} {:<6} {:>6.1}",
+            scene, label.track_id, label.object_type, label.role, label.speed_t0
+        );
+        for figures in row.figures {
+            print!("  {:>18}", format!("{:.2} / {:.2}", figures[0], figures[1]));
+        }
+        println!();
+    }
+    for (model, entry) in report.models.iter().enumerate().skip(1) {
+        if let Some((without, cv, worst)) = without_costliest(&rows, model) {
+            println!(
+                "  {}: minFDE_1 {:.2} vs constant velocity's {:.2}; without its costliest track ({} {}) {:.2} vs {:.2} ({:.2}×)",
+                entry.name,
+                entry.figures[0].1.mean,
+                report.models[0].figures[0].1.mean,
+                worst.scenario_id.chars().take(8).collect::<String>(),
+                worst.track_id,
+                without,
+                cv,
+                without / cv.max(1e-9)
+            );
+        }
+    }
 }

@@ -922,3 +922,36 @@ fn bench_reports_the_allocator_purge_delay_and_candle_threads() {
         "{stderr}"
     );
 }
+
+#[test]
+fn compare_lists_every_scored_track_and_the_figure_without_the_costliest() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, id) = fixture(dir.path());
+    let root = dir.path().to_str().unwrap();
+    let v = json_line(&ok(&["compare", root, "--json", "--bootstrap", "20"]));
+    let labels = v["tracks_of_scenes"][0].as_array().unwrap();
+    let rows = v["per_track"][0].as_array().unwrap();
+    assert_eq!(labels.len(), rows.len());
+    assert_eq!(v["tracks"].as_u64().unwrap() as usize, labels.len());
+    assert!(labels.iter().all(|l| l["scenario_id"] == id.as_str()));
+    // The focal track's constant-velocity row is the error computed from the file.
+    let focal = labels.iter().position(|l| l["role"] == "focal").unwrap();
+    let (_, cv_fde) = constant_velocity_errors(&parquet_of(&scene, &id)).unwrap();
+    let cv_row = rows[focal][0][0].as_f64().unwrap();
+    assert!((cv_row - cv_fde).abs() < 1e-3, "{cv_row} vs {cv_fde}");
+    assert!(labels[focal]["speed_t0"].as_f64().unwrap() >= 0.0);
+    let text = ok(&["compare", root, "--per-track", "--bootstrap", "20"]);
+    assert!(
+        text.contains("per track (minFDE_1 / minFDE_6 in m)"),
+        "{text}"
+    );
+    let focal_id = labels[focal]["track_id"].as_str().unwrap();
+    assert!(
+        text.lines()
+            .any(|l| l.contains(focal_id) && l.contains("focal")),
+        "{text}"
+    );
+    if rows.len() > 1 {
+        assert!(text.contains("without its costliest track"), "{text}");
+    }
+}
