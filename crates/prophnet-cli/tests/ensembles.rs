@@ -11,9 +11,7 @@ use common::{fails, ok};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
 
 fn fixtures(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../fixtures")
-        .join(name)
+    common::repo_root().join("fixtures").join(name)
 }
 
 /// An ensemble folder of `member` twice with `settings` as its ensemble.json.

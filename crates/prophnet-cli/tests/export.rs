@@ -3,14 +3,12 @@
 //! (an ensemble folder, a folder without weights, weights that do not match the
 //! config, an output folder that does not exist).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 mod common;
 
 use common::{fails, ok_with_stderr};
 
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+use common::repo_root;
 
 fn path_str(path: &Path) -> &str {
     path.to_str().unwrap()

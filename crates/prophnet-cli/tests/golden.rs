@@ -22,10 +22,12 @@ use std::process::Command;
 
 use serde_json::{json, Value};
 
-const GOLDEN: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../fixtures/golden/cli.json"
-);
+/// fixtures/golden/cli.json of the clone under test (the `CARGO_MANIFEST_DIR` cargo
+/// sets when it runs the test, not the one of whichever clone compiled it).
+fn golden_path() -> PathBuf {
+    PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").expect("run by cargo test"))
+        .join("../../fixtures/golden/cli.json")
+}
 const THREADS: &str = "2";
 
 /// FNV-1a, 64 bits, as hex.
@@ -349,7 +351,8 @@ fn the_default_path_computes_what_it_computed_when_blessed() {
     let dir = tempfile::tempdir().unwrap();
     let computed = compute(dir.path());
     let features = cpu_features();
-    let path = Path::new(GOLDEN);
+    let golden = golden_path();
+    let path = golden.as_path();
     let mut document: Value = match std::fs::read_to_string(path) {
         Ok(text) => serde_json::from_str(&text).unwrap(),
         Err(_) => json!({}),
@@ -387,7 +390,8 @@ fn the_default_path_computes_what_it_computed_when_blessed() {
     let variants: Vec<&Value> = blessings.iter().filter(|b| b["cpu"] == features).collect();
     if variants.is_empty() {
         eprintln!(
-            "SKIPPED the_default_path_computes_what_it_computed_when_blessed: {GOLDEN} has no blessing for this CPU ({features}); floating-point results differ between CPU feature sets, so nothing is compared. Bless it on a known-good commit with PROPHNET_BLESS_GOLDEN=1"
+            "SKIPPED the_default_path_computes_what_it_computed_when_blessed: {} has no blessing for this CPU ({features}); floating-point results differ between CPU feature sets, so nothing is compared. Bless it on a known-good commit with PROPHNET_BLESS_GOLDEN=1",
+            path.display()
         );
         return;
     }
@@ -412,7 +416,8 @@ fn the_default_path_computes_what_it_computed_when_blessed() {
     }
     let (found, variant) = closest.expect("at least one variant");
     panic!(
-        "the default path computes something else than when {GOLDEN} was blessed (none of its {} variants for this CPU feature set; the closest, blessed on {}):\n{}\nthis machine: {}",
+        "the default path computes something else than when {} was blessed (none of its {} variants for this CPU feature set; the closest, blessed on {}):\n{}\nthis machine: {}",
+        path.display(),
         variants.len(),
         variant["machine"],
         found.join("\n"),
