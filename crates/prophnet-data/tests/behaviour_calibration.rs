@@ -59,10 +59,17 @@ fn traffic_on_real_maps_moves_like_real_road_users() {
         meter.add(&scene.scenario, Some(&scene.map));
     }
     let measured = meter.finish();
-    let reference: serde_json::Value = serde_json::from_str(include_str!(
-        "../../../fixtures/behaviour/real-reference.json"
-    ))
-    .expect("the reference parses");
+    // Read at run time from this clone (cargo sets CARGO_MANIFEST_DIR for the test),
+    // not compiled in: a test binary another clone built into a shared target folder
+    // would carry that clone's reference.
+    let reference_path = std::path::PathBuf::from(
+        std::env::var_os("CARGO_MANIFEST_DIR").expect("run by cargo test"),
+    )
+    .join("../../fixtures/behaviour/real-reference.json");
+    let reference_text = std::fs::read_to_string(&reference_path)
+        .unwrap_or_else(|e| panic!("{}: {e}", reference_path.display()));
+    let reference: serde_json::Value =
+        serde_json::from_str(&reference_text).expect("the reference parses");
     let mut drifted = Vec::new();
     for figure in reference["figures"].as_array().expect("figures") {
         let name = figure["name"].as_str().expect("a name");
