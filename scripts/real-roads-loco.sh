@@ -34,6 +34,11 @@
 # With FOLD_CONFIG=FILE, each fold trains with that model config.json instead of
 # $INIT's (the same architecture, e.g. another `mode_target`: docs/design.md).
 #
+# Each fold's featurized training cache (≈ 0.8 GB, OUT/<city>/data/.prophnet-cache) is
+# removed once the fold is scored — a few draws would otherwise fill a disk; KEEP_CACHE=1
+# keeps it (a rerun of the fold's training then skips featurizing). The scenes and the
+# fold's run folder stay.
+#
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
 set -euo pipefail
 shared=$(realpath "$1")
@@ -85,4 +90,5 @@ for city in "${cities[@]}"; do
     | tee "$fold/compare.txt"
   "$cli" compare "$fold/held-out" --model "procedural=$init" --model "fine-tuned=$fold/run/best" --json \
     > "$fold/compare.json"
+  [ -n "${KEEP_CACHE:-}" ] || rm -rf "$fold/data/.prophnet-cache"
 done
