@@ -176,7 +176,7 @@ fn forecasters(args: &CompareArgs, device: &Device) -> Result<Vec<(String, Forec
 /// model: the figures.
 type SceneFigures = Vec<Vec<Vec<TrackFigures>>>;
 
-/// The label of `track_id` in `scenario` (its speed at `t0`).
+/// The label of a forecast `track` of `scenario` (with its speed at `t0`).
 fn label(
     scenario: &prophnet_data::Scenario,
     track: &prophnet_forecast::TrackForecast,
@@ -299,7 +299,8 @@ pub fn compare(args: CompareArgs) -> Result<()> {
     let device = Device::Cpu;
     let forecasters = forecasters(&args, &device)?;
     let (scored, tracks) = score_scenes(&args, &forecasters)?;
-    let per_scene: SceneFigures = scored.iter().map(|s| s.figures.clone()).collect();
+    let (tracks_of_scenes, per_scene): (Vec<Vec<TrackLabel>>, SceneFigures) =
+        scored.into_iter().map(|s| (s.labels, s.figures)).unzip();
     let models = forecasters.len();
     let all: Vec<usize> = (0..per_scene.len()).collect();
     let point = means(&per_scene, &all, models);
@@ -353,7 +354,7 @@ pub fn compare(args: CompareArgs) -> Result<()> {
                     .collect()
             })
             .collect(),
-        tracks_of_scenes: scored.into_iter().map(|s| s.labels).collect(),
+        tracks_of_scenes,
     };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
@@ -388,8 +389,12 @@ struct TrackRow<'a> {
     figures: &'a [[f64; 5]],
 }
 
-/// The rows, the tracks that cost `model` most against constant velocity (model 0)
-/// in minFDE_1 first.
+/// What `row` costs `model` against constant velocity (model 0) in minFDE_1 (m).
+fn cost(row: &TrackRow, model: usize) -> f64 {
+    row.figures[model][0] - row.figures[0][0]
+}
+
+/// The rows, the tracks that cost `model` most against constant velocity first.
 fn rows_by_cost(report: &Report, model: usize) -> Vec<TrackRow<'_>> {
     let mut rows: Vec<TrackRow> = report
         .tracks_of_scenes
@@ -402,8 +407,7 @@ fn rows_by_cost(report: &Report, model: usize) -> Vec<TrackRow<'_>> {
             })
         })
         .collect();
-    let cost = |row: &TrackRow| row.figures[model][0] - row.figures[0][0];
-    rows.sort_by(|a, b| cost(b).total_cmp(&cost(a)));
+    rows.sort_by(|a, b| cost(b, model).total_cmp(&cost(a, model)));
     rows
 }
 
@@ -414,8 +418,8 @@ fn without_costliest<'a>(
     rows: &[TrackRow<'a>],
     model: usize,
 ) -> Option<(f64, f64, &'a TrackLabel)> {
-    let cost = |row: &TrackRow| row.figures[model][0] - row.figures[0][0];
-    let worst = (0..rows.len()).max_by(|&a, &b| cost(&rows[a]).total_cmp(&cost(&rows[b])))?;
+    let worst =
+        (0..rows.len()).max_by(|&a, &b| cost(&rows[a], model).total_cmp(&cost(&rows[b], model)))?;
     let count = rows.len() - 1;
     let sum_without = |m: usize| -> f64 {
         let all: f64 = rows.iter().map(|row| row.figures[m][0]).sum();
