@@ -177,7 +177,7 @@ fn av1_train_predict_evaluate_with_baselines() {
     );
     let err = fails(&predict_args(&val, &[&ensemble, &ft], &[], &out));
     assert!(err.contains("is an ensemble folder"), "{err}");
-    let av2_model = common::repo_root().join("fixtures/model");
+    let av2_model = prophnet_data::test_support::workspace_root().join("fixtures/model");
     if av2_model.join("config.json").is_file() {
         let err = fails(&predict_args(&val, &[&ft, &av2_model], &[], &out));
         assert!(err.contains("featurizes differently"), "{err}");

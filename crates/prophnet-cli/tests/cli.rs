@@ -750,7 +750,7 @@ fn predict_warns_about_targets_outside_the_training_coverage() {
     let train = data.join("train");
     let model = dir.path().join("model");
     std::fs::create_dir_all(&model).unwrap();
-    let shipped = common::repo_root().join("fixtures/model");
+    let shipped = prophnet_data::test_support::workspace_root().join("fixtures/model");
     for file in ["config.json", "model.safetensors"] {
         std::fs::copy(shipped.join(file), model.join(file)).unwrap();
     }

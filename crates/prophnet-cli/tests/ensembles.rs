@@ -11,7 +11,9 @@ use common::{fails, ok};
 use prophnet_data::synth::{generate_scene, write_scene, SynthConfig};
 
 fn fixtures(name: &str) -> PathBuf {
-    common::repo_root().join("fixtures").join(name)
+    prophnet_data::test_support::workspace_root()
+        .join("fixtures")
+        .join(name)
 }
 
 /// An ensemble folder of `member` twice with `settings` as its ensemble.json.

@@ -8,7 +8,7 @@ mod common;
 
 use common::{fails, ok_with_stderr};
 
-use common::repo_root;
+use prophnet_data::test_support::workspace_root as repo_root;
 
 fn path_str(path: &Path) -> &str {
     path.to_str().unwrap()

@@ -22,11 +22,9 @@ use std::process::Command;
 
 use serde_json::{json, Value};
 
-/// fixtures/golden/cli.json of the clone under test (the `CARGO_MANIFEST_DIR` cargo
-/// sets when it runs the test, not the one of whichever clone compiled it).
+/// fixtures/golden/cli.json of the clone under test.
 fn golden_path() -> PathBuf {
-    PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").expect("run by cargo test"))
-        .join("../../fixtures/golden/cli.json")
+    prophnet_data::test_support::workspace_root().join("fixtures/golden/cli.json")
 }
 const THREADS: &str = "2";
 

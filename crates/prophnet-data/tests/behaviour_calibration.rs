@@ -59,13 +59,10 @@ fn traffic_on_real_maps_moves_like_real_road_users() {
         meter.add(&scene.scenario, Some(&scene.map));
     }
     let measured = meter.finish();
-    // Read at run time from this clone (cargo sets CARGO_MANIFEST_DIR for the test),
-    // not compiled in: a test binary another clone built into a shared target folder
-    // would carry that clone's reference.
-    let reference_path = std::path::PathBuf::from(
-        std::env::var_os("CARGO_MANIFEST_DIR").expect("run by cargo test"),
-    )
-    .join("../../fixtures/behaviour/real-reference.json");
+    // Read at run time from this clone, not compiled in: a test binary another clone
+    // built into a shared target folder would carry that clone's reference.
+    let reference_path = prophnet_data::test_support::workspace_root()
+        .join("fixtures/behaviour/real-reference.json");
     let reference_text = std::fs::read_to_string(&reference_path)
         .unwrap_or_else(|e| panic!("{}: {e}", reference_path.display()));
     let reference: serde_json::Value =

@@ -612,10 +612,7 @@ fn config_typos_and_impossible_sizes_are_errors() {
     assert!(config.validate().unwrap_err().contains("cover"));
     // The shipped model's config still loads.
     let shipped = std::fs::read_to_string(
-        std::path::PathBuf::from(
-            std::env::var_os("CARGO_MANIFEST_DIR").expect("run by cargo test"),
-        )
-        .join("../../fixtures/model/config.json"),
+        prophnet_data::test_support::workspace_root().join("fixtures/model/config.json"),
     )
     .unwrap();
     config_from_json(&shipped, path).unwrap();

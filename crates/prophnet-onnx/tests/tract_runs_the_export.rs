@@ -21,13 +21,7 @@ use tract_onnx::prelude::*;
 
 const TOLERANCE: f32 = 1e-4;
 
-/// The workspace root, from the `CARGO_MANIFEST_DIR` that cargo sets when it runs
-/// the test — not the compile-time one: a test binary built in another clone that
-/// shares the target folder (CI's clone, with `.ci/run`'s cached target) and found fresh here must
-/// read this clone's fixtures, not that clone's (which may be gone).
-fn repo_root() -> PathBuf {
-    PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").expect("run by cargo test")).join("../..")
-}
+use prophnet_data::test_support::workspace_root as repo_root;
 
 /// tract's outputs (trajectories, probabilities, scales, anchor endpoints), flat.
 fn run_tract(onnx: &[u8], batch: &Batch, config: &ModelConfig) -> Vec<Vec<f32>> {

@@ -2,16 +2,7 @@
 
 #![allow(dead_code)]
 
-use std::path::PathBuf;
 use std::process::{Command, Output};
-
-/// The workspace root, from the `CARGO_MANIFEST_DIR` that cargo sets when it runs
-/// the test — not the compile-time one: a test binary built in another clone that
-/// shares the target folder (CI's clone, with `.ci/run`'s cached target) and found fresh here must
-/// read this clone's fixtures, not that clone's (which may be gone).
-pub fn repo_root() -> PathBuf {
-    PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").expect("run by cargo test")).join("../..")
-}
 
 pub fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_prophnet-cli"))

@@ -5,3 +5,13 @@
 
 pub mod corrupt;
 pub mod real_data;
+
+/// The workspace root of the clone under test, from the `CARGO_MANIFEST_DIR` that cargo
+/// sets when it runs a test (every crate lies at `crates/<name>`) — not the
+/// compile-time `env!` one: a test binary that another clone built into a shared
+/// target folder (CI's, with `.ci/run`'s cached target) and that cargo finds fresh here
+/// must read this clone's fixtures, not that clone's, which may be gone.
+pub fn workspace_root() -> std::path::PathBuf {
+    std::path::PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").expect("run by cargo test"))
+        .join("../..")
+}
