@@ -30,6 +30,11 @@
 #
 # With CROSSWALKS=calibrated the folds simulate the world the behaviour test holds
 # (`synth --crosswalks`; default any-pedestrian, the world the shipped model saw).
+# With SIGNALS=F, that share of the real-map scenes that are not all-way stops have
+# traffic signals (`synth --signals`; default 0, the shipped model's world), and with
+# INTERSECTION_SPEED=F drivers ease to between F and all of their speed through
+# intersections (`synth --intersection-speed`; default 1: no easing); KEEP_DRAWN_SPEED=1
+# passes `synth --keep-drawn-speed`.
 #
 # With FOLD_CONFIG=FILE, each fold trains with that model config.json instead of
 # $INIT's (the same architecture, e.g. another `mode_target`: docs/design.md).
@@ -50,6 +55,10 @@ cli=${PROPHNET_CLI:-target/release/prophnet-cli}
 scenes=${FOLD_SCENES:-6000}
 seed=${FOLD_SEED:-29}
 crosswalks=${CROSSWALKS:-any-pedestrian}
+signals=${SIGNALS:-0}
+intersection_speed=${INTERSECTION_SPEED:-1}
+keep_speed=()
+[ -n "${KEEP_DRAWN_SPEED:-}" ] && keep_speed=(--keep-drawn-speed)
 share=${PROCEDURAL_SHARE:-0.3}
 seconds=${FOLD_SECONDS:-900}
 epochs=${FOLD_EPOCHS:-4}
@@ -72,7 +81,8 @@ for city in "${cities[@]}"; do
   done
   if [ ! -d "$fold/data/train" ]; then
     "$cli" synth --maps "$shared" --leave-out-city "$city" --procedural-share "$share" \
-      --scenes "$scenes" --crosswalks "$crosswalks" --split-val 200 --seed "$seed" --out "$fold/data"
+      --scenes "$scenes" --crosswalks "$crosswalks" --signals "$signals" \
+      --intersection-speed "$intersection_speed" "${keep_speed[@]}" --split-val 200 --seed "$seed" --out "$fold/data"
   fi
   if [ -n "${REAL_TRACKS:-}" ]; then
     python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$fold/real-tracks" \

@@ -28,6 +28,9 @@
 #
 # CROSSWALKS (default any-pedestrian: the world the shipped model saw and the folds
 # chose) is `synth --crosswalks`; `calibrated` is the world the behaviour test holds.
+# SIGNALS (default 0: none, the shipped model's world) is `synth --signals`,
+# INTERSECTION_SPEED (default 1: no easing) `synth --intersection-speed`, and
+# KEEP_DRAWN_SPEED=1 `synth --keep-drawn-speed`.
 #
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
 # The recipe of the leave-one-city-out folds (scripts/real-roads-loco.sh) on every
@@ -44,12 +47,17 @@ lr=${LR:-1e-4}
 init=${INIT:-fixtures/model-procedural}
 av1_dir=${AV1_DIR:-}
 crosswalks=${CROSSWALKS:-any-pedestrian}
+signals=${SIGNALS:-0}
+intersection_speed=${INTERSECTION_SPEED:-1}
+keep_speed=()
+[ -n "${KEEP_DRAWN_SPEED:-}" ] && keep_speed=(--keep-drawn-speed)
 seed=${SEED:-2029}
 mix=()
 mkdir -p "$out"
 if [ ! -d "$out/data/train" ]; then
   "$cli" synth --maps "$shared" --procedural-share "$share" --scenes "$scenes" \
-    --crosswalks "$crosswalks" --split-val 200 --seed "$seed" --out "$out/data"
+    --crosswalks "$crosswalks" --signals "$signals" \
+      --intersection-speed "$intersection_speed" "${keep_speed[@]}" --split-val 200 --seed "$seed" --out "$out/data"
 fi
 real_tracks=${REAL_TRACKS:-}
 if [ -n "$real_tracks" ]; then

@@ -46,6 +46,21 @@ pub struct SynthArgs {
     /// crosswalk (the world the shipped AV2 model was fine-tuned on).
     #[arg(long, value_enum, default_value_t = Crosswalks::Calibrated)]
     crosswalks: Crosswalks,
+    /// With --maps: the share (0–1) of the scenes that are not all-way stops whose
+    /// intersections are run by two-phase traffic signals (drivers stop for red while
+    /// they still can and wait for green); the rest give way to whoever comes first.
+    #[arg(long, default_value_t = 0.0)]
+    signals: f64,
+    /// With --maps: the least share (0–1] of their desired speed drivers keep through
+    /// intersections (each draws one between this and 1, eases to it before the
+    /// intersection and speeds up behind it); 1: no easing.
+    #[arg(long, default_value_t = 1.0)]
+    intersection_speed: f64,
+    /// With --maps: a focal or scored road user whose route is too short for its drawn
+    /// speed keeps that speed for the next 10 tries instead of drawing a new one
+    /// (placement otherwise prefers slow road users).
+    #[arg(long)]
+    keep_drawn_speed: bool,
 }
 
 /// `--crosswalks`: [`CrosswalkTraffic`] on the command line.
@@ -73,6 +88,15 @@ fn world(args: &SynthArgs) -> Result<World> {
         anyhow::bail!(
             "--procedural-share {} is not a share between 0 and 1",
             args.procedural_share
+        );
+    }
+    if !(0.0..=1.0).contains(&args.signals) {
+        anyhow::bail!("--signals {} is not a share between 0 and 1", args.signals);
+    }
+    if !(args.intersection_speed > 0.0 && args.intersection_speed <= 1.0) {
+        anyhow::bail!(
+            "--intersection-speed {} is not a share in (0, 1]",
+            args.intersection_speed
         );
     }
     if let Some(repository) = repository_holding(&args.out) {
@@ -112,6 +136,9 @@ pub fn synth(args: SynthArgs) -> Result<()> {
             Crosswalks::Calibrated => CrosswalkTraffic::Calibrated,
             Crosswalks::AnyPedestrian => CrosswalkTraffic::AnyPedestrian,
         },
+        real_map_signals: args.signals,
+        real_map_intersection_speed: args.intersection_speed,
+        real_map_keep_drawn_speed: args.keep_drawn_speed,
         ..SynthConfig::default()
     };
     let world = world(&args)?;

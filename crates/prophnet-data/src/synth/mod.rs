@@ -88,6 +88,19 @@ pub struct SynthConfig {
     /// Scenes on real maps: how drivers and pedestrians meet at crosswalks (the
     /// procedural world keeps its own rule: anyone on a crosswalk stops traffic).
     pub real_map_crosswalks: CrosswalkTraffic,
+    /// Scenes on real maps: the share (0–1) of the scenes that are not all-way stops
+    /// whose intersections are run by two-phase traffic signals (AV2 maps carry none;
+    /// the rest give way to whoever arrives first). Drivers stop for red when they
+    /// still can, and wait until green.
+    pub real_map_signals: f64,
+    /// Scenes on real maps: the least share (0–1] of their desired speed drivers keep
+    /// through intersections — each draws one between this and 1, eases to it before
+    /// the intersection and speeds up behind it. 1: no easing (as before 2026-12-23).
+    pub real_map_intersection_speed: f64,
+    /// Scenes on real maps: a focal or scored road user whose route is too short for
+    /// its drawn speed keeps that speed for the next tries instead of drawing again
+    /// (placement otherwise prefers slow ones: on lanes too short for fast ones).
+    pub real_map_keep_drawn_speed: bool,
 }
 
 /// How traffic on real maps meets crosswalks.
@@ -119,6 +132,9 @@ impl Default for SynthConfig {
             focal_motorcyclist: 0.04,
             map_crop_radius: 60.0,
             real_map_crosswalks: CrosswalkTraffic::default(),
+            real_map_signals: 0.0,
+            real_map_intersection_speed: 1.0,
+            real_map_keep_drawn_speed: false,
         }
     }
 }

@@ -20,7 +20,7 @@ use rand::{Rng, SeedableRng};
 
 use super::geometry::offset_polyline;
 use super::roads::{Lane, SynthMap};
-use super::traffic::TrafficRules;
+use super::traffic::{SignalPlan, TrafficRules};
 use super::{populate, scene, SynthConfig, SynthScene, STEPS};
 use crate::error::{DataError, Result};
 use crate::map::ArgoverseMap;
@@ -372,6 +372,15 @@ pub fn generate_on_network(
         let center = lane.points[rng.random_range(0..lane.points.len())];
         let mut map = network.around(center, &mut rng);
         map.rules = map.rules.with_crosswalks(config.real_map_crosswalks);
+        map.rules.intersection_speed = config.real_map_intersection_speed;
+        map.rules.keep_drawn_speed = config.real_map_keep_drawn_speed;
+        // No draw at all with no signals: those scenes stay what they were.
+        if config.real_map_signals > 0.0
+            && !map.stop_controlled
+            && rng.random_bool(config.real_map_signals.min(1.0))
+        {
+            map.signals = SignalPlan::draw(&map, &mut rng);
+        }
         let (focal_id, tracks) = populate(&map, config, &mut rng);
         let focal_complete = tracks
             .iter()

@@ -1,7 +1,9 @@
 //! Tests of traffic on the real maps in ../shared (skipped, saying so, without them).
 
 use super::super::tests::vehicle_on;
-use super::super::traffic::{find_conflicts, random_route, simulate, Route};
+use super::super::traffic::{
+    find_conflicts, random_route, signal_lines, simulate, Route, SignalPlan,
+};
 use super::super::OBSERVED_STEPS;
 use super::*;
 use crate::test_support::real_data::{real_av2_maps_or_skip, real_av2_scenes_or_skip};
@@ -130,15 +132,16 @@ fn route_through(map: &SynthMap, lane: i64, before: f64, after: f64) -> Option<(
     Some((route, length))
 }
 
-#[test]
-fn vehicles_whose_paths_cross_in_a_real_intersection_take_turns() {
-    let Some(networks) =
-        real_networks("vehicles_whose_paths_cross_in_a_real_intersection_take_turns")
-    else {
-        return;
-    };
-    let mut pairs_tried = 0;
-    for network in &networks {
+/// Offers `try_pair` pairs of intersection lanes of the real maps, each with a route
+/// through it (45 m of predecessors before, 30 m of successors after) and the arc
+/// length where the route enters it, until 12 were taken (`try_pair` returned true);
+/// returns how many were.
+fn take_intersection_pairs(
+    networks: &[RoadNetwork],
+    mut try_pair: impl FnMut(&RoadNetwork, (i64, i64), (Route, f64), (Route, f64)) -> bool,
+) -> usize {
+    let mut taken = 0;
+    for network in networks {
         let map = &network.graph;
         let inside: Vec<i64> = map
             .lanes
@@ -148,66 +151,168 @@ fn vehicles_whose_paths_cross_in_a_real_intersection_take_turns() {
             .collect();
         for (k, &a) in inside.iter().enumerate() {
             for &b in &inside[k + 1..] {
-                let (Some((route_a, start_a)), Some((route_b, start_b))) = (
+                let (Some(route_a), Some(route_b)) = (
                     route_through(map, a, 45.0, 30.0),
                     route_through(map, b, 45.0, 30.0),
                 ) else {
                     continue;
                 };
-                let mut vehicles =
-                    vec![vehicle_on(route_a, 0.0, 8.0), vehicle_on(route_b, 0.0, 8.0)];
-                find_conflicts(map, &mut vehicles);
-                let Some(conflict) = vehicles[0].conflicts.first().copied() else {
-                    continue;
-                };
-                // A real crossing (not a merge at the lanes' ends), met 4 s from now by both.
-                let crossing_angle = {
-                    let (_, ha) = vehicles[0].route.pose(conflict.at);
-                    let (_, hb) = vehicles[1].route.pose(conflict.other_at);
-                    crate::geometry::wrap_angle(ha - hb).abs()
-                };
-                if crossing_angle < 0.5 || conflict.at < start_a || conflict.other_at < start_b {
-                    continue;
-                }
-                pairs_tried += 1;
-                let closest = |yielding: bool| {
-                    let mut fleet = vehicles.clone();
-                    fleet[0].s = conflict.at - 32.0;
-                    fleet[1].s = conflict.other_at - 32.0;
-                    if !yielding {
-                        fleet.iter_mut().for_each(|v| v.conflicts.clear());
+                if try_pair(network, (a, b), route_a, route_b) {
+                    taken += 1;
+                    if taken >= 12 {
+                        return taken;
                     }
-                    simulate(&mut fleet, &vec![vec![]; STEPS], None);
-                    // How close both come to the crossing point at the same time.
-                    let point = fleet[0].route.position(conflict.at);
-                    (0..STEPS)
-                        .map(|t| {
-                            let d0 = crate::geometry::distance(fleet[0].positions[t], point);
-                            let d1 = crate::geometry::distance(fleet[1].positions[t], point);
-                            d0.max(d1)
-                        })
-                        .fold(f64::INFINITY, f64::min)
-                };
-                let (apart, together) = (closest(true), closest(false));
-                assert!(
-                    together < 2.0,
-                    "{}: lanes {a} and {b}: without yielding both should be at the crossing at once (both within {together:.1} m)",
-                    network.source.display()
-                );
-                assert!(
-                    apart > 4.5,
-                    "{}: lanes {a} and {b}: yielding, both were within {apart:.1} m of the crossing at once",
-                    network.source.display()
-                );
-                if pairs_tried >= 12 {
-                    return;
                 }
             }
         }
     }
+    taken
+}
+
+#[test]
+fn vehicles_whose_paths_cross_in_a_real_intersection_take_turns() {
+    let Some(networks) =
+        real_networks("vehicles_whose_paths_cross_in_a_real_intersection_take_turns")
+    else {
+        return;
+    };
+    let pairs_tried = take_intersection_pairs(
+        &networks,
+        |network, (a, b), (route_a, start_a), (route_b, start_b)| {
+            let map = &network.graph;
+            let mut vehicles = vec![vehicle_on(route_a, 0.0, 8.0), vehicle_on(route_b, 0.0, 8.0)];
+            find_conflicts(map, &mut vehicles);
+            let Some(conflict) = vehicles[0].conflicts.first().copied() else {
+                return false;
+            };
+            // A real crossing (not a merge at the lanes' ends), met 4 s from now by both.
+            let crossing_angle = {
+                let (_, ha) = vehicles[0].route.pose(conflict.at);
+                let (_, hb) = vehicles[1].route.pose(conflict.other_at);
+                crate::geometry::wrap_angle(ha - hb).abs()
+            };
+            if crossing_angle < 0.5 || conflict.at < start_a || conflict.other_at < start_b {
+                return false;
+            }
+            let closest = |yielding: bool| {
+                let mut fleet = vehicles.clone();
+                fleet[0].s = conflict.at - 32.0;
+                fleet[1].s = conflict.other_at - 32.0;
+                if !yielding {
+                    fleet.iter_mut().for_each(|v| v.conflicts.clear());
+                }
+                simulate(&mut fleet, &vec![vec![]; STEPS], None);
+                // How close both come to the crossing point at the same time.
+                let point = fleet[0].route.position(conflict.at);
+                (0..STEPS)
+                    .map(|t| {
+                        let d0 = crate::geometry::distance(fleet[0].positions[t], point);
+                        let d1 = crate::geometry::distance(fleet[1].positions[t], point);
+                        d0.max(d1)
+                    })
+                    .fold(f64::INFINITY, f64::min)
+            };
+            let (apart, together) = (closest(true), closest(false));
+            assert!(
+                together < 2.0,
+                "{}: lanes {a} and {b}: without yielding both should be at the crossing at once (both within {together:.1} m)",
+                network.source.display()
+            );
+            assert!(
+                apart > 4.5,
+                "{}: lanes {a} and {b}: yielding, both were within {apart:.1} m of the crossing at once",
+                network.source.display()
+            );
+            true
+        },
+    );
     assert!(
         pairs_tried > 0,
         "no crossing intersection lanes found on the real maps"
+    );
+}
+
+/// Arc length driven by a vehicle that started at `start` on its route (no lane
+/// change, no offset), per step.
+fn driven(start: f64, positions: &[[f64; 2]]) -> Vec<f64> {
+    let mut s = start;
+    let mut out = vec![s];
+    for pair in positions.windows(2) {
+        s += crate::geometry::distance(pair[0], pair[1]);
+        out.push(s);
+    }
+    out
+}
+
+#[test]
+fn drivers_stop_for_red_at_a_real_intersection_and_go_on_green() {
+    let Some(networks) =
+        real_networks("drivers_stop_for_red_at_a_real_intersection_and_go_on_green")
+    else {
+        return;
+    };
+    let pairs_tried = take_intersection_pairs(
+        &networks,
+        |network, (a, b), (route_a, entry_a), (route_b, entry_b)| {
+            let map = &network.graph;
+            // Approaches that cross at close to a right angle.
+            let heading_a = route_a.pose(entry_a).1;
+            let heading_b = route_b.pose(entry_b).1;
+            let angle = crate::geometry::wrap_angle(heading_a - heading_b).abs();
+            if !(1.2..1.95).contains(&angle) {
+                return false;
+            }
+            // A's approach is red for the first 5 s (the crossing one green for 3 s,
+            // then 2 s of amber and all-red), then green.
+            let plan = SignalPlan {
+                cycle: 800,
+                offset: 750,
+                axis: heading_a,
+            };
+            let (start_a, start_b) = (entry_a - 40.0, entry_b - 20.0);
+            let mut vehicles = vec![
+                vehicle_on(route_a, start_a, 8.0),
+                vehicle_on(route_b, start_b, 8.0),
+            ];
+            for vehicle in &mut vehicles {
+                vehicle.signal_lines = signal_lines(map, &plan, &vehicle.route, vehicle.s);
+            }
+            if vehicles.iter().any(|v| v.signal_lines.len() != 1) {
+                return false; // another intersection within reach
+            }
+            find_conflicts(map, &mut vehicles);
+            let (line_a, line_b) = (
+                vehicles[0].signal_lines[0].at,
+                vehicles[1].signal_lines[0].at,
+            );
+            simulate(&mut vehicles, &vec![vec![]; STEPS], None);
+            let front = |s: f64| s + super::super::VEHICLE_LENGTH / 2.0;
+            let path_a = driven(start_a, &vehicles[0].positions);
+            let path_b = driven(start_b, &vehicles[1].positions);
+            let source = network.source.display();
+            let furthest_on_red = path_a[..50].iter().copied().fold(f64::MIN, f64::max);
+            assert!(
+                front(furthest_on_red) < line_a + 0.5,
+                "{source}: lanes {a} and {b}: ran the red light (front {:.1} m past the line)",
+                front(furthest_on_red) - line_a
+            );
+            assert!(
+                front(path_a[STEPS - 1]) > line_a + 10.0,
+                "{source}: lanes {a} and {b}: did not go on green ({:.1} m before the line at the end)",
+                line_a - front(path_a[STEPS - 1])
+            );
+            // B has green and is through before the change: it does not brake.
+            let b_through = path_b.iter().position(|&s| front(s) > line_b);
+            assert!(
+                b_through.is_some_and(|step| step < 30),
+                "{source}: lanes {a} and {b}: the crossing driver on green reached its line at step {b_through:?}"
+            );
+            true
+        },
+    );
+    assert!(
+        pairs_tried > 0,
+        "no crossing approaches found on the real maps"
     );
 }
 
@@ -330,5 +435,42 @@ fn parked_vehicles_near_the_focal_agent_are_scored_on_real_maps() {
     assert!(
         (0.1..0.6).contains(&share),
         "{standing} of {scored} scored tracks stand still"
+    );
+}
+
+#[test]
+fn kept_speeds_place_faster_road_users_on_real_maps() {
+    let Some(networks) = real_networks("kept_speeds_place_faster_road_users_on_real_maps") else {
+        return;
+    };
+    // The focal vehicle's speed at placement, median over 200 scenes, drawing a new
+    // speed at each try (as before) or keeping it.
+    let median_focal_speed = |keep: bool| {
+        let mut speeds = Vec::new();
+        for (n, network) in networks.iter().enumerate() {
+            for seed in 0..50u64 {
+                let mut rng = StdRng::seed_from_u64(seed * 7 + n as u64);
+                let lane = &network.graph.lanes
+                    [&network.starts[rng.random_range(0..network.starts.len())]];
+                let mut map = network.around(lane.points[0], &mut rng);
+                map.rules.keep_drawn_speed = keep;
+                let vehicles = super::super::traffic::place_vehicles(
+                    &map,
+                    &SynthConfig::default(),
+                    super::super::FocalKind::Vehicle,
+                    &mut rng,
+                );
+                if let Some(focal) = vehicles.first() {
+                    speeds.push(focal.speed);
+                }
+            }
+        }
+        speeds.sort_by(f64::total_cmp);
+        speeds[speeds.len() / 2]
+    };
+    let (drawn, kept) = (median_focal_speed(false), median_focal_speed(true));
+    assert!(
+        kept > drawn + 0.5,
+        "median focal speed at placement {kept:.2} m/s keeping it, {drawn:.2} drawing anew"
     );
 }

@@ -45,6 +45,8 @@ pub(super) struct SynthMap {
     pub(super) kerbs: Vec<Vec<[f64; 2]>>,
     /// Whether the intersections are all-way stops (vehicles stop at the line).
     pub(super) stop_controlled: bool,
+    /// The traffic signals that run its intersections, if any (real maps only).
+    pub(super) signals: Option<super::traffic::SignalPlan>,
     /// Speeds of the focal and scored vehicles at the start (m/s): faster on roads
     /// between intersections.
     pub(super) speed_range: (f64, f64),
@@ -63,6 +65,7 @@ impl Default for SynthMap {
             sidewalks: Vec::new(),
             kerbs: Vec::new(),
             stop_controlled: false,
+            signals: None,
             speed_range: (5.0, 12.0),
             rules: Default::default(),
         }

@@ -19,6 +19,9 @@ pub(super) fn vehicle_on(route: Route, s: f64, speed: f64) -> Vehicle {
         stop_line: None,
         stop_wait: 15,
         stopped_at: None,
+        signal_lines: Vec::new(),
+        intersection_speed: 1.0,
+        intersections: Vec::new(),
         positions: Vec::new(),
         path_headings: Vec::new(),
         lateral_offset: 0.0,
@@ -284,4 +287,42 @@ fn crosswalk_traffic_picks_the_real_map_crosswalk_rules() {
         ),
         (None, 0.0)
     );
+}
+
+#[test]
+fn drivers_ease_through_intersections_and_speed_up_behind_them() {
+    // An intersection from 25 to 40 m: a driver keeping half its speed there slows to
+    // about 5 m/s as it enters and is above 8 m/s again 40 m past its end; a driver
+    // that does not ease keeps 10 m/s (10 m to the side: neither follows the other).
+    let mut eased = straight_vehicle(0.0);
+    eased.intersection_speed = 0.5;
+    eased.intersections = vec![(25.0, 40.0)];
+    let mut vehicles = vec![eased, straight_vehicle(10.0)];
+    simulate(&mut vehicles, &vec![vec![]; STEPS], None);
+    let speed_at = |v: &Vehicle, x: f64| {
+        let t = v
+            .positions
+            .iter()
+            .position(|p| p[0] >= x)
+            .expect("gets there");
+        (v.positions[t + 1][0] - v.positions[t][0]) / DT
+    };
+    let (eased, free) = (&vehicles[0], &vehicles[1]);
+    assert!(
+        speed_at(eased, 27.0) < 6.0,
+        "{:.2} m/s entering",
+        speed_at(eased, 27.0)
+    );
+    assert!(
+        speed_at(eased, 38.0) < 5.5,
+        "{:.2} m/s inside",
+        speed_at(eased, 38.0)
+    );
+    assert!(speed_at(eased, 12.0) > 6.0, "braked too early");
+    assert!(
+        speed_at(eased, 80.0) > 8.0,
+        "{:.2} m/s behind it",
+        speed_at(eased, 80.0)
+    );
+    assert!((speed_at(free, 33.0) - 10.0).abs() < 0.3);
 }

@@ -1,6 +1,7 @@
 //! Vehicles on the lane graph: random routes along successors, placement with lane
-//! changes, crosswalks and stop lines on the path, and the intelligent-driver-model
-//! simulation (car following, stopping, yielding).
+//! changes, crosswalks, stop lines and traffic signals on the path, and the
+//! intelligent-driver-model simulation (car following, stopping, yielding, waiting
+//! for green, easing through intersections).
 
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -46,7 +47,19 @@ pub(super) struct TrafficRules {
     /// The share of pedestrians headed for a crosswalk that stand at the kerb for a
     /// while (2–12 s, often past the scene's end) before they cross.
     pub(super) kerb_wait_share: f64,
+    /// The least share of their desired speed drivers keep through intersections:
+    /// each draws one between this and 1, eases to it before an intersection (braking
+    /// in time) and speeds up again behind it. 1: no easing.
+    pub(super) intersection_speed: f64,
+    /// A focal or scored road user whose route is too short for its speed keeps that
+    /// speed for the next tries (up to [`SPEED_RETRIES`]) instead of drawing a new one:
+    /// otherwise placement prefers slow road users, on lanes too short for fast ones.
+    pub(super) keep_drawn_speed: bool,
 }
+
+/// Tries a focal or scored road user keeps its drawn speed
+/// ([`TrafficRules::keep_drawn_speed`]).
+const SPEED_RETRIES: usize = 10;
 
 /// [`TrafficRules::crosswalk_yield_radius`] on real maps: a lane's width.
 pub(super) const CROSSWALK_YIELD_RADIUS: f64 = 3.5;
@@ -70,6 +83,8 @@ impl Default for TrafficRules {
             parked_scored_share: 0.0,
             crosswalk_yield_radius: None,
             kerb_wait_share: 0.0,
+            intersection_speed: 1.0,
+            keep_drawn_speed: false,
         }
     }
 }
@@ -90,6 +105,8 @@ impl TrafficRules {
             parked_scored_share: 1.0,
             crosswalk_yield_radius: None,
             kerb_wait_share: 0.0,
+            intersection_speed: 1.0,
+            keep_drawn_speed: false,
         }
         .with_crosswalks(CrosswalkTraffic::default())
     }
@@ -312,6 +329,13 @@ pub(super) struct Vehicle {
     /// Steps to wait at the stop line, and when the vehicle came to a halt there.
     pub(super) stop_wait: usize,
     pub(super) stopped_at: Option<usize>,
+    /// The signal-controlled intersection entries ahead ([`SignalPlan`]).
+    pub(super) signal_lines: Vec<SignalLine>,
+    /// The share of its desired speed the driver keeps through intersections, and
+    /// where (first and last arc length) its path runs through them
+    /// ([`TrafficRules::intersection_speed`]; empty: no easing).
+    pub(super) intersection_speed: f64,
+    pub(super) intersections: Vec<(f64, f64)>,
     /// True positions per step (the path actually driven).
     pub(super) positions: Vec<[f64; 2]>,
     /// The path's heading per step (used when standing still).
@@ -332,6 +356,76 @@ pub(super) struct CrosswalkAhead {
     pub(super) at: f64,
     /// The point of the path on the crosswalk's axis.
     pub(super) meets: [f64; 2],
+}
+
+/// The traffic signals of a real-map scene: every intersection runs one two-phase
+/// cycle — approaches within 45° of `axis` (either way) have green in the first half,
+/// the crossing ones in the second — with 2 s of amber and all-red before each change,
+/// when a driver who can still stop comfortably stops.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct SignalPlan {
+    /// Steps per cycle.
+    pub(super) cycle: usize,
+    /// Where in its cycle the plan is at step 0.
+    pub(super) offset: usize,
+    /// Heading (radians) of the approaches that have green first.
+    pub(super) axis: f64,
+}
+
+/// Steps of amber and all-red before each change of a [`SignalPlan`].
+const SIGNAL_CLEARANCE: usize = 20;
+
+impl SignalPlan {
+    /// A plan for `map`: a 60–100 s cycle at a random point, its axis the heading at
+    /// its start of an intersection lane that an entry lane leads to. None: no entry
+    /// lane leads into an intersection.
+    pub(super) fn draw(map: &SynthMap, rng: &mut StdRng) -> Option<Self> {
+        let first = map
+            .entry_lanes
+            .iter()
+            .flat_map(|id| &map.lanes[id].successors)
+            .filter_map(|id| map.lanes.get(id))
+            .find(|lane| lane.is_intersection && lane.points.len() >= 2)?;
+        let axis = end_heading(&first.points[..2]);
+        let cycle = rng.random_range(600..1000);
+        Some(Self {
+            cycle,
+            offset: rng.random_range(0..cycle),
+            axis,
+        })
+    }
+    /// The stop line at arc length `at` of an approach heading `heading` into an
+    /// intersection.
+    fn line(&self, at: f64, heading: f64) -> SignalLine {
+        let off_axis = crate::geometry::wrap_angle(heading - self.axis).abs();
+        let crossing =
+            off_axis > std::f64::consts::FRAC_PI_4 && off_axis < 3.0 * std::f64::consts::FRAC_PI_4;
+        let half = self.cycle / 2;
+        SignalLine {
+            at,
+            cycle: self.cycle,
+            offset: self.offset + if crossing { half } else { 0 },
+            green: half - SIGNAL_CLEARANCE,
+        }
+    }
+}
+
+/// The stop line of one signal-controlled approach on a vehicle's path.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct SignalLine {
+    /// Arc length of the line along the path.
+    pub(super) at: f64,
+    cycle: usize,
+    offset: usize,
+    /// Steps of green at the start of each cycle (from `offset`).
+    green: usize,
+}
+
+impl SignalLine {
+    /// Whether the approach may enter at `step`.
+    pub(super) fn is_green(&self, step: usize) -> bool {
+        (step + self.offset) % self.cycle < self.green
+    }
 }
 
 /// Pedestrians on the crosswalks at one step: `[c]` holds the positions of those on
@@ -416,6 +510,8 @@ pub(super) fn simulate(
             })
             .collect();
         let progress: Vec<(f64, f64)> = vehicles.iter().map(|v| (v.s, v.speed)).collect();
+        // Who waits at (or brakes for) a red light: nobody gives way to them.
+        let held: Vec<Option<f64>> = vehicles.iter().map(|v| held_at(v, step)).collect();
         for (i, v) in vehicles.iter_mut().enumerate() {
             let (p, h, _) = snapshot[i];
             v.positions.push(p);
@@ -453,6 +549,9 @@ pub(super) fn simulate(
                     v.stop_line = None;
                 }
             }
+            if let Some(line) = held[i] {
+                obstacle(line, &mut gap, &mut leader_speed);
+            }
             for crosswalk in &v.crossings {
                 let distance = crosswalk.at - v.s - VEHICLE_LENGTH / 2.0;
                 let in_path = on_crosswalks[crosswalk.crossing].iter().any(|&p| {
@@ -468,6 +567,7 @@ pub(super) fn simulate(
                 if distance > -1.0
                     && distance < 50.0
                     && (distance > comfortable || v.speed < 2.0)
+                    && held[conflict.other].is_none()
                     && gives_way(i, v.s, v.speed, conflict, &progress)
                 {
                     obstacle(
@@ -481,7 +581,14 @@ pub(super) fn simulate(
                 .route_at(step)
                 .speed_limit_ahead(v.s, 60.0, b_comf)
                 .max(1.0);
-            let desired = v.desired_speed.min(curve_limit);
+            let eased = v.desired_speed * v.intersection_speed;
+            let intersection_limit = v
+                .intersections
+                .iter()
+                .filter(|(_, end)| *end > v.s)
+                .map(|(start, _)| (eased * eased + 2.0 * b_comf * (start - v.s).max(0.0)).sqrt())
+                .fold(f64::INFINITY, f64::min);
+            let desired = v.desired_speed.min(curve_limit).min(intersection_limit);
             let free = 1.0 - (v.speed / desired.max(0.1)).powi(4);
             let interaction = if gap.is_finite() {
                 let s_star = s0
@@ -496,6 +603,19 @@ pub(super) fn simulate(
             v.s += v.speed * DT;
         }
     }
+}
+
+/// The stop line at which `vehicle` waits at `step`: the next signal ahead, when it
+/// is not green and the vehicle can still stop comfortably before it (or is nearly
+/// halted already).
+fn held_at(vehicle: &Vehicle, step: usize) -> Option<f64> {
+    let comfortable = vehicle.speed * vehicle.speed / (2.0 * 3.0);
+    let next = vehicle
+        .signal_lines
+        .iter()
+        .find(|line| line.at - vehicle.s - VEHICLE_LENGTH / 2.0 > -1.0)?;
+    let distance = next.at - vehicle.s - VEHICLE_LENGTH / 2.0;
+    (!next.is_green(step) && (distance > comfortable || vehicle.speed < 2.0)).then_some(next.at)
 }
 
 /// Whether vehicle `me` (at arc length `s`, `speed`) lets the other vehicle of
@@ -582,6 +702,8 @@ pub(super) fn place_vehicles(
     let total = 1 + config.scored_tracks + config.background_vehicles;
     let mut vehicles: Vec<Vehicle> = Vec::with_capacity(total);
     let mut attempts = 0;
+    // (slot, speed, tries): the speed the next focal or scored road user keeps.
+    let mut kept_speed: Option<(usize, f64, usize)> = None;
     while vehicles.len() < total && attempts < total * 20 {
         attempts += 1;
         let important = vehicles.len() <= config.scored_tracks;
@@ -593,11 +715,15 @@ pub(super) fn place_vehicles(
             &map.entry_lanes
         };
         let start = entries[rng.random_range(0..entries.len())];
-        let speed: f64 = match object_type {
+        let drawn: f64 = match object_type {
             ObjectType::Cyclist => rng.random_range(3.0..7.0),
             ObjectType::Motorcyclist => rng.random_range(6.0..map.speed_range.1 + 2.0),
             _ if important => rng.random_range(map.speed_range.0..map.speed_range.1),
             _ => rng.random_range(2.0..map.speed_range.1 + 1.0),
+        };
+        let speed = match kept_speed {
+            Some((slot, speed, _)) if slot == vehicles.len() => speed,
+            _ => drawn,
         };
         let route = random_route(map, start, 40.0 + speed * 12.0, rng);
         let first_len = crate::geometry::polyline_length(&map.lanes[&start].points);
@@ -613,9 +739,19 @@ pub(super) fn place_vehicles(
                 .map_or(9.0, |headway| 6.5 + headway * speed.max(v.speed));
             crate::geometry::distance(p, q) < spacing
         });
-        if clash || (important && route.on_lanes - s < speed * 11.5 + 5.0) {
+        let too_short = important && route.on_lanes - s < speed * 11.5 + 5.0;
+        if too_short && map.rules.keep_drawn_speed {
+            kept_speed = match kept_speed {
+                Some((slot, speed, tries)) if slot == vehicles.len() => {
+                    (tries < SPEED_RETRIES).then_some((slot, speed, tries + 1))
+                }
+                _ => Some((vehicles.len(), speed, 1)),
+            };
+        }
+        if clash || too_short {
             continue;
         }
+        kept_speed = None;
         let route = with_curve_limits(map, route);
         let desired = if cyclist {
             rng.random_range(3.0..6.0)
@@ -646,6 +782,9 @@ pub(super) fn place_vehicles(
             stop_line: None,
             stop_wait: rng.random_range(8..25),
             stopped_at: None,
+            signal_lines: Vec::new(),
+            intersection_speed: 1.0,
+            intersections: Vec::new(),
             positions: Vec::with_capacity(STEPS),
             path_headings: Vec::with_capacity(STEPS),
             lateral_offset: 0.0,
@@ -658,6 +797,16 @@ pub(super) fn place_vehicles(
         let (crossings, stop_line) = hazards_ahead(map, vehicle.final_route(), s, speed);
         vehicle.crossings = crossings;
         vehicle.stop_line = stop_line;
+        if map.rules.intersection_speed < 1.0 {
+            vehicle.intersection_speed = rng.random_range(map.rules.intersection_speed..1.0);
+            vehicle.intersections = intersection_stretches(map, vehicle.final_route())
+                .into_iter()
+                .map(|(_, start, end)| (start, end))
+                .collect();
+        }
+        if let Some(plan) = &map.signals {
+            vehicle.signal_lines = signal_lines(map, plan, vehicle.final_route(), s);
+        }
         vehicles.push(vehicle);
     }
     if map.rules.yield_at_conflicts {
@@ -910,4 +1059,22 @@ fn hazards_ahead(
         // Only a line the vehicle can still stop at.
         .filter(|line| line - s - VEHICLE_LENGTH / 2.0 > speed * speed / (2.0 * 3.0) + 1.0);
     (crossings, stop_line)
+}
+
+/// The signal stop lines on `path` ahead of arc length `s`: 1 m before each lane that
+/// enters an intersection from outside one, in path order.
+pub(super) fn signal_lines(
+    map: &SynthMap,
+    plan: &SignalPlan,
+    path: &Route,
+    s: f64,
+) -> Vec<SignalLine> {
+    let inside = |lane: &i64| map.lanes.get(lane).is_some_and(|l| l.is_intersection);
+    path.lane_starts
+        .windows(2)
+        .filter(|pair| !inside(&pair[0].1) && inside(&pair[1].1))
+        .map(|pair| pair[1].0 - 1.0)
+        .filter(|&line| line > s)
+        .map(|line| plan.line(line, path.pose(line).1))
+        .collect()
 }
