@@ -57,7 +57,7 @@ mkdir -p "$out"
 if [ ! -d "$out/data/train" ]; then
   "$cli" synth --maps "$shared" --procedural-share "$share" --scenes "$scenes" \
     --crosswalks "$crosswalks" --signals "$signals" \
-      --intersection-speed "$intersection_speed" "${keep_speed[@]}" --split-val 200 --seed "$seed" --out "$out/data"
+    --intersection-speed "$intersection_speed" "${keep_speed[@]}" --split-val 200 --seed "$seed" --out "$out/data"
 fi
 real_tracks=${REAL_TRACKS:-}
 if [ -n "$real_tracks" ]; then
