@@ -526,7 +526,6 @@ pub(super) fn simulate(
                 leader(&snapshot, i, p, h).unwrap_or((f64::INFINITY, v.speed));
             // Obstacles at rest: the stop line, a crosswalk with a pedestrian on it
             // (only when the vehicle can still stop comfortably before it).
-            let comfortable = v.speed * v.speed / (2.0 * 3.0);
             let here = v.s;
             let obstacle = |at: f64, gap: &mut f64, leader_speed: &mut f64| {
                 let distance = at - here - VEHICLE_LENGTH / 2.0;
@@ -558,7 +557,7 @@ pub(super) fn simulate(
                     yield_radius
                         .is_none_or(|radius| crate::geometry::distance(p, crosswalk.meets) < radius)
                 });
-                if in_path && distance > -1.0 && (distance > comfortable || v.speed < 2.0) {
+                if in_path && distance > -1.0 && can_still_stop(v.speed, distance) {
                     obstacle(crosswalk.at, &mut gap, &mut leader_speed);
                 }
             }
@@ -566,7 +565,7 @@ pub(super) fn simulate(
                 let distance = conflict.at - v.s - VEHICLE_LENGTH / 2.0;
                 if distance > -1.0
                     && distance < 50.0
-                    && (distance > comfortable || v.speed < 2.0)
+                    && can_still_stop(v.speed, distance)
                     && held[conflict.other].is_none()
                     && gives_way(i, v.s, v.speed, conflict, &progress)
                 {
@@ -609,13 +608,19 @@ pub(super) fn simulate(
 /// is not green and the vehicle can still stop comfortably before it (or is nearly
 /// halted already).
 fn held_at(vehicle: &Vehicle, step: usize) -> Option<f64> {
-    let comfortable = vehicle.speed * vehicle.speed / (2.0 * 3.0);
-    let next = vehicle
+    let (next, distance) = vehicle
         .signal_lines
         .iter()
-        .find(|line| line.at - vehicle.s - VEHICLE_LENGTH / 2.0 > -1.0)?;
-    let distance = next.at - vehicle.s - VEHICLE_LENGTH / 2.0;
-    (!next.is_green(step) && (distance > comfortable || vehicle.speed < 2.0)).then_some(next.at)
+        .map(|line| (line, line.at - vehicle.s - VEHICLE_LENGTH / 2.0))
+        .find(|(_, distance)| *distance > -1.0)?;
+    (!next.is_green(step) && can_still_stop(vehicle.speed, distance)).then_some(next.at)
+}
+
+/// Whether a driver at `speed` whose front is `distance` metres from an obstacle
+/// still stops for it: it can brake to a halt before it at 3 m/s², or it is nearly
+/// halted already (below 2 m/s).
+fn can_still_stop(speed: f64, distance: f64) -> bool {
+    distance > speed * speed / (2.0 * 3.0) || speed < 2.0
 }
 
 /// Whether vehicle `me` (at arc length `s`, `speed`) lets the other vehicle of
