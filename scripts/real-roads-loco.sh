@@ -24,6 +24,9 @@
 # neither focal nor scored becomes the focal target of a derived scene
 # (scripts/real-track-scenes.py, written to OUT/<city>/real-tracks), so the held-out
 # city's scenes and every scene's focal and scored tracks stay out of training.
+# With REAL_SHIFTS=S1,S2,... each such track gives one derived scene per shift (its
+# scene moved S steps later, so t0 falls S/10 s earlier in the real drive:
+# `real-track-scenes.py --shifts`), each linked K times; default 0 alone.
 #
 # With FOLD_SEED=S (default 29), the folds simulate their scenes from seed S (a
 # second seed tells how much of a difference between recipes is the draw of the world).
@@ -86,7 +89,7 @@ for city in "${cities[@]}"; do
   fi
   if [ -n "${REAL_TRACKS:-}" ]; then
     python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$fold/real-tracks" \
-      --leave-out-city "$city" --link-into "$fold/data/train" --copies "$REAL_TRACKS" | tail -n 1
+      --leave-out-city "$city" --link-into "$fold/data/train" --copies "$REAL_TRACKS" --shifts "${REAL_SHIFTS:-0}" | tail -n 1
   fi
   if [ -n "$av1_dir" ]; then
     ln -sfn "$(realpath "$av1_dir")" "$fold/data/train/av1"

@@ -2,7 +2,7 @@
 """Real AV2 tracks as training targets (issue #29, item 3: "fine-tuning on real tracks").
 
     python3 scripts/real-track-scenes.py AV2_SCENES OUT [--leave-out-city CITY ...]
-        [--link-into SPLIT --copies K]
+        [--link-into SPLIT --copies K] [--shifts 0,4,8,...]
 
 For every real AV2 scene under AV2_SCENES (e.g. ../shared/fixtures/av2) outside the
 left-out cities, and every track of it that is observed over all 110 steps and is
@@ -19,6 +19,15 @@ real files. With --link-into, each derived scene is also linked K times into the
 training split folder SPLIT (`real-<copy>-<id>`: each copy its own scene and cache
 entry), as scripts/real-roads-loco.sh and scripts/train-real-roads.sh do with
 REAL_TRACKS=K. Prints one JSON line per scene and a summary line.
+
+With --shifts S1,S2,... each track gives one derived scene per shift S (in steps,
+default 0 alone): the whole scene moved S steps later on its timeline, so its t0 falls
+S steps (S / 10 s) earlier in the real drive — the first S steps of every track are
+missing (the target's history is 5 s − S/10 long) and the rows past the last step are
+dropped. The target's 6 s future stays fully known (it is observed over all 110
+steps), so every window trains the mode ranking too; a track gives as many distinct
+samples of real motion as there are shifts, not copies of one. Shift 0 is the scene
+above (same id); shift S > 0 is named `<scene>-track-<id>-shift-<S>`.
 """
 import argparse
 import json
@@ -27,9 +36,11 @@ import sys
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 STEPS = 110
+T0 = 49
 DYNAMIC = {"vehicle", "bus", "cyclist", "motorcyclist", "pedestrian"}
 
 
@@ -44,6 +55,32 @@ def link_copies(scene: Path, split: Path, copies: int) -> None:
         os.symlink(scene, link)
 
 
+def write_derived(derived: pa.Table, shift: int, new_id: str, target: str, map_file: Path, out: Path) -> None:
+    """Writes `derived` (the target made focal) as scene `new_id` under `out`, moved
+    `shift` steps later on its timeline (rows past the last step dropped), with a link
+    to the real map."""
+    if shift:
+        timesteps = pc.add(derived.column("timestep"), pa.scalar(shift, derived.schema.field("timestep").type))
+        derived = derived.set_column(derived.schema.get_field_index("timestep"), "timestep", timesteps)
+        derived = derived.filter(pc.less(derived.column("timestep"), STEPS))
+        # The history is the rows up to t0 (step 49), whatever they were before.
+        observed = pc.less_equal(derived.column("timestep"), pa.scalar(T0, pa.int64()))
+        derived = derived.set_column(derived.schema.get_field_index("observed"), "observed", observed)
+    for name, value in (("focal_track_id", target), ("scenario_id", new_id)):
+        derived = derived.set_column(
+            derived.schema.get_field_index(name),
+            name,
+            pa.array([value] * derived.num_rows, pa.string()),
+        )
+    folder = out / new_id
+    folder.mkdir(exist_ok=True)
+    pq.write_table(derived, folder / f"scenario_{new_id}.parquet")
+    link = folder / f"log_map_archive_{new_id}.json"
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    os.symlink(map_file.resolve(), link)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("scenes", type=Path)
@@ -51,7 +88,19 @@ def main() -> int:
     parser.add_argument("--leave-out-city", action="append", default=[])
     parser.add_argument("--link-into", type=Path, help="a training split folder")
     parser.add_argument("--copies", type=int, default=1, help="links per derived scene")
+    parser.add_argument(
+        "--shifts", default="0",
+        help="comma-separated shifts in steps (0-49): one derived scene per track and shift",
+    )
     args = parser.parse_args()
+    try:
+        shifts = sorted({int(value) for value in args.shifts.split(",")})
+    except ValueError:
+        print(f"error: --shifts {args.shifts!r}: expected comma-separated integers", file=sys.stderr)
+        return 2
+    if not shifts or shifts[0] < 0 or shifts[-1] > 49:
+        print(f"error: --shifts {args.shifts!r}: each shift must lie in 0-49 (t0 is step 49)", file=sys.stderr)
+        return 2
     repo = Path(__file__).resolve().parent.parent
     out = args.out.resolve()
     if out == repo or repo in out.parents:
@@ -83,9 +132,6 @@ def main() -> int:
             if steps[t] == STEPS and category_of[t] < 2 and type_of[t] in DYNAMIC
         ]
         for target in targets:
-            new_id = f"{scene_id}-track-{target}"
-            folder = out / new_id
-            folder.mkdir(exist_ok=True)
             new_categories = [
                 3 if t == target else (1 if c >= 2 else c) for t, c in zip(tracks, categories)
             ]
@@ -94,21 +140,13 @@ def main() -> int:
                 "object_category",
                 pa.array(new_categories, pa.int64()),
             )
-            for name, value in (("focal_track_id", target), ("scenario_id", new_id)):
-                derived = derived.set_column(
-                    derived.schema.get_field_index(name),
-                    name,
-                    pa.array([value] * derived.num_rows, pa.string()),
-                )
-            pq.write_table(derived, folder / f"scenario_{new_id}.parquet")
-            link = folder / f"log_map_archive_{new_id}.json"
-            if link.is_symlink() or link.exists():
-                link.unlink()
-            os.symlink(map_file.resolve(), link)
-            print(json.dumps({"scene": scene_id, "city": city, "track": target, "type": type_of[target]}))
-            written += 1
-            if args.link_into:
-                link_copies(folder, args.link_into, args.copies)
+            for shift in shifts:
+                new_id = f"{scene_id}-track-{target}" + (f"-shift-{shift}" if shift else "")
+                write_derived(derived, shift, new_id, target, map_file, out)
+                print(json.dumps({"scene": scene_id, "city": city, "track": target, "type": type_of[target], "shift": shift}))
+                written += 1
+                if args.link_into:
+                    link_copies(out / new_id, args.link_into, args.copies)
     print(json.dumps({"derived_scenes": written, "out": str(out)}))
     return 0
 

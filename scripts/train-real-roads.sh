@@ -20,7 +20,8 @@
 # all 11 s that is neither focal nor scored becomes the target of a derived scene
 # (scripts/real-track-scenes.py, written to OUT/real-tracks). No focal or scored
 # track is ever a target, so the shared scenes' focal and scored tracks still score
-# the model (though it has seen their scenes' other tracks and maps).
+# the model (though it has seen their scenes' other tracks and maps). REAL_SHIFTS
+# (default 0) passes `real-track-scenes.py --shifts`, as the folds do.
 #
 # SEED (default 2029, the shipped model's) is the data seed: another draw of the
 # simulated world (docs/benchmarks.md "Real roads" compares three, and their weights
@@ -62,7 +63,7 @@ fi
 real_tracks=${REAL_TRACKS:-}
 if [ -n "$real_tracks" ]; then
   python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$out/real-tracks" \
-    --link-into "$out/data/train" --copies "$real_tracks" | tail -n 1
+    --link-into "$out/data/train" --copies "$real_tracks" --shifts "${REAL_SHIFTS:-0}" | tail -n 1
 fi
 if [ -n "$av1_dir" ]; then
   ln -sfn "$(realpath "$av1_dir")" "$out/data/train/av1"

@@ -74,3 +74,42 @@ def test_an_output_folder_inside_the_repository_is_refused():
     assert done.returncode == 2
     assert "inside the repository" in done.stderr
     assert not (ROOT / "real-tracks-must-not-exist").exists()
+
+
+@needs_real
+def test_a_shifted_window_moves_the_scene_later_and_keeps_the_target_future(tmp_path):
+    scenes = Path(REAL) / "av2"
+    done = run_script(scenes, tmp_path / "out", "--leave-out-city", "austin", "--shifts", "0,20")
+    assert done.returncode == 0, done.stderr
+    lines = [json.loads(line) for line in done.stdout.splitlines()]
+    derived = lines[:-1]
+    assert sorted({d["shift"] for d in derived}) == [0, 20]
+    assert sum(d["shift"] == 20 for d in derived) == sum(d["shift"] == 0 for d in derived)
+    for d in (d for d in derived if d["shift"] == 20):
+        new_id = f"{d['scene']}-track-{d['track']}-shift-20"
+        table = pq.read_table(tmp_path / "out" / new_id / f"scenario_{new_id}.parquet").to_pydict()
+        original = pq.read_table(
+            scenes / d["scene"] / f"scenario_{d['scene']}.parquet"
+        ).to_pydict()
+        rows = zip(table["track_id"], table["timestep"], table["position_x"], table["observed"])
+        shifted = {(track, step): (x, observed) for track, step, x, observed in rows}
+        for track, step, x in zip(
+            original["track_id"], original["timestep"], original["position_x"]
+        ):
+            if step + 20 < 110:
+                # Every row moved 20 steps later; the history is the rows up to step 49.
+                assert shifted[(track, step + 20)] == (x, step + 20 <= 49)
+        assert all(step >= 20 for step in table["timestep"])
+        assert len(table["timestep"]) == sum(step + 20 < 110 for step in original["timestep"])
+        # The target is observed from step 20 to the horizon: its 6 s future is whole.
+        target_steps = [s for t, s in zip(table["track_id"], table["timestep"]) if t == d["track"]]
+        assert sorted(target_steps) == list(range(20, 110))
+        assert set(table["focal_track_id"]) == {d["track"]}
+
+
+@needs_real
+def test_a_shift_past_t0_is_refused(tmp_path):
+    done = run_script(Path(REAL) / "av2", tmp_path / "out", "--shifts", "0,50")
+    assert done.returncode == 2
+    assert "0-49" in done.stderr
+    assert not (tmp_path / "out").exists()
