@@ -60,11 +60,12 @@ def write_derived(derived: pa.Table, shift: int, new_id: str, target: str, map_f
     `shift` steps later on its timeline (rows past the last step dropped), with a link
     to the real map."""
     if shift:
-        timesteps = pc.add(derived.column("timestep"), pa.scalar(shift, derived.schema.field("timestep").type))
+        step_type = derived.schema.field("timestep").type
+        timesteps = pc.add(derived.column("timestep"), pa.scalar(shift, step_type))
         derived = derived.set_column(derived.schema.get_field_index("timestep"), "timestep", timesteps)
-        derived = derived.filter(pc.less(derived.column("timestep"), STEPS))
-        # The history is the rows up to t0 (step 49), whatever they were before.
-        observed = pc.less_equal(derived.column("timestep"), pa.scalar(T0, pa.int64()))
+        derived = derived.filter(pc.less(derived.column("timestep"), pa.scalar(STEPS, step_type)))
+        # The history is the rows up to t0, whatever they were before.
+        observed = pc.less_equal(derived.column("timestep"), pa.scalar(T0, step_type))
         derived = derived.set_column(derived.schema.get_field_index("observed"), "observed", observed)
     for name, value in (("focal_track_id", target), ("scenario_id", new_id)):
         derived = derived.set_column(
@@ -98,8 +99,8 @@ def main() -> int:
     except ValueError:
         print(f"error: --shifts {args.shifts!r}: expected comma-separated integers", file=sys.stderr)
         return 2
-    if not shifts or shifts[0] < 0 or shifts[-1] > 49:
-        print(f"error: --shifts {args.shifts!r}: each shift must lie in 0-49 (t0 is step 49)", file=sys.stderr)
+    if not shifts or shifts[0] < 0 or shifts[-1] > T0:
+        print(f"error: --shifts {args.shifts!r}: each shift must lie in 0-{T0} (t0 is step {T0})", file=sys.stderr)
         return 2
     repo = Path(__file__).resolve().parent.parent
     out = args.out.resolve()
