@@ -40,7 +40,9 @@
 # passes `synth --keep-drawn-speed`.
 #
 # With FOLD_CONFIG=FILE, each fold trains with that model config.json instead of
-# $INIT's (the same architecture, e.g. another `mode_target`: docs/design.md).
+# $INIT's (the same architecture, e.g. another `mode_target`: docs/design.md). With
+# FOLD_TRAIN_CONFIG=FILE, its training config fields (e.g. `static_target_keep`)
+# override the defaults; the flags below (epochs, lr, schedule, time) override it.
 #
 # Each fold's featurized training cache (≈ 0.8 GB, OUT/<city>/data/.prophnet-cache) is
 # removed once the fold is scored — a few draws would otherwise fill a disk; KEEP_CACHE=1
@@ -71,6 +73,8 @@ config=${FOLD_CONFIG:-$init/config.json}
 av1_dir=${AV1_DIR:-}
 mix=()
 [ -n "$av1_dir" ] && mix=(--av1-in-av2-timeline)
+train_config=()
+[ -n "${FOLD_TRAIN_CONFIG:-}" ] && train_config=(--train-config "$FOLD_TRAIN_CONFIG")
 mkdir -p "$out"
 for city in "${cities[@]}"; do
   fold="$out/$city"
@@ -97,7 +101,7 @@ for city in "${cities[@]}"; do
   if [ ! -f "$fold/run/best/model.safetensors" ]; then
     "$cli" train --data "$fold/data" --out "$fold/run" --config "$config" \
       --init-from "$init" --epochs "$epochs" --lr "$lr" --schedule cosine \
-      --max-seconds "$seconds" --val-scenes 200 "${mix[@]}"
+      --max-seconds "$seconds" --val-scenes 200 "${mix[@]}" "${train_config[@]}"
   fi
   "$cli" compare "$fold/held-out" --model "procedural=$init" --model "fine-tuned=$fold/run/best" \
     | tee "$fold/compare.txt"
