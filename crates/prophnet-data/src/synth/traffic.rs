@@ -616,11 +616,16 @@ fn held_at(vehicle: &Vehicle, step: usize) -> Option<f64> {
     (!next.is_green(step) && can_still_stop(vehicle.speed, distance)).then_some(next.at)
 }
 
+/// Metres a driver at `speed` needs to brake to a halt at a comfortable 3 m/s².
+fn comfortable_stopping_distance(speed: f64) -> f64 {
+    speed * speed / (2.0 * 3.0)
+}
+
 /// Whether a driver at `speed` whose front is `distance` metres from an obstacle
-/// still stops for it: it can brake to a halt before it at 3 m/s², or it is nearly
-/// halted already (below 2 m/s).
+/// still stops for it: it can brake to a halt before it
+/// ([`comfortable_stopping_distance`]), or it is nearly halted already (below 2 m/s).
 fn can_still_stop(speed: f64, distance: f64) -> bool {
-    distance > speed * speed / (2.0 * 3.0) || speed < 2.0
+    distance > comfortable_stopping_distance(speed) || speed < 2.0
 }
 
 /// Whether vehicle `me` (at arc length `s`, `speed`) lets the other vehicle of
@@ -1062,7 +1067,9 @@ fn hazards_ahead(
         })
         .flatten()
         // Only a line the vehicle can still stop at.
-        .filter(|line| line - s - VEHICLE_LENGTH / 2.0 > speed * speed / (2.0 * 3.0) + 1.0);
+        .filter(|line| {
+            line - s - VEHICLE_LENGTH / 2.0 > comfortable_stopping_distance(speed) + 1.0
+        });
     (crossings, stop_line)
 }
 
