@@ -57,7 +57,7 @@ def main():
         outputs = dict(zip(output_names, session.run(output_names, inputs)))
         agents = [agent for f in featurized for agent in f["agents"]]
         truths = dict(prophnet.ground_truth(scene, horizon, args.multi_agent) for scene in chunk)
-        for agent, forecast in zip(agents, prophnet.forecast_agents(outputs, metadata)):
+        for agent, forecast in zip(agents, prophnet.forecast_agents(outputs, metadata, inputs)):
             trajectories = prophnet.to_map_frame(forecast["trajectories"], agent["origin"], agent["heading"])
             probabilities = [float(p) for p in forecast["probabilities"]]
             submission.setdefault(agent["scenario_id"], {})[agent["track_id"]] = (trajectories.tolist(), probabilities)

@@ -7,7 +7,16 @@ candidates' endpoints) and :func:`to_map_frame` turn its outputs into the foreca
 """
 
 from .featurize import featurize, ground_truth, scene_paths
-from .postprocess import Selection, forecast_agents, joint_worlds, read_metadata, select_candidates, to_map_frame
+from .postprocess import (
+    Selection,
+    forecast_agents,
+    joint_worlds,
+    mode_ranking,
+    rank_modes,
+    read_metadata,
+    select_candidates,
+    to_map_frame,
+)
 
 __all__ = [
     "Selection",
@@ -15,6 +24,8 @@ __all__ = [
     "forecast_agents",
     "ground_truth",
     "joint_worlds",
+    "mode_ranking",
+    "rank_modes",
     "read_metadata",
     "scene_paths",
     "select_candidates",

@@ -1,6 +1,6 @@
 """The post-processing of ProphNet's exported ONNX graph, the Python twin of
-``prophnet_model::nms::select_candidates`` (Rust): same candidates, same order,
-same probabilities. All arithmetic is float32 in the Rust order, so borderline
+``prophnet_model::nms::select_candidates`` and ``AgentPrediction::rank`` (Rust): same
+candidates, same order, same probabilities. All arithmetic is float32 in the Rust order, so borderline
 endpoint distances decide the same way.
 """
 
@@ -84,6 +84,47 @@ def select_candidates(
     return Selection(indices=indices, probabilities=_renormalize(probabilities[indices]))
 
 
+def mode_ranking(config: dict):
+    """The ``mode_ranking`` of a model config (dict of ``prophnet.config``): ``None``
+    for the classifier's own order, else the constant-velocity prior's σ in metres."""
+    ranking = config.get("mode_ranking", "classifier")
+    if ranking == "classifier":
+        return None
+    if isinstance(ranking, dict) and "constant_velocity_prior" in ranking:
+        return float(ranking["constant_velocity_prior"]["sigma"])
+    raise ValueError(f"unknown mode_ranking {ranking!r}")
+
+
+def rank_modes(selection: Selection, trajectories: np.ndarray, t0_velocity: Sequence[float], sigma) -> Selection:
+    """Orders the kept candidates as the model's ``mode_ranking`` does (``sigma`` from
+    :func:`mode_ranking`; ``None`` leaves them as they are): p'_m ∝ p_m ·
+    exp(−d_m² / 2σ²), d_m the distance from the candidate's endpoint to where the t0
+    velocity (agent frame, m/s; history[:, -1, 2:4]) ends over the horizon at 10 Hz."""
+    if sigma is None or not selection.indices:
+        return selection
+    trajectories = np.asarray(trajectories, np.float32)
+    seconds = np.float32(0.1) * np.float32(trajectories.shape[1])
+    end = np.asarray(t0_velocity, np.float32) * seconds
+    variance = np.float32(2.0) * np.float32(sigma) * np.float32(sigma)
+    with np.errstate(divide="ignore"):
+        log_weights = [
+            np.float32(
+                np.log(np.float32(p))
+                - ((trajectories[c, -1, 0] - end[0]) ** 2 + (trajectories[c, -1, 1] - end[1]) ** 2) / variance
+            )
+            for c, p in zip(selection.indices, selection.probabilities)
+        ]
+    finite = [w for w in log_weights if np.isfinite(w)]
+    if not finite:
+        return selection
+    largest = max(finite)
+    weights = _renormalize(np.asarray([np.exp(np.float32(w - largest)) for w in log_weights], np.float32))
+    # By the log weights (Rust: total_cmp, then index), so modes whose weights
+    # underflow to 0 keep an order too.
+    order = sorted(range(len(weights)), key=lambda m: (-float(log_weights[m]), m))
+    return Selection(indices=[selection.indices[m] for m in order], probabilities=weights[order])
+
+
 def to_map_frame(points: np.ndarray, origin: Sequence[float], heading: float) -> np.ndarray:
     """Agent-frame points (…, 2) → map frame: rotate by ``heading`` and add ``origin``
     (the target's position and heading at t0), in float64 as the Rust code does."""
@@ -103,18 +144,27 @@ def read_metadata(model_path) -> dict:
     return {p.key: p.value for p in model.metadata_props}
 
 
-def forecast_agents(outputs: dict, metadata: dict) -> List[dict]:
+def forecast_agents(outputs: dict, metadata: dict, inputs: dict = None) -> List[dict]:
     """Every agent of one ONNX Runtime call: ``outputs`` maps output names to arrays
     (``trajectories`` (A, C, H, 2), ``probabilities`` (A, C)); ``metadata`` is the
     model's metadata (``prophnet.num_modes``, ``prophnet.num_hydra_heads``,
-    ``prophnet.nms_threshold``). Returns per agent the kept ``indices``,
-    ``probabilities`` and agent-frame ``trajectories`` (M, H, 2)."""
+    ``prophnet.nms_threshold``, ``prophnet.config``); ``inputs`` the call's inputs
+    (their ``history`` (A, T, 6) gives the t0 velocity a model with a
+    ``mode_ranking`` needs). Returns per agent the kept ``indices``,
+    ``probabilities`` and agent-frame ``trajectories`` (M, H, 2), in ``predict``'s order."""
+    import json
+
     keep = int(metadata["prophnet.num_modes"])
     heads = int(metadata["prophnet.num_hydra_heads"])
     threshold = float(metadata["prophnet.nms_threshold"])
+    sigma = mode_ranking(json.loads(metadata.get("prophnet.config", "{}")))
+    if sigma is not None and (inputs is None or "history" not in inputs):
+        raise ValueError("this model ranks its modes by a constant-velocity prior: pass the call's inputs (history)")
     forecasts = []
-    for trajectories, probabilities in zip(outputs["trajectories"], outputs["probabilities"]):
+    for agent, (trajectories, probabilities) in enumerate(zip(outputs["trajectories"], outputs["probabilities"])):
         selection = select_candidates(trajectories, probabilities, keep, heads > 1, threshold)
+        if sigma is not None:
+            selection = rank_modes(selection, trajectories, inputs["history"][agent, -1, 2:4], sigma)
         forecasts.append(
             {
                 "indices": selection.indices,

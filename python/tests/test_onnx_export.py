@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prophnet import forecast_agents, select_candidates, to_map_frame
+from prophnet import Selection, forecast_agents, mode_ranking, rank_modes, select_candidates, to_map_frame
 
 TOLERANCE = 1e-4
 REFERENCE_ENV = "PROPHNET_ONNX_REFERENCE"
@@ -111,9 +111,9 @@ def test_python_nms_selects_what_rust_selects(folder):
         selection = select_candidates(
             outputs["trajectories"][agent], outputs["probabilities"][agent], keep, heads > 1, config["nms_threshold"]
         )
-        assert selection.indices == want["indices"], f"agent {agent}"
-        np.testing.assert_allclose(selection.probabilities, want["probabilities"], atol=1e-6)
-        kept = outputs["trajectories"][agent][selection.indices]
+        assert selection.indices == want["nms_indices"], f"agent {agent}"
+        np.testing.assert_allclose(selection.probabilities, want["nms_probabilities"], atol=1e-6)
+        kept = outputs["trajectories"][agent][want["indices"]]
         assert float(np.max(np.abs(kept - np.asarray(want["trajectories"], np.float32)))) < 1e-5
 
 
@@ -125,8 +125,9 @@ def test_onnx_runtime_then_nms_gives_what_predict_gives(folder):
     reference, inputs, _ = load(folder)
     outputs = run_all(folder, inputs)
     metadata = read_metadata(folder / "model.onnx")
-    for agent, (forecast, want) in enumerate(zip(forecast_agents(outputs, metadata), reference["agents"])):
+    for agent, (forecast, want) in enumerate(zip(forecast_agents(outputs, metadata, inputs), reference["agents"])):
         assert forecast["indices"] == want["indices"], f"agent {agent}"
+        np.testing.assert_allclose(forecast["probabilities"], want["probabilities"], atol=TOLERANCE)
         diff = float(np.max(np.abs(forecast["trajectories"] - np.asarray(want["trajectories"], np.float32))))
         assert diff < TOLERANCE, f"agent {agent}: {diff}"
         if "map_frame" in want:
@@ -170,3 +171,24 @@ def test_nms_keeps_distant_endpoints_and_fills_up_with_suppressed_ones():
     chosen = select_candidates(trajectories, tied, 2, False, 2.0)
     assert chosen.indices == [0, 1]
     np.testing.assert_allclose(chosen.probabilities, [0.5, 0.5])
+
+
+def test_the_constant_velocity_prior_promotes_the_mode_that_carries_on():
+    # The Rust test's case (crates/prophnet-model/tests/mode_ranking.rs): 10 m/s for
+    # 6 s ends at (60, 0); the classifier prefers a stop at (20, 0).
+    steps = np.arange(1, 61, dtype=np.float32)[:, None] / 60
+    trajectories = np.stack([steps * [20.0, 0.0], steps * [59.0, 0.0]]).astype(np.float32)
+    chosen = Selection(indices=[0, 1], probabilities=np.asarray([0.7, 0.3], np.float32))
+    ranked = rank_modes(chosen, trajectories, [10.0, 0.0], 4.0)
+    assert ranked.indices == [1, 0]
+    first, second = 0.3 * np.exp(-1 / 32), 0.7 * np.exp(-1600 / 32)
+    np.testing.assert_allclose(ranked.probabilities[0], first / (first + second), atol=1e-6)
+    assert rank_modes(chosen, trajectories, [10.0, 0.0], None) is chosen
+    # Weights that all underflow keep the order of the distances.
+    far = np.stack([steps * [x, 0.0] for x in (500.0, 300.0, 400.0)]).astype(np.float32)
+    three = Selection(indices=[0, 1, 2], probabilities=np.asarray([0.5, 0.2, 0.3], np.float32))
+    assert rank_modes(three, far, [0.0, 0.0], 1.0).indices == [1, 2, 0]
+    assert mode_ranking({}) is None
+    assert mode_ranking({"mode_ranking": {"constant_velocity_prior": {"sigma": 4.0}}}) == 4.0
+    with pytest.raises(ValueError, match="mode_ranking"):
+        mode_ranking({"mode_ranking": "lottery"})

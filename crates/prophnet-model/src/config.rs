@@ -59,6 +59,24 @@ pub enum ModeTarget {
     Soft { temperature: f64 },
 }
 
+/// How inference orders the M modes that NMS keeps, and what probability each
+/// forecasts. Only inference reads it: training and the trajectories themselves are
+/// the same either way.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModeRanking {
+    /// The classifier's probabilities (the paper).
+    #[default]
+    Classifier,
+    /// The classifier's probabilities times a Gaussian on how far each mode ends
+    /// from where constant velocity ends: p'_m ∝ p_m · exp(−d_m² / 2σ²), d_m in
+    /// metres (agent frame, the t0 velocity over the horizon), σ = `sigma`;
+    /// renormalised, most probable first. A product with a kinematic model, for
+    /// classifiers trained on worlds whose drivers turn and stop more than real ones
+    /// (docs/design.md, "Ranking the modes").
+    ConstantVelocityPrior { sigma: f64 },
+}
+
 /// Per-step output distribution of a trajectory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -148,6 +166,10 @@ pub struct ModelConfig {
     /// towards the nearest mode.
     #[serde(default)]
     pub mode_target: ModeTarget,
+    /// How inference ranks the kept modes; configs without the field use the
+    /// classifier alone.
+    #[serde(default)]
+    pub mode_ranking: ModeRanking,
 }
 
 fn legacy_object_types() -> usize {
@@ -190,6 +212,7 @@ impl ModelConfig {
             num_object_types: prophnet_data::config::NUM_OBJECT_TYPES,
             trajectory_basis: 0,
             mode_target: ModeTarget::Nearest,
+            mode_ranking: ModeRanking::Classifier,
         }
     }
 
@@ -326,6 +349,13 @@ impl ModelConfig {
         }
         if self.features.segments_per_polyline == 0 {
             return Err("segments_per_polyline must be positive".into());
+        }
+        if let ModeRanking::ConstantVelocityPrior { sigma } = self.mode_ranking {
+            if !(sigma.is_finite() && sigma > 0.0) {
+                return Err(format!(
+                    "mode_ranking.constant_velocity_prior.sigma must be a positive number of metres, not {sigma}"
+                ));
+            }
         }
         Ok(())
     }

@@ -8,7 +8,7 @@ use prophnet_data::Batch;
 
 use crate::aip::AipFusion;
 use crate::anchors::AnchorLearner;
-use crate::config::{ModelConfig, TrajectoryPrior};
+use crate::config::{ModeRanking, ModelConfig, TrajectoryPrior};
 use crate::encoder::SequenceEncoder;
 use crate::hydra::{draw_subsets, HydraHeads};
 use crate::nms::select_candidates;
@@ -73,6 +73,70 @@ impl AgentPrediction {
             probabilities: selection.probabilities,
         }
     }
+
+    /// Orders the modes as `ranking` says ([`ModeRanking`]), most probable first,
+    /// probabilities renormalised; the trajectories themselves are not changed.
+    /// `t0_velocity` is the agent's velocity at t0 in its own frame (m/s); the
+    /// trajectories are 10 Hz steps from t0, as the model forecasts them. Returns
+    /// the order: the mode now at position i was at position `order[i]`.
+    pub fn rank(&mut self, ranking: ModeRanking, t0_velocity: [f32; 2]) -> Vec<usize> {
+        let unchanged: Vec<usize> = (0..self.probabilities.len()).collect();
+        let ModeRanking::ConstantVelocityPrior { sigma } = ranking else {
+            return unchanged;
+        };
+        let Some(horizon) = self.trajectories.first().map(Vec::len) else {
+            return unchanged;
+        };
+        let seconds = 0.1 * horizon as f32;
+        let constant_velocity_end = [t0_velocity[0] * seconds, t0_velocity[1] * seconds];
+        let variance = 2.0 * (sigma as f32).powi(2);
+        // Log space, shifted by the largest: a mode far from constant velocity may
+        // underflow exp().
+        let log_weights: Vec<f32> = self
+            .trajectories
+            .iter()
+            .zip(&self.probabilities)
+            .map(|(trajectory, &probability)| {
+                let end = trajectory.last().copied().unwrap_or([0.0, 0.0]);
+                let distance_sq = (end[0] - constant_velocity_end[0]).powi(2)
+                    + (end[1] - constant_velocity_end[1]).powi(2);
+                probability.ln() - distance_sq / variance
+            })
+            .collect();
+        let largest = log_weights
+            .iter()
+            .copied()
+            .filter(|w| w.is_finite())
+            .fold(f32::NEG_INFINITY, f32::max);
+        if !largest.is_finite() {
+            return unchanged;
+        }
+        let mut weights: Vec<f32> = log_weights.iter().map(|w| (w - largest).exp()).collect();
+        crate::nms::renormalize(&mut weights);
+        let mut order: Vec<usize> = (0..weights.len()).collect();
+        // By the log weights: the order of modes whose weights underflow to 0 too.
+        order.sort_by(|&x, &y| log_weights[y].total_cmp(&log_weights[x]).then(x.cmp(&y)));
+        self.trajectories = order
+            .iter()
+            .map(|&m| self.trajectories[m].clone())
+            .collect();
+        self.probabilities = order.iter().map(|&m| weights[m]).collect();
+        order
+    }
+}
+
+/// Each agent's velocity at t0 in its own frame (m/s): the last history step's
+/// velocity features of `batch.history` (A, T, 6).
+pub fn t0_velocities(batch: &Batch) -> Result<Vec<[f32; 2]>> {
+    let (_agents, steps, _features) = batch.history.dims3()?;
+    let velocity = batch
+        .history
+        .narrow(1, steps - 1, 1)?
+        .narrow(2, 2, 2)?
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    Ok(velocity.chunks(2).map(|v| [v[0], v[1]]).collect())
 }
 
 /// Seconds spent per stage of one inference.
@@ -408,7 +472,8 @@ impl ProphNet {
             marks.push(clock.elapsed().as_secs_f64());
             Ok(())
         })?;
-        let predictions = self.decode(&output)?;
+        let mut predictions = self.decode(&output)?;
+        self.rank_modes(batch, &mut predictions)?;
         let total = clock.elapsed().as_secs_f64();
         let [encoders, proposals, anchors, heads] = marks[..] else {
             candle_core::bail!("expected four stages, timed {}", marks.len())
@@ -425,10 +490,32 @@ impl ProphNet {
     }
 
     /// Inference: per agent, M trajectories with probabilities summing to 1
-    /// (softmax per head divided by N, NMS on endpoints when N > 1).
+    /// (softmax per head divided by N, NMS on endpoints when N > 1), ranked as
+    /// `mode_ranking` says.
     pub fn predict(&self, batch: &Batch) -> Result<Vec<AgentPrediction>> {
         let output = self.forward_t(batch, false)?;
-        self.decode(&output)
+        let mut predictions = self.decode(&output)?;
+        self.rank_modes(batch, &mut predictions)?;
+        Ok(predictions)
+    }
+
+    /// Applies `mode_ranking` to the decoded predictions of `batch`'s agents.
+    pub fn rank_modes(&self, batch: &Batch, predictions: &mut [AgentPrediction]) -> Result<()> {
+        if self.config.mode_ranking == ModeRanking::Classifier {
+            return Ok(());
+        }
+        let velocities = t0_velocities(batch)?;
+        if velocities.len() != predictions.len() {
+            candle_core::bail!(
+                "{} predictions for {} agents",
+                predictions.len(),
+                velocities.len()
+            );
+        }
+        for (prediction, velocity) in predictions.iter_mut().zip(velocities) {
+            prediction.rank(self.config.mode_ranking, velocity);
+        }
+        Ok(())
     }
 
     /// Turns raw outputs into per-agent predictions.

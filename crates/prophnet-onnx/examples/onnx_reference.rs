@@ -1,8 +1,9 @@
 //! Writes an exported model and candle's answers for it, so that another runtime
 //! can be checked against ours (`.ci/run`'s Python step runs ONNX Runtime on them):
 //! `OUT/model.onnx` and `OUT/reference.json` (the padded inputs, candle's four
-//! outputs, the candidates `predict` keeps for each agent, and each agent's frame
-//! with its kept trajectories in the map frame).
+//! outputs, the candidates NMS keeps for each agent and the order `predict` gives
+//! them after the model's mode ranking, and each agent's frame with its kept
+//! trajectories in the map frame).
 //!
 //! ```sh
 //! cargo run --release -p prophnet-onnx --example onnx_reference -- \
@@ -123,6 +124,7 @@ fn main() -> Result<(), Error> {
     let candidates = heads * config.num_modes;
     let means = output.means.flatten_all()?.to_vec1::<f32>()?;
     let probs = probabilities.flatten_all()?.to_vec1::<f32>()?;
+    let velocities = prophnet_model::model::t0_velocities(&batch)?;
     let mut agents = Vec::with_capacity(a);
     for agent in 0..a {
         let values = candidates * h * 2;
@@ -138,7 +140,7 @@ fn main() -> Result<(), Error> {
             use_nms,
             threshold,
         );
-        let prediction = AgentPrediction::from_candidates(
+        let mut prediction = AgentPrediction::from_candidates(
             trajectories,
             candidate_probs,
             h,
@@ -146,9 +148,13 @@ fn main() -> Result<(), Error> {
             use_nms,
             threshold,
         );
+        let order = prediction.rank(config.mode_ranking, velocities[agent]);
+        let ranked: Vec<usize> = order.iter().map(|&m| selection.indices[m]).collect();
         let mut entry = json!({
-            "indices": selection.indices,
-            "probabilities": selection.probabilities,
+            "nms_indices": selection.indices,
+            "nms_probabilities": selection.probabilities,
+            "indices": ranked,
+            "probabilities": prediction.probabilities,
             "trajectories": prediction.trajectories,
         });
         if let Some(meta) = batch.meta.get(agent) {

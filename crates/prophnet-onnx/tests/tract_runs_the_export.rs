@@ -2,7 +2,8 @@
 //! equals candle's forward pass within 1e-4: random small models of every exported
 //! variant on random batches with padding, the shipped AV2 model on the real AV2
 //! scenes and an AV1 member on the real AV1 sequences (padded to the exported
-//! shapes); NMS on tract's outputs keeps the candidates `predict` keeps.
+//! shapes); NMS on tract's outputs keeps the candidates `predict` keeps, and the
+//! mode ranking after it orders them as `predict` does.
 
 use std::path::{Path, PathBuf};
 
@@ -168,7 +169,8 @@ fn tract_equals_candle_on_random_models_and_padded_batches() {
 
 /// A shipped model on real scenes: tract on the padded batch equals candle on it,
 /// and NMS on tract's outputs gives what `predict` gives on the unpadded batch.
-fn check_real_scenes(test: &str, model_dir: &Path, scenes: &[PathBuf]) {
+/// Returns how many agents' modes the config's mode ranking reordered.
+fn check_real_scenes(test: &str, model_dir: &Path, scenes: &[PathBuf]) -> usize {
     let device = Device::Cpu;
     let model = load_model(model_dir, &device).unwrap();
     let onnx = export_folder(model_dir).unwrap();
@@ -188,8 +190,10 @@ fn check_real_scenes(test: &str, model_dir: &Path, scenes: &[PathBuf]) {
         config.features.future_steps,
         config.num_hydra_heads * config.num_modes,
     );
+    let velocities = prophnet_model::model::t0_velocities(&compact).unwrap();
+    let mut reranked = 0;
     for (agent, expected) in predicted.iter().enumerate() {
-        let from_onnx = AgentPrediction::from_candidates(
+        let mut from_onnx = AgentPrediction::from_candidates(
             &tract[0][agent * candidates * h * 2..(agent + 1) * candidates * h * 2],
             &tract[1][agent * candidates..(agent + 1) * candidates],
             h,
@@ -197,6 +201,8 @@ fn check_real_scenes(test: &str, model_dir: &Path, scenes: &[PathBuf]) {
             config.num_hydra_heads > 1,
             config.nms_threshold as f32,
         );
+        let order = from_onnx.rank(config.mode_ranking, velocities[agent]);
+        reranked += usize::from(order.iter().enumerate().any(|(i, &m)| i != m));
         for (a, b) in from_onnx.trajectories.iter().zip(&expected.trajectories) {
             for (p, q) in a.iter().zip(b) {
                 let diff = (p[0] - q[0]).abs().max((p[1] - q[1]).abs());
@@ -214,10 +220,11 @@ fn check_real_scenes(test: &str, model_dir: &Path, scenes: &[PathBuf]) {
         }
     }
     eprintln!(
-        "{test}: {} agents from {} scenes agree",
+        "{test}: {} agents from {} scenes agree ({reranked} reordered by the mode ranking)",
         samples.len(),
         scenes.len()
     );
+    reranked
 }
 
 #[test]
@@ -227,6 +234,31 @@ fn tract_equals_candle_for_the_shipped_av2_model_on_the_real_scenes() {
         return;
     };
     check_real_scenes(test, &repo_root().join("fixtures/model"), &scenes);
+}
+
+#[test]
+fn tract_then_the_mode_ranking_equals_predict_for_a_ranked_model() {
+    let test = "tract_then_the_mode_ranking_equals_predict_for_a_ranked_model";
+    let Some(scenes) = real_av2_scenes_or_skip(test) else {
+        return;
+    };
+    // The shipped model with `mode_ranking` set, in a folder of its own.
+    let shipped = repo_root().join("fixtures/model");
+    let folder = std::env::temp_dir().join(format!("prophnet-ranked-{}", std::process::id()));
+    std::fs::create_dir_all(&folder).unwrap();
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shipped.join("config.json")).unwrap())
+            .unwrap();
+    config["mode_ranking"] = serde_json::json!({"constant_velocity_prior": {"sigma": 4.0}});
+    std::fs::write(folder.join("config.json"), config.to_string()).unwrap();
+    std::fs::copy(
+        shipped.join("model.safetensors"),
+        folder.join("model.safetensors"),
+    )
+    .unwrap();
+    let reranked = check_real_scenes(test, &folder, &scenes);
+    std::fs::remove_dir_all(&folder).unwrap();
+    assert!(reranked > 0, "σ = 4 m reordered no agent's modes");
 }
 
 #[test]
