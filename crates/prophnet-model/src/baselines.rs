@@ -7,9 +7,9 @@
 use prophnet_data::features::KIND_CENTERLINE;
 use prophnet_data::AgentSample;
 
-use crate::model::AgentPrediction;
+use crate::model::{AgentPrediction, STEP_SECONDS};
 
-const DT: f32 = 0.1;
+const DT: f32 = STEP_SECONDS as f32;
 
 fn current_velocity(sample: &AgentSample) -> [f32; 2] {
     let t = sample.history_mask.len();

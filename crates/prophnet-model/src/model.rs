@@ -87,7 +87,7 @@ impl AgentPrediction {
         let Some(horizon) = self.trajectories.first().map(Vec::len) else {
             return unchanged;
         };
-        let seconds = 0.1 * horizon as f32;
+        let seconds = STEP_SECONDS as f32 * horizon as f32;
         let constant_velocity_end = [t0_velocity[0] * seconds, t0_velocity[1] * seconds];
         let variance = 2.0 * (sigma as f32).powi(2);
         // Log space, shifted by the largest: a mode far from constant velocity may
@@ -125,14 +125,19 @@ impl AgentPrediction {
     }
 }
 
-/// Each agent's velocity at t0 in its own frame (m/s): the last history step's
-/// velocity features of `batch.history` (A, T, 6).
-pub fn t0_velocities(batch: &Batch) -> Result<Vec<[f32; 2]>> {
+/// Seconds between two steps of a history or forecast (AV2 and AV1 are 10 Hz).
+pub const STEP_SECONDS: f64 = 0.1;
+
+/// (A, 1, 2): each agent's velocity at t0 in its own frame (m/s), the last history
+/// step's velocity features of `batch.history` (A, T, 6).
+fn t0_velocity_tensor(batch: &Batch) -> Result<Tensor> {
     let (_agents, steps, _features) = batch.history.dims3()?;
-    let velocity = batch
-        .history
-        .narrow(1, steps - 1, 1)?
-        .narrow(2, 2, 2)?
+    batch.history.narrow(1, steps - 1, 1)?.narrow(2, 2, 2)
+}
+
+/// Each agent's velocity at t0 in its own frame (m/s), on the host.
+pub fn t0_velocities(batch: &Batch) -> Result<Vec<[f32; 2]>> {
+    let velocity = t0_velocity_tensor(batch)?
         .to_dtype(DType::F32)?
         .flatten_all()?
         .to_vec1::<f32>()?;
@@ -444,10 +449,11 @@ impl ProphNet {
         match self.config.trajectory_prior {
             TrajectoryPrior::None => Ok((means, endpoints)),
             TrajectoryPrior::ConstantVelocity => {
-                let (a, t, _six) = batch.history.dims3()?;
+                let (a, _t, _six) = batch.history.dims3()?;
                 let h = self.config.features.future_steps;
-                let velocity = batch.history.narrow(1, t - 1, 1)?.narrow(2, 2, 2)?; // (A, 1, 2)
-                let times = (Tensor::arange(1f32, h as f32 + 1.0, velocity.device())? * 0.1)?
+                let velocity = t0_velocity_tensor(batch)?; // (A, 1, 2)
+                let times = (Tensor::arange(1f32, h as f32 + 1.0, velocity.device())?
+                    * STEP_SECONDS)?
                     .to_dtype(velocity.dtype())?
                     .reshape((1, h, 1))?;
                 let prior = velocity.broadcast_mul(&times)?; // (A, H, 2)
