@@ -62,7 +62,7 @@ pub enum ModeTarget {
 /// How inference orders the M modes that NMS keeps, and what probability each
 /// forecasts. Only inference reads it: training and the trajectories themselves are
 /// the same either way.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ModeRanking {
     /// The classifier's probabilities (the paper).
@@ -75,113 +75,6 @@ pub enum ModeRanking {
     /// classifiers trained on worlds whose drivers turn and stop more than real ones
     /// (docs/design.md, "Ranking the modes").
     ConstantVelocityPrior { sigma: f64 },
-    /// The classifier's probabilities times how much likelier each mode's deviation
-    /// from constant velocity is on real roads than in the training world:
-    /// p'_m ∝ p_m · r(d_m | v), r the ratio of two log-normal densities of d_m (real
-    /// over synthetic) for the agent's speed band (docs/design.md, "Ranking the
-    /// modes"). Fitted by `scripts/fit-deviation-ratio.py`.
-    DeviationRatio(DeviationRatio),
-}
-
-/// The ratio a [`ModeRanking::DeviationRatio`] ranking multiplies by: per speed band,
-/// the distribution of ln(d + `offset`) — d the distance (m) from where a road user
-/// ends at the horizon to where its t0 velocity would have taken it — on real tracks
-/// and on the training world's targets, each a normal.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DeviationRatio {
-    /// Speed bands, slowest first; a band covers speeds from its `from_speed` to the
-    /// next band's. Below the first band's `from_speed` (parked road users) the
-    /// classifier's order stays.
-    pub bands: Vec<DeviationBand>,
-    /// Metres added to d before the logarithm (d = 0 is finite).
-    pub offset: f64,
-    /// |ln r| is clipped to this: no single prior outweighs the classifier by more
-    /// than e^this.
-    pub max_log_ratio: f64,
-}
-
-/// One speed band of a [`DeviationRatio`].
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct DeviationBand {
-    /// The band's lowest speed at t0 (m/s).
-    pub from_speed: f64,
-    /// ln(d + offset) on real tracks: mean and standard deviation.
-    pub real: LogNormal,
-    /// ln(d + offset) on the training world's targets.
-    pub synthetic: LogNormal,
-}
-
-/// A normal distribution of a logarithm.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct LogNormal {
-    pub mean: f64,
-    pub sd: f64,
-}
-
-impl LogNormal {
-    /// ln of the normal density at `x` (a logarithm already).
-    pub fn log_density(self, x: f64) -> f64 {
-        let z = (x - self.mean) / self.sd;
-        -0.5 * z * z - self.sd.ln()
-    }
-}
-
-impl DeviationRatio {
-    /// The band for a road user moving at `speed` m/s (None: slower than the first).
-    pub fn band(&self, speed: f64) -> Option<&DeviationBand> {
-        self.bands
-            .iter()
-            .rev()
-            .find(|band| speed >= band.from_speed)
-    }
-
-    /// ln r(d) in `band`, clipped to ±`max_log_ratio`.
-    pub fn log_ratio(&self, band: &DeviationBand, distance: f64) -> f64 {
-        let x = (distance + self.offset).ln();
-        (band.real.log_density(x) - band.synthetic.log_density(x))
-            .clamp(-self.max_log_ratio, self.max_log_ratio)
-    }
-
-    fn validate(&self) -> Result<(), String> {
-        let field = "mode_ranking.deviation_ratio";
-        if self.bands.is_empty() {
-            return Err(format!("{field}.bands must not be empty"));
-        }
-        for (i, band) in self.bands.iter().enumerate() {
-            if !(band.from_speed.is_finite() && band.from_speed >= 0.0) {
-                return Err(format!(
-                    "{field}.bands[{i}].from_speed must be a speed ≥ 0 m/s, not {}",
-                    band.from_speed
-                ));
-            }
-            if i > 0 && band.from_speed <= self.bands[i - 1].from_speed {
-                return Err(format!(
-                    "{field}.bands must be in increasing from_speed ({i} is not)"
-                ));
-            }
-            for (name, normal) in [("real", band.real), ("synthetic", band.synthetic)] {
-                if !(normal.mean.is_finite() && normal.sd.is_finite() && normal.sd > 0.0) {
-                    return Err(format!(
-                        "{field}.bands[{i}].{name} needs a finite mean and a positive sd, not {} / {}",
-                        normal.mean, normal.sd
-                    ));
-                }
-            }
-        }
-        if !(self.offset.is_finite() && self.offset > 0.0) {
-            return Err(format!(
-                "{field}.offset must be a positive number of metres, not {}",
-                self.offset
-            ));
-        }
-        if !(self.max_log_ratio.is_finite() && self.max_log_ratio > 0.0) {
-            return Err(format!(
-                "{field}.max_log_ratio must be positive, not {}",
-                self.max_log_ratio
-            ));
-        }
-        Ok(())
-    }
 }
 
 /// Per-step output distribution of a trajectory.
@@ -457,16 +350,12 @@ impl ModelConfig {
         if self.features.segments_per_polyline == 0 {
             return Err("segments_per_polyline must be positive".into());
         }
-        match &self.mode_ranking {
-            ModeRanking::Classifier => {}
-            ModeRanking::ConstantVelocityPrior { sigma } => {
-                if !(sigma.is_finite() && *sigma > 0.0) {
-                    return Err(format!(
-                        "mode_ranking.constant_velocity_prior.sigma must be a positive number of metres, not {sigma}"
-                    ));
-                }
+        if let ModeRanking::ConstantVelocityPrior { sigma } = self.mode_ranking {
+            if !(sigma.is_finite() && sigma > 0.0) {
+                return Err(format!(
+                    "mode_ranking.constant_velocity_prior.sigma must be a positive number of metres, not {sigma}"
+                ));
             }
-            ModeRanking::DeviationRatio(ratio) => ratio.validate()?,
         }
         Ok(())
     }

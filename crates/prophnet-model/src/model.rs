@@ -79,46 +79,29 @@ impl AgentPrediction {
     /// `t0_velocity` is the agent's velocity at t0 in its own frame (m/s); the
     /// trajectories are 10 Hz steps from t0, as the model forecasts them. Returns
     /// the order: the mode now at position i was at position `order[i]`.
-    pub fn rank(&mut self, ranking: &ModeRanking, t0_velocity: [f32; 2]) -> Vec<usize> {
+    pub fn rank(&mut self, ranking: ModeRanking, t0_velocity: [f32; 2]) -> Vec<usize> {
         let unchanged: Vec<usize> = (0..self.probabilities.len()).collect();
+        let ModeRanking::ConstantVelocityPrior { sigma } = ranking else {
+            return unchanged;
+        };
         let Some(horizon) = self.trajectories.first().map(Vec::len) else {
             return unchanged;
         };
         let seconds = STEP_SECONDS as f32 * horizon as f32;
         let constant_velocity_end = [t0_velocity[0] * seconds, t0_velocity[1] * seconds];
-        let distance_sq = |trajectory: &Vec<[f32; 2]>| {
-            let end = trajectory.last().copied().unwrap_or([0.0, 0.0]);
-            (end[0] - constant_velocity_end[0]).powi(2)
-                + (end[1] - constant_velocity_end[1]).powi(2)
-        };
-        // ln of what each mode's probability is multiplied by.
-        let log_prior: Vec<f32> = match ranking {
-            ModeRanking::Classifier => return unchanged,
-            ModeRanking::ConstantVelocityPrior { sigma } => {
-                let variance = 2.0 * (*sigma as f32).powi(2);
-                self.trajectories
-                    .iter()
-                    .map(|t| -distance_sq(t) / variance)
-                    .collect()
-            }
-            ModeRanking::DeviationRatio(ratio) => {
-                let speed = f64::from(t0_velocity[0].hypot(t0_velocity[1]));
-                let Some(band) = ratio.band(speed) else {
-                    return unchanged;
-                };
-                self.trajectories
-                    .iter()
-                    .map(|t| ratio.log_ratio(band, f64::from(distance_sq(t).sqrt())) as f32)
-                    .collect()
-            }
-        };
+        let variance = 2.0 * (sigma as f32).powi(2);
         // Log space, shifted by the largest: a mode far from constant velocity may
         // underflow exp().
         let log_weights: Vec<f32> = self
-            .probabilities
+            .trajectories
             .iter()
-            .zip(&log_prior)
-            .map(|(&probability, &prior)| probability.ln() + prior)
+            .zip(&self.probabilities)
+            .map(|(trajectory, &probability)| {
+                let end = trajectory.last().copied().unwrap_or([0.0, 0.0]);
+                let distance_sq = (end[0] - constant_velocity_end[0]).powi(2)
+                    + (end[1] - constant_velocity_end[1]).powi(2);
+                probability.ln() - distance_sq / variance
+            })
             .collect();
         let largest = log_weights
             .iter()
@@ -536,7 +519,7 @@ impl ProphNet {
             );
         }
         for (prediction, velocity) in predictions.iter_mut().zip(velocities) {
-            prediction.rank(&self.config.mode_ranking, velocity);
+            prediction.rank(self.config.mode_ranking, velocity);
         }
         Ok(())
     }

@@ -1,13 +1,12 @@
-//! The mode rankings (`mode_ranking`): what the constant-velocity prior and the
-//! deviation ratio do to one prediction by hand, that `predict` applies them, and that
-//! configs carry them.
+//! The constant-velocity prior on the mode ranking (`mode_ranking`): what it does to
+//! one prediction by hand, that `predict` applies it, and that configs carry it.
 
 use candle_core::Device;
 use candle_nn::VarMap;
 use prophnet_data::synth::{generate_scene, SynthConfig};
 use prophnet_data::{featurize_scenario, Batch, TargetSelection};
 use prophnet_model::checkpoint::config_from_json;
-use prophnet_model::config::{DeviationBand, DeviationRatio, LogNormal, ModeRanking};
+use prophnet_model::config::ModeRanking;
 use prophnet_model::model::t0_velocities;
 use prophnet_model::{AgentPrediction, ModelConfig, ProphNet};
 
@@ -33,7 +32,7 @@ fn the_prior_promotes_the_mode_near_constant_velocity() {
     let mut forecast = prediction(&[[20.0, 0.0], [59.0, 0.0]], &[0.7, 0.3]);
     let stop = forecast.trajectories[0].clone();
     let ranking = ModeRanking::ConstantVelocityPrior { sigma: 4.0 };
-    let order = forecast.rank(&ranking, [10.0, 0.0]);
+    let order = forecast.rank(ranking, [10.0, 0.0]);
     assert_eq!(order, vec![1, 0]);
     assert_eq!(forecast.trajectories[1], stop, "trajectories move whole");
     // p' ∝ p · exp(−d² / 2σ²): 0.3 · e^(−1/32) against 0.7 · e^(−1600/32).
@@ -45,7 +44,7 @@ fn the_prior_promotes_the_mode_near_constant_velocity() {
     // A wide prior leaves the classifier's order.
     let mut wide = prediction(&[[20.0, 0.0], [59.0, 0.0]], &[0.7, 0.3]);
     let order = wide.rank(
-        &ModeRanking::ConstantVelocityPrior { sigma: 1000.0 },
+        ModeRanking::ConstantVelocityPrior { sigma: 1000.0 },
         [10.0, 0.0],
     );
     assert_eq!(order, vec![0, 1]);
@@ -53,10 +52,7 @@ fn the_prior_promotes_the_mode_near_constant_velocity() {
     // The classifier ranking changes nothing.
     let mut plain = prediction(&[[20.0, 0.0], [59.0, 0.0]], &[0.7, 0.3]);
     let before = plain.clone();
-    assert_eq!(
-        plain.rank(&ModeRanking::Classifier, [10.0, 0.0]),
-        vec![0, 1]
-    );
+    assert_eq!(plain.rank(ModeRanking::Classifier, [10.0, 0.0]), vec![0, 1]);
     assert_eq!(plain, before);
 }
 
@@ -69,7 +65,7 @@ fn modes_far_from_constant_velocity_keep_an_order() {
         &[0.5, 0.2, 0.3],
     );
     let order = forecast.rank(
-        &ModeRanking::ConstantVelocityPrior { sigma: 1.0 },
+        ModeRanking::ConstantVelocityPrior { sigma: 1.0 },
         [0.0, 0.0],
     );
     assert_eq!(order, vec![1, 2, 0]);
@@ -111,7 +107,7 @@ fn predict_ranks_as_the_config_says() {
     let mut reordered = 0;
     for ((plain, ranked), velocity) in plain.iter().zip(&ranked).zip(&velocities) {
         let mut by_hand = plain.clone();
-        let order = by_hand.rank(&ranked_config.mode_ranking, *velocity);
+        let order = by_hand.rank(ranked_config.mode_ranking, *velocity);
         assert_eq!(&by_hand, ranked);
         reordered += usize::from(order[0] != 0);
         let p = &ranked.probabilities;
@@ -148,97 +144,4 @@ fn configs_carry_the_ranking_and_refuse_a_bad_sigma() {
             .to_string();
         assert!(err.contains("sigma"), "{err}");
     }
-}
-
-/// One band from 5 m/s: real drivers end a median 2 m from constant velocity, the
-/// training world's a median 12 m, both with a log-sd of 0.8.
-fn deviation_ratio() -> DeviationRatio {
-    DeviationRatio {
-        bands: vec![DeviationBand {
-            from_speed: 5.0,
-            real: LogNormal {
-                mean: 2.1f64.ln(),
-                sd: 0.8,
-            },
-            synthetic: LogNormal {
-                mean: 12.1f64.ln(),
-                sd: 0.8,
-            },
-        }],
-        offset: 0.1,
-        max_log_ratio: 3.0,
-    }
-}
-
-#[test]
-fn the_deviation_ratio_weighs_each_mode_by_real_over_synthetic() {
-    let ratio = deviation_ratio();
-    let ranking = ModeRanking::DeviationRatio(ratio.clone());
-    // 10 m/s: constant velocity ends at (60, 0). A stop 40 m short (classifier's
-    // favourite) and a mode 2 m short.
-    let mut forecast = prediction(&[[20.0, 0.0], [58.0, 0.0]], &[0.8, 0.2]);
-    let order = forecast.rank(&ranking, [10.0, 0.0]);
-    assert_eq!(order, vec![1, 0]);
-    // By hand: ln r(d) = [−(x−μr)² + (x−μs)²] / 2·0.8², x = ln(d + 0.1), clipped to ±3.
-    let log_r = |d: f64| {
-        let x = (d + 0.1).ln();
-        let (real, synthetic) = (2.1f64.ln(), 12.1f64.ln());
-        ((-(x - real).powi(2) + (x - synthetic).powi(2)) / (2.0 * 0.64)).clamp(-3.0, 3.0)
-    };
-    assert_eq!(log_r(40.0), -3.0, "the far mode's ratio is clipped");
-    let near = 0.2 * log_r(2.0).exp();
-    let far = 0.8 * log_r(40.0).exp();
-    assert!((f64::from(forecast.probabilities[0]) - near / (near + far)).abs() < 1e-5);
-    assert!((ratio.log_ratio(&ratio.bands[0], 2.0) - log_r(2.0)).abs() < 1e-12);
-    // Below the first band (parked), the classifier's order stays.
-    let mut parked = prediction(&[[0.5, 0.0], [3.0, 0.0]], &[0.3, 0.7]);
-    let before = parked.clone();
-    assert_eq!(parked.rank(&ranking, [0.2, 0.0]), vec![0, 1]);
-    assert_eq!(parked, before);
-}
-
-#[test]
-fn configs_carry_the_deviation_ratio_and_refuse_a_broken_one() {
-    let path = std::path::Path::new("config.json");
-    let mut value = serde_json::to_value(ModelConfig::small()).unwrap();
-    value["mode_ranking"] =
-        serde_json::to_value(ModeRanking::DeviationRatio(deviation_ratio())).unwrap();
-    assert!(value["mode_ranking"]["deviation_ratio"]["bands"].is_array());
-    let loaded = config_from_json(&value.to_string(), path).unwrap();
-    assert_eq!(
-        loaded.mode_ranking,
-        ModeRanking::DeviationRatio(deviation_ratio())
-    );
-    let broken = [
-        (
-            "/mode_ranking/deviation_ratio/bands/0/real/sd",
-            serde_json::json!(0.0),
-            "sd",
-        ),
-        (
-            "/mode_ranking/deviation_ratio/offset",
-            serde_json::json!(-1.0),
-            "offset",
-        ),
-        (
-            "/mode_ranking/deviation_ratio/max_log_ratio",
-            serde_json::json!(0.0),
-            "max_log_ratio",
-        ),
-    ];
-    for (pointer, bad, field) in broken {
-        let mut copy = value.clone();
-        *copy.pointer_mut(pointer).unwrap() = bad;
-        let err = config_from_json(&copy.to_string(), path)
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains(field), "{pointer}: {err}");
-    }
-    let mut unordered = value.clone();
-    let band = unordered["mode_ranking"]["deviation_ratio"]["bands"][0].clone();
-    unordered["mode_ranking"]["deviation_ratio"]["bands"] = serde_json::json!([band, band]);
-    let err = config_from_json(&unordered.to_string(), path)
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("increasing"), "{err}");
 }

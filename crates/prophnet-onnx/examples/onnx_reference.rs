@@ -148,7 +148,7 @@ fn main() -> Result<(), Error> {
             use_nms,
             threshold,
         );
-        let order = prediction.rank(&config.mode_ranking, velocities[agent]);
+        let order = prediction.rank(config.mode_ranking, velocities[agent]);
         let ranked: Vec<usize> = order.iter().map(|&m| selection.indices[m]).collect();
         let mut entry = json!({
             "nms_indices": selection.indices,

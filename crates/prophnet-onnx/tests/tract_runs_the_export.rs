@@ -201,7 +201,7 @@ fn check_real_scenes(test: &str, model_dir: &Path, scenes: &[PathBuf]) -> usize 
             config.num_hydra_heads > 1,
             config.nms_threshold as f32,
         );
-        let order = from_onnx.rank(&config.mode_ranking, velocities[agent]);
+        let order = from_onnx.rank(config.mode_ranking, velocities[agent]);
         reranked += usize::from(order.iter().enumerate().any(|(i, &m)| i != m));
         for (a, b) in from_onnx.trajectories.iter().zip(&expected.trajectories) {
             for (p, q) in a.iter().zip(b) {
