@@ -1,6 +1,6 @@
 //! `behaviour`: how the road users of a folder of scenes move (speed at t0 by type,
 //! acceleration, yaw rate, time stopped, turning focal agents, slowing vehicles that
-//! stop, lateral offset from the lanes), for comparing the synthetic world with real data.
+//! stop, distance from constant velocity by speed, lateral offset from the lanes), for comparing the synthetic world with real data.
 
 use std::path::PathBuf;
 
@@ -97,6 +97,20 @@ pub fn behaviour(args: BehaviourArgs) -> Result<()> {
         measured.slowing_vehicles_speed_ratio.median,
         measured.slowing_vehicles_speed_ratio.p90
     );
+    println!(
+        "  distance from constant velocity after {:.1} s, by speed at t0 (n: median / p90 m):",
+        measured.constant_velocity_horizon_s
+    );
+    for band in &measured.constant_velocity_deviation {
+        let speeds = match band.to_speed {
+            Some(to) => format!("{}–{to} m/s", band.from_speed),
+            None => format!("≥ {} m/s", band.from_speed),
+        };
+        println!(
+            "    {speeds:<12} {:>6}: {:>6.2} / {:>6.2}",
+            band.deviation.count, band.deviation.median, band.deviation.p90
+        );
+    }
     let lateral = &measured.vehicle_lateral_offset;
     if lateral.count > 0 {
         println!(

@@ -61,6 +61,11 @@ pub struct SynthArgs {
     /// (placement otherwise prefers slow road users).
     #[arg(long)]
     keep_drawn_speed: bool,
+    /// With --maps: the share (0–1) of vehicles whose desired speed changes once for
+    /// no cause on the map, 3–8 s in (half brake to 0–50 %, half speed up to
+    /// 120–160 %); the procedural world keeps 0.35
+    #[arg(long, default_value_t = prophnet_data::synth::SPEED_CHANGE_SHARE)]
+    speed_changes: f64,
 }
 
 /// `--crosswalks`: [`CrosswalkTraffic`] on the command line.
@@ -88,6 +93,12 @@ fn world(args: &SynthArgs) -> Result<World> {
         anyhow::bail!(
             "--procedural-share {} is not a share between 0 and 1",
             args.procedural_share
+        );
+    }
+    if !(0.0..=1.0).contains(&args.speed_changes) {
+        anyhow::bail!(
+            "--speed-changes {} is not a share between 0 and 1",
+            args.speed_changes
         );
     }
     if !(0.0..=1.0).contains(&args.signals) {
@@ -139,6 +150,7 @@ pub fn synth(args: SynthArgs) -> Result<()> {
         real_map_signals: args.signals,
         real_map_intersection_speed: args.intersection_speed,
         real_map_keep_drawn_speed: args.keep_drawn_speed,
+        real_map_speed_change_share: args.speed_changes,
         ..SynthConfig::default()
     };
     let world = world(&args)?;

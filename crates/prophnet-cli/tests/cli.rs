@@ -313,6 +313,29 @@ fn predict_evaluate_and_plot_with_baselines() {
 }
 
 #[test]
+fn synth_refuses_shares_outside_zero_to_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("never");
+    for (flag, value) in [
+        ("--speed-changes", "1.5"),
+        ("--signals", "1.1"),
+        ("--procedural-share", "2"),
+    ] {
+        let err = fails(&[
+            "synth",
+            "--maps",
+            dir.path().to_str().unwrap(),
+            flag,
+            value,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(err.contains(flag) && err.contains("share"), "{flag}: {err}");
+        assert!(!out.exists(), "{flag}: nothing written");
+    }
+}
+
+#[test]
 fn synthetic_split_in_batch_mode() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("syn");

@@ -1,8 +1,9 @@
 //! How road users move, measured on scenes: the distributions that matter for
 //! forecasting — speed at t0 by object type, longitudinal acceleration, yaw rate,
 //! time stopped, the share of focal agents that turn, what slowing vehicles do next
-//! (stop, or go on at what share of their speed), and (with a map) the lateral offset
-//! from the nearest lane centerline. Measured the same way on real and on synthetic
+//! (stop, or go on at what share of their speed), how far road users end from where
+//! their t0 velocity would have taken them (by speed band), and (with a map) the
+//! lateral offset from the nearest lane centerline. Measured the same way on real and on synthetic
 //! scenes, so the synthetic drivers can be calibrated against the real ones
 //! (`prophnet-cli behaviour DATA --json`, docs/data.md).
 //!
@@ -40,6 +41,10 @@ pub const SLOWING_DROP: f64 = 1.0;
 /// (2.5 s: the smoothed speed then needs positions up to 3 s after t0, which AV1's
 /// sequences have).
 pub const STOP_HORIZON: usize = 25;
+
+/// Lower edges (m/s) of the speed bands of [`Behaviour::constant_velocity_deviation`];
+/// the last band is open above.
+pub const DEVIATION_SPEED_BANDS: [f64; 6] = [0.0, 0.5, 2.0, 5.0, 8.0, 12.0];
 
 /// A distribution summarised by its quantiles.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
@@ -88,6 +93,18 @@ pub struct Kinematics {
     pub stopped_share: Summary,
 }
 
+/// How far the road users of one speed band end from constant velocity.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DeviationBand {
+    /// Speeds at t0 (m/s) from this …
+    pub from_speed: f64,
+    /// … up to this (None: no upper edge).
+    pub to_speed: Option<f64>,
+    /// Distance (m) from the position at the end of the future to the position at t0
+    /// plus the t0 velocity times the future's length.
+    pub deviation: Summary,
+}
+
 /// Everything [`measure`] reports.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Behaviour {
@@ -119,6 +136,17 @@ pub struct Behaviour {
     /// they go on slowing; near 1, they hold the speed they slowed to.
     #[serde(default)]
     pub slowing_vehicles_speed_ratio: Summary,
+    /// Every measured road user observed at t0 and at the end of the future, by its
+    /// speed at t0 ([`DEVIATION_SPEED_BANDS`]): how far it ends from constant
+    /// velocity (the t0 velocity of the file, AV1's derived from positions). What a
+    /// forecaster's most probable mode has to beat; a world whose drivers brake or
+    /// turn for no reason on the map deviates more than real traffic.
+    #[serde(default)]
+    pub constant_velocity_deviation: Vec<DeviationBand>,
+    /// The length (s) of the future those deviations are measured over (the longest
+    /// future of the scenes: 6 s on AV2, 3 s on AV1).
+    #[serde(default)]
+    pub constant_velocity_horizon_s: f64,
 }
 
 /// Speeds and headings of a track's consecutive steps (runs without gaps), each from
@@ -243,6 +271,8 @@ pub struct BehaviourMeter {
     slowing: usize,
     slowing_stopped: usize,
     slowing_speed_ratio: Vec<f64>,
+    deviation: [Vec<f64>; DEVIATION_SPEED_BANDS.len()],
+    horizon_steps: usize,
 }
 
 /// Road users that are not moving objects of the scene (AV2's static objects and the
@@ -273,9 +303,18 @@ impl BehaviourMeter {
                     .collect()
             })
             .unwrap_or_default();
+        let horizon = scenario.future_capacity(t0);
+        self.horizon_steps = self.horizon_steps.max(horizon);
         for track in &scenario.tracks {
             if !measured(track.object_type) {
                 continue;
+            }
+            if let Some((speed, deviation)) = constant_velocity_deviation(track, t0, horizon) {
+                let band = DEVIATION_SPEED_BANDS
+                    .iter()
+                    .rposition(|&from| speed >= from)
+                    .unwrap_or(0);
+                self.deviation[band].push(deviation);
             }
             self.by_type
                 .entry(track.object_type.as_str().to_string())
@@ -351,8 +390,38 @@ impl BehaviourMeter {
             slowing_vehicles_stopping_share: self.slowing_stopped as f64
                 / self.slowing.max(1) as f64,
             slowing_vehicles_speed_ratio: Summary::of(self.slowing_speed_ratio),
+            constant_velocity_deviation: self
+                .deviation
+                .into_iter()
+                .enumerate()
+                .map(|(band, deviations)| DeviationBand {
+                    from_speed: DEVIATION_SPEED_BANDS[band],
+                    to_speed: DEVIATION_SPEED_BANDS.get(band + 1).copied(),
+                    deviation: Summary::of(deviations),
+                })
+                .collect(),
+            constant_velocity_horizon_s: self.horizon_steps as f64 * DT,
         }
     }
+}
+
+/// A track's speed at `t0` and how far (m) it ends `horizon` steps later from where
+/// its t0 velocity would have taken it (None: not observed at both).
+fn constant_velocity_deviation(track: &Track, t0: usize, horizon: usize) -> Option<(f64, f64)> {
+    if horizon == 0 {
+        return None;
+    }
+    let start = track.state_at(t0)?;
+    let end = track.state_at(t0 + horizon)?;
+    let seconds = horizon as f64 * DT;
+    let expected = [
+        start.position[0] + start.velocity[0] * seconds,
+        start.position[1] + start.velocity[1] * seconds,
+    ];
+    Some((
+        start.velocity[0].hypot(start.velocity[1]),
+        (end.position[0] - expected[0]).hypot(end.position[1] - expected[1]),
+    ))
 }
 
 /// Distance from `p` to the nearest of `lines` (polylines).
@@ -370,7 +439,7 @@ fn distance_to_centerlines(p: [f64; 2], lines: &[Vec<[f64; 2]>]) -> f64 {
 
 #[cfg(test)]
 mod tests {
-    use super::{slowing_then_stops, DT};
+    use super::{constant_velocity_deviation, slowing_then_stops, DT};
     use crate::scenario::{ObjectCategory, ObjectType, Track, TrackState};
 
     /// A straight track along x at `speed(t)` (m/s) for steps 0..110.
@@ -423,6 +492,29 @@ mod tests {
             slowing_then_stops(&short, 49),
             None,
             "not observed 3 s after t0"
+        );
+    }
+
+    #[test]
+    fn constant_velocity_deviation_is_where_the_t0_velocity_would_have_ended() {
+        // 10 m/s steady: ends where constant velocity does.
+        let (speed, deviation) = constant_velocity_deviation(&track(|_| 10.0), 49, 60).unwrap();
+        assert!(
+            (speed - 10.0).abs() < 1e-9 && deviation < 1e-6,
+            "{speed} {deviation}"
+        );
+        // Braking from 10 m/s at 3 m/s² from step 39 to a halt: 7 m/s at t0, stopped
+        // 2.3 s later; constant velocity would have gone 42 m, the track goes the
+        // braking distance (≈ 7² / 6 plus a step's discretisation).
+        let (speed, deviation) = constant_velocity_deviation(&track(braking(0.0)), 49, 60).unwrap();
+        assert!((speed - 7.0).abs() < 0.05, "{speed}");
+        assert!((deviation - (42.0 - 8.2)).abs() < 0.6, "{deviation}");
+        let mut short = track(|_| 10.0);
+        short.states.truncate(100);
+        assert_eq!(
+            constant_velocity_deviation(&short, 49, 60),
+            None,
+            "not observed at the end"
         );
     }
 }

@@ -47,6 +47,7 @@ mod write;
 use actors::*;
 pub use real_roads::{city_from_map_name, generate_on_network, RoadNetwork};
 use roads::*;
+pub use traffic::SPEED_CHANGE_SHARE;
 use traffic::*;
 pub use write::{write_av1_split, write_scene, write_split, write_world, World};
 
@@ -101,6 +102,11 @@ pub struct SynthConfig {
     /// its drawn speed keeps that speed for the next tries instead of drawing again
     /// (placement otherwise prefers slow ones: on lanes too short for fast ones).
     pub real_map_keep_drawn_speed: bool,
+    /// Scenes on real maps: the share (0–1) of vehicles whose desired speed changes
+    /// once for no cause on the map, 3–8 s in (half brake to 0–50 %, half speed up to
+    /// 120–160 %). [`SPEED_CHANGE_SHARE`] as before 2026-12-23; the
+    /// procedural world keeps it.
+    pub real_map_speed_change_share: f64,
 }
 
 /// How traffic on real maps meets crosswalks.
@@ -135,6 +141,7 @@ impl Default for SynthConfig {
             real_map_signals: 0.0,
             real_map_intersection_speed: 1.0,
             real_map_keep_drawn_speed: false,
+            real_map_speed_change_share: traffic::SPEED_CHANGE_SHARE,
         }
     }
 }

@@ -374,6 +374,7 @@ pub fn generate_on_network(
         map.rules = map.rules.with_crosswalks(config.real_map_crosswalks);
         map.rules.intersection_speed = config.real_map_intersection_speed;
         map.rules.keep_drawn_speed = config.real_map_keep_drawn_speed;
+        map.rules.speed_change_share = config.real_map_speed_change_share;
         // No draw at all with no signals: those scenes stay what they were.
         if config.real_map_signals > 0.0
             && !map.stop_controlled

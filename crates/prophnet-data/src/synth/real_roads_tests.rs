@@ -438,6 +438,33 @@ fn parked_vehicles_near_the_focal_agent_are_scored_on_real_maps() {
     );
 }
 
+/// The vehicles placed in `scenes` scenes per real network (seeds `seed * step + map`),
+/// each map's rules changed by `rules` first.
+fn placed_on_real_maps(
+    networks: &[RoadNetwork],
+    scenes: u64,
+    step: u64,
+    rules: impl Fn(&mut TrafficRules),
+) -> Vec<Vec<super::super::traffic::Vehicle>> {
+    let mut placed = Vec::new();
+    for (n, network) in networks.iter().enumerate() {
+        for seed in 0..scenes {
+            let mut rng = StdRng::seed_from_u64(seed * step + n as u64);
+            let lane =
+                &network.graph.lanes[&network.starts[rng.random_range(0..network.starts.len())]];
+            let mut map = network.around(lane.points[0], &mut rng);
+            rules(&mut map.rules);
+            placed.push(super::super::traffic::place_vehicles(
+                &map,
+                &SynthConfig::default(),
+                super::super::FocalKind::Vehicle,
+                &mut rng,
+            ));
+        }
+    }
+    placed
+}
+
 #[test]
 fn kept_speeds_place_faster_road_users_on_real_maps() {
     let Some(networks) = real_networks("kept_speeds_place_faster_road_users_on_real_maps") else {
@@ -446,25 +473,11 @@ fn kept_speeds_place_faster_road_users_on_real_maps() {
     // The focal vehicle's speed at placement, median over 200 scenes, drawing a new
     // speed at each try (as before) or keeping it.
     let median_focal_speed = |keep: bool| {
-        let mut speeds = Vec::new();
-        for (n, network) in networks.iter().enumerate() {
-            for seed in 0..50u64 {
-                let mut rng = StdRng::seed_from_u64(seed * 7 + n as u64);
-                let lane = &network.graph.lanes
-                    [&network.starts[rng.random_range(0..network.starts.len())]];
-                let mut map = network.around(lane.points[0], &mut rng);
-                map.rules.keep_drawn_speed = keep;
-                let vehicles = super::super::traffic::place_vehicles(
-                    &map,
-                    &SynthConfig::default(),
-                    super::super::FocalKind::Vehicle,
-                    &mut rng,
-                );
-                if let Some(focal) = vehicles.first() {
-                    speeds.push(focal.speed);
-                }
-            }
-        }
+        let mut speeds: Vec<f64> =
+            placed_on_real_maps(&networks, 50, 7, |rules| rules.keep_drawn_speed = keep)
+                .iter()
+                .filter_map(|vehicles| vehicles.first().map(|focal| focal.speed))
+                .collect();
         speeds.sort_by(f64::total_cmp);
         speeds[speeds.len() / 2]
     };
@@ -472,5 +485,36 @@ fn kept_speeds_place_faster_road_users_on_real_maps() {
     assert!(
         kept > drawn + 0.5,
         "median focal speed at placement {kept:.2} m/s keeping it, {drawn:.2} drawing anew"
+    );
+}
+
+#[test]
+fn speed_changes_for_no_cause_follow_their_share_on_real_maps() {
+    let Some(networks) =
+        real_networks("speed_changes_for_no_cause_follow_their_share_on_real_maps")
+    else {
+        return;
+    };
+    // Of the vehicles placed in 20 scenes per map: how many change their desired speed.
+    let changing = |share: f64| {
+        let placed =
+            placed_on_real_maps(&networks, 20, 11, |rules| rules.speed_change_share = share);
+        let vehicles = placed.iter().flatten();
+        let changing = vehicles
+            .clone()
+            .filter(|v| v.speed_change.is_some())
+            .count();
+        (changing, vehicles.count())
+    };
+    let (none, placed) = changing(0.0);
+    assert!(placed > 100, "{placed} vehicles placed");
+    assert_eq!(none, 0, "no change of speed at share 0");
+    let (all, placed) = changing(1.0);
+    assert_eq!(all, placed, "every vehicle changes at share 1");
+    let (some, placed) = changing(super::super::SPEED_CHANGE_SHARE);
+    let share = some as f64 / placed as f64;
+    assert!(
+        (0.25..0.45).contains(&share),
+        "{some} of {placed} at the default 0.35"
     );
 }

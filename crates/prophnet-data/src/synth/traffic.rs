@@ -55,7 +55,14 @@ pub(super) struct TrafficRules {
     /// speed for the next tries (up to [`SPEED_RETRIES`]) instead of drawing a new one:
     /// otherwise placement prefers slow road users, on lanes too short for fast ones.
     pub(super) keep_drawn_speed: bool,
+    /// The share of vehicles whose desired speed changes once, at a random moment
+    /// 3–8 s into the scene, for no cause on the map: half brake to 0–50 % of it, half
+    /// speed up to 120–160 % (the procedural world's source of surprises).
+    pub(super) speed_change_share: f64,
 }
+
+/// [`TrafficRules::speed_change_share`] unless a world says otherwise.
+pub const SPEED_CHANGE_SHARE: f64 = 0.35;
 
 /// Tries a focal or scored road user keeps its drawn speed
 /// ([`TrafficRules::keep_drawn_speed`]).
@@ -85,6 +92,7 @@ impl Default for TrafficRules {
             kerb_wait_share: 0.0,
             intersection_speed: 1.0,
             keep_drawn_speed: false,
+            speed_change_share: SPEED_CHANGE_SHARE,
         }
     }
 }
@@ -107,6 +115,7 @@ impl TrafficRules {
             kerb_wait_share: 0.0,
             intersection_speed: 1.0,
             keep_drawn_speed: false,
+            speed_change_share: SPEED_CHANGE_SHARE,
         }
         .with_crosswalks(CrosswalkTraffic::default())
     }
@@ -768,7 +777,7 @@ pub(super) fn place_vehicles(
         } else {
             (speed + rng.random_range(-1.0..3.0)).max(2.0)
         };
-        let speed_change = if rng.random_bool(0.35) {
+        let speed_change = if rng.random_bool(map.rules.speed_change_share) {
             let at = rng.random_range(30..80);
             let new_speed = if rng.random_bool(0.5) {
                 desired * rng.random_range(0.0..0.5)
