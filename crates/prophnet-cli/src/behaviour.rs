@@ -1,6 +1,7 @@
 //! `behaviour`: how the road users of a folder of scenes move (speed at t0 by type,
 //! acceleration, yaw rate, time stopped, turning focal agents, slowing vehicles that
-//! stop, distance from constant velocity by speed, lateral offset from the lanes), for comparing the synthetic world with real data.
+//! stop, distance from constant velocity by speed, lateral offset from the lanes), for
+//! comparing the synthetic world with real data.
 
 use std::path::PathBuf;
 

@@ -3,9 +3,9 @@
 //! time stopped, the share of focal agents that turn, what slowing vehicles do next
 //! (stop, or go on at what share of their speed), how far road users end from where
 //! their t0 velocity would have taken them (by speed band), and (with a map) the
-//! lateral offset from the nearest lane centerline. Measured the same way on real and on synthetic
-//! scenes, so the synthetic drivers can be calibrated against the real ones
-//! (`prophnet-cli behaviour DATA --json`, docs/data.md).
+//! lateral offset from the nearest lane centerline. Measured the same way on real and
+//! on synthetic scenes, so the synthetic drivers can be calibrated against the real
+//! ones (`prophnet-cli behaviour DATA --json`, docs/data.md).
 //!
 //! Kinematics come from positions, smoothed over one second (speed and heading from
 //! the displacement between 0.5 s before and 0.5 s after a step; acceleration and

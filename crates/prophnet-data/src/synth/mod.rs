@@ -104,8 +104,8 @@ pub struct SynthConfig {
     pub real_map_keep_drawn_speed: bool,
     /// Scenes on real maps: the share (0–1) of vehicles whose desired speed changes
     /// once for no cause on the map, 3–8 s in (half brake to 0–50 %, half speed up to
-    /// 120–160 %). [`SPEED_CHANGE_SHARE`] as before 2026-12-23; the
-    /// procedural world keeps it.
+    /// 120–160 %). [`SPEED_CHANGE_SHARE`] (as before 2026-12-23) unless set; the
+    /// procedural world keeps that.
     pub real_map_speed_change_share: f64,
 }
 
@@ -141,7 +141,7 @@ impl Default for SynthConfig {
             real_map_signals: 0.0,
             real_map_intersection_speed: 1.0,
             real_map_keep_drawn_speed: false,
-            real_map_speed_change_share: traffic::SPEED_CHANGE_SHARE,
+            real_map_speed_change_share: SPEED_CHANGE_SHARE,
         }
     }
 }
