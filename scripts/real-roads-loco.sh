@@ -38,8 +38,8 @@
 # INTERSECTION_SPEED=F drivers ease to between F and all of their speed through
 # intersections (`synth --intersection-speed`; default 1: no easing); KEEP_DRAWN_SPEED=1
 # passes `synth --keep-drawn-speed`; SPEED_CHANGES=F gives that share of vehicles a
-# change of desired speed for no cause on the map (`synth --speed-changes`; default
-# 0.35, the shipped model's world).
+# change of desired speed for no cause on the map (`synth --speed-changes`; unset:
+# synth's default 0.35, the shipped model's world).
 #
 # With FOLD_CONFIG=FILE, each fold trains with that model config.json instead of
 # $INIT's (the same architecture, e.g. another `mode_target`: docs/design.md). With
@@ -66,7 +66,8 @@ signals=${SIGNALS:-0}
 intersection_speed=${INTERSECTION_SPEED:-1}
 keep_speed=()
 [ -n "${KEEP_DRAWN_SPEED:-}" ] && keep_speed=(--keep-drawn-speed)
-speed_changes=${SPEED_CHANGES:-0.35}
+speed_changes=()
+[ -n "${SPEED_CHANGES:-}" ] && speed_changes=(--speed-changes "$SPEED_CHANGES")
 share=${PROCEDURAL_SHARE:-0.3}
 seconds=${FOLD_SECONDS:-900}
 epochs=${FOLD_EPOCHS:-4}
@@ -92,7 +93,7 @@ for city in "${cities[@]}"; do
   if [ ! -d "$fold/data/train" ]; then
     "$cli" synth --maps "$shared" --leave-out-city "$city" --procedural-share "$share" \
       --scenes "$scenes" --crosswalks "$crosswalks" --signals "$signals" \
-      --intersection-speed "$intersection_speed" "${keep_speed[@]}" --speed-changes "$speed_changes" --split-val 200 --seed "$seed" --out "$fold/data"
+      --intersection-speed "$intersection_speed" "${keep_speed[@]}" "${speed_changes[@]}" --split-val 200 --seed "$seed" --out "$fold/data"
   fi
   if [ -n "${REAL_TRACKS:-}" ]; then
     python3 "$(dirname "$0")/real-track-scenes.py" "$shared/av2" "$fold/real-tracks" \

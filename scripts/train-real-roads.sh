@@ -31,8 +31,8 @@
 # chose) is `synth --crosswalks`; `calibrated` is the world the behaviour test holds.
 # SIGNALS (default 0: none, the shipped model's world) is `synth --signals`,
 # INTERSECTION_SPEED (default 1: no easing) `synth --intersection-speed`, and
-# KEEP_DRAWN_SPEED=1 `synth --keep-drawn-speed`, SPEED_CHANGES (default 0.35, the
-# shipped model's world) `synth --speed-changes`.
+# KEEP_DRAWN_SPEED=1 `synth --keep-drawn-speed`, SPEED_CHANGES (unset: synth's default
+# 0.35, the shipped model's world) `synth --speed-changes`.
 #
 # OUT must lie outside the repository: scenes made on real maps are licensed data.
 # The recipe of the leave-one-city-out folds (scripts/real-roads-loco.sh) on every
@@ -53,14 +53,15 @@ signals=${SIGNALS:-0}
 intersection_speed=${INTERSECTION_SPEED:-1}
 keep_speed=()
 [ -n "${KEEP_DRAWN_SPEED:-}" ] && keep_speed=(--keep-drawn-speed)
-speed_changes=${SPEED_CHANGES:-0.35}
+speed_changes=()
+[ -n "${SPEED_CHANGES:-}" ] && speed_changes=(--speed-changes "$SPEED_CHANGES")
 seed=${SEED:-2029}
 mix=()
 mkdir -p "$out"
 if [ ! -d "$out/data/train" ]; then
   "$cli" synth --maps "$shared" --procedural-share "$share" --scenes "$scenes" \
     --crosswalks "$crosswalks" --signals "$signals" \
-    --intersection-speed "$intersection_speed" "${keep_speed[@]}" --speed-changes "$speed_changes" --split-val 200 --seed "$seed" --out "$out/data"
+    --intersection-speed "$intersection_speed" "${keep_speed[@]}" "${speed_changes[@]}" --split-val 200 --seed "$seed" --out "$out/data"
 fi
 real_tracks=${REAL_TRACKS:-}
 if [ -n "$real_tracks" ]; then

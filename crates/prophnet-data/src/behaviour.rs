@@ -420,7 +420,7 @@ fn constant_velocity_deviation(track: &Track, t0: usize, horizon: usize) -> Opti
     ];
     Some((
         start.velocity[0].hypot(start.velocity[1]),
-        (end.position[0] - expected[0]).hypot(end.position[1] - expected[1]),
+        crate::geometry::distance(end.position, expected),
     ))
 }
 
